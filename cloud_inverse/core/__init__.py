@@ -1,0 +1,1 @@
+"""Pure NumPy / OpenCV / pyopencl core: importable and testable without Blender."""

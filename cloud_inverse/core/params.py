@@ -1,0 +1,101 @@
+"""The rendering parameters the search estimates (paper Table 1) and their ranges.
+
+Units: L_in is the sun's irradiance (Blender sun Strength, W/m²); g is the
+Henyey–Greenstein asymmetry (Principled Volume Anisotropy); sigma_t is extinction
+per unit density per Blender unit (Principled Volume Density); beta is the
+single-scattering albedo (Principled Volume Color, grey); L_amb is ambient
+emission per unit density per BU (Emission Strength = L_amb × density); kappa_a is
+atmospheric extinction per BU for R, G, B; c_in is the linear-RGB colour of the
+incident light (max channel 1).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+#: order of the five GA-searched parameters in a genome / parameter vector
+SEARCHED = ("L_in", "g", "sigma_t", "beta", "L_amb")
+
+
+@dataclass
+class Params:
+    L_in: float = 1.0
+    g: float = 0.5
+    sigma_t: float = 1.0
+    beta: float = 0.9
+    L_amb: float = 0.0
+    kappa_a: tuple = (0.0, 0.0, 0.0)
+    c_in: tuple = (1.0, 1.0, 1.0)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["kappa_a"] = [float(x) for x in self.kappa_a]
+        d["c_in"] = [float(x) for x in self.c_in]
+        for k in SEARCHED:
+            d[k] = float(d[k])
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Params":
+        return cls(**{k: (tuple(v) if k in ("kappa_a", "c_in") else float(v))
+                      for k, v in d.items() if k in cls.__dataclass_fields__})
+
+    def vector(self) -> np.ndarray:
+        """The five searched parameters as a (5,) array in SEARCHED order."""
+        return np.array([getattr(self, k) for k in SEARCHED], dtype=np.float64)
+
+
+@dataclass
+class Ranges:
+    """Closed search intervals [lo, hi] for each searched parameter, and kappa_a."""
+
+    L_in: tuple = (0.0, 10.0)
+    g: tuple = (0.0, 0.9)
+    sigma_t: tuple = (0.0, 1.0)
+    beta: tuple = (0.0, 1.0)
+    L_amb: tuple = (0.0, 1.0)
+    kappa_a: tuple = (0.0, 1.0)
+    kappa_step: float = 0.1
+
+    def lo_hi(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lo (5,), hi (5,)) in SEARCHED order."""
+        a = np.array([getattr(self, k) for k in SEARCHED], dtype=np.float64)
+        return a[:, 0], a[:, 1]
+
+    def to_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+
+def default_ranges(volume, camera=None, max_optical_depth: float = 40.0) -> Ranges:
+    """Ranges suited to the volume at hand rather than the paper's unit-free [0, 1].
+
+    sigma_t: up to the value that makes the densest straight path through the
+    volume reach ``max_optical_depth`` (a thick cumulus); kappa_a: up to the value
+    that makes the eye-to-cloud haze reach e^-3 over the camera distance.
+    """
+    rho = volume.density
+    span = np.array(volume.shape) * volume.voxel_size()
+    # optical depth per unit sigma of the longest column along any index axis
+    col = max(float(rho.sum(axis=a).max()) * float(volume.voxel_size()[a]) for a in range(3))
+    sig_hi = max_optical_depth / col if col > 0 else 1.0
+    kap_hi = 1.0
+    if camera is not None:
+        lo, hi = volume.world_bounds()
+        dist = float(np.linalg.norm(0.5 * (lo + hi) - camera.position))
+        kap_hi = 3.0 / max(dist, 1e-6)
+    else:
+        kap_hi = 3.0 / float(np.linalg.norm(span))
+    return Ranges(sigma_t=(0.0, _nice(sig_hi)), kappa_a=(0.0, _nice(kap_hi)),
+                  kappa_step=_nice(kap_hi) / 10.0)
+
+
+def _nice(x: float) -> float:
+    """Round up to 1, 2 or 5 × 10^k so ranges read well in the UI."""
+    if x <= 0:
+        return 1.0
+    e = np.floor(np.log10(x))
+    for m in (1.0, 2.0, 5.0, 10.0):
+        if m * 10 ** e >= x * (1 - 1e-9):
+            return float(m * 10 ** e)
+    return float(10 ** (e + 1))

@@ -1,0 +1,38 @@
+"""Shared fixtures. Third-party data is read from ../shared/data beside the checkout
+(never copied into the repository); tests that need it skip when it is absent."""
+from __future__ import annotations
+
+import importlib.util
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED_DATA = Path(os.environ.get("CLOUD_INVERSE_DATA", REPO.parent / "shared" / "data"))
+
+HAVE_BPY = importlib.util.find_spec("bpy") is not None
+
+
+def shared_file(rel: str) -> Path:
+    """Path of a file in ../shared/data, or skip the test with the reason."""
+    p = SHARED_DATA / rel
+    if not p.exists():
+        pytest.skip(f"shared data not found: {p} (CI lays ../shared/data beside the checkout)")
+    return p
+
+
+@pytest.fixture
+def shared_data() -> Path:
+    if not SHARED_DATA.is_dir():
+        pytest.skip(f"shared data folder not found: {SHARED_DATA}")
+    return SHARED_DATA
+
+
+def pytest_collection_modifyitems(config, items):
+    if HAVE_BPY:
+        return
+    skip = pytest.mark.skip(reason="bpy (Blender as a Python module) is not installed in this interpreter")
+    for item in items:
+        if "blender" in item.keywords:
+            item.add_marker(skip)

@@ -1,0 +1,54 @@
+"""Compute backends for the precompute's two expensive kernels.
+
+Every backend module (``numpy_backend``, ``opencl_backend``) provides a class with
+``name`` and the two methods below, with the same answers within Monte Carlo noise.
+``precompute.py`` does the geometry (rays → index space, clipping to the volume
+box, the sun optical-depth volume) and calls these.
+
+Coordinates: the volume is sampled in INDEX space with trilinear interpolation of
+voxel-centred values (voxel (i,j,k) at index (i,j,k); zero outside). A ray is
+``o + t·d`` with o in index coordinates and d the index-space image of a WORLD unit
+vector, so ``t`` is a distance in Blender units and ∫ρ dt is in BU.
+
+march_primary(density, sun_depth, origins, dirs, t0, t1, step, sigma, cancel) ->
+    dict(t_c (R,), depth (R,), single (S, R), ambient (S, R)) float32
+    density, sun_depth: (nx, ny, nz) float32; sun_depth[i,j,k] = ∫ρ ds (BU) from that
+    voxel centre towards the sun; origins/dirs (R, 3) float64; t0/t1 (R,) the segment
+    inside the volume box; step in BU; sigma (S,) the σ_t grid.
+    single[s]  = ∫ σ_s ρ exp(-σ_s (D_view(t) + D_sun(x(t)))) dt
+    ambient[s] = ∫ ρ exp(-σ_s D_view(t)) dt,  D_view(t) = ∫_t0^t ρ dt'
+    depth = D_view(t1); t_c = first t with ρ > 0 (t1 when none).
+
+random_walk(density, sun_depth, origins, dirs, t0, t1, to_sun, sigma, g, orders,
+            n_paths, seed, cancel, progress) -> (K, G, S, R) float32
+    f_m^(k) of eq. 7 for k in orders, for every (g, σ) node, one set of sampled paths
+    re-weighted per node (see precompute.py for the estimator).
+"""
+from __future__ import annotations
+
+
+def available() -> list[str]:
+    """Names of the backends usable here, best first."""
+    names = []
+    try:
+        from . import opencl_backend
+        if opencl_backend.devices():
+            names.append("opencl")
+    except Exception:  # no pyopencl, no platform: the NumPy path always works
+        pass
+    names.append("numpy")
+    return names
+
+
+def get(name: str = "auto", **kw):
+    """Instantiate a backend by name ('auto' = best available)."""
+    if name == "auto":
+        name = available()[0]
+    if name == "numpy":
+        from .numpy_backend import NumpyBackend
+        return NumpyBackend(**kw)
+    if name == "opencl":
+        from .opencl_backend import OpenCLBackend
+        return OpenCLBackend(**kw)
+    from ..errors import CloudInverseError
+    raise CloudInverseError(f"unknown compute backend '{name}' (choose from auto, numpy, opencl)")

@@ -36,6 +36,29 @@ def _grid_weights(grid: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return i0, f - i0
 
 
+def _grid_weights_irregular(grid, x):
+    """Like _grid_weights for an increasing, possibly irregular grid."""
+    grid = np.asarray(grid, dtype=np.float64)
+    x = np.clip(np.asarray(x, dtype=np.float64), grid[0], grid[-1])
+    if grid.size == 1:
+        return np.zeros(x.shape, np.intp), np.zeros(x.shape)
+    i0 = np.clip(np.searchsorted(grid, x, side="right") - 1, 0, grid.size - 2)
+    return i0, (x - grid[i0]) / (grid[i0 + 1] - grid[i0])
+
+
+def _bilinear(t, g0, wg, s0, ws):
+    """Bilinear (g, σ) look-up per individual.
+
+    t: (G, S, P) table; g0, s0: (N,) lower indices; wg, ws: (N, 1) upper weights.
+    Returns (N, P) float64. Edge nodes repeat when a grid has one node.
+    """
+    g1 = np.minimum(g0 + 1, t.shape[0] - 1)
+    s1 = np.minimum(s0 + 1, t.shape[1] - 1)
+    a, b = t[g0, s0].astype(np.float64), t[g0, s1].astype(np.float64)
+    c, d = t[g1, s0].astype(np.float64), t[g1, s1].astype(np.float64)
+    return (1 - wg) * ((1 - ws) * a + ws * b) + wg * ((1 - ws) * c + ws * d)
+
+
 def cloud_terms(pre: Precomputed, p5: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Colour-free parts of L_c for N parameter sets.
 
@@ -46,35 +69,25 @@ def cloud_terms(pre: Precomputed, p5: np.ndarray) -> tuple[np.ndarray, np.ndarra
     p5 = np.atleast_2d(np.asarray(p5, dtype=np.float64))
     L_in, g, sig, beta, L_amb = (p5[:, i:i + 1] for i in range(5))
     s0, ws = _grid_weights(pre.sigma, sig[:, 0])
-    s0, ws = s0[:, None], ws[:, None]
-
-    def along_sigma(a):  # a (S, P) → (N, P)
-        return (1 - ws) * a[s0[:, 0]] + ws * a[s0[:, 0] + 1]
-
-    single = along_sigma(pre.single)
-    ambient = along_sigma(pre.ambient)
+    s1 = np.minimum(s0 + 1, pre.sigma.size - 1)
+    ws = ws[:, None]
+    single = (1 - ws) * pre.single[s0] + ws * pre.single[s1]
+    ambient = (1 - ws) * pre.ambient[s0] + ws * pre.ambient[s1]
     phase = hg_phase(pre.cos_theta[None, :].astype(np.float64), g)
     ms = np.zeros_like(single)
     if pre.orders.size:
         g0, wg = _grid_weights(pre.g, g[:, 0])
         wg = wg[:, None]
         for j, k in enumerate(pre.orders):
-            f = pre.multiple[j]  # (G, S, P)
-            a = f[g0, s0[:, 0]].astype(np.float64)
-            b = f[g0, s0[:, 0] + 1].astype(np.float64)
-            c = f[g0 + 1, s0[:, 0]].astype(np.float64)
-            d = f[g0 + 1, s0[:, 0] + 1].astype(np.float64)
-            fk = (1 - wg) * ((1 - ws) * a + ws * b) + wg * ((1 - ws) * c + ws * d)
-            ms += beta ** int(k) * fk
-        if pre.tail is not None and pre.tail_ratio is not None:
-            t = pre.tail
-            tail = (1 - wg) * ((1 - ws) * t[g0, s0[:, 0]] + ws * t[g0, s0[:, 0] + 1]) \
-                + wg * ((1 - ws) * t[g0 + 1, s0[:, 0]] + ws * t[g0 + 1, s0[:, 0] + 1])
-            r = pre.tail_ratio
-            rr = (1 - wg[:, 0]) * ((1 - ws[:, 0]) * r[g0, s0[:, 0]] + ws[:, 0] * r[g0, s0[:, 0] + 1]) \
-                + wg[:, 0] * ((1 - ws[:, 0]) * r[g0 + 1, s0[:, 0]] + ws[:, 0] * r[g0 + 1, s0[:, 0] + 1])
-            n1 = pre.n_max + 1
-            ms += beta ** n1 * tail / np.maximum(1.0 - beta * rr[:, None], 1e-3)
+            ms += beta ** int(k) * _bilinear(pre.multiple[j], g0, wg, s0, ws)
+        if pre.tail is not None:
+            # orders above n_m were summed exactly at a few albedos: interpolate in β
+            b0, wb = _grid_weights_irregular(pre.tail_beta, beta[:, 0])
+            b1 = np.minimum(b0 + 1, pre.tail_beta.size - 1)
+            for bi, w in ((b0, 1 - wb), (b1, wb)):
+                for b in np.unique(bi):
+                    sel = bi == b
+                    ms[sel] += w[sel, None] * _bilinear(pre.tail[b], g0[sel], wg[sel], s0[sel], ws[sel])
     sun = L_in * (beta * phase * single + ms)
     amb = L_amb * ambient
     trans = np.exp(-sig * pre.depth[None, :].astype(np.float64))

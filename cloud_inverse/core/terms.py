@@ -18,11 +18,13 @@ single     (S, P)     float32 ∫ σ ρ τ(x_l,x) τ(x_v,x) dt, σ = sigma[s]   
 ambient    (S, P)     float32 ∫ ρ τ(x_v,x) dt                             (eq. 5, 2nd)
 multiple   (K, G, S, P) float16 or float32: f_m^(k)(q, g, σ) for k = orders[j]  (eq. 7)
 orders     (K,)       int     scattering orders held in ``multiple`` (2..n_m)
-tail       (G, S, P)  float32 or None: estimate of Σ_{k>n_m} β^k f^(k) / β^(n_m+1)
-                              at β = 1 is NOT assumed; see ``tail_ratio``
-tail_ratio (G, S)     float32 or None: per-(g, σ) ratio r with f^(k+1) ≈ r f^(k)
-                              beyond n_m, so Σ_{k>n_m} β^k f^(k) ≈
-                              β^(n_m+1) tail / (1 - β r)
+tail       (B, G, S, P) float16/32 or None: the orders above n_m = max(orders)
+                              summed exactly for a few albedos,
+                              tail[b] = Σ_{n_m<k≤k_max} tail_beta[b]^k f^(k);
+                              the model interpolates linearly in β between nodes
+tail_beta  (B,)       float64 or None: albedo nodes of ``tail``, increasing
+meta["k_max"]                 highest order in the model (= max(orders) without a
+                              tail): Apply writes Cycles volume bounces = k_max - 1
 meta       dict       provenance (backend, samples per pixel, timings, cache key)
 """
 from __future__ import annotations
@@ -51,11 +53,11 @@ class Precomputed:
     multiple: np.ndarray
     orders: np.ndarray
     tail: np.ndarray | None = None
-    tail_ratio: np.ndarray | None = None
+    tail_beta: np.ndarray | None = None
     meta: dict = field(default_factory=dict)
 
     ARRAYS = ("pixels", "t_c", "cos_theta", "depth", "sigma", "g", "single", "ambient",
-              "multiple", "orders", "tail", "tail_ratio")
+              "multiple", "orders", "tail", "tail_beta")
 
     @property
     def n_pixels(self) -> int:
@@ -63,8 +65,13 @@ class Precomputed:
 
     @property
     def n_max(self) -> int:
-        """Highest order held exactly (1 when there is no multiple scattering)."""
+        """Highest order held per order in ``multiple`` (1 when there is none)."""
         return int(self.orders.max()) if self.orders.size else 1
+
+    @property
+    def k_max(self) -> int:
+        """Highest scattering order the model includes (tail included)."""
+        return int(self.meta.get("k_max", self.n_max))
 
     def mask(self) -> np.ndarray:
         """(height, width) bool: True where the ray meets the cloud."""
@@ -83,7 +90,8 @@ class Precomputed:
         for k, shp in want.items():
             if getattr(self, k).shape != shp:
                 raise ValueError(f"precomputed '{k}' has shape {getattr(self, k).shape}, expected {shp}")
-        if self.tail is not None and self.tail.shape != (G, S, P):
+        if self.tail is not None and (self.tail_beta is None
+                                      or self.tail.shape != (self.tail_beta.size, G, S, P)):
             raise ValueError("precomputed 'tail' has the wrong shape")
         if P and (self.pixels.min() < 0 or self.pixels.max() >= self.height * self.width):
             raise ValueError("precomputed pixel indices out of range")

@@ -1,0 +1,289 @@
+"""Blender scene ⇄ plain core types (Volume, Camera, Sun, Scene).
+
+Reading never changes the scene (it only asks Blender to load a volume's grids,
+a runtime cache); every failure is a one-line CloudInverseError naming the object
+and what to do.  The reverse helpers (``add_*``, ``build_scene``) put core types
+into a scene: the tests, the demo and the bench build their scenes with them.
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+import warnings
+from pathlib import Path
+
+import bpy
+import numpy as np
+
+from ..core.errors import CloudInverseError
+from ..core.scene import Camera, Scene, Sun, Volume
+from ..core import vdb as core_vdb
+
+
+def _m(matrix) -> np.ndarray:
+    """mathutils.Matrix → (4, 4) float64 array."""
+    return np.array([list(row) for row in matrix], dtype=np.float64)
+
+
+def _scene(scene):
+    return scene if scene is not None else bpy.context.scene
+
+
+# -- volume ------------------------------------------------------------------------------
+
+def find_volume_object(scene=None, name: str | None = None):
+    """The scene's Volume object: the one named ``name``, or the only one."""
+    scene = _scene(scene)
+    vols = [ob for ob in scene.objects if ob.type == "VOLUME"]
+    if name is not None:
+        ob = scene.objects.get(name)
+        if ob is None:
+            raise CloudInverseError(f"no object named '{name}' in scene '{scene.name}'")
+        if ob.type != "VOLUME":
+            raise CloudInverseError(f"object '{name}' is a {ob.type.lower()}, not a Volume object")
+        return ob
+    if not vols:
+        raise CloudInverseError(f"scene '{scene.name}' has no Volume object: add one with a .vdb file "
+                                "(Add > Volume > Import OpenVDB)")
+    if len(vols) > 1:
+        raise CloudInverseError(f"scene '{scene.name}' has {len(vols)} Volume objects "
+                                f"({', '.join(sorted(o.name for o in vols))}); choose one by name")
+    return vols[0]
+
+
+def volume_filepath(ob, scene=None) -> Path:
+    """Absolute path of the .vdb file Blender reads for ``ob`` at the current frame.
+
+    Frame sequences resolve to the current frame's file (Blender's own
+    ``grids.frame_filepath``); a packed volume is unpacked to a temporary file.
+    """
+    vol = ob.data
+    if getattr(vol, "packed_file", None) is not None:
+        tmp = Path(tempfile.gettempdir()) / f"cloud_inverse_packed_{abs(hash(vol.name_full))}.vdb"
+        tmp.write_bytes(bytes(vol.packed_file.data))
+        return tmp
+    if not vol.filepath:
+        raise CloudInverseError(f"Volume object '{ob.name}' has no .vdb file set")
+    path = bpy.path.abspath(vol.filepath, library=vol.library)
+    if getattr(vol, "is_sequence", False):
+        vol.grids.load()
+        frame_path = getattr(vol.grids, "frame_filepath", "")
+        if not frame_path:
+            raise CloudInverseError(f"Volume object '{ob.name}' is a frame sequence and Blender resolved "
+                                    f"no file for frame {_scene(scene).frame_current}")
+        path = bpy.path.abspath(frame_path, library=vol.library)
+    return Path(os.path.normpath(path))
+
+
+def volume_from_object(ob, scene=None, grid: str | None = None) -> Volume:
+    """Core Volume of a Blender Volume object: its .vdb's float grid ('density', else
+    the first float grid, with a warning) and index→world = matrix_world @ grid
+    transform @ offset of the active box (see core/vdb.py)."""
+    if ob.type != "VOLUME":
+        raise CloudInverseError(f"object '{ob.name}' is not a Volume object")
+    path = volume_filepath(ob, scene)
+    if not path.is_file():
+        raise CloudInverseError(f"Volume object '{ob.name}': .vdb file not found: {path}")
+    vol = ob.data
+    if not vol.grids.load() or not vol.grids.is_loaded:
+        msg = getattr(vol.grids, "error_message", "") or "unreadable file"
+        raise CloudInverseError(f"Volume object '{ob.name}' is not loaded ({msg}): {path}")
+    names = [(g.name, g.data_type) for g in vol.grids]
+    if names and not any(t in ("FLOAT", "DOUBLE") for _, t in names) and grid is None:
+        raise CloudInverseError(f"Volume object '{ob.name}' has no float density grid "
+                                f"(grids: {', '.join(f'{n} ({t.lower()})' for n, t in names)})")
+    vol_core = core_vdb.read_vdb(path, grid=grid, object_matrix=_m(ob.matrix_world), name=ob.name)
+    return vol_core
+
+
+# -- camera ------------------------------------------------------------------------------
+
+def render_size(scene=None) -> tuple[int, int]:
+    """(width, height) in pixels of the final render (resolution × percentage, as Blender
+    rounds it)."""
+    r = _scene(scene).render
+    return (int(r.resolution_x * r.resolution_percentage / 100),
+            int(r.resolution_y * r.resolution_percentage / 100))
+
+
+def camera_from_object(cam_ob, scene=None) -> Camera:
+    scene = _scene(scene)
+    if cam_ob is None or cam_ob.type != "CAMERA":
+        raise CloudInverseError(f"object '{getattr(cam_ob, 'name', None)}' is not a camera")
+    cd = cam_ob.data
+    if cd.type != "PERSP":
+        kind = {"ORTHO": "orthographic", "PANO": "panoramic"}.get(cd.type, cd.type.lower())
+        raise CloudInverseError(f"camera '{cam_ob.name}' is {kind}; only perspective cameras are "
+                                "supported (set Camera > Lens > Type to Perspective)")
+    w, h = render_size(scene)
+    r = scene.render
+    return Camera(camera_to_world=_m(cam_ob.matrix_world), width=w, height=h,
+                  lens_mm=float(cd.lens), sensor_width_mm=float(cd.sensor_width),
+                  sensor_height_mm=float(cd.sensor_height), sensor_fit=str(cd.sensor_fit),
+                  shift_x=float(cd.shift_x), shift_y=float(cd.shift_y),
+                  clip_start=float(cd.clip_start), clip_end=float(cd.clip_end),
+                  pixel_aspect_x=float(r.pixel_aspect_x), pixel_aspect_y=float(r.pixel_aspect_y))
+
+
+def camera_from_scene(scene=None) -> Camera:
+    """Core Camera of the scene's active camera (perspective only)."""
+    scene = _scene(scene)
+    if scene.camera is None:
+        raise CloudInverseError(f"scene '{scene.name}' has no active camera (set Scene > Camera)")
+    return camera_from_object(scene.camera, scene)
+
+
+# -- sun ---------------------------------------------------------------------------------
+
+def find_sun_object(scene=None, name: str | None = None):
+    """The sun lamp: the one named ``name``, or the only Sun light that renders."""
+    scene = _scene(scene)
+    if name is not None:
+        ob = scene.objects.get(name)
+        if ob is None:
+            raise CloudInverseError(f"no object named '{name}' in scene '{scene.name}'")
+        if ob.type != "LIGHT" or ob.data.type != "SUN":
+            raise CloudInverseError(f"object '{name}' is not a Sun light")
+        return ob
+    suns = [ob for ob in scene.objects
+            if ob.type == "LIGHT" and ob.data.type == "SUN" and not ob.hide_render]
+    if not suns:
+        raise CloudInverseError(f"scene '{scene.name}' has no Sun light (Add > Light > Sun)")
+    if len(suns) > 1:
+        raise CloudInverseError(f"scene '{scene.name}' has {len(suns)} Sun lights "
+                                f"({', '.join(sorted(o.name for o in suns))}); choose one by name")
+    return suns[0]
+
+
+def sun_from_object(ob) -> Sun:
+    """Core Sun: direction = the lamp's -Z axis in world space (where the light goes)."""
+    m = _m(ob.matrix_world)[:3, :3]
+    return Sun(direction=-m[:, 2], name=ob.name, angle_rad=float(getattr(ob.data, "angle", 0.0)))
+
+
+# -- the whole scene ---------------------------------------------------------------------
+
+def read_scene(scene=None, volume_name: str | None = None, sun_name: str | None = None) -> Scene:
+    """Volume object, active camera and sun lamp of ``scene`` as a core Scene."""
+    scene = _scene(scene)
+    # Cheap checks first so a bad camera or sun is reported before a big VDB is read.
+    cam = camera_from_scene(scene)
+    sun_ob = find_sun_object(scene, sun_name)
+    vol_ob = find_volume_object(scene, volume_name)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", core_vdb.VdbWarning)
+        vol = volume_from_object(vol_ob, scene)
+    notes = [str(w.message) for w in caught if issubclass(w.category, core_vdb.VdbWarning)]
+    for n in notes:
+        warnings.warn(n, core_vdb.VdbWarning, stacklevel=2)
+    return Scene(volume=vol, camera=cam, sun=sun_from_object(sun_ob),
+                 meta={"volume_object": vol_ob.name, "sun_object": sun_ob.name,
+                       "camera_object": scene.camera.name, "frame": scene.frame_current,
+                       "warnings": notes})
+
+
+# -- core types into a scene (tests, demo, bench) -----------------------------------------
+
+def simple_volume_material(ob, density: float = 1.0, name: str = "Cloud"):
+    """Give a Volume object a Principled Volume material (Density = ``density`` × grid)."""
+    mat = bpy.data.materials.new(name)
+    if bpy.app.version < (5, 0, 0):
+        mat.use_nodes = True  # 4.x only; in 5.x materials always have node trees
+    nt = mat.node_tree
+    for n in list(nt.nodes):
+        nt.nodes.remove(n)
+    out = nt.nodes.new("ShaderNodeOutputMaterial")
+    pv = nt.nodes.new("ShaderNodeVolumePrincipled")
+    pv.inputs["Density"].default_value = float(density)
+    nt.links.new(pv.outputs["Volume"], out.inputs["Volume"])
+    ob.data.materials.clear()
+    ob.data.materials.append(mat)
+    return mat
+
+
+def add_volume_object(volume: Volume, folder: str | os.PathLike, scene=None, name: str | None = None,
+                      density: float | None = 1.0, half_float: bool = False):
+    """Write ``volume`` to ``folder/<name>.vdb`` and link a Volume object loading it.
+
+    The object's matrix_world is identity (the VDB transform carries index→world), so
+    reading it back gives the same mapping.  ``density`` (not None) adds a Principled
+    Volume material with that Density.  Returns the object.
+    """
+    scene = _scene(scene)
+    name = name or volume.name
+    path = core_vdb.write_vdb(volume, Path(folder) / f"{bpy.path.clean_name(name)}.vdb",
+                              grid_name=volume.grid_name or "density", half_float=half_float)
+    return add_volume_from_file(path, scene, name=name, density=density)
+
+
+def add_volume_from_file(path: str | os.PathLike, scene=None, name: str | None = None,
+                         density: float | None = 1.0, matrix_world=None):
+    """Link a Volume object reading ``path`` (grids loaded); optional material and matrix."""
+    scene = _scene(scene)
+    path = Path(path)
+    if not path.is_file():
+        raise CloudInverseError(f".vdb file not found: {path}")
+    name = name or path.stem
+    vol = bpy.data.volumes.new(name)
+    vol.filepath = str(path)
+    if not vol.grids.load():
+        msg = getattr(vol.grids, "error_message", "")
+        bpy.data.volumes.remove(vol)
+        raise CloudInverseError(f"Blender could not load {path}: {msg}")
+    ob = bpy.data.objects.new(name, vol)
+    if matrix_world is not None:
+        from mathutils import Matrix
+        ob.matrix_world = Matrix(np.asarray(matrix_world, dtype=np.float64).tolist())
+    scene.collection.objects.link(ob)
+    if density is not None:
+        simple_volume_material(ob, density=density)
+    return ob
+
+
+def add_camera(camera: Camera, scene=None, name: str = "Camera", make_active: bool = True):
+    """A camera object matching ``camera`` (also sets the render size and pixel aspect)."""
+    from mathutils import Matrix
+    scene = _scene(scene)
+    cd = bpy.data.cameras.new(name)
+    cd.type = "PERSP"
+    cd.lens = camera.lens_mm
+    cd.sensor_width = camera.sensor_width_mm
+    cd.sensor_height = camera.sensor_height_mm
+    cd.sensor_fit = camera.sensor_fit
+    cd.shift_x, cd.shift_y = camera.shift_x, camera.shift_y
+    cd.clip_start, cd.clip_end = camera.clip_start, camera.clip_end
+    ob = bpy.data.objects.new(name, cd)
+    ob.matrix_world = Matrix(camera.camera_to_world.tolist())
+    scene.collection.objects.link(ob)
+    r = scene.render
+    r.resolution_x, r.resolution_y, r.resolution_percentage = int(camera.width), int(camera.height), 100
+    r.pixel_aspect_x, r.pixel_aspect_y = camera.pixel_aspect_x, camera.pixel_aspect_y
+    if make_active:
+        scene.camera = ob
+    return ob
+
+
+def add_sun(sun: Sun, scene=None, name: str | None = None, strength: float = 1.0):
+    """A Sun light whose -Z axis points along ``sun.direction``."""
+    from mathutils import Vector
+    scene = _scene(scene)
+    name = name or sun.name
+    ld = bpy.data.lights.new(name, "SUN")
+    ld.energy = float(strength)
+    ld.angle = float(sun.angle_rad)
+    ob = bpy.data.objects.new(name, ld)
+    ob.rotation_mode = "QUATERNION"
+    ob.rotation_quaternion = Vector(sun.to_sun.tolist()).to_track_quat("Z", "Y")
+    scene.collection.objects.link(ob)
+    return ob
+
+
+def build_scene(core_scene: Scene, folder: str | os.PathLike, scene=None, density: float | None = 1.0,
+                sun_strength: float = 1.0) -> dict:
+    """Put a whole core Scene into ``scene``: {'volume', 'camera', 'sun'} objects."""
+    scene = _scene(scene)
+    ob_v = add_volume_object(core_scene.volume, folder, scene, density=density)
+    ob_c = add_camera(core_scene.camera, scene)
+    ob_s = add_sun(core_scene.sun, scene, strength=sun_strength)
+    bpy.context.view_layer.update()
+    return {"volume": ob_v, "camera": ob_c, "sun": ob_s}

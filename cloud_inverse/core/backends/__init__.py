@@ -23,6 +23,17 @@ random_walk(density, sun_depth, origins, dirs, t0, t1, to_sun, sigma, g, orders,
             n_paths, seed, cancel, progress) -> (K, G, S, R) float32
     f_m^(k) of eq. 7 for k in orders, for every (g, σ) node, one set of sampled paths
     re-weighted per node (see precompute.py for the estimator).
+    to_sun: (3,) WORLD unit vector towards the sun. Keyword-only extensions (added
+    by the precompute; callers that omit them get the behaviour above):
+      k_max      highest order walked (default max(orders))
+      tail_beta  (B,) albedo nodes: also return tail (B, G, S, R) float32,
+                 tail[b] = Σ_{max(orders)<k≤k_max} tail_beta[b]^k f^(k); the return
+                 is then the tuple (multiple, tail)
+      step       BU step of the optical-depth → distance inversion (default 1 voxel)
+      linear     (3, 3) index→world linear map, so that phase angles are measured in
+                 world space (None: index space is world up to a uniform scale)
+    seed may be an int or a sequence of ints (numpy SeedSequence entropy).
+    progress(fraction) with fraction in [0, 1] of this call's rays.
 """
 from __future__ import annotations
 

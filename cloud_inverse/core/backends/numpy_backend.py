@@ -1,0 +1,366 @@
+"""NumPy backend: the reference implementation of the two precompute kernels.
+
+Always available. All rays (or paths) of a chunk advance in lock step; arrays are
+compacted as rays finish so work is proportional to the steps actually taken.
+Semantics are documented in ``backends/__init__.py`` and the estimator in
+``precompute.py``; this module only implements them.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import Cancelled
+
+INV_4PI = 1.0 / (4.0 * np.pi)
+
+
+class PaddedGrid:
+    """Trilinear sampler of voxel-centred values, zero outside the grid.
+
+    The array is padded with one zero layer below and two above each axis so that
+    clamped coordinates never read past the end; sampling at index coordinate x
+    (voxel i at x = i) is exact trilinear interpolation with zeros outside.
+    """
+
+    def __init__(self, a: np.ndarray):
+        a = np.asarray(a, dtype=np.float32)
+        n = np.array(a.shape)
+        p = np.zeros(tuple(n + 3), np.float32)
+        p[1:-2, 1:-2, 1:-2] = a
+        self.flat = p.ravel()
+        self.sx = np.int64(p.shape[1] * p.shape[2])
+        self.sy = np.int64(p.shape[2])
+        # highest padded coordinate that is clamped to: cell (n+1) has zeros on both corners
+        self.hi = (n + 1).astype(np.float32)
+        self.shape = tuple(int(s) for s in a.shape)
+
+    def sample(self, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """Values at index coordinates (float32 arrays of equal shape) → float32."""
+        x = np.clip(x + 1.0, 0.0, self.hi[0], dtype=np.float32)
+        y = np.clip(y + 1.0, 0.0, self.hi[1], dtype=np.float32)
+        z = np.clip(z + 1.0, 0.0, self.hi[2], dtype=np.float32)
+        i = x.astype(np.int64)
+        j = y.astype(np.int64)
+        k = z.astype(np.int64)
+        fx = x - i
+        fy = y - j
+        fz = z - k
+        b = i * self.sx + j * self.sy + k
+        f = self.flat
+        sx, sy = self.sx, self.sy
+        c00 = f[b] + fz * (f[b + 1] - f[b])
+        b1 = b + sy
+        c01 = f[b1] + fz * (f[b1 + 1] - f[b1])
+        b2 = b + sx
+        c10 = f[b2] + fz * (f[b2 + 1] - f[b2])
+        b3 = b2 + sy
+        c11 = f[b3] + fz * (f[b3 + 1] - f[b3])
+        c0 = c00 + fy * (c01 - c00)
+        c1 = c10 + fy * (c11 - c10)
+        return c0 + fx * (c1 - c0)
+
+
+def box_exit(o: np.ndarray, d: np.ndarray, shape) -> np.ndarray:
+    """Distance (BU) along o + t·d (index space) to the exit of the box [-1, n]^3,
+    from a point inside it. o, d (R, 3) → (R,) float64, ≥ 0."""
+    lo = -1.0
+    hi = np.asarray(shape, np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / d
+        ta = (lo - o) * inv
+        tb = (hi - o) * inv
+    tmax = np.where(d > 0, tb, np.where(d < 0, ta, np.inf))
+    return np.maximum(np.min(tmax, axis=1), 0.0)
+
+
+def hg_phase(cos_theta, g):
+    """Henyey–Greenstein (1/sr), normalised over the sphere; cos = 1 forward."""
+    denom = 1.0 + g * g - 2.0 * g * cos_theta
+    return (1.0 - g * g) * INV_4PI / np.power(np.maximum(denom, 1e-12), 1.5)
+
+
+def sample_hg_cos(g: np.ndarray, xi: np.ndarray) -> np.ndarray:
+    """cosθ distributed as HG(·, g) (cos = 1 forward), by inversion."""
+    g = np.asarray(g, np.float64)
+    small = np.abs(g) < 1e-4
+    gs = np.where(small, 1.0, g)
+    s = (1.0 - gs * gs) / (1.0 - gs + 2.0 * gs * xi)
+    c = (1.0 + gs * gs - s * s) / (2.0 * gs)
+    return np.clip(np.where(small, 1.0 - 2.0 * xi, c), -1.0, 1.0)
+
+
+def rotate_dirs(w: np.ndarray, cos_t: np.ndarray, phi: np.ndarray) -> np.ndarray:
+    """Unit vectors at angle acos(cos_t) from unit vectors w (R, 3), azimuth phi."""
+    sin_t = np.sqrt(np.maximum(0.0, 1.0 - cos_t * cos_t))
+    # orthonormal basis around w (Duff et al. 2017, branchless)
+    sgn = np.where(w[:, 2] >= 0, 1.0, -1.0)
+    a = -1.0 / (sgn + w[:, 2])
+    b = w[:, 0] * w[:, 1] * a
+    t1 = np.stack([1.0 + sgn * w[:, 0] ** 2 * a, sgn * b, -sgn * w[:, 0]], axis=1)
+    t2 = np.stack([b, sgn + w[:, 1] ** 2 * a, -w[:, 1]], axis=1)
+    cp, sp = np.cos(phi) * sin_t, np.sin(phi) * sin_t
+    out = t1 * cp[:, None] + t2 * sp[:, None] + w * cos_t[:, None]
+    return out / np.linalg.norm(out, axis=1, keepdims=True)
+
+
+def march_to_depth(grid: PaddedGrid, o, d, t_end, u, step, cancel=None):
+    """Invert optical depth → distance along rays o + t·d (index space, t in BU).
+
+    Marches each ray with steps of ``step`` BU from t = 0 (density constant within a
+    step, at the step's midpoint: the same rule as march_primary) until ∫ρ dt
+    reaches u or t reaches t_end. Returns (t_hit (R,) float64, hit (R,) bool).
+    """
+    R = o.shape[0]
+    t_hit = np.zeros(R, np.float64)
+    hit = np.zeros(R, bool)
+    idx = np.arange(R)
+    of = o.astype(np.float32)
+    df = d.astype(np.float32)
+    te = t_end.astype(np.float32)
+    rem = u.astype(np.float32)               # optical depth still to travel
+    t = np.zeros(R, np.float32)
+    h = np.float32(step)
+    it = 0
+    while idx.size:
+        it += 1
+        if cancel is not None and it % 64 == 0 and cancel():
+            raise Cancelled("precompute cancelled")
+        hs = np.minimum(h, te - t)            # last step may be partial
+        tm = t + np.float32(0.5) * hs
+        rho = grid.sample(of[:, 0] + tm * df[:, 0], of[:, 1] + tm * df[:, 1],
+                          of[:, 2] + tm * df[:, 2])
+        du = rho * hs
+        done = du >= rem
+        if done.any():
+            # hit inside this step: density is constant here, so t is linear in u
+            th = t[done] + rem[done] / np.maximum(rho[done], 1e-30)
+            t_hit[idx[done]] = th
+            hit[idx[done]] = True
+        rem = rem - du
+        t = t + hs
+        keep = ~done & (t < te)
+        if not keep.all():
+            idx, of, df, te, rem, t = idx[keep], of[keep], df[keep], te[keep], rem[keep], t[keep]
+    return t_hit, hit
+
+
+class NumpyBackend:
+    name = "numpy"
+
+    def __init__(self, chunk_paths: int = 1 << 17, **_):
+        self.chunk_paths = int(chunk_paths)
+        self._grids: dict = {}
+
+    def _grid(self, a: np.ndarray) -> PaddedGrid:
+        key = (id(a), a.shape, a.__array_interface__["data"][0])
+        g = self._grids.get(key)
+        if g is None:
+            if len(self._grids) > 4:
+                self._grids.clear()
+            g = self._grids[key] = PaddedGrid(a)
+        return g
+
+    # ------------------------------------------------------------------ kernel 1
+    def march_primary(self, density, sun_depth, origins, dirs, t0, t1, step, sigma, cancel=None):
+        rho_g = self._grid(density)
+        sun_g = self._grid(sun_depth)
+        R = origins.shape[0]
+        sig = np.asarray(sigma, np.float32)[:, None]          # (S, 1)
+        S = sig.shape[0]
+        single = np.zeros((S, R), np.float32)
+        ambient = np.zeros((S, R), np.float32)
+        depth = np.zeros(R, np.float32)
+        t_c = np.asarray(t1, np.float32).copy()
+        seen = np.zeros(R, bool)
+        idx = np.arange(R)
+        o = origins.astype(np.float32)
+        d = dirs.astype(np.float32)
+        t = np.asarray(t0, np.float32).copy()
+        te = np.asarray(t1, np.float32).copy()
+        Dv = np.zeros(R, np.float32)
+        h = np.float32(step)
+        zero_sig = sig[:, 0] == 0
+        it = 0
+        while idx.size:
+            it += 1
+            if cancel is not None and it % 32 == 0 and cancel():
+                raise Cancelled("precompute cancelled")
+            hs = np.minimum(h, te - t)
+            tm = t + np.float32(0.5) * hs
+            x, y, z = o[:, 0] + tm * d[:, 0], o[:, 1] + tm * d[:, 1], o[:, 2] + tm * d[:, 2]
+            rho = rho_g.sample(x, y, z)
+            pos = rho > 0
+            if pos.any():
+                first = pos & ~seen[idx]
+                if first.any():
+                    t_c[idx[first]] = t[first]
+                    seen[idx[first]] = True
+                # exact integral over the step with ρ constant: for each σ
+                #   ∫ σρ e^{-σ(Dv+ρs)} ds = e^{-σDv} (1 - e^{-σρh})
+                sel = np.nonzero(pos)[0]
+                r = rho[sel]
+                rh = r * hs[sel]
+                Ds = sun_g.sample(x[sel], y[sel], z[sel])
+                ev = np.exp(-sig * Dv[sel])                      # (S, n)
+                absorb = -np.expm1(-sig * rh)                    # 1 - e^{-σρh}
+                ii = idx[sel]
+                single[:, ii] += ev * np.exp(-sig * Ds) * absorb
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    amb = np.where(zero_sig[:, None], rh, ev * absorb / sig)
+                ambient[:, ii] += amb
+                Dv[sel] += rh
+            t = t + hs
+            keep = t < te
+            if not keep.all():
+                gone = ~keep
+                depth[idx[gone]] = Dv[gone]
+                idx, o, d, t, te, Dv = idx[keep], o[keep], d[keep], t[keep], te[keep], Dv[keep]
+        return {"t_c": t_c, "depth": depth, "single": single, "ambient": ambient}
+
+    # ------------------------------------------------------------------ kernel 2
+    def random_walk(self, density, sun_depth, origins, dirs, t0, t1, to_sun, sigma, g, orders,
+                    n_paths, seed, cancel=None, progress=None, *, k_max=None, tail_beta=None,
+                    step=None, linear=None):
+        """See backends/__init__.py; estimator in precompute.py.
+
+        Extra keywords: k_max (highest order walked, default max(orders)); tail_beta
+        (B,) albedo nodes for the tail (orders max(orders)+1..k_max); step (BU) of
+        the distance inversion (default 1 voxel); linear (3, 3) index→world linear
+        map (None: index space is world up to a uniform scale, angles preserved).
+        Returns multiple (K, G, S, R) float32, or (multiple, tail (B, G, S, R)) when
+        tail_beta is given.
+        """
+        rho_g = self._grid(density)
+        sun_g = self._grid(sun_depth)
+        orders = [int(k) for k in np.atleast_1d(orders)]
+        n_m = max(orders) if orders else 1
+        k_top = int(k_max) if k_max is not None else n_m
+        k_top = max(k_top, n_m)
+        sigma = np.asarray(sigma, np.float64)
+        g = np.asarray(g, np.float64)
+        S, G, K = sigma.size, g.size, len(orders)
+        tb = None if tail_beta is None else np.asarray(tail_beta, np.float64)
+        R = origins.shape[0]
+        N = int(n_paths)
+        multiple = np.zeros((K, G, S, R), np.float32)
+        tail = None if tb is None else np.zeros((tb.size, G, S, R), np.float32)
+        if R == 0 or N == 0 or K + (0 if tb is None else 1) == 0:
+            return multiple if tb is None else (multiple, tail)
+        if linear is None:
+            # angles are preserved: world directions = normalised index directions
+            A = np.eye(3)
+            iscale = float(np.mean(np.linalg.norm(dirs, axis=1)))
+            Ainv = np.eye(3) * iscale
+        else:
+            A = np.asarray(linear, np.float64)        # index → world
+            Ainv = np.linalg.inv(A)                   # world → index
+        rng = np.random.default_rng(seed)
+        # sampling mixture: σ nodes > 0, every g node
+        sig_mix = sigma[sigma > 0]
+        M = sig_mix.size
+        if M == 0:
+            return multiple if tb is None else (multiple, tail)
+        log_sig = np.full(S, -np.inf)
+        log_sig[sigma > 0] = np.log(sigma[sigma > 0])
+        log_mix = np.log(sig_mix)
+        h = float(step) if step is not None else 1.0 / float(np.mean(np.linalg.norm(dirs, axis=1)))
+        sun_w = np.asarray(to_sun, np.float64)
+        sun_w = sun_w / np.linalg.norm(sun_w)
+        sun_travel = -sun_w                            # light travels along this
+        shape = density.shape
+        order_slot = {k: j for j, k in enumerate(orders)}
+        rays_per = max(1, self.chunk_paths // N)
+        for c0 in range(0, R, rays_per):
+            c1 = min(R, c0 + rays_per)
+            r = c1 - c0
+            ray = np.repeat(np.arange(r), N)           # path → local ray
+            P = ray.size
+            comp_g = rng.integers(0, G, P)
+            comp_s = rng.integers(0, M, P)
+            rate = sig_mix[comp_s]
+            w_world = dirs[c0:c1] @ A.T
+            w_world /= np.linalg.norm(w_world, axis=1, keepdims=True)
+            w = w_world[ray]                           # walk direction (world unit)
+            pos = origins[c0:c1][ray] + t0[c0:c1][ray, None] * dirs[c0:c1][ray]
+            seg_end = (t1[c0:c1] - t0[c0:c1])[ray]
+            d_idx = dirs[c0:c1][ray]
+            U = np.zeros(P)                            # Σ optical depth per unit σ
+            log_vg = np.zeros((P, G))                  # log Π HG(cos_i, g_j)
+            alive = np.arange(P)
+            for k in range(1, k_top + 1):
+                if cancel is not None and cancel():
+                    raise Cancelled("precompute cancelled")
+                if alive.size == 0:
+                    break
+                u = rng.exponential(1.0, alive.size) / rate[alive]
+                if k > 1:
+                    d_idx = w[alive] @ Ainv.T
+                    seg_end = box_exit(pos[alive], d_idx, shape)
+                    o_seg = pos[alive]
+                else:
+                    o_seg = pos[alive]
+                    d_idx = d_idx[alive] if d_idx.shape[0] != alive.size else d_idx
+                    seg_end = seg_end[alive] if seg_end.shape[0] != alive.size else seg_end
+                th, hit = march_to_depth(rho_g, o_seg, d_idx, seg_end, u, h, cancel)
+                alive_h = alive[hit]
+                pos[alive_h] = o_seg[hit] + th[hit, None] * d_idx[hit]
+                U[alive_h] += u[hit]
+                alive = alive_h
+                if alive.size == 0:
+                    break
+                # sun connection at x_k
+                p = pos[alive].astype(np.float32)
+                Ds = sun_g.sample(p[:, 0], p[:, 1], p[:, 2]).astype(np.float64)
+                if k >= 2 and (k in order_slot or (tb is not None and k > n_m)):
+                    cos_sun = -(w[alive] @ sun_travel)     # dot(sun dir, -w_in)
+                    lg = log_vg[alive]
+                    lmax = lg.max(axis=1, keepdims=True)
+                    vg = np.exp(lg - lmax)
+                    gw = vg / vg.mean(axis=1, keepdims=True) * hg_phase(cos_sun[:, None], g[None])
+                    Ua = U[alive][:, None]
+                    ls = k * log_sig[None] - sigma[None] * Ua               # (n, S)
+                    lm = k * log_mix[None] - sig_mix[None] * Ua             # (n, M)
+                    lmm = lm.max(axis=1, keepdims=True)
+                    log_mean = lmm + np.log(np.exp(lm - lmm).mean(axis=1, keepdims=True))
+                    sw = np.exp(ls - log_mean - sigma[None] * Ds[:, None])
+                    contrib = _per_ray(ray[alive], gw, sw, r) / N           # (r, G, S)
+                    contrib = np.moveaxis(contrib, 0, -1)                   # (G, S, r)
+                    if k in order_slot:
+                        multiple[order_slot[k], :, :, c0:c1] += contrib
+                    elif tb is not None:
+                        tail[:, :, :, c0:c1] += (tb ** k)[:, None, None, None] * contrib
+                if k == k_top:
+                    break
+                # scatter: HG lobe of the path's own g node, around the walk direction
+                n = alive.size
+                cos_t = sample_hg_cos(g[comp_g[alive]], rng.random(n))
+                w_new = rotate_dirs(w[alive], cos_t, rng.random(n) * 2.0 * np.pi)
+                log_vg[alive] += np.log(hg_phase(cos_t[:, None], g[None]))
+                w[alive] = w_new
+            if progress is not None:
+                progress(c1 / R)
+        return multiple if tb is None else (multiple, tail)
+
+
+def _per_ray(ray: np.ndarray, gw: np.ndarray, sw: np.ndarray, r: int) -> np.ndarray:
+    """Σ over paths of the same ray of outer(gw, sw): (r, G, S) float64.
+
+    ray (n,) is non-decreasing (paths stay sorted by ray when compacted)."""
+    G, S = gw.shape[1], sw.shape[1]
+    out = np.zeros((r, G, S))
+    if ray.size == 0:
+        return out
+    # one segmented matmul: paths of a ray are contiguous
+    starts = np.flatnonzero(np.r_[True, ray[1:] != ray[:-1]])
+    ends = np.r_[starts[1:], ray.size]
+    counts = ends - starts
+    cmax = int(counts.max())
+    # pad into (rays_present, cmax, ·) so one batched matmul does the sums
+    pos_in = np.arange(ray.size) - np.repeat(starts, counts)
+    rows = np.repeat(np.arange(starts.size), counts)
+    A = np.zeros((starts.size, cmax, G))
+    B = np.zeros((starts.size, cmax, S))
+    A[rows, pos_in] = gw
+    B[rows, pos_in] = sw
+    out[ray[starts]] = np.matmul(A.transpose(0, 2, 1), B)
+    return out

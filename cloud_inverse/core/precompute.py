@@ -1,0 +1,413 @@
+"""Precompute engine: the per-pixel terms of eqs. 5–9 (paper §4.3) → ``terms.Precomputed``.
+
+Geometry (here): camera rays are mapped to the volume's INDEX space as o + t·d with d
+the index-space image of a world unit vector, so t is in BU; rays are clipped to the
+box [-1, n] (trilinear with zeros outside reaches one voxel past the last centre);
+the density grid is first cropped to its non-zero bounding box (identical field,
+less empty space to march). The sun optical depth D_sun(x) = ∫ρ ds towards the sun
+is computed ONCE for every voxel by a plane sweep along the index axis most aligned
+with the sun (each plane from the previous one: bilinear look-up of D one plane
+further, plus a Simpson integral of ρ over that step), so every shadow ray later is
+one trilinear look-up.
+
+Kernels (``backends``): ``march_primary`` gives t_c, depth, and the two integrals of
+eq. 5 for every σ node (density constant within a step, integrated exactly);
+``random_walk`` gives the multiple-scattering terms.
+
+Multiple-scattering estimator (eqs. 6–8). Let u = ∫ρ dt be the optical depth per
+unit σ along a segment. The order-k term of a path x_1..x_k (x_1 on the view ray,
+x_{k+1} the sun) is
+
+    f^(k) = E[ Π_{i=1..k} σ e^{-σ u_i} / pdf(u_i) · Π_{i<k} p(cos_i, g)/pdf(ω_i)
+               · p(cos_sun,k, g) · e^{-σ D_sun(x_k)} ]
+
+(σ e^{-σu} du is exactly the σρτ dt of eq. 7). ONE set of paths per pixel serves
+every (g, σ) node, by one-sample multiple importance sampling over the WHOLE path:
+each path picks a σ node m (uniform over the M nodes with σ > 0) and a g node j
+(uniform over the G nodes) once, then samples all its distances u_i ~ Exp(σ_m) and
+all its directions from HG(g_j) about the current direction. The path's density is
+the mixture over (m, j), which factorises and is known in closed form:
+
+    pdf_u = (1/M) Σ_m σ_m^k e^{-σ_m U},  U = Σ_i u_i;
+    pdf_ω = (1/G) Σ_j Π_{i<k} p(cos_i, g_j),
+
+so the weight for node σ_s is σ_s^k e^{-σ_s U}/pdf_u and for node g_n is
+Π p(cos_i, g_n)/pdf_ω — both bounded by M and G respectively AT EVERY ORDER (a
+per-vertex mixture, by contrast, has weights bounded by M^k, whose variance blows
+up at the high orders a thick cloud needs). Per path and order the contribution is
+outer(g-vector, σ-vector); per pixel f^(k) = mean over paths (one small matmul).
+A path ends when a sampled u exceeds the optical depth left to the box edge.
+
+Higher orders: the same walks continue to k_max; orders above n_m are summed per
+albedo node, tail[b] = Σ_{n_m<k≤k_max} tail_beta[b]^k f^(k) (meta["k_max"]; Apply
+writes Cycles volume bounces = k_max − 1). Paper mode (``PrecomputeConfig.paper()``)
+stops at n_m with no tail.
+
+Multiple scattering is smooth across the image: with ``ms_scale`` = s > 1 each
+cloud pixel gets spp/s² paths and the MS arrays are box-filtered over s×s cloud
+pixels (normalised over the cloud mask) — the cost of a 1/s-resolution pass, the
+noise of spp paths, and no holes at the silhouette.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from . import backends
+from .errors import Cancelled, CloudInverseError
+from .params import Ranges, default_ranges
+from .scene import Scene
+from .terms import Precomputed
+
+#: bump when the algorithm or its defaults change meaning (invalidates caches)
+CODE_VERSION = 1
+
+DEFAULT_TAIL_BETA = (0.0, 0.5, 0.7, 0.8, 0.9, 0.95, 0.98, 1.0)
+
+
+@dataclass
+class PrecomputeConfig:
+    """What to precompute. Width/height come from the Camera.
+
+    sigma_max None → params.default_ranges(volume).sigma_t[1]; g_range None →
+    params.Ranges().g. step / ms_step in BU (None → 0.5 / 1 voxel). spp is the
+    effective number of multiple-scattering paths per pixel (after the ms_scale
+    filter). k_max None or == n_m → paper mode (no tail).
+    """
+
+    n_sigma: int = 11
+    sigma_max: float | None = None
+    n_g: int = 11
+    g_range: tuple | None = None
+    n_m: int = 4
+    k_max: int | None = 32
+    tail_beta: tuple = DEFAULT_TAIL_BETA
+    spp: int = 256
+    ms_scale: int = 4
+    step: float | None = None
+    ms_step: float | None = None
+    seed: int = 0
+    store_float16: bool = True
+    chunk_rays: int = 8192
+    chunk_paths: int = 1 << 17
+
+    @classmethod
+    def paper(cls, **kw) -> "PrecomputeConfig":
+        """The paper's setting: orders 2..4 only, no tail."""
+        kw.setdefault("k_max", None)
+        return cls(**kw)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["tail_beta"] = [float(b) for b in self.tail_beta]
+        d["g_range"] = None if self.g_range is None else [float(x) for x in self.g_range]
+        return d
+
+    def validate(self) -> None:
+        if self.n_sigma < 1 or self.n_g < 1:
+            raise CloudInverseError("precompute needs at least one sigma_t and one g node")
+        if self.n_m < 1:
+            raise CloudInverseError(f"n_m must be ≥ 1, got {self.n_m}")
+        if self.k_max is not None and self.k_max < self.n_m:
+            raise CloudInverseError(f"k_max ({self.k_max}) must be ≥ n_m ({self.n_m})")
+        if self.spp < 1 or self.ms_scale < 1:
+            raise CloudInverseError("spp and ms_scale must be ≥ 1")
+        if self.sigma_max is not None and not (self.sigma_max > 0):
+            raise CloudInverseError(f"sigma_max must be > 0, got {self.sigma_max}")
+        for name in ("step", "ms_step"):
+            v = getattr(self, name)
+            if v is not None and not (v > 0):
+                raise CloudInverseError(f"{name} must be > 0, got {v}")
+
+    @property
+    def has_tail(self) -> bool:
+        return self.k_max is not None and self.k_max > self.n_m
+
+
+def sigma_grid(config: PrecomputeConfig, volume) -> np.ndarray:
+    hi = config.sigma_max if config.sigma_max is not None else default_ranges(volume).sigma_t[1]
+    return np.linspace(0.0, float(hi), config.n_sigma) if config.n_sigma > 1 else np.array([float(hi)])
+
+
+def g_grid(config: PrecomputeConfig) -> np.ndarray:
+    lo, hi = config.g_range if config.g_range is not None else Ranges().g
+    return np.linspace(float(lo), float(hi), config.n_g) if config.n_g > 1 else np.array([float(lo)])
+
+
+# --------------------------------------------------------------------------- geometry
+def crop_to_density(volume):
+    """(density cropped to its non-zero bounding box, index→world of the crop).
+
+    Trilinear with zeros outside gives the same field, so nothing changes but the
+    empty space the rays have to cross. Raises when the grid holds no density."""
+    rho = volume.density
+    if not np.all(np.isfinite(rho)) or (rho < 0).any():
+        raise CloudInverseError(f"volume '{volume.name}' has negative or non-finite density")
+    nz = np.nonzero(rho > 0)
+    if nz[0].size == 0:
+        raise CloudInverseError(f"volume '{volume.name}' holds no density (all voxels are zero)")
+    lo = np.array([a.min() for a in nz])
+    hi = np.array([a.max() for a in nz]) + 1
+    crop = np.ascontiguousarray(rho[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]])
+    T = np.eye(4)
+    T[:3, 3] = lo
+    return crop, volume.index_to_world @ T
+
+
+def clip_to_box(o: np.ndarray, d: np.ndarray, shape) -> tuple[np.ndarray, np.ndarray]:
+    """Ray segment (t0, t1) inside the index box [-1, n]^3, t ≥ 0; t1 ≤ t0 = miss."""
+    lo = -1.0
+    hi = np.asarray(shape, np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / d
+        ta = (lo - o) * inv
+        tb = (hi - o) * inv
+    tmin = np.where(np.isfinite(ta), np.minimum(ta, tb), -np.inf)
+    tmax = np.where(np.isfinite(ta), np.maximum(ta, tb), np.inf)
+    # parallel to a slab: inside it or missing it entirely
+    par = d == 0
+    inside = (o >= lo) & (o <= hi)
+    tmin = np.where(par, np.where(inside, -np.inf, np.inf), tmin)
+    tmax = np.where(par, np.where(inside, np.inf, -np.inf), tmax)
+    t0 = np.maximum(tmin.max(axis=1), 0.0)
+    t1 = tmax.min(axis=1)
+    return t0, t1
+
+
+def _sample_plane(a: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """Bilinear values of plane a (ny, nz), zero outside, on the lattice y[:, None] +
+    z[None, :] where y = y0 + arange, z = z0 + arange (one fractional offset each)."""
+    fy, fz = int(np.floor(y[0])), int(np.floor(z[0]))
+    wy, wz = float(y[0] - fy), float(z[0] - fz)
+    ny, nz = y.size, z.size
+    # window of a covering rows fy..fy+ny, cols fz..fz+nz, zero where outside a
+    win = np.zeros((ny + 1, nz + 1), np.float32)
+    ys, ye = max(fy, 0), min(fy + ny + 1, a.shape[0])
+    zs, ze = max(fz, 0), min(fz + nz + 1, a.shape[1])
+    if ys < ye and zs < ze:
+        win[ys - fy:ye - fy, zs - fz:ze - fz] = a[ys:ye, zs:ze]
+    return ((1 - wy) * ((1 - wz) * win[:-1, :-1] + wz * win[:-1, 1:])
+            + wy * ((1 - wz) * win[1:, :-1] + wz * win[1:, 1:]))
+
+
+def sun_depth_volume(density: np.ndarray, to_sun_idx: np.ndarray, cancel=None) -> np.ndarray:
+    """D_sun (nx, ny, nz) float32: ∫ρ ds (BU) from each voxel centre towards the sun.
+
+    to_sun_idx: index-space image of the world unit vector towards the sun (so one
+    unit of the ray parameter is one BU). Sweep along the index axis a most aligned
+    with the sun, on a lattice SHEARED along the sun direction: lattice column
+    (y', z') is the sun ray through (i, y' + i·dy, z' + i·dz) for every plane i, so
+    D accumulates exactly along each ray (Simpson over each plane step of 1/|d_a|
+    BU, trilinear density), and each plane of the output is read back from its
+    lattice plane by ONE bilinear look-up (no diffusion builds up over the sweep).
+    """
+    d = np.asarray(to_sun_idx, np.float64)
+    a = int(np.argmax(np.abs(d)))
+    others = [i for i in range(3) if i != a]
+    rho = np.moveaxis(density.astype(np.float32), a, 0)
+    flip = d[a] < 0
+    if flip:
+        rho = rho[::-1]
+    na, ny, nz = rho.shape
+    s = 1.0 / abs(d[a])                          # BU per plane step
+    dy, dz = d[others[0]] * s, d[others[1]] * s  # in-plane shift per plane (voxels)
+    if flip:
+        pass                                     # shifts are along the sweep: unchanged
+    shifts_y = dy * np.arange(na + 1)
+    shifts_z = dz * np.arange(na + 1)
+    # lattice columns y' cover y - i·dy for y in [-1, ny] and every plane i
+    ylo = int(np.floor(min(-1 - shifts_y.max(), -1 - shifts_y.min())))
+    yhi = int(np.ceil(max(ny - shifts_y.min(), ny - shifts_y.max())))
+    zlo = int(np.floor(min(-1 - shifts_z.max(), -1 - shifts_z.min())))
+    zhi = int(np.ceil(max(nz - shifts_z.min(), nz - shifts_z.max())))
+    ly = np.arange(ylo, yhi + 1, dtype=np.float64)
+    lz = np.arange(zlo, zhi + 1, dtype=np.float64)
+    out = np.empty_like(rho)
+    D = np.zeros((ly.size, lz.size), np.float32)      # at plane i+1 (na: outside, 0)
+    r_next = np.zeros_like(D)                         # density at plane i+1 on the lattice
+    zero_plane = np.zeros((ny, nz), np.float32)
+    for i in range(na - 1, -1, -1):
+        if cancel is not None and i % 16 == 0 and cancel():
+            raise Cancelled("precompute cancelled")
+        r_i = _sample_plane(rho[i], ly + shifts_y[i], lz + shifts_z[i])
+        hy, hz = ly + shifts_y[i] + 0.5 * dy, lz + shifts_z[i] + 0.5 * dz
+        nxt = rho[i + 1] if i + 1 < na else zero_plane
+        mid = 0.5 * (_sample_plane(rho[i], hy, hz) + _sample_plane(nxt, hy, hz))
+        D = D + (s / 6.0) * (r_i + 4.0 * mid + r_next)
+        r_next = r_i
+        # voxel (i, y, z) sits at lattice (y - i·dy - ylo, z - i·dz - zlo)
+        out[i] = _sample_plane(D, np.arange(ny) - shifts_y[i] - ylo, np.arange(nz) - shifts_z[i] - zlo)
+    if flip:
+        out = out[::-1]
+    return np.ascontiguousarray(np.moveaxis(out, 0, a), dtype=np.float32)
+
+
+def _box_filter_masked(vals: np.ndarray, pixels: np.ndarray, H: int, W: int, s: int) -> np.ndarray:
+    """Mean of vals (X, P) over the s×s window of cloud pixels around each pixel."""
+    if s <= 1:
+        return vals
+    r0, r1 = (s - 1) // 2, s // 2              # window [-r0, r1]
+
+    def box(img):                               # (..., H, W) window sums, zero outside
+        c = np.cumsum(np.pad(img, [(0, 0)] * (img.ndim - 2) + [(r0 + 1, r1), (r0 + 1, r1)]),
+                      axis=-2, dtype=np.float64)
+        c = c[..., s:, :] - c[..., :-s, :]
+        c = np.cumsum(c, axis=-1)
+        return c[..., :, s:] - c[..., :, :-s]
+
+    m = np.zeros(H * W, np.float32)
+    m[pixels] = 1.0
+    cnt = box(m.reshape(H, W)).reshape(-1)[pixels]
+    out = np.empty_like(vals)
+    step = max(1, int(2e7 // (H * W)))          # bound the temporary images
+    for a in range(0, vals.shape[0], step):
+        b = min(vals.shape[0], a + step)
+        img = np.zeros((b - a, H * W), np.float32)
+        img[:, pixels] = vals[a:b]
+        out[a:b] = box(img.reshape(b - a, H, W)).reshape(b - a, -1)[:, pixels] / cnt
+    return out
+
+
+# --------------------------------------------------------------------------- driver
+def precompute(scene: Scene, config: PrecomputeConfig | None = None, backend="auto",
+               progress=None, cancel=None) -> Precomputed:
+    """Fill ``terms.Precomputed`` for the scene.
+
+    backend: 'auto' | 'numpy' | 'opencl' or a backend instance. progress(fraction,
+    stage) is called often; cancel() → True raises errors.Cancelled promptly.
+    """
+    cfg = config or PrecomputeConfig()
+    cfg.validate()
+    t_start = time.perf_counter()
+    timings = {}
+    be = backends.get(backend) if isinstance(backend, str) else backend
+    if hasattr(be, "chunk_paths"):
+        be.chunk_paths = cfg.chunk_paths
+
+    def report(f, stage):
+        if progress is not None:
+            progress(float(min(max(f, 0.0), 1.0)), stage)
+
+    def check():
+        if cancel is not None and cancel():
+            raise Cancelled("precompute cancelled")
+
+    cam, vol, sun = scene.camera, scene.volume, scene.sun
+    H, W = int(cam.height), int(cam.width)
+    if H < 1 or W < 1:
+        raise CloudInverseError(f"camera resolution {W}×{H} is empty")
+    sigma = sigma_grid(cfg, vol)
+    g = g_grid(cfg)
+    orders = np.arange(2, cfg.n_m + 1, dtype=np.int64)
+    k_max = int(cfg.k_max) if cfg.has_tail else int(cfg.n_m)
+    tail_beta = np.asarray(cfg.tail_beta, np.float64) if cfg.has_tail else None
+    if tail_beta is not None and (tail_beta.size < 1 or np.any(np.diff(tail_beta) <= 0)):
+        raise CloudInverseError("tail_beta must be increasing")
+
+    report(0.0, "geometry")
+    rho, i2w = crop_to_density(vol)
+    w2i = np.linalg.inv(i2w)
+    L = w2i[:3, :3]
+    voxel_bu = float(np.min(np.linalg.norm(i2w[:3, :3], axis=0)))
+    step = cfg.step if cfg.step is not None else 0.5 * voxel_bu
+    ms_step = cfg.ms_step if cfg.ms_step is not None else 1.0 * voxel_bu
+    o_w, d_w = cam.rays()
+    o_w, d_w = o_w.reshape(-1, 3), d_w.reshape(-1, 3)
+    o_i = o_w @ L.T + w2i[:3, 3]
+    d_i = d_w @ L.T
+    t0, t1 = clip_to_box(o_i, d_i, rho.shape)
+    hit = np.flatnonzero(t1 > t0)
+    check()
+
+    t = time.perf_counter()
+    to_sun_idx = L @ sun.to_sun
+    D_sun = sun_depth_volume(rho, to_sun_idx, cancel)
+    timings["sun_depth_s"] = time.perf_counter() - t
+    report(0.05, "sun depth")
+
+    # ---- primary rays: t_c, depth, eq. 5 integrals, for rays that meet the box
+    t = time.perf_counter()
+    S = sigma.size
+    prim = {"t_c": np.zeros(hit.size, np.float32), "depth": np.zeros(hit.size, np.float32),
+            "single": np.zeros((S, hit.size), np.float32), "ambient": np.zeros((S, hit.size), np.float32)}
+    for a in range(0, hit.size, cfg.chunk_rays):
+        check()
+        b = min(hit.size, a + cfg.chunk_rays)
+        r = hit[a:b]
+        out = be.march_primary(rho, D_sun, o_i[r], d_i[r], t0[r], t1[r], step, sigma, cancel)
+        for k in prim:
+            prim[k][..., a:b] = out[k]
+        report(0.05 + 0.15 * b / max(hit.size, 1), "single scattering")
+    timings["primary_s"] = time.perf_counter() - t
+    cloud = prim["depth"] > 0
+    rays = hit[cloud]
+    P = rays.size
+    if P == 0:
+        raise CloudInverseError("no camera ray meets the cloud: check the camera framing and the volume")
+
+    # ---- multiple scattering
+    t = time.perf_counter()
+    K, G = orders.size, g.size
+    n_paths = max(1, int(round(cfg.spp / cfg.ms_scale ** 2)))
+    multiple = np.zeros((K, G, S, P), np.float32)
+    tail = np.zeros((tail_beta.size, G, S, P), np.float32) if tail_beta is not None else None
+    ms_chunk = max(1, cfg.chunk_paths // n_paths)
+    for a in range(0, P, ms_chunk):
+        check()
+        b = min(P, a + ms_chunk)
+        r = rays[a:b]
+
+        def sub(f, a=a, b=b):
+            report(0.2 + 0.75 * (a + f * (b - a)) / P, "multiple scattering")
+
+        res = be.random_walk(rho, D_sun, o_i[r], d_i[r], t0[r], t1[r], sun.to_sun, sigma, g,
+                             orders, n_paths, [cfg.seed, a], cancel, sub,
+                             k_max=k_max, tail_beta=tail_beta, step=ms_step, linear=i2w[:3, :3])
+        if tail_beta is not None:
+            multiple[..., a:b], tail[..., a:b] = res
+        else:
+            multiple[..., a:b] = res
+        report(0.2 + 0.75 * b / P, "multiple scattering")
+    timings["multiple_s"] = time.perf_counter() - t
+    check()
+    t = time.perf_counter()
+    pixels = rays.astype(np.int32)
+    if cfg.ms_scale > 1:
+        multiple = _box_filter_masked(multiple.reshape(-1, P), pixels, H, W, cfg.ms_scale).reshape(multiple.shape)
+        if tail is not None:
+            tail = _box_filter_masked(tail.reshape(-1, P), pixels, H, W, cfg.ms_scale).reshape(tail.shape)
+    timings["filter_s"] = time.perf_counter() - t
+    ms_dtype = np.float16 if cfg.store_float16 else np.float32
+    timings["total_s"] = time.perf_counter() - t_start
+
+    peak_bytes = _peak_bytes(rho, cfg, S, G, K, tail_beta, P, n_paths)
+    pre = Precomputed(
+        height=H, width=W, pixels=pixels,
+        t_c=prim["t_c"][cloud], cos_theta=(d_w[rays] @ (-sun.direction)).astype(np.float32),
+        depth=prim["depth"][cloud], sigma=sigma, g=g,
+        single=np.ascontiguousarray(prim["single"][:, cloud]),
+        ambient=np.ascontiguousarray(prim["ambient"][:, cloud]),
+        multiple=multiple.astype(ms_dtype), orders=orders,
+        tail=None if tail is None else tail.astype(ms_dtype),
+        tail_beta=tail_beta,
+        meta={"backend": getattr(be, "name", str(be)), "k_max": k_max, "code_version": CODE_VERSION,
+              "config": cfg.to_dict(), "paths_per_pixel": n_paths, "effective_spp": n_paths * cfg.ms_scale ** 2,
+              "step_bu": step, "ms_step_bu": ms_step, "volume_shape": list(vol.shape),
+              "cropped_shape": list(rho.shape), "timings": timings,
+              "peak_memory_mb_estimate": peak_bytes / 2 ** 20,
+              "estimator": "path-level one-sample MIS over (g, sigma) nodes"})
+    pre.meta["precomputed_mb"] = pre.nbytes() / 2 ** 20
+    report(1.0, "done")
+    return pre
+
+
+def _peak_bytes(rho, cfg, S, G, K, tail_beta, P, n_paths) -> int:
+    """Rough upper bound of the working memory (bytes), for meta."""
+    vox = int(np.prod(np.array(rho.shape) + 3)) * 4 * 2          # padded density + sun depth
+    B = 0 if tail_beta is None else tail_beta.size
+    out = (K + B) * G * S * P * 4 * 2                             # float32 results + filter copy
+    paths = cfg.chunk_paths * (3 * 8 * 4 + G * 8 * 3 + S * 8 * 4)  # walk state and temporaries
+    prim = cfg.chunk_rays * S * 4 * 8
+    return vox + out + paths + prim

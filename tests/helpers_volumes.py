@@ -139,3 +139,63 @@ def sphere_reference(scene: Scene, sigma: np.ndarray, n_q=1000, n_sun=200, pixel
         for s, sg in enumerate(sigma):
             single[s, p] = np.sum(sg * r * np.exp(-sg * (Dv + Ds))) * dt
     return depth, single
+
+
+def analog_sphere_walk(scene: Scene, pixel: int, sigma: float, g: float, orders, n_paths: int,
+                       seed: int = 0, n_sun: int = 48):
+    """Independent reference for f^(k): an analog random walk in the ANALYTIC soft
+    sphere profile (delta tracking, HG sampling by inversion, sun transmittance by
+    quadrature), no grid, no reweighting. Returns {k: (mean, standard error)}."""
+    R, v, rho = scene.meta["radius"], scene.meta["voxel"], scene.meta["rho"]
+    f = sphere_profile(R, v, rho)
+    Rout = R + 1.5 * v
+    rng = np.random.default_rng(seed)
+    o, d = scene.camera.rays()
+    o, d = o.reshape(-1, 3)[pixel], d.reshape(-1, 3)[pixel]
+    b = o @ d
+    ta = -b - np.sqrt(b * b - (o @ o - Rout * Rout))
+    x = np.tile(o + ta * d, (n_paths, 1))
+    w = np.tile(d, (n_paths, 1))
+    l = scene.sun.to_sun
+    alive = np.ones(n_paths, bool)
+    acc = {k: np.zeros(n_paths) for k in orders}
+    maj = sigma * rho
+
+    def hg(c):
+        return (1 - g * g) / (4 * np.pi) / (1 + g * g - 2 * g * c) ** 1.5
+
+    for k in range(1, max(orders) + 1):
+        # delta tracking to the next real collision, or out of the sphere
+        todo = alive.copy()
+        while todo.any():
+            i = np.flatnonzero(todo)
+            x[i] += (rng.exponential(1.0, i.size) / maj)[:, None] * w[i]
+            out = np.einsum("ij,ij->i", x[i], x[i]) > Rout * Rout
+            alive[i[out]] = False
+            todo[i[out]] = False
+            j = i[~out]
+            real = rng.random(j.size) < f(np.linalg.norm(x[j], axis=1)) / rho
+            todo[j[real]] = False
+        i = np.flatnonzero(alive)
+        if k in acc and i.size:
+            xl = x[i] @ l
+            s_out = -xl + np.sqrt(np.maximum(xl * xl - np.einsum("ij,ij->i", x[i], x[i]) + Rout ** 2, 0))
+            ss = (np.arange(n_sun) + 0.5)[None] / n_sun * s_out[:, None]
+            Ds = f(np.linalg.norm(x[i][:, None] + ss[..., None] * l, axis=2)).sum(1) * s_out / n_sun
+            acc[k][i] = hg(w[i] @ l) * np.exp(-sigma * Ds)
+        # scatter
+        xi = rng.random(i.size)
+        if abs(g) < 1e-4:
+            c = 1 - 2 * xi
+        else:
+            c = (1 + g * g - ((1 - g * g) / (1 - g + 2 * g * xi)) ** 2) / (2 * g)
+        phi = 2 * np.pi * rng.random(i.size)
+        wi = w[i]
+        a = np.where(np.abs(wi[:, 0]) < 0.9, 0, 1)
+        ref = np.eye(3)[a]
+        t1 = np.cross(wi, ref)
+        t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+        t2 = np.cross(wi, t1)
+        st = np.sqrt(np.maximum(0, 1 - c * c))
+        w[i] = wi * c[:, None] + t1 * (st * np.cos(phi))[:, None] + t2 * (st * np.sin(phi))[:, None]
+    return {k: (acc[k].mean(), acc[k].std() / np.sqrt(n_paths)) for k in orders}

@@ -270,6 +270,36 @@ def _box_filter_masked(vals: np.ndarray, pixels: np.ndarray, H: int, W: int, s: 
     return out
 
 
+@dataclass
+class Geometry:
+    """Index-space set-up shared by the kernels (see module docstring)."""
+
+    density: np.ndarray        # (nx, ny, nz) float32, cropped to the non-zero box
+    index_to_world: np.ndarray  # (4, 4) of the crop
+    origins: np.ndarray        # (H·W, 3) index space
+    dirs: np.ndarray           # (H·W, 3) index-space images of world unit vectors
+    dirs_world: np.ndarray     # (H·W, 3) world unit vectors
+    t0: np.ndarray             # (H·W,) BU, segment inside the box [-1, n]
+    t1: np.ndarray
+    sun_depth: np.ndarray      # (nx, ny, nz) float32 D_sun, BU
+    voxel_bu: float
+
+
+def prepare_geometry(scene: Scene, cancel=None) -> Geometry:
+    """Camera rays in index space, clipped to the box, and the sun-depth volume."""
+    rho, i2w = crop_to_density(scene.volume)
+    w2i = np.linalg.inv(i2w)
+    L = w2i[:3, :3]
+    o_w, d_w = scene.camera.rays()
+    o_w, d_w = o_w.reshape(-1, 3), d_w.reshape(-1, 3)
+    o_i = o_w @ L.T + w2i[:3, 3]
+    d_i = d_w @ L.T
+    t0, t1 = clip_to_box(o_i, d_i, rho.shape)
+    D_sun = sun_depth_volume(rho, L @ scene.sun.to_sun, cancel)
+    return Geometry(rho, i2w, o_i, d_i, d_w, t0, t1, D_sun,
+                    float(np.min(np.linalg.norm(i2w[:3, :3], axis=0))))
+
+
 # --------------------------------------------------------------------------- driver
 def precompute(scene: Scene, config: PrecomputeConfig | None = None, backend="auto",
                progress=None, cancel=None) -> Precomputed:
@@ -307,25 +337,16 @@ def precompute(scene: Scene, config: PrecomputeConfig | None = None, backend="au
         raise CloudInverseError("tail_beta must be increasing")
 
     report(0.0, "geometry")
-    rho, i2w = crop_to_density(vol)
-    w2i = np.linalg.inv(i2w)
-    L = w2i[:3, :3]
-    voxel_bu = float(np.min(np.linalg.norm(i2w[:3, :3], axis=0)))
-    step = cfg.step if cfg.step is not None else 0.5 * voxel_bu
-    ms_step = cfg.ms_step if cfg.ms_step is not None else 1.0 * voxel_bu
-    o_w, d_w = cam.rays()
-    o_w, d_w = o_w.reshape(-1, 3), d_w.reshape(-1, 3)
-    o_i = o_w @ L.T + w2i[:3, 3]
-    d_i = d_w @ L.T
-    t0, t1 = clip_to_box(o_i, d_i, rho.shape)
-    hit = np.flatnonzero(t1 > t0)
-    check()
-
     t = time.perf_counter()
-    to_sun_idx = L @ sun.to_sun
-    D_sun = sun_depth_volume(rho, to_sun_idx, cancel)
-    timings["sun_depth_s"] = time.perf_counter() - t
+    geo = prepare_geometry(scene, cancel)
+    rho, i2w, D_sun = geo.density, geo.index_to_world, geo.sun_depth
+    o_i, d_i, d_w, t0, t1 = geo.origins, geo.dirs, geo.dirs_world, geo.t0, geo.t1
+    step = cfg.step if cfg.step is not None else 0.5 * geo.voxel_bu
+    ms_step = cfg.ms_step if cfg.ms_step is not None else 1.0 * geo.voxel_bu
+    hit = np.flatnonzero(t1 > t0)
+    timings["geometry_s"] = time.perf_counter() - t
     report(0.05, "sun depth")
+    check()
 
     # ---- primary rays: t_c, depth, eq. 5 integrals, for rays that meet the box
     t = time.perf_counter()

@@ -1,0 +1,95 @@
+"""Multiple-scattering estimator: an independent analog walk in the analytic sphere,
+reweighting unbiasedness (mixture over nodes vs a plain walk at exactly that node),
+the tail being the β-weighted sum of the same orders, symmetry, and HG sampling."""
+import numpy as np
+import pytest
+
+from cloud_inverse.core.backends.numpy_backend import NumpyBackend, hg_phase, sample_hg_cos
+from cloud_inverse.core.precompute import PrecomputeConfig, precompute, prepare_geometry
+
+from helpers_volumes import analog_sphere_walk, sphere_scene
+
+SIGMA = np.linspace(0.0, 2.0, 5)
+G = np.linspace(0.0, 0.9, 4)
+ORDERS = [2, 3, 4]
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    sc = sphere_scene(width=12, height=12)
+    return sc, prepare_geometry(sc)
+
+
+def _walk(sc, geo, pix, sigma, g, n, seeds, **kw):
+    be = NumpyBackend()
+    runs = [be.random_walk(geo.density, geo.sun_depth, geo.origins[pix], geo.dirs[pix], geo.t0[pix],
+                           geo.t1[pix], sc.sun.to_sun, sigma, g, ORDERS, n, s,
+                           linear=geo.index_to_world[:3, :3], **kw) for s in seeds]
+    return np.stack(runs)                               # (seeds, K, G, S, R)
+
+
+PIX = [5 * 12 + 5, 4 * 12 + 6, 2 * 12 + 6]
+
+
+@pytest.mark.parametrize("gi,si", [(1, 2), (0, 1)])
+def test_orders_match_independent_analog_walk(sphere, gi, si):
+    sc, geo = sphere
+    ours = _walk(sc, geo, PIX, SIGMA, G, 4000, seeds=range(4))[:, :, gi, si, :].mean(axis=-1)  # (seeds, K)
+    for j, k in enumerate(ORDERS):
+        refs = [analog_sphere_walk(sc, p, SIGMA[si], G[gi], ORDERS, 12000, seed=10 + i)[k] for i, p in enumerate(PIX)]
+        ref = np.mean([r[0] for r in refs])
+        se_ref = np.sqrt(np.sum([r[1] ** 2 for r in refs])) / len(PIX)
+        se_ours = ours[:, j].std(ddof=1) / 2.0
+        assert abs(ours[:, j].mean() - ref) < 4.0 * np.hypot(se_ref, se_ours) + 0.005 * ref, (k, ours[:, j], ref)
+
+
+def test_reweighted_mixture_matches_plain_walk_at_node(sphere):
+    sc, geo = sphere
+    gi, si = 2, 3
+    mix = _walk(sc, geo, PIX, SIGMA, G, 3000, seeds=range(4))[:, :, gi, si].mean(axis=-1)
+    plain = _walk(sc, geo, PIX, SIGMA[si:si + 1], G[gi:gi + 1], 1500, seeds=range(100, 104))[:, :, 0, 0].mean(axis=-1)
+    se = np.hypot(mix.std(axis=0, ddof=1), plain.std(axis=0, ddof=1)) / 2.0
+    assert np.all(np.abs(mix.mean(0) - plain.mean(0)) < 4.0 * se + 1e-3 * plain.mean(0)), (mix, plain)
+    # per-path weights are bounded (by M·G): the mixture's spread is not wild
+    assert np.all(mix.std(axis=0) < 0.25 * mix.mean(axis=0))
+
+
+def test_tail_is_beta_weighted_sum_of_the_same_walks(sphere):
+    sc, geo = sphere
+    be = NumpyBackend()
+    args = (geo.density, geo.sun_depth, geo.origins[PIX], geo.dirs[PIX], geo.t0[PIX], geo.t1[PIX],
+            sc.sun.to_sun, SIGMA, G)
+    beta = np.array([0.0, 0.5, 0.9, 1.0])
+    per = be.random_walk(*args, list(range(2, 9)), 500, 7, linear=geo.index_to_world[:3, :3])
+    m, tail = be.random_walk(*args, ORDERS, 500, 7, k_max=8, tail_beta=beta, linear=geo.index_to_world[:3, :3])
+    np.testing.assert_allclose(m, per[:3], rtol=1e-5, atol=1e-9)
+    want = np.einsum("bk,kgsr->bgsr", beta[:, None] ** np.arange(5, 9)[None], per[3:])
+    np.testing.assert_allclose(tail, want, rtol=1e-4, atol=1e-8)
+    assert np.all(per >= 0) and np.all(per[:, :, 0] == 0)      # σ = 0: no scattering
+
+
+def test_symmetric_scene_gives_symmetric_multiple_scattering():
+    # sun straight behind the camera, centred sphere: the image is mirror-symmetric
+    sc = sphere_scene(width=16, height=16, sun_dir=(0.0, 0.0, -1.0))
+    pre = precompute(sc, PrecomputeConfig.paper(sigma_max=2.0, n_sigma=3, n_g=1, spp=256, ms_scale=1, seed=3),
+                     backend="numpy")
+    img = np.zeros((pre.multiple.shape[0], 2, 256))
+    img[..., pre.pixels] = pre.multiple[:, 0, 1:].astype(float)      # g = 0, σ = 1, 2
+    img = img.reshape(-1, 16, 16)
+    left, right = img[:, :, :8].sum(axis=(1, 2)), img[:, :, 8:].sum(axis=(1, 2))
+    top, bottom = img[:, :8].sum(axis=(1, 2)), img[:, 8:].sum(axis=(1, 2))
+    np.testing.assert_allclose(left, right, rtol=0.04)
+    np.testing.assert_allclose(top, bottom, rtol=0.04)
+    # orders fall off monotonically in this thin-ish sphere at σ = 1
+    assert img[0].sum() > img[2].sum() > img[4].sum() > 0
+
+
+@pytest.mark.parametrize("g", [0.0, 0.3, 0.85, -0.5])
+def test_hg_sampling_matches_the_phase_function(g):
+    rng = np.random.default_rng(0)
+    c = sample_hg_cos(np.full(200000, g), rng.random(200000))
+    assert abs(c.mean() - g) < 0.005                                 # <cos θ> = g, 1 = forward
+    hist, edges = np.histogram(c, bins=20, range=(-1, 1), density=True)
+    mid = 0.5 * (edges[1:] + edges[:-1])
+    if g < 0.8:
+        np.testing.assert_allclose(hist, 2 * np.pi * hg_phase(mid, g), rtol=0.06)

@@ -1,0 +1,131 @@
+"""The estimation pipeline shared by the CLI, the demo and the Blender job (pure core).
+
+precomputed terms + photo analysis (h_usr, c_in, L_sky) + settings
+    → the optimiser (the paper's GA by default) with the κ_a linear search
+    → the top-k distinct candidates [(rank, O, Params, linear image (H, W, 3))].
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import model
+from .errors import CloudInverseError
+from .objective import METRICS, KappaObjective
+from .params import Params, Ranges
+from .search import Problem, SearchResult, kappa_grid, optimizers
+from .search.ga import GASettings
+from .terms import Precomputed
+
+
+@dataclass
+class EstimateSettings:
+    ranges: Ranges = field(default_factory=Ranges)
+    optimizer: str = "ga"            # ga | cmaes | gd | gd1 | random
+    ga: GASettings = field(default_factory=GASettings)
+    objective: str = "l1"            # objective.METRICS
+    seed: int = 0
+    top_k: int = 5
+    top_tol: float = 0.05            # distinct: Chebyshev distance in normalised parameters
+    budget: int | None = None        # evaluations; None = the GA's (n + (n−1)·n_max)
+    threads: int = 2
+
+    def eval_budget(self) -> int:
+        return self.budget or self.ga.n_individuals + (self.ga.n_individuals - 1) * self.ga.n_max
+
+
+@dataclass
+class Candidate:
+    rank: int
+    O: float
+    params: Params
+    image: np.ndarray                # (H, W, 3) linear, the model's prediction
+
+
+@dataclass
+class Estimate:
+    candidates: list
+    search: SearchResult
+    timings: dict
+
+
+def resize_sky(sky: np.ndarray, height: int, width: int) -> np.ndarray:
+    """(h, w, 3) linear sky → (height, width, 3) float32 (area filter when shrinking)."""
+    sky = np.asarray(sky, np.float32)
+    if sky.ndim != 3 or sky.shape[2] != 3:
+        raise CloudInverseError(f"sky image must be (H, W, 3), got {sky.shape}")
+    if sky.shape[:2] == (height, width):
+        return sky
+    import cv2
+    shrink = sky.shape[0] > height or sky.shape[1] > width
+    return cv2.resize(sky, (width, height), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+
+
+def analysis_inputs(analysis=None, target_hist=None, c_in=None, sky=None):
+    """(h_usr (3, n_L), c_in (3,), sky (h, w, 3)) from a PhotoAnalysis or plain arrays."""
+    if analysis is not None:
+        target_hist = _first(analysis, ("hist", "histogram", "h_usr"))
+        c_in = _first(analysis, ("c_in",))
+        sky = _first(analysis, ("sky", "sky_image", "L_sky"))
+    if target_hist is None or c_in is None or sky is None:
+        raise CloudInverseError("estimation needs the photo's cloud histogram, c_in and sky")
+    return np.asarray(target_hist, np.float64), np.asarray(c_in, np.float64).reshape(3), np.asarray(sky)
+
+
+def _first(obj, names):
+    for n in names:
+        v = obj.get(n) if isinstance(obj, dict) else getattr(obj, n, None)
+        if v is not None:
+            return v
+    return None
+
+
+def make_problem(pre: Precomputed, target, c_in, sky_image, settings: EstimateSettings,
+                 progress=None, cancel=None, budget=None):
+    """(Problem, objective) for the search; sky_image already at (pre.height, pre.width)."""
+    if settings.objective not in METRICS:
+        raise CloudInverseError(f"unknown objective '{settings.objective}' (choose from {', '.join(METRICS)})")
+    sky_px = model.sky_at_pixels(pre, sky_image)
+    obj = KappaObjective(pre, target, c_in, sky_px, kappa_grid(settings.ranges),
+                         metric=settings.objective, threads=settings.threads)
+    prob = Problem(obj, settings.ranges, c_in, budget=budget, top_k=settings.top_k,
+                   top_tol=settings.top_tol, progress=progress, cancel=cancel)
+    return prob, obj
+
+
+def estimate(pre: Precomputed, settings: EstimateSettings | None = None, analysis=None, *,
+             target_hist=None, c_in=None, sky=None, target_pixels=None,
+             progress=None, cancel=None) -> Estimate:
+    """Run the search; returns the top-k candidates with their predicted images.
+
+    target_pixels: (P, 3) linear aligned source at ``pre.pixels`` (objective 'pixel' only).
+    """
+    s = settings or EstimateSettings()
+    t0 = time.perf_counter()
+    hist, c_in, sky = analysis_inputs(analysis, target_hist, c_in, sky)
+    sky = resize_sky(sky, pre.height, pre.width)
+    target = target_pixels if s.objective == "pixel" else hist
+    if target is None:
+        raise CloudInverseError("the pixel objective needs an aligned source image")
+    runs = optimizers()
+    if s.optimizer not in runs:
+        raise CloudInverseError(f"unknown optimizer '{s.optimizer}' (choose from {', '.join(runs)})")
+    budget = None if s.optimizer == "ga" else s.eval_budget()
+    prob, obj = make_problem(pre, target, c_in, sky, s, progress, cancel, budget)
+    t1 = time.perf_counter()
+    try:
+        if s.optimizer == "ga":
+            res = runs["ga"](prob, seed=s.seed, settings=s.ga)
+        else:
+            res = runs[s.optimizer](prob, seed=s.seed)
+    finally:
+        obj.close()
+    t2 = time.perf_counter()
+    cands = [Candidate(i + 1, o, p, model.compose_image(pre, p, sky)) for i, (o, p) in enumerate(res.top)]
+    t3 = time.perf_counter()
+    return Estimate(cands, res, {"setup_s": t1 - t0, "search_s": t2 - t1, "images_s": t3 - t2,
+                                 "n_evals": res.n_evals, "n_iterations": res.n_iterations,
+                                 "ga_iteration_ms": 1000 * (t2 - t1) / max(res.n_iterations, 1)
+                                 if s.optimizer == "ga" else None})

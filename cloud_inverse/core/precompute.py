@@ -257,16 +257,21 @@ def _box_filter_masked(vals: np.ndarray, pixels: np.ndarray, H: int, W: int, s: 
         c = np.cumsum(c, axis=-1)
         return c[..., :, s:] - c[..., :, :-s]
 
-    m = np.zeros(H * W, np.float32)
-    m[pixels] = 1.0
-    cnt = box(m.reshape(H, W)).reshape(-1)[pixels]
+    # work on the bounding box of the cloud pixels only
+    rows, cols = pixels // W, pixels % W
+    y0, x0 = int(rows.min()), int(cols.min())
+    h, w = int(rows.max()) - y0 + 1, int(cols.max()) - x0 + 1
+    local = (rows - y0) * w + (cols - x0)
+    m = np.zeros(h * w, np.float32)
+    m[local] = 1.0
+    cnt = box(m.reshape(h, w)).reshape(-1)[local]
     out = np.empty_like(vals)
-    step = max(1, int(2e7 // (H * W)))          # bound the temporary images
+    step = max(1, int(1e7 // (h * w)))          # bound the temporary images
     for a in range(0, vals.shape[0], step):
         b = min(vals.shape[0], a + step)
-        img = np.zeros((b - a, H * W), np.float32)
-        img[:, pixels] = vals[a:b]
-        out[a:b] = box(img.reshape(b - a, H, W)).reshape(b - a, -1)[:, pixels] / cnt
+        img = np.zeros((b - a, h * w), np.float32)
+        img[:, local] = vals[a:b]
+        out[a:b] = box(img.reshape(b - a, h, w)).reshape(b - a, -1)[:, local] / cnt
     return out
 
 

@@ -1,0 +1,344 @@
+// OpenCL kernels of the precompute (see backends/__init__.py for the contract).
+//
+// Compile-time constants (build options -D...):
+//   NS   number of sigma_t nodes        NG  number of g nodes
+//   NK   number of orders held          NB  number of tail albedo nodes (0 = no tail)
+//   KMAX highest order walked           NM  highest order held per order (max(orders))
+//   MB   macro-cell size in voxels (empty-space skipping)
+//   REG_SIGMA 1 when sigma is a regular grid (march_primary's fast exponentials)
+
+// orders above TAIL_AFTER feed the tail (none without tail nodes)
+#if NB > 0
+#define TAIL_AFTER NM
+#else
+#define TAIL_AFTER KMAX
+#endif
+//
+// Volumes are (nx, ny, nz) C-order float32, sampled in index space with trilinear
+// interpolation of voxel-centred values, zero outside. Distances t are in BU: a ray
+// is o + t*d with d the index-space image of a world unit vector.
+
+#define INV_4PI 0.07957747154594767f
+#define TWO_PI 6.283185307179586f
+
+typedef struct { int nx, ny, nz, mx, my, mz; } grid_t;
+
+// ---- trilinear look-up, zero outside -------------------------------------------
+inline float fetch(__global const float *v, grid_t G, int i, int j, int k) {
+    if (i < 0 || j < 0 || k < 0 || i >= G.nx || j >= G.ny || k >= G.nz) return 0.0f;
+    return v[((size_t)i * G.ny + j) * G.nz + k];
+}
+
+inline float trilinear(__global const float *v, grid_t G, float3 p) {
+    float3 f = floor(p);
+    float3 a = p - f;
+    int i = (int)f.x, j = (int)f.y, k = (int)f.z;
+    float c000, c001, c010, c011, c100, c101, c110, c111;
+    if (i >= 0 && j >= 0 && k >= 0 && i < G.nx - 1 && j < G.ny - 1 && k < G.nz - 1) {
+        size_t b = ((size_t)i * G.ny + j) * G.nz + k;
+        size_t sy = G.nz, sx = (size_t)G.ny * G.nz;
+        c000 = v[b];           c001 = v[b + 1];
+        c010 = v[b + sy];      c011 = v[b + sy + 1];
+        c100 = v[b + sx];      c101 = v[b + sx + 1];
+        c110 = v[b + sx + sy]; c111 = v[b + sx + sy + 1];
+    } else {
+        if (i < -1 || j < -1 || k < -1 || i >= G.nx || j >= G.ny || k >= G.nz) return 0.0f;
+        c000 = fetch(v, G, i, j, k);         c001 = fetch(v, G, i, j, k + 1);
+        c010 = fetch(v, G, i, j + 1, k);     c011 = fetch(v, G, i, j + 1, k + 1);
+        c100 = fetch(v, G, i + 1, j, k);     c101 = fetch(v, G, i + 1, j, k + 1);
+        c110 = fetch(v, G, i + 1, j + 1, k); c111 = fetch(v, G, i + 1, j + 1, k + 1);
+    }
+    float c00 = mad(a.z, c001 - c000, c000), c01 = mad(a.z, c011 - c010, c010);
+    float c10 = mad(a.z, c101 - c100, c100), c11 = mad(a.z, c111 - c110, c110);
+    float c0 = mad(a.y, c01 - c00, c00), c1 = mad(a.y, c11 - c10, c10);
+    return mad(a.x, c1 - c0, c0);
+}
+
+// ---- empty-space skipping -------------------------------------------------------
+// Macro cell c covers index positions [MB*c - 1, MB*c + MB - 1) per axis; macro[c] is 0
+// only when every trilinear value inside it is 0. Returns the BU distance along the
+// ray from p to the exit of the empty cell holding p, or -1 when that cell is not empty.
+inline float empty_exit(__global const uchar *macro, grid_t G, float3 p, float3 inv_d) {
+    float3 q = (p + 1.0f) * (1.0f / MB);
+    int cx = (int)floor(q.x), cy = (int)floor(q.y), cz = (int)floor(q.z);
+    if (cx >= 0 && cy >= 0 && cz >= 0 && cx < G.mx && cy < G.my && cz < G.mz
+        && macro[((size_t)cx * G.my + cy) * G.mz + cz]) return -1.0f;
+    float3 lo = (float3)(cx, cy, cz) * MB - 1.0f;
+    float3 hi = lo + (float)MB;
+    float3 t_lo = (lo - p) * inv_d, t_hi = (hi - p) * inv_d;
+    float3 t_far = fmax(t_lo, t_hi);
+    return fmax(fmin(fmin(t_far.x, t_far.y), t_far.z), 0.0f);
+}
+
+// Exit distance (BU) of the ray p + t d from the density support box (-1, n).
+inline float box_exit(grid_t G, float3 p, float3 inv_d) {
+    float3 lo = (float3)(-1.0f), hi = (float3)(G.nx, G.ny, G.nz);
+    float3 t_lo = (lo - p) * inv_d, t_hi = (hi - p) * inv_d;
+    float3 t_far = fmax(t_lo, t_hi);
+    return fmax(fmin(fmin(t_far.x, t_far.y), t_far.z), 0.0f);
+}
+
+inline float3 safe_inv(float3 d) {
+    const float big = 1e30f;
+    return (float3)(fabs(d.x) > 1e-20f ? 1.0f / d.x : big,
+                    fabs(d.y) > 1e-20f ? 1.0f / d.y : big,
+                    fabs(d.z) > 1e-20f ? 1.0f / d.z : big);
+}
+
+// ---- primary rays ---------------------------------------------------------------
+// One work item per ray. Steps of `step` BU from t0, the last one partial; density
+// constant over a step (its midpoint value) and the eq. 5 integrals exact over it:
+//   single  += e^{-σ(Dv + Ds)} (1 - e^{-σρh}),  ambient += e^{-σDv} (1 - e^{-σρh}) / σ.
+// t_c is the start of the first step with ρ > 0 (as the NumPy reference).
+__kernel void march_primary(__global const float *density, __global const float *sun_depth,
+                            __global const uchar *macro, grid_t G,
+                            __global const float *ray,  // (R, 8): o.xyz, d.xyz, t0, t1
+                            float step, __constant float *sigma,
+                            int R, int r0,
+                            __global float *t_c, __global float *depth,
+                            __global float *single, __global float *ambient) {
+    int r = r0 + get_global_id(0);
+    if (r >= R) return;
+    __global const float *q = ray + (size_t)r * 8;
+    float3 o = (float3)(q[0], q[1], q[2]), d = (float3)(q[3], q[4], q[5]);
+    float t0 = q[6], t1 = q[7];
+    float sg[NS], am[NS], ev[NS];  // ev[s] = e^{-σ_s Dv}, updated by one factor a step
+    for (int s = 0; s < NS; ++s) { sg[s] = 0.0f; am[s] = 0.0f; ev[s] = 1.0f; }
+    float Dv = 0.0f, tc = t1;
+    int first = 1;
+    if (t1 > t0) {
+        int n = (int)ceil((t1 - t0) / step);
+        float3 inv_d = safe_inv(d);
+        int i = 0;
+        while (i < n) {
+            float t = t0 + i * step;
+            float h = fmin(step, t1 - t);
+            if (h <= 0.0f) break;
+            float tm = t + 0.5f * h;
+            float3 x = o + d * tm;
+            float e = empty_exit(macro, G, x, inv_d);
+            if (e >= 0.0f) {  // skip to the first step whose midpoint may lie past the cell
+                i = max(i + 1, (int)floor((tm + e - t0) / step));
+                continue;
+            }
+            float rho = trilinear(density, G, x);
+            if (rho > 0.0f) {
+                if (first) { tc = t; first = 0; }
+                float ds = trilinear(sun_depth, G, x);
+                float rh = rho * h;
+#if REG_SIGMA
+                // regular grid σ_s = σ_0 + s Δ: e^{-σ_s D} = e^{-σ_0 D} (e^{-Δ D})^s, so two
+                // exps per look-up instead of NS
+                float dsg = sigma[NS > 1 ? 1 : 0] - sigma[0];
+                float es = exp(-sigma[0] * ds), rs = exp(-dsg * ds);
+                float ea = exp(-sigma[0] * rh), ra = exp(-dsg * rh);
+#endif
+                for (int s = 0; s < NS; ++s) {
+                    float sig = sigma[s];
+#if REG_SIGMA
+                    float tsun = es; es *= rs;
+                    float x = sig * rh;
+                    // 1 - e^{-x}: series where the difference would cancel in float
+                    float ab = x < 0.01f ? x * (1.0f - 0.5f * x * (1.0f - x * (1.0f / 3.0f))) : 1.0f - ea;
+                    ea *= ra;
+#else
+                    float tsun = exp(-sig * ds);
+                    float ab = -expm1(-sig * rh);
+#endif
+                    am[s] += sig > 0.0f ? ev[s] * ab / sig : rh;
+                    sg[s] += ev[s] * tsun * ab;
+                    ev[s] *= 1.0f - ab;
+                }
+                Dv += rh;
+            }
+            ++i;
+        }
+    }
+    t_c[r] = tc;
+    depth[r] = Dv;
+    for (int s = 0; s < NS; ++s) { single[(size_t)s * R + r] = sg[s]; ambient[(size_t)s * R + r] = am[s]; }
+}
+
+// ---- counter-based RNG: Philox4x32-10 -------------------------------------------
+inline uint4 philox(uint4 c, uint2 k) {
+    for (int i = 0; i < 10; ++i) {
+        uint lo0 = 0xD2511F53u * c.x, hi0 = mul_hi(0xD2511F53u, c.x);
+        uint lo1 = 0xCD9E8D57u * c.z, hi1 = mul_hi(0xCD9E8D57u, c.z);
+        c = (uint4)(hi1 ^ c.y ^ k.x, lo1, hi0 ^ c.w ^ k.y, lo0);
+        k += (uint2)(0x9E3779B9u, 0xBB67AE85u);
+    }
+    return c;
+}
+
+// uniform in (0, 1]
+inline float u01(uint x) { return ((x >> 8) + 1) * (1.0f / 16777216.0f); }
+
+inline float hg(float c, float g) {
+    float den = 1.0f + g * g - 2.0f * g * c;
+    den = fmax(den, 1e-12f);
+    return (1.0f - g * g) * INV_4PI / (den * sqrt(den));
+}
+
+inline float hg_sample_cos(float g, float xi) {
+    if (fabs(g) < 1e-3f) return 1.0f - 2.0f * xi;
+    float s = (1.0f - g * g) / (1.0f - g + 2.0f * g * xi);
+    return clamp((1.0f + g * g - s * s) / (2.0f * g), -1.0f, 1.0f);
+}
+
+// Unit vector at angle acos(c) from w, azimuth phi.
+inline float3 rotate_dir(float3 w, float c, float phi) {
+    float3 a = fabs(w.x) > 0.9f ? (float3)(0.0f, 1.0f, 0.0f) : (float3)(1.0f, 0.0f, 0.0f);
+    float3 u = normalize(cross(a, w));
+    float3 v = cross(w, u);
+    float s = sqrt(fmax(0.0f, 1.0f - c * c));
+    return normalize(u * (s * cos(phi)) + v * (s * sin(phi)) + w * c);
+}
+
+// Walk from p along d (index space, BU parametrised) until the optical depth per unit
+// sigma reaches u, within [0, tmax]. Same step lattice as march_primary (steps of
+// `step` from 0, last one partial, density constant over a step). Returns the
+// distance, or -1 when the ray leaves the box first.
+inline float march_to_depth(__global const float *density, __global const uchar *macro,
+                            grid_t G, float3 p, float3 d, float tmax, float step, float u) {
+    if (tmax <= 0.0f) return -1.0f;
+    int n = (int)ceil(tmax / step);
+    float3 inv_d = safe_inv(d);
+    float D = 0.0f;
+    int i = 0;
+    while (i < n) {
+        float t = i * step;
+        float h = fmin(step, tmax - t);
+        if (h <= 0.0f) break;
+        float tm = t + 0.5f * h;
+        float3 x = p + d * tm;
+        float e = empty_exit(macro, G, x, inv_d);
+        if (e >= 0.0f) {
+            i = max(i + 1, (int)floor((tm + e) / step));
+            continue;
+        }
+        float rho = trilinear(density, G, x);
+        float du = rho * h;
+        if (du >= u - D && rho > 0.0f) return t + (u - D) / rho;
+        D += du;
+        ++i;
+    }
+    return -1.0f;
+}
+
+// ---- multiple scattering --------------------------------------------------------
+// Estimator of precompute.py (path-level one-sample MIS): each path picks a σ node m
+// (uniform over the M nodes with σ > 0) and a g node j (uniform over all) ONCE, then
+// samples every u_i ~ Exp(σ_m) and every direction from HG(g_j). At vertex k, with
+// U = Σ u_i, the weights are
+//   σ-node s: σ_s^k e^{-σ_s U} / ((1/M) Σ_m σ_m^k e^{-σ_m U}) · e^{-σ_s D_sun(x_k)}
+//   g-node n: Π_{i<k} p(cos_i, g_n) / ((1/G) Σ_j Π_{i<k} p(cos_i, g_j)) · p(cos_sun, g_n)
+// and the order-k contribution is their outer product.
+// One work item per ray, looping over its paths (no atomics; the RNG counter is
+// (ray, path, vertex), so results do not depend on the launch layout). Per ray a
+// scratch of the sums for every order 2..KMAX (KMAX-1, NG, NS); at the end
+// out (NK+NB, NG, NS) gets the held orders and the tail Σ_{k>NM} β_b^k F_k, still
+// summed over paths (the host divides by n_paths).
+#define NO (KMAX - 1)
+__kernel void random_walk(__global const float *density, __global const float *sun_depth,
+                          __global const uchar *macro, grid_t G,
+                          __global const float *ray,     // (R, 8): o, d (index), t0, t1
+                          __constant float *w2i,         // (9,) world -> index, row-major
+                          __constant float *i2w,         // (9,) index -> world, row-major
+                          float4 to_sun,                 // world unit vector (xyz)
+                          float step,
+                          __constant float *sigma, __constant float *gnode,
+                          __constant float *beta,        // (max(NB,1),) tail albedo nodes
+                          __constant int *slot,          // (KMAX+1,) order -> slot or -1
+                          int n_paths, uint2 key, int R, int r0,
+                          __global float *scratch,       // (chunk, NO, NG, NS)
+                          __global float *acc) {         // (chunk, NK+NB, NG, NS)
+    int r = r0 + get_global_id(0);
+    if (r >= R) return;
+    const int NGS = NG * NS;
+    __global float *F = scratch + (size_t)(r - r0) * NO * NGS;
+    for (int i = 0; i < NO * NGS; ++i) F[i] = 0.0f;
+
+    __global const float *q = ray + (size_t)r * 8;
+    float3 o = (float3)(q[0], q[1], q[2]), d0 = (float3)(q[3], q[4], q[5]);
+    float t0 = q[6], t1 = q[7];
+    float3 w0 = normalize((float3)(i2w[0] * d0.x + i2w[1] * d0.y + i2w[2] * d0.z,
+                                   i2w[3] * d0.x + i2w[4] * d0.y + i2w[5] * d0.z,
+                                   i2w[6] * d0.x + i2w[7] * d0.y + i2w[8] * d0.z));
+    float3 ts = to_sun.xyz;
+
+    int M = 0;
+    float lsig[NS];
+    for (int s = 0; s < NS; ++s) {
+        lsig[s] = sigma[s] > 0.0f ? log(sigma[s]) : -INFINITY;
+        if (sigma[s] > 0.0f) ++M;
+    }
+    if (M > 0 && t1 > t0) {
+        float wg[NG], gv[NG], sv[NS];
+        for (int path = 0; path < n_paths; ++path) {
+            uint4 rp = philox((uint4)(r, path, 0u, 0x5CA77E2u), key);
+            int m = min((int)(u01(rp.x) * M), M - 1);
+            int jl = min((int)(u01(rp.y) * NG), NG - 1);
+            float sig_m = 0.0f;
+            for (int s = 0, c = 0; s < NS; ++s) if (sigma[s] > 0.0f) { if (c == m) sig_m = sigma[s]; ++c; }
+            float g_l = gnode[jl];
+            for (int j = 0; j < NG; ++j) wg[j] = 1.0f;   // Π p(cos_i, g_j), renormalised
+            float3 p = o + d0 * t0, di = d0, dw = w0;
+            float tmax = t1 - t0, U = 0.0f;
+            for (int k = 1; k <= KMAX; ++k) {
+                uint4 rnd = philox((uint4)(r, path, (uint)k, 0xD1EC7u), key);
+                float u = -log(u01(rnd.x)) / sig_m;
+                float t = march_to_depth(density, macro, G, p, di, tmax, step, u);
+                if (t < 0.0f) break;  // escaped
+                p = p + di * t;
+                U += u;
+                if (k >= 2 && (slot[k] >= 0 || k > TAIL_AFTER)) {
+                    // σ weights, in logs: σ^k underflows/overflows float at high k
+                    float lmax = -INFINITY;
+                    for (int s = 0; s < NS; ++s) if (sigma[s] > 0.0f) lmax = fmax(lmax, k * lsig[s] - sigma[s] * U);
+                    float mean = 0.0f;
+                    for (int s = 0; s < NS; ++s) if (sigma[s] > 0.0f) mean += exp(k * lsig[s] - sigma[s] * U - lmax);
+                    float lden = lmax + log(mean / M);
+                    float ds = trilinear(sun_depth, G, p);
+                    for (int s = 0; s < NS; ++s)
+                        sv[s] = sigma[s] > 0.0f ? exp(k * lsig[s] - sigma[s] * (U + ds) - lden) : 0.0f;
+                    float gm = 0.0f;
+                    for (int j = 0; j < NG; ++j) gm += wg[j];
+                    float ig = NG / gm, cs = dot(dw, ts);
+                    for (int j = 0; j < NG; ++j) gv[j] = wg[j] * ig * hg(cs, gnode[j]);
+                    __global float *a = F + (k - 2) * NGS;
+                    for (int j = 0; j < NG; ++j)
+                        for (int s = 0; s < NS; ++s) a[j * NS + s] += gv[j] * sv[s];
+                }
+                if (k == KMAX) break;
+                float c = hg_sample_cos(g_l, u01(rnd.y));
+                float3 nw = rotate_dir(dw, c, TWO_PI * u01(rnd.z));
+                float mx = 0.0f;
+                for (int j = 0; j < NG; ++j) { wg[j] *= hg(c, gnode[j]); mx = fmax(mx, wg[j]); }
+                float im = 1.0f / mx;
+                for (int j = 0; j < NG; ++j) wg[j] *= im;
+                dw = nw;
+                di = (float3)(w2i[0] * nw.x + w2i[1] * nw.y + w2i[2] * nw.z,
+                              w2i[3] * nw.x + w2i[4] * nw.y + w2i[5] * nw.z,
+                              w2i[6] * nw.x + w2i[7] * nw.y + w2i[8] * nw.z);
+                tmax = box_exit(G, p, safe_inv(di));
+            }
+        }
+    }
+    // held orders, then the tail at each albedo node
+    __global float *out = acc + (size_t)(r - r0) * (NK + NB) * NGS;
+    for (int i = 0; i < (NK + NB) * NGS; ++i) out[i] = 0.0f;
+    for (int k = 2; k <= KMAX; ++k) {
+        __global const float *a = F + (k - 2) * NGS;
+        if (slot[k] >= 0) {
+            __global float *b = out + slot[k] * NGS;
+            for (int i = 0; i < NGS; ++i) b[i] = a[i];
+        }
+        if (NB > 0 && k > NM) {
+            for (int bb = 0; bb < NB; ++bb) {
+                float bk = pown(beta[bb], k);
+                __global float *b = out + (NK + bb) * NGS;
+                for (int i = 0; i < NGS; ++i) b[i] += bk * a[i];
+            }
+        }
+    }
+}

@@ -114,6 +114,65 @@ def opencv_distance(h: np.ndarray, target: np.ndarray, metric: str) -> float:
     return 1.0 - v if metric in ("correlation", "intersection") else v
 
 
+# -- model.cloud_terms, restructured for the search's hot loop -------------------
+class TermTable:
+    """model.cloud_terms for N individuals, in float32, from one flat table.
+
+    Every multiple-scattering order and tail node is a (g, σ) table of images; for
+    one individual the model is a weighted sum of at most 4 corners × (K + 2) of
+    them (bilinear in (g, σ), β^k per order, linear in β between two tail nodes).
+    Stacking them as rows of one (J, P) float32 table (converted from float16 once)
+    makes that 4(K + 2) row gathers with per-individual weights instead of
+    per-order fancy indexing and float16 conversions. Same answers as
+    model.cloud_terms to float32 rounding (tested).
+    """
+
+    def __init__(self, pre: Precomputed):
+        self.pre = pre
+        K = pre.orders.size
+        B = 0 if (pre.tail is None or K == 0) else pre.tail.shape[0]
+        self.G, self.S, self.K, self.B = pre.g.size, pre.sigma.size, K, B
+        parts = [pre.multiple.reshape(K * self.G * self.S, -1)] if K else []
+        if B:
+            parts.append(pre.tail.reshape(B * self.G * self.S, -1))
+        self.table = (np.concatenate([np.asarray(x, np.float32) for x in parts])
+                      if parts else np.zeros((0, pre.n_pixels), np.float32))
+        self.single = np.asarray(pre.single, np.float32)
+        self.ambient = np.asarray(pre.ambient, np.float32)
+        self.cos = pre.cos_theta.astype(np.float64)
+        self.depth = pre.depth.astype(np.float32)
+
+    def __call__(self, p5: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """p5 (N, 5) → (lit = sun + amb (N, P), trans (N, P)) float32."""
+        pre = self.pre
+        p5 = np.atleast_2d(np.asarray(p5, np.float64))
+        L_in, g, sig, beta, L_amb = (p5[:, i] for i in range(5))
+        s0, ws = model._grid_weights(pre.sigma, sig)
+        s1 = np.minimum(s0 + 1, self.S - 1)
+        wsf = ws[:, None].astype(np.float32)
+        single = (1 - wsf) * self.single[s0] + wsf * self.single[s1]
+        phase = model.hg_phase(self.cos[None, :], g[:, None]).astype(np.float32)
+        lit = single * phase * (L_in * beta)[:, None].astype(np.float32)
+        if self.K:
+            g0, wg = model._grid_weights(pre.g, g)
+            g1 = np.minimum(g0 + 1, self.G - 1)
+            corners = ((g0, s0, (1 - wg) * (1 - ws)), (g0, s1, (1 - wg) * ws),
+                       (g1, s0, wg * (1 - ws)), (g1, s1, wg * ws))
+            slots = [(np.full(g.shape, j, np.intp), beta ** int(k)) for j, k in enumerate(pre.orders)]
+            if self.B:
+                b0, wb = model._grid_weights_irregular(pre.tail_beta, beta)
+                b1 = np.minimum(b0 + 1, self.B - 1)
+                slots += [(self.K + b0, 1 - wb), (self.K + b1, wb)]
+            for j, coef in slots:
+                for gi, si, w in corners:
+                    rows = (j * self.G + gi) * self.S + si
+                    lit += self.table[rows] * (L_in * coef * w)[:, None].astype(np.float32)
+        amb = (1 - wsf) * self.ambient[s0] + wsf * self.ambient[s1]
+        lit += amb * L_amb[:, None].astype(np.float32)
+        trans = np.exp(-sig[:, None].astype(np.float32) * self.depth[None, :])
+        return lit, trans
+
+
 # -- the batched evaluator the optimisers call ----------------------------------
 class KappaObjective:
     """O for N parameter sets with the κ_a linear search per channel (paper §4.2).
@@ -128,7 +187,7 @@ class KappaObjective:
 
     def __init__(self, pre: Precomputed, target: np.ndarray, c_in, sky: np.ndarray,
                  kappas: np.ndarray, metric: str = "l1", n_levels: int | None = None,
-                 threads: int = 2):
+                 threads: int = 2, backend: str = "auto"):
         if metric not in METRICS:
             raise CloudInverseError(f"unknown objective '{metric}' (choose from {', '.join(METRICS)})")
         if pre.n_pixels == 0:
@@ -153,6 +212,18 @@ class KappaObjective:
         self.lut = level_lut(self.n_levels)
         self.disp_lut = (linear_to_srgb((np.arange((1 << LUT_BITS) + 1) + 0.5) / (1 << LUT_BITS))
                          .astype(np.float32)) if metric == "pixel" else None
+        self.terms = TermTable(pre)
+        self.cl = None
+        if backend not in ("auto", "numpy", "opencl"):
+            raise CloudInverseError(f"unknown objective backend '{backend}' (auto, numpy, opencl)")
+        if backend != "numpy" and metric != "pixel" and self.n_levels <= 65535:
+            try:
+                from .objective_cl import KappaHistCL
+                self.cl = KappaHistCL(self.sky, self.att, self.lut, self.n_levels)
+            except Exception as e:  # no pyopencl / no device: the NumPy path always works
+                if backend == "opencl":
+                    raise CloudInverseError(f"OpenCL objective unavailable: {e}") from e
+        self.backend = "opencl" if self.cl is not None else "numpy"
         self.threads = max(1, int(threads))
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
         self.n_evals = 0
@@ -170,13 +241,16 @@ class KappaObjective:
 
     # radiance before the atmosphere, per channel: L_c = c_in (sun + amb) + trans L_sky
     def _cloud(self, p5):
-        sun, amb, trans = model.cloud_terms(self.pre, p5)
-        return (sun + amb).astype(np.float32), trans.astype(np.float32)
+        return self.terms(p5)
 
     def channel_scores(self, p5: np.ndarray) -> np.ndarray:
         """(N, K, 3) per-channel distance for every individual, κ value and channel."""
         p5 = np.atleast_2d(np.asarray(p5, np.float64))
         N = p5.shape[0]
+        if self.cl is not None:
+            lit, trans = self.terms(p5)
+            h = self.cl.counts(lit, trans, self.c_in) / float(self.pre.n_pixels)   # (N, K, 3, L)
+            return hist_distance(h, self.target[None, None], self.metric)
         if self._pool is None or N < 2:
             return self._scores(p5)
         parts = np.array_split(np.arange(N), self.threads)

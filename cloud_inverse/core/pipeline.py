@@ -66,9 +66,9 @@ def resize_sky(sky: np.ndarray, height: int, width: int) -> np.ndarray:
 def analysis_inputs(analysis=None, target_hist=None, c_in=None, sky=None):
     """(h_usr (3, n_L), c_in (3,), sky (h, w, 3)) from a PhotoAnalysis or plain arrays."""
     if analysis is not None:
-        target_hist = _first(analysis, ("hist", "histogram", "h_usr"))
+        target_hist = _first(analysis, ("histogram", "hist", "h_usr"))
         c_in = _first(analysis, ("c_in",))
-        sky = _first(analysis, ("sky", "sky_image", "L_sky"))
+        sky = _first(analysis, ("sky_linear", "sky", "sky_image"))
     if target_hist is None or c_in is None or sky is None:
         raise CloudInverseError("estimation needs the photo's cloud histogram, c_in and sky")
     return np.asarray(target_hist, np.float64), np.asarray(c_in, np.float64).reshape(3), np.asarray(sky)

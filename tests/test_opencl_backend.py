@@ -151,6 +151,10 @@ def test_random_walk_reproducible_and_layout_independent(be):
     m2, t2_ = small.random_walk(*args, 7, **WALK_KW)
     np.testing.assert_array_equal(m1, m2)
     np.testing.assert_array_equal(t1_, t2_)
+    gpu_layout = ob.OpenCLBackend(interleave=not be.interleave)   # the other memory layout
+    m5, t5 = gpu_layout.random_walk(*args, 7, **WALK_KW)
+    np.testing.assert_allclose(m5, m1, rtol=1e-5, atol=1e-9)
+    np.testing.assert_allclose(t5, t1_, rtol=1e-5, atol=1e-9)
     m3, _ = be.random_walk(*args, 8, **WALK_KW)
     assert not np.array_equal(m1, m3)
     m4, _ = be.random_walk(*args, [7, 3], **WALK_KW)   # sequence seeds, as precompute passes

@@ -7,6 +7,14 @@
 //   MB   macro-cell size in voxels (empty-space skipping)
 //   REG_SIGMA 1 when sigma is a regular grid (march_primary's fast exponentials)
 
+//   INTERLEAVE 1: per-ray sums stored element-major (stride = rays per launch) so a
+//   GPU's neighbouring work items touch neighbouring addresses; 0: ray-major (CPU)
+#if INTERLEAVE
+#define AT(base, i) base[(size_t)(i) * chunk_stride]
+#else
+#define AT(base, i) base[i]
+#endif
+
 // orders above TAIL_AFTER feed the tail (none without tail nodes)
 #if NB > 0
 #define TAIL_AFTER NM
@@ -251,12 +259,19 @@ __kernel void random_walk(__global const float *density, __global const float *s
                           __constant int *slot,          // (KMAX+1,) order -> slot or -1
                           int n_paths, uint2 key, int R, int r0,
                           __global float *scratch,       // (chunk, NO, NG, NS)
-                          __global float *acc) {         // (chunk, NK+NB, NG, NS)
+                          __global float *acc,           // (chunk, NK+NB, NG, NS)
+                          int chunk_stride) {            // rays per launch (INTERLEAVE stride)
     int r = r0 + get_global_id(0);
     if (r >= R) return;
     const int NGS = NG * NS;
+#if INTERLEAVE
+    __global float *F = scratch + (r - r0);
+    __global float *out = acc + (r - r0);
+#else
     __global float *F = scratch + (size_t)(r - r0) * NO * NGS;
-    for (int i = 0; i < NO * NGS; ++i) F[i] = 0.0f;
+    __global float *out = acc + (size_t)(r - r0) * (NK + NB) * NGS;
+#endif
+    for (int i = 0; i < NO * NGS; ++i) AT(F, i) = 0.0f;
 
     __global const float *q = ray + (size_t)r * 8;
     float3 o = (float3)(q[0], q[1], q[2]), d0 = (float3)(q[3], q[4], q[5]);
@@ -305,9 +320,9 @@ __kernel void random_walk(__global const float *density, __global const float *s
                     for (int j = 0; j < NG; ++j) gm += wg[j];
                     float ig = NG / gm, cs = dot(dw, ts);
                     for (int j = 0; j < NG; ++j) gv[j] = wg[j] * ig * hg(cs, gnode[j]);
-                    __global float *a = F + (k - 2) * NGS;
+                    const int a = (k - 2) * NGS;
                     for (int j = 0; j < NG; ++j)
-                        for (int s = 0; s < NS; ++s) a[j * NS + s] += gv[j] * sv[s];
+                        for (int s = 0; s < NS; ++s) AT(F, a + j * NS + s) += gv[j] * sv[s];
                 }
                 if (k == KMAX) break;
                 float c = hg_sample_cos(g_l, u01(rnd.y));
@@ -325,19 +340,18 @@ __kernel void random_walk(__global const float *density, __global const float *s
         }
     }
     // held orders, then the tail at each albedo node
-    __global float *out = acc + (size_t)(r - r0) * (NK + NB) * NGS;
-    for (int i = 0; i < (NK + NB) * NGS; ++i) out[i] = 0.0f;
+    for (int i = 0; i < (NK + NB) * NGS; ++i) AT(out, i) = 0.0f;
     for (int k = 2; k <= KMAX; ++k) {
-        __global const float *a = F + (k - 2) * NGS;
+        const int a = (k - 2) * NGS;
         if (slot[k] >= 0) {
-            __global float *b = out + slot[k] * NGS;
-            for (int i = 0; i < NGS; ++i) b[i] = a[i];
+            const int b = slot[k] * NGS;
+            for (int i = 0; i < NGS; ++i) AT(out, b + i) = AT(F, a + i);
         }
         if (NB > 0 && k > NM) {
             for (int bb = 0; bb < NB; ++bb) {
                 float bk = pown(beta[bb], k);
-                __global float *b = out + (NK + bb) * NGS;
-                for (int i = 0; i < NGS; ++i) b[i] += bk * a[i];
+                const int b = (NK + bb) * NGS;
+                for (int i = 0; i < NGS; ++i) AT(out, b + i) += bk * AT(F, a + i);
             }
         }
     }

@@ -97,12 +97,15 @@ class OpenCLBackend:
     """March primary rays and random-walk multiple scattering on an OpenCL device.
 
     device: None/'auto' (first GPU, else first device), an index into ``devices()`` or
-    a substring of a device label. fast_math: build with -cl-fast-relaxed-math.
+    a substring of a device label. fast_math: build with -cl-fast-relaxed-math (no
+    measurable gain on pocl; results unchanged). interleave: element-major per-ray
+    sums (coalesced on GPUs; default: on for GPUs).
     """
 
     name = "opencl"
 
-    def __init__(self, device=None, fast_math: bool = False, chunk_seconds: float = CHUNK_SECONDS):
+    def __init__(self, device=None, fast_math: bool = False, chunk_seconds: float = CHUNK_SECONDS,
+                 interleave: bool | None = None):
         try:
             import pyopencl as cl
         except Exception as e:  # pragma: no cover - depends on the installation
@@ -117,6 +120,9 @@ class OpenCLBackend:
         except Exception as e:
             raise CloudInverseError(_NO_OPENCL.format(why=f"cannot open {self.device_label} ({e})")) from e
         self.fast_math = fast_math
+        self.interleave = self.is_gpu if interleave is None else bool(interleave)
+        # device memory for the walk's per-ray sums: bounds the rays per launch
+        self.walk_bytes = int(min(dev.global_mem_size // 8, 512 << 20)) if self.is_gpu else 96 << 20
         self.chunk_seconds = chunk_seconds
         self._programs = {}
         self._vol_cache = None
@@ -210,7 +216,8 @@ class OpenCLBackend:
         bo = {k: cl.Buffer(self.ctx, mf.WRITE_ONLY, size=v.nbytes) for k, v in out.items()}
         bsig = self._const(sigma)
         reg = S < 3 or np.allclose(np.diff(sigma), sigma[1] - sigma[0], rtol=1e-6, atol=0)
-        knl = self._program(NS=S, NG=1, NK=0, NB=0, KMAX=1, NM=1, REG_SIGMA=int(reg))["march_primary"]
+        knl = self._program(NS=S, NG=1, NK=0, NB=0, KMAX=1, NM=1, REG_SIGMA=int(reg),
+                            INTERLEAVE=0)["march_primary"]
 
         def launch(r0, n, local):
             gs = ((n + local - 1) // local) * local
@@ -278,11 +285,11 @@ class OpenCLBackend:
         state = np.random.SeedSequence(np.atleast_1d(np.asarray(seed, dtype=np.int64)).tolist()
                                        if np.ndim(seed) else int(seed)).generate_state(2, np.uint32)
         key = state.view(cl.cltypes.uint2)[0]
-        knl = self._program(NS=S, NG=G, NK=K, NB=B, KMAX=k_max, NM=n_m, REG_SIGMA=0)["random_walk"]
+        knl = self._program(NS=S, NG=G, NK=K, NB=B, KMAX=k_max, NM=n_m, REG_SIGMA=0,
+                            INTERLEAVE=int(self.interleave))["random_walk"]
         nacc, nscr = (K + B) * G * S, (k_max - 1) * G * S
         acc_host = np.zeros((R, K + B, G, S), np.float32)
-        # rays per launch at most: bounds the device buffers to ~96 MB
-        cap = int(np.clip((96 << 20) // ((nacc + nscr) * 4), 64, 1 << 16))
+        cap = int(np.clip(self.walk_bytes // ((nacc + nscr) * 4), 64, 1 << 18))
         mf = cl.mem_flags
         bscr = cl.Buffer(self.ctx, mf.READ_WRITE | mf.HOST_NO_ACCESS, size=cap * nscr * 4)
         bacc = cl.Buffer(self.ctx, mf.WRITE_ONLY, size=cap * nacc * 4)
@@ -290,8 +297,13 @@ class OpenCLBackend:
         def launch(r0, n, local):
             gs = ((n + local - 1) // local) * local
             knl(self.queue, (gs,), (local,), bd, bs, bm, grid, bray, *args,
-                np.int32(N), key, np.int32(r0 + n), np.int32(r0), bscr, bacc)
-            cl.enqueue_copy(self.queue, acc_host[r0:r0 + n], bacc)  # reads n rays
+                np.int32(N), key, np.int32(r0 + n), np.int32(r0), bscr, bacc, np.int32(cap))
+            if self.interleave:
+                tmp = np.empty((nacc, cap), np.float32)
+                cl.enqueue_copy(self.queue, tmp, bacc)
+                acc_host[r0:r0 + n] = tmp[:, :n].T.reshape(n, K + B, G, S)
+            else:
+                cl.enqueue_copy(self.queue, acc_host[r0:r0 + n], bacc)  # reads n rays
 
         self._chunks(R, 16, launch, cancel, progress, cap=cap)
         acc_host *= np.float32(1.0 / N)

@@ -40,6 +40,7 @@ def _one_run(problem, rng, lam, sigma0, history, max_stall=30, tol_sigma=1e-7):
         o, _ = problem.evaluate(xc, partial=True)
         f = o + ((x - xc) ** 2).sum(1)
         history.append(problem.best_o)
+        problem.report(problem.n_evals / max(problem.budget, 1), "cmaes")
         gen += 1
         idx = np.argsort(f)[:mu]
         if f[idx[0]] < best_run - 1e-12:

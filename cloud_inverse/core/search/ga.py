@@ -35,6 +35,7 @@ class GASettings:
     c_mult: float = 2.0
     selection: str = "roulette"      # or "tournament" (size ``tournament``)
     tournament: int = 2
+    gray: bool = False               # Gray-coded strings (no Hamming cliffs for bit mutation)
     eps_O: float = 0.5
     n_suc: int = 20
     n_max: int = 100
@@ -44,15 +45,22 @@ class GASettings:
         return asdict(self)
 
 
-def decode(genomes: np.ndarray) -> np.ndarray:
-    """(N, 160) bool/uint8 bits, MSB first per parameter → (N, 5) normalised in [0, 1]."""
-    g = np.asarray(genomes, np.float64).reshape(-1, N_PARAMS, BITS)
-    return g @ _WEIGHTS
+def decode(genomes: np.ndarray, gray: bool = False) -> np.ndarray:
+    """(N, 160) bool/uint8 bits, MSB first per parameter → (N, 5) normalised in [0, 1].
+
+    gray: the 32-bit strings are reflected Gray codes (binary bit i = XOR of Gray bits 0..i).
+    """
+    g = np.asarray(genomes, np.uint8).reshape(-1, N_PARAMS, BITS)
+    if gray:
+        g = np.cumsum(g, axis=-1, dtype=np.uint8) & 1
+    return g.astype(np.float64) @ _WEIGHTS
 
 
-def encode(u: np.ndarray) -> np.ndarray:
+def encode(u: np.ndarray, gray: bool = False) -> np.ndarray:
     """(N, 5) normalised → (N, 160) uint8 bits (nearest 32-bit level)."""
     q = np.round(np.clip(np.atleast_2d(u), 0, 1) * (2.0 ** BITS - 1)).astype(np.uint64)
+    if gray:
+        q = q ^ (q >> np.uint64(1))
     shifts = np.arange(BITS - 1, -1, -1, dtype=np.uint64)
     bits = (q[..., None] >> shifts) & np.uint64(1)
     return bits.reshape(q.shape[0], -1).astype(np.uint8)
@@ -112,7 +120,7 @@ def run(problem: Problem, seed: int = 0, settings: GASettings | None = None, **k
     pop = rng.integers(0, 2, size=(s.n_individuals, BITS * N_PARAMS), dtype=np.uint8)
     history, it, reason = [], 0, "n_max"
     try:
-        o, _ = problem.evaluate(decode(pop))
+        o, _ = problem.evaluate(decode(pop, s.gray))
         history.append(float(o.min()))
         unchanged = 0
         problem.report(0.0, "ga")
@@ -127,7 +135,7 @@ def run(problem: Problem, seed: int = 0, settings: GASettings | None = None, **k
                 reason = "n_max"
                 break
             pop, _ = next_generation(rng, pop, o, s)
-            o_kids, _ = problem.evaluate(decode(pop[1:]))
+            o_kids, _ = problem.evaluate(decode(pop[1:], s.gray))
             o = np.concatenate([[o.min()], o_kids])
             it += 1
             best = float(o.min())

@@ -1,0 +1,149 @@
+"""``estimate --blend scene.blend --photo P --out DIR [--object NAME] [--seed S] [--apply]``
+(SPEC §7): the scene's camera, Volume object and sun lamp → precompute (cached) →
+photo analysis → the search → DIR/result.json and one PNG per candidate;
+``--apply`` writes the best candidate into the scene and saves DIR/applied.blend.
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+from ..core.errors import CloudInverseError
+
+
+def add_arguments(p):
+    p.add_argument("--blend", required=True, help="the .blend with a Volume object, a camera and a sun")
+    p.add_argument("--photo", required=True, help="photograph of real clouds")
+    p.add_argument("--out", required=True, help="output folder (created if missing)")
+    p.add_argument("--object", help="the Volume object's name (default: the only one)")
+    p.add_argument("--sun", help="the sun lamp's name (default: the only one)")
+    p.add_argument("--seed", type=int, default=0, help="random seed of the search")
+    p.add_argument("--apply", action="store_true", help="write the best candidate and save applied.blend")
+    p.add_argument("--optimizer", default="ga", help="ga (the paper's), cmaes, gd, gd1, random")
+    p.add_argument("--objective", default="l1", help="l1 (eq. 2), correlation, chi2, intersection, bhattacharyya, emd")
+    p.add_argument("--top-k", type=int, default=5, help="candidates kept (distinct)")
+    p.add_argument("--generations", type=int, default=100, help="GA n_max")
+    p.add_argument("--eps", type=float, default=0.5, help="GA stop threshold ε_O (paper 0.5)")
+    p.add_argument("--n-suc", type=int, default=20, help="GA stop after the best is unchanged this long")
+    p.add_argument("--levels", type=int, default=64, help="histogram levels n_L")
+    p.add_argument("--spp", type=int, default=256, help="multiple-scattering paths per pixel (precompute)")
+    p.add_argument("--width", type=int, help="model width (default: the scene's render size, ≤ 320)")
+    p.add_argument("--cache", help="precompute cache folder (default: the user cache)")
+    p.add_argument("--no-cache", action="store_true", help="recompute even when a cached entry exists")
+
+
+def model_size(w: int, h: int, width: int | None) -> tuple[int, int]:
+    """The estimation resolution: the render's aspect at ``width`` (default ≤ 320, paper)."""
+    tw = width or min(320, w)
+    return max(1, int(tw)), max(1, int(round(h * tw / w)))
+
+
+def run(args) -> int:
+    import numpy as np
+
+    from ..core import cache
+    from ..core.params import default_ranges
+    from ..core.photo import analyze_photo
+    from ..core.pipeline import EstimateSettings, estimate
+    from ..core.precompute import PrecomputeConfig
+    from ..core.search.ga import GASettings
+
+    try:
+        import bpy  # noqa: F401
+    except ImportError:
+        raise CloudInverseError("estimate needs Blender's Python module (bpy): run it with .venv/bin/python") from None
+    from ..blender import scene_io
+    timings = {}
+    t0 = time.perf_counter()
+    blend = Path(args.blend)
+    if not blend.is_file():
+        raise CloudInverseError(f"scene not found: {blend}")
+    if not Path(args.photo).is_file():
+        raise CloudInverseError(f"photo not found: {args.photo}")
+    if args.apply:
+        try:
+            from ..blender import apply as bl_apply
+        except ImportError:
+            raise CloudInverseError("--apply is not built yet (blender/apply.py is missing)") from None
+    out = Path(args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise CloudInverseError(f"cannot create output folder {out}: {e.strerror or e}") from None
+    try:
+        bpy.ops.wm.open_mainfile(filepath=str(blend.resolve()))
+    except RuntimeError as e:
+        raise CloudInverseError(f"cannot open {blend}: {str(e).splitlines()[0]}") from None
+    scene = bpy.context.scene
+    core_scene = scene_io.read_scene(scene, volume_name=args.object, sun_name=args.sun)
+    W, H = model_size(core_scene.camera.width, core_scene.camera.height, args.width)
+    cam = core_scene.camera
+    if (cam.width, cam.height) != (W, H):
+        import dataclasses
+        cam = dataclasses.replace(cam, width=W, height=H)
+        core_scene = dataclasses.replace(core_scene, camera=cam)
+    timings["read_scene_s"] = time.perf_counter() - t0
+
+    t = time.perf_counter()
+    analysis = analyze_photo(args.photo, n_levels=args.levels)
+    timings["analyze_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    cfg = PrecomputeConfig(spp=args.spp)
+    pre = cache.cached_precompute(core_scene, cfg, folder=args.cache, use_cache=not args.no_cache)
+    timings["precompute_s"] = time.perf_counter() - t
+    timings["precompute_cached"] = bool(pre.meta.get("cache_hit"))
+
+    ranges = default_ranges(core_scene.volume, core_scene.camera)
+    ga = GASettings(n_max=args.generations, eps_O=args.eps, n_suc=args.n_suc)
+    settings = EstimateSettings(ranges=ranges, optimizer=args.optimizer, ga=ga, objective=args.objective,
+                                seed=args.seed, top_k=args.top_k)
+    sky = analysis.sky_for_frame(H, W)
+    t = time.perf_counter()
+    est = estimate(pre, settings, target_hist=analysis.histogram, c_in=analysis.c_in, sky=sky)
+    timings["estimate_s"] = time.perf_counter() - t
+    timings.update({k: v for k, v in est.timings.items() if k not in timings})
+
+    import cv2
+    from ..core.colour import linear_to_srgb
+    cands = []
+    for c in est.candidates:
+        name = f"candidate_{c.rank:02d}.png"
+        img8 = np.round(linear_to_srgb(c.image) * 255).astype(np.uint8)
+        if not cv2.imwrite(str(out / name), cv2.cvtColor(img8, cv2.COLOR_RGB2BGR)):
+            raise CloudInverseError(f"cannot write {out / name}")
+        p = c.params.to_dict()
+        cands.append({"rank": c.rank, "O": c.O, "image": name,
+                      "params": {k: p[k] for k in ("L_in", "g", "sigma_t", "beta", "L_amb", "kappa_a", "c_in")}})
+    result = {"candidates": cands, "analysis": analysis.report(), "timings": timings,
+              "search": {"optimizer": est.search.optimizer, "seed": args.seed, "n_evals": est.search.n_evals,
+                         "n_iterations": est.search.n_iterations, "stop_reason": est.search.stop_reason,
+                         "history": est.search.history, "objective": args.objective},
+              "ranges": ranges.to_dict(), "model": {"width": W, "height": H, "cloud_pixels": pre.n_pixels,
+                                                   "k_max": pre.k_max, "blend": str(blend)}}
+    if args.apply:
+        t = time.perf_counter()
+        vol_ob = scene_io.find_volume_object(scene, args.object)
+        sun_ob = scene_io.find_sun_object(scene, args.sun)
+        warns = bl_apply.apply_candidate(scene, vol_ob, sun_ob, est.candidates[0].params, pre.k_max, sky_image=sky)
+        path = out / "applied.blend"
+        bpy.ops.wm.save_as_mainfile(filepath=str(path.resolve()), copy=True)
+        result["applied"] = {"blend": str(path), "rank": 1, "warnings": warns}
+        timings["apply_s"] = time.perf_counter() - t
+    timings["total_s"] = time.perf_counter() - t0
+    with open(out / "result.json", "w") as f:
+        json.dump(result, f, indent=1, default=_jsonable)
+    best = est.candidates[0]
+    print(f"best O = {best.O:.4f}  {json.dumps(cands[0]['params'])}")
+    print(f"wrote {out / 'result.json'} and {len(cands)} candidate image(s)")
+    return 0
+
+
+def _jsonable(o):
+    import numpy as np
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)

@@ -1,0 +1,128 @@
+"""Eq. 2 and the alternative metrics; the batched κ_a search; the fast paths against
+the reference ones (exact display levels, model.cloud_terms, NumPy vs OpenCL)."""
+import numpy as np
+import pytest
+
+from cloud_inverse.core import model, objective
+from cloud_inverse.core.colour import display_levels
+from cloud_inverse.core.errors import CloudInverseError
+from cloud_inverse.core.params import Params
+from cloud_inverse.core.search import kappa_grid
+from cloud_inverse.core.search.synthetic import (synthetic_precomputed, synthetic_ranges,
+                                                 synthetic_sky)
+
+TRUE = Params(L_in=3.0, g=0.6, sigma_t=0.35, beta=0.9, L_amb=0.1, kappa_a=(0.05, 0.03, 0.0),
+              c_in=(1.0, 0.95, 0.85))
+
+
+@pytest.fixture(scope="module")
+def case():
+    pre = synthetic_precomputed(24, 32)
+    sky_img = synthetic_sky(pre)
+    img = model.compose_image(pre, TRUE, sky_img)
+    px = img.reshape(-1, 3)[pre.pixels]
+    return pre, sky_img, model.sky_at_pixels(pre, sky_img), px
+
+
+def test_histograms_are_the_display_levels_normalised():
+    rng = np.random.default_rng(0)
+    lin = rng.random((3, 500)) ** 3
+    h = objective.histograms(lin, 16)
+    assert h.shape == (3, 16) and np.allclose(h.sum(1), 1)
+    lv = display_levels(lin[1], 16)
+    assert np.allclose(h[1], np.bincount(lv, minlength=16) / 500)
+
+
+def test_photo_histogram_agrees_when_present():
+    photo = pytest.importorskip("cloud_inverse.core.photo")
+    rng = np.random.default_rng(1)
+    img = rng.random((20, 30, 3)).astype(np.float32)
+    mask = rng.random((20, 30)) < 0.5
+    a = photo.cloud_histogram(img, mask, 64)
+    b = objective.histograms(img[mask].T, 64)
+    assert np.allclose(a, b)
+
+
+def test_level_lut_matches_exact_levels_away_from_boundaries():
+    lut = objective.level_lut(64)
+    x = np.random.default_rng(2).random(20000)
+    exact = display_levels(x, 64)
+    fast = lut[(x * (1 << objective.LUT_BITS)).astype(np.intp)]
+    assert np.mean(fast != exact) < 1e-3
+
+
+@pytest.mark.parametrize("metric", ["l1", "correlation", "chi2", "intersection", "bhattacharyya", "emd"])
+def test_metrics_agree_with_opencv(metric):
+    rng = np.random.default_rng(3)
+    for _ in range(3):
+        a, b = rng.random(32), rng.random(32)
+        a[rng.random(32) < 0.2] = 0
+        a, b = a / a.sum(), b / b.sum()
+        ours = float(objective.hist_distance(a, b, metric))
+        ref = objective.opencv_distance(a, b, metric)
+        assert ours == pytest.approx(ref, rel=1e-4, abs=1e-5), metric
+        assert float(objective.hist_distance(b, b, metric)) == pytest.approx(0, abs=1e-6)
+
+
+def test_eq2_is_mean_over_channels_of_l1():
+    rng = np.random.default_rng(4)
+    h, t = rng.random((3, 8)), rng.random((3, 8))
+    h, t = h / h.sum(1, keepdims=True), t / t.sum(1, keepdims=True)
+    assert objective.objective(h, t) == pytest.approx(np.abs(h - t).sum() / 3)
+
+
+@pytest.mark.parametrize("backend", ["numpy", "opencl"])
+def test_kappa_search_finds_the_true_kappa_per_channel(case, backend):
+    pre, _, sky, px = case
+    target = objective.histograms(px.T, 64)
+    try:
+        obj = objective.KappaObjective(pre, target, TRUE.c_in, sky, kappa_grid(synthetic_ranges()),
+                                       backend=backend)
+    except CloudInverseError:
+        pytest.skip("no OpenCL device")
+    o, kap = obj(np.stack([TRUE.vector(), TRUE.vector() * [1.3, 1, 1, 1, 1]]))
+    assert o[0] < 0.01 and o[1] > 0.05
+    assert np.allclose(kap[0], TRUE.kappa_a)
+    assert obj.n_evals == 2
+
+
+def test_opencl_and_numpy_paths_give_the_same_scores(case):
+    pre, _, sky, px = case
+    target = objective.histograms(px.T, 32)
+    kap = kappa_grid(synthetic_ranges())
+    a = objective.KappaObjective(pre, target, TRUE.c_in, sky, kap, backend="numpy", threads=2)
+    try:
+        b = objective.KappaObjective(pre, target, TRUE.c_in, sky, kap, backend="opencl")
+    except CloudInverseError:
+        pytest.skip("no OpenCL device")
+    p5 = np.random.default_rng(5).random((7, 5)) * [10, 0.9, 1, 1, 1]
+    assert np.allclose(a.channel_scores(p5), b.channel_scores(p5), atol=1e-12)
+
+
+def test_term_table_matches_model_cloud_terms():
+    pre = synthetic_precomputed(16, 20)
+    pre.multiple = pre.multiple.astype(np.float16)
+    pre.tail = pre.tail.astype(np.float16)
+    p5 = np.random.default_rng(6).random((9, 5)) * [10, 0.9, 1, 1, 1]
+    sun, amb, trans = model.cloud_terms(pre, p5)
+    lit, tr = objective.TermTable(pre)(p5)
+    assert np.allclose(lit, sun + amb, rtol=2e-5, atol=1e-6)
+    assert np.allclose(tr, trans, rtol=1e-5)
+
+
+def test_pixel_objective_is_zero_at_truth_and_grows_away(case):
+    pre, _, sky, px = case
+    obj = objective.KappaObjective(pre, px, TRUE.c_in, sky, kappa_grid(synthetic_ranges()), metric="pixel")
+    o, kap = obj(np.stack([TRUE.vector(), TRUE.vector() * [0.7, 1, 1, 1, 1]]))
+    assert o[0] < 1e-8 and o[1] > 1e-4
+    assert np.allclose(kap[0], TRUE.kappa_a)
+
+
+def test_bad_inputs_are_one_line_errors(case):
+    pre, _, sky, px = case
+    with pytest.raises(CloudInverseError):
+        objective.KappaObjective(pre, np.ones((3, 8)) / 8, TRUE.c_in, sky, [0.0], metric="nope")
+    with pytest.raises(CloudInverseError):
+        objective.KappaObjective(pre, np.ones((8,)), TRUE.c_in, sky, [0.0])
+    with pytest.raises(CloudInverseError):
+        objective.KappaObjective(pre, np.ones((5, 3)), TRUE.c_in, sky, [0.0], metric="pixel")

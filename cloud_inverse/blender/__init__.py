@@ -1,9 +1,12 @@
 """Blender-facing side: scene reading, Apply, jobs, operators, panel, preferences.
 
-Everything that imports bpy lives here; cloud_inverse.core never does.
+Everything that imports bpy lives here; cloud_inverse.core never does. Each module in
+``_modules`` has a ``classes`` tuple and register()/unregister(); they register in
+order and unregister in reverse.
 """
+from . import props, prefs, previews, operators, panel  # noqa: E402
 
-_modules = []
+_modules = [props, prefs, previews, operators, panel]
 
 
 def register():

@@ -115,22 +115,24 @@ WALK = dict(sigma=np.array([0.0, 0.5, 1.0, 2.0]), g=np.array([0.0, 0.4, 0.8]), o
 WALK_KW = dict(k_max=6, tail_beta=[0.5, 0.9], step=0.5, linear=np.eye(3))
 
 
-def _walk_batches(backend, n_batches, n_paths, rho, sd, to_sun, o, d, t0, t1):
+def _walk_batches(backend, n_batches, n_paths, rho, sd, to_sun, o, d, t0, t1, strata=None):
     """(n_batches, K+B, G, S, R): independent runs (different seeds)."""
     out = []
     for s in range(n_batches):
         m, t = backend.random_walk(rho, sd, o, d, t0, t1, to_sun, WALK["sigma"], WALK["g"],
-                                   WALK["orders"], n_paths, 1000 + s, **WALK_KW)
+                                   WALK["orders"], n_paths, 1000 + s, strata=strata, **WALK_KW)
         out.append(np.concatenate([m, t]))
     return np.array(out, np.float64)
 
 
 @needs_cl
-def test_random_walk_matches_numpy_within_noise(be, nb):
+@pytest.mark.parametrize("stratified", [False, True])
+def test_random_walk_matches_numpy_within_noise(be, nb, stratified):
     rho, sd, to_sun = _blob(16)
     o, d, t0, t1 = _rays(16, 4, seed=3)
-    a = _walk_batches(nb, 8, 500, rho, sd, to_sun, o, d, t0, t1).mean(-1)   # mean over rays
-    b = _walk_batches(be, 8, 500, rho, sd, to_sun, o, d, t0, t1).mean(-1)
+    strata = np.arange(4) if stratified else None   # as precompute's ms_scale tiling
+    a = _walk_batches(nb, 8, 500, rho, sd, to_sun, o, d, t0, t1, strata).mean(-1)   # over rays
+    b = _walk_batches(be, 8, 500, rho, sd, to_sun, o, d, t0, t1, strata).mean(-1)
     assert np.all(a[:, :, :, 0] == 0) and np.all(b[:, :, :, 0] == 0)   # σ = 0: no scattering
     ma, mb = a.mean(0)[..., 1:], b.mean(0)[..., 1:]
     se = np.sqrt(a.var(0, ddof=1) / 8 + b.var(0, ddof=1) / 8)[..., 1:]
@@ -188,7 +190,11 @@ def test_precompute_end_to_end_agrees_with_numpy(be):
     np.testing.assert_array_equal(a.pixels, b.pixels)
     for k in ("t_c", "depth", "single", "ambient"):
         np.testing.assert_allclose(getattr(b, k), getattr(a, k), rtol=1e-3, atol=1e-5, err_msg=k)
-    # multiple scattering at mid nodes, pooled over the cloud pixels
+    # multiple scattering pooled over g, σ > 0 and the cloud pixels, per order and tail
+    # node: a wiring check (slots, strata, seeds); the tight check of the estimator is
+    # test_random_walk_matches_numpy_within_noise (seed-to-seed spread here is ~±8 %)
     for name in ("multiple", "tail"):
-        x, y = getattr(a, name)[:, 1:3, 1:4].mean(-1), getattr(b, name)[:, 1:3, 1:4].mean(-1)
-        np.testing.assert_allclose(y, x, rtol=0.15, err_msg=name)
+        x = getattr(a, name)[:, :, 1:].astype(np.float64).mean((1, 2, 3))
+        y = getattr(b, name)[:, :, 1:].astype(np.float64).mean((1, 2, 3))
+        assert np.all(x > 0)
+        np.testing.assert_allclose(y, x, rtol=0.25, err_msg=name)

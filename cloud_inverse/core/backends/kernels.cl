@@ -234,8 +234,9 @@ inline float march_to_depth(__global const float *density, __global const uchar 
 }
 
 // ---- multiple scattering --------------------------------------------------------
-// Estimator of precompute.py (path-level one-sample MIS): each path picks a σ node m
-// (uniform over the M nodes with σ > 0) and a g node j (uniform over all) ONCE, then
+// Estimator of precompute.py (path-level one-sample MIS): each path takes a σ node m
+// (of the M nodes with σ > 0) and a g node j ONCE, as the joint component
+// (comp_base[ray] + path) mod G·M (stratified, uniform marginal), then
 // samples every u_i ~ Exp(σ_m) and every direction from HG(g_j). At vertex k, with
 // U = Σ u_i, the weights are
 //   σ-node s: σ_s^k e^{-σ_s U} / ((1/M) Σ_m σ_m^k e^{-σ_m U}) · e^{-σ_s D_sun(x_k)}
@@ -257,6 +258,7 @@ __kernel void random_walk(__global const float *density, __global const float *s
                           __constant float *sigma, __constant float *gnode,
                           __constant float *beta,        // (max(NB,1),) tail albedo nodes
                           __constant int *slot,          // (KMAX+1,) order -> slot or -1
+                          __global const int *comp_base, // (R,) first component of the ray's paths
                           int n_paths, uint2 key, int R, int r0,
                           __global float *scratch,       // (chunk, NO, NG, NS)
                           __global float *acc,           // (chunk, NK+NB, NG, NS)
@@ -290,9 +292,9 @@ __kernel void random_walk(__global const float *density, __global const float *s
     if (M > 0 && t1 > t0) {
         float wg[NG], gv[NG], sv[NS];
         for (int path = 0; path < n_paths; ++path) {
-            uint4 rp = philox((uint4)(r, path, 0u, 0x5CA77E2u), key);
-            int m = min((int)(u01(rp.x) * M), M - 1);
-            int jl = min((int)(u01(rp.y) * NG), NG - 1);
+            // joint (g, σ) component, stratified over the ray's paths (base: host)
+            int comp = (int)(((uint)comp_base[r] + (uint)path) % (uint)(NG * M));
+            int m = comp / NG, jl = comp % NG;
             float sig_m = 0.0f;
             for (int s = 0, c = 0; s < NS; ++s) if (sigma[s] > 0.0f) { if (c == m) sig_m = sigma[s]; ++c; }
             float g_l = gnode[jl];

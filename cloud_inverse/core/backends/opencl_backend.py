@@ -64,6 +64,8 @@ def _pick_device(device):
         if not 0 <= int(device) < len(found):
             raise CloudInverseError(f"OpenCL device index {device} out of range (0..{len(found) - 1})")
         return found[int(device)]
+    if str(device).strip().isdigit():
+        return _pick_device(int(str(device).strip()))
     want = str(device).lower()
     for p, d in found:
         if want in _label(p, d).lower():
@@ -150,8 +152,7 @@ class OpenCLBackend:
         if density.ndim != 3 or sun_depth.shape != density.shape:
             raise CloudInverseError("density and sun_depth must be 3-D arrays of the same shape")
         # the precompute calls once per chunk of rays with the same volumes: upload once
-        key = tuple((a.shape, a.__array_interface__["data"][0], hash(a[::7, ::7, ::7].tobytes()))
-                    for a in (density, sun_depth))
+        key = tuple((a.shape, hash(a.tobytes())) for a in (density, sun_depth))  # ~5 ms / 6 MB
         if self._vol_cache is not None and self._vol_cache[0] == key:
             return self._vol_cache[1]
         macro = _macro_cells(density)
@@ -232,14 +233,16 @@ class OpenCLBackend:
 
     def random_walk(self, density, sun_depth, origins, dirs, t0, t1, to_sun, sigma, g, orders,
                     n_paths, seed, cancel=None, progress=None, *, k_max=None, tail_beta=None,
-                    step=None, linear=None):
+                    step=None, linear=None, strata=None):
         """f_m^(k) for k in ``orders`` and, with ``tail_beta``, the tail table.
 
         Same keywords and estimator as the NumPy reference: k_max (highest order
         walked, default max(orders)); tail_beta (B,) albedo nodes of the tail (orders
         max(orders)+1..k_max); step (BU) of the distance inversion (default 1 voxel);
         linear (3, 3) index→world linear map (None: index space is world up to a
-        uniform scale). to_sun: (3,) WORLD vector. seed: int or sequence of ints.
+        uniform scale); strata (R,) int: ray r's paths take the joint (g, σ)
+        components strata[r]·N + 0..N-1 (mod G·M, plus one random offset; None: a
+        random start per ray). to_sun: (3,) WORLD vector. seed: int or int sequence.
         Returns multiple (K, G, S, R) float32, or (multiple, tail (B, G, S, R)).
         """
         cl = self.cl
@@ -282,9 +285,16 @@ class OpenCLBackend:
                 np.array(list(to_sun) + [0.0], np.float32).view(cl.cltypes.float4)[0],
                 np.float32(step), self._const(sigma), self._const(g),
                 self._const(tail_beta if B else [0.0]), self._const(slot, np.int32)]
-        state = np.random.SeedSequence(np.atleast_1d(np.asarray(seed, dtype=np.int64)).tolist()
-                                       if np.ndim(seed) else int(seed)).generate_state(2, np.uint32)
-        key = state.view(cl.cltypes.uint2)[0]
+        ss = np.random.SeedSequence(np.atleast_1d(np.asarray(seed, dtype=np.int64)).tolist()
+                                    if np.ndim(seed) else int(seed))
+        key = ss.generate_state(2, np.uint32).view(cl.cltypes.uint2)[0]
+        # first joint (g, σ) component of each ray's paths (as the NumPy reference)
+        C = G * int(np.count_nonzero(sigma > 0))
+        crng = np.random.default_rng(ss.spawn(1)[0])
+        base = (np.asarray(strata, np.int64).reshape(R) * N if strata is not None
+                else crng.integers(0, C, R))
+        base = ((base + int(crng.integers(0, C))) % C).astype(np.int32)
+        args.append(self._const(base, np.int32))
         knl = self._program(NS=S, NG=G, NK=K, NB=B, KMAX=k_max, NM=n_m, REG_SIGMA=0,
                             INTERLEAVE=int(self.interleave))["random_walk"]
         nacc, nscr = (K + B) * G * S, (k_max - 1) * G * S

@@ -36,17 +36,22 @@ so the weight for node σ_s is σ_s^k e^{-σ_s U}/pdf_u and for node g_n is
 per-vertex mixture, by contrast, has weights bounded by M^k, whose variance blows
 up at the high orders a thick cloud needs). Per path and order the contribution is
 outer(g-vector, σ-vector); per pixel f^(k) = mean over paths (one small matmul).
-A path ends when a sampled u exceeds the optical depth left to the box edge.
+The first vertex is forced onto the view segment (u_1 drawn from Exp(σ_m)
+truncated to the segment's optical depth D_v, a factor 1/(1 − e^{−σ_m D_v}) in the
+mixture density), so no path is wasted on thin pixels; later segments end the path
+when the sampled u exceeds the optical depth left to the box edge.
 
 Higher orders: the same walks continue to k_max; orders above n_m are summed per
 albedo node, tail[b] = Σ_{n_m<k≤k_max} tail_beta[b]^k f^(k) (meta["k_max"]; Apply
 writes Cycles volume bounces = k_max − 1). Paper mode (``PrecomputeConfig.paper()``)
 stops at n_m with no tail.
 
-Multiple scattering is smooth across the image: with ``ms_scale`` = s > 1 each
-cloud pixel gets spp/s² paths and the MS arrays are box-filtered over s×s cloud
-pixels (normalised over the cloud mask) — the cost of a 1/s-resolution pass, the
-noise of spp paths, and no holes at the silhouette.
+Multiple scattering is smooth across the image: with ``ms_scale`` = s > 1 (rounded
+up to an odd window w, so the filter is centred) each cloud pixel gets spp/w²
+paths and the MS arrays are box-filtered over w×w cloud pixels (normalised over the
+cloud mask) — the cost of a 1/w-resolution pass, the noise of spp paths, and no
+holes at the silhouette. The paths of the w×w pixels of any window take distinct
+(g, σ) sampling components (stratified by pixel position modulo w).
 """
 from __future__ import annotations
 
@@ -62,9 +67,9 @@ from .scene import Scene
 from .terms import Precomputed
 
 #: bump when the algorithm or its defaults change meaning (invalidates caches)
-CODE_VERSION = 1
+CODE_VERSION = 2
 
-DEFAULT_TAIL_BETA = (0.0, 0.5, 0.7, 0.8, 0.9, 0.95, 0.98, 1.0)
+DEFAULT_TAIL_BETA = (0.0, 0.3, 0.45, 0.55, 0.65, 0.73, 0.8, 0.86, 0.91, 0.95, 0.98, 1.0)
 
 
 @dataclass
@@ -84,8 +89,8 @@ class PrecomputeConfig:
     n_m: int = 4
     k_max: int | None = 32
     tail_beta: tuple = DEFAULT_TAIL_BETA
-    spp: int = 256
-    ms_scale: int = 4
+    spp: int = 400
+    ms_scale: int = 5
     step: float | None = None
     ms_step: float | None = None
     seed: int = 0
@@ -244,11 +249,18 @@ def sun_depth_volume(density: np.ndarray, to_sun_idx: np.ndarray, cancel=None) -
     return np.ascontiguousarray(np.moveaxis(out, 0, a), dtype=np.float32)
 
 
+def ms_window(ms_scale: int) -> int:
+    """Width (pixels) of the centred MS filter window: ms_scale rounded up to odd."""
+    return int(ms_scale) | 1
+
+
 def _box_filter_masked(vals: np.ndarray, pixels: np.ndarray, H: int, W: int, s: int) -> np.ndarray:
     """Mean of vals (X, P) over the s×s window of cloud pixels around each pixel."""
     if s <= 1:
         return vals
-    r0, r1 = (s - 1) // 2, s // 2              # window [-r0, r1]
+    if s % 2 == 0:
+        raise ValueError("the MS filter window must be odd (centred)")
+    r0 = r1 = s // 2                            # window [-r, r]: no half-pixel shift
 
     def box(img):                               # (..., H, W) window sums, zero outside
         c = np.cumsum(np.pad(img, [(0, 0)] * (img.ndim - 2) + [(r0 + 1, r1), (r0 + 1, r1)]),
@@ -376,10 +388,14 @@ def precompute(scene: Scene, config: PrecomputeConfig | None = None, backend="au
     # ---- multiple scattering
     t = time.perf_counter()
     K, G = orders.size, g.size
-    n_paths = max(1, int(round(cfg.spp / cfg.ms_scale ** 2)))
+    win = ms_window(cfg.ms_scale)
+    n_paths = max(1, int(round(cfg.spp / win ** 2)))
     multiple = np.zeros((K, G, S, P), np.float32)
     tail = np.zeros((tail_beta.size, G, S, P), np.float32) if tail_beta is not None else None
     ms_chunk = max(1, cfg.chunk_paths // n_paths)
+    # position of each pixel in the ms_scale × ms_scale tiling: every filter window
+    # then holds each stratum once, so its paths cover the (g, σ) components evenly
+    strata = ((rays // W) % win) * win + (rays % W) % win
     for a in range(0, P, ms_chunk):
         check()
         b = min(P, a + ms_chunk)
@@ -390,7 +406,8 @@ def precompute(scene: Scene, config: PrecomputeConfig | None = None, backend="au
 
         res = be.random_walk(rho, D_sun, o_i[r], d_i[r], t0[r], t1[r], sun.to_sun, sigma, g,
                              orders, n_paths, [cfg.seed, a], cancel, sub,
-                             k_max=k_max, tail_beta=tail_beta, step=ms_step, linear=i2w[:3, :3])
+                             k_max=k_max, tail_beta=tail_beta, step=ms_step, linear=i2w[:3, :3],
+                             strata=strata[a:b])
         if tail_beta is not None:
             multiple[..., a:b], tail[..., a:b] = res
         else:
@@ -400,10 +417,10 @@ def precompute(scene: Scene, config: PrecomputeConfig | None = None, backend="au
     check()
     t = time.perf_counter()
     pixels = rays.astype(np.int32)
-    if cfg.ms_scale > 1:
-        multiple = _box_filter_masked(multiple.reshape(-1, P), pixels, H, W, cfg.ms_scale).reshape(multiple.shape)
+    if win > 1:
+        multiple = _box_filter_masked(multiple.reshape(-1, P), pixels, H, W, win).reshape(multiple.shape)
         if tail is not None:
-            tail = _box_filter_masked(tail.reshape(-1, P), pixels, H, W, cfg.ms_scale).reshape(tail.shape)
+            tail = _box_filter_masked(tail.reshape(-1, P), pixels, H, W, win).reshape(tail.shape)
     timings["filter_s"] = time.perf_counter() - t
     ms_dtype = np.float16 if cfg.store_float16 else np.float32
     timings["total_s"] = time.perf_counter() - t_start
@@ -419,7 +436,8 @@ def precompute(scene: Scene, config: PrecomputeConfig | None = None, backend="au
         tail=None if tail is None else tail.astype(ms_dtype),
         tail_beta=tail_beta,
         meta={"backend": getattr(be, "name", str(be)), "k_max": k_max, "code_version": CODE_VERSION,
-              "config": cfg.to_dict(), "paths_per_pixel": n_paths, "effective_spp": n_paths * cfg.ms_scale ** 2,
+              "config": cfg.to_dict(), "paths_per_pixel": n_paths, "effective_spp": n_paths * win ** 2,
+              "ms_window": win,
               "step_bu": step, "ms_step_bu": ms_step, "volume_shape": list(vol.shape),
               "cropped_shape": list(rho.shape), "timings": timings,
               "peak_memory_mb_estimate": peak_bytes / 2 ** 20,

@@ -75,8 +75,8 @@ def box_exit(o: np.ndarray, d: np.ndarray, shape) -> np.ndarray:
 
 def hg_phase(cos_theta, g):
     """Henyey–Greenstein (1/sr), normalised over the sphere; cos = 1 forward."""
-    denom = 1.0 + g * g - 2.0 * g * cos_theta
-    return (1.0 - g * g) * INV_4PI / np.power(np.maximum(denom, 1e-12), 1.5)
+    denom = np.maximum(1.0 + g * g - 2.0 * g * cos_theta, 1e-12)
+    return (1.0 - g * g) * INV_4PI / (denom * np.sqrt(denom))
 
 
 def sample_hg_cos(g: np.ndarray, xi: np.ndarray) -> np.ndarray:
@@ -142,6 +142,32 @@ def march_to_depth(grid: PaddedGrid, o, d, t_end, u, step, cancel=None):
         if not keep.all():
             idx, of, df, te, rem, t = idx[keep], of[keep], df[keep], te[keep], rem[keep], t[keep]
     return t_hit, hit
+
+
+def march_depth(grid: PaddedGrid, o, d, t_end, step, cancel=None) -> np.ndarray:
+    """∫ρ dt (BU) along o + t·d for t in [0, t_end], with march_to_depth's rule."""
+    R = o.shape[0]
+    out = np.zeros(R, np.float64)
+    idx = np.arange(R)
+    of, df = o.astype(np.float32), d.astype(np.float32)
+    te = t_end.astype(np.float32)
+    t = np.zeros(R, np.float32)
+    acc = np.zeros(R, np.float32)
+    h = np.float32(step)
+    it = 0
+    while idx.size:
+        it += 1
+        if cancel is not None and it % 64 == 0 and cancel():
+            raise Cancelled("precompute cancelled")
+        hs = np.minimum(h, te - t)
+        tm = t + np.float32(0.5) * hs
+        acc += grid.sample(of[:, 0] + tm * df[:, 0], of[:, 1] + tm * df[:, 1], of[:, 2] + tm * df[:, 2]) * hs
+        t = t + hs
+        keep = t < te
+        if not keep.all():
+            out[idx[~keep]] = acc[~keep]
+            idx, of, df, te, t, acc = idx[keep], of[keep], df[keep], te[keep], t[keep], acc[keep]
+    return out
 
 
 class NumpyBackend:
@@ -220,13 +246,16 @@ class NumpyBackend:
     # ------------------------------------------------------------------ kernel 2
     def random_walk(self, density, sun_depth, origins, dirs, t0, t1, to_sun, sigma, g, orders,
                     n_paths, seed, cancel=None, progress=None, *, k_max=None, tail_beta=None,
-                    step=None, linear=None):
+                    step=None, linear=None, strata=None):
         """See backends/__init__.py; estimator in precompute.py.
 
         Extra keywords: k_max (highest order walked, default max(orders)); tail_beta
         (B,) albedo nodes for the tail (orders max(orders)+1..k_max); step (BU) of
         the distance inversion (default 1 voxel); linear (3, 3) index→world linear
-        map (None: index space is world up to a uniform scale, angles preserved).
+        map (None: index space is world up to a uniform scale, angles preserved);
+        strata (R,) int: ray r's paths take the joint (g, σ) components
+        strata[r]·N + 0..N-1 (mod G·M, plus one random offset), so rays averaged
+        together later cover the components evenly (None: a random start per ray).
         Returns multiple (K, G, S, R) float32, or (multiple, tail (B, G, S, R)) when
         tail_beta is given.
         """
@@ -270,73 +299,90 @@ class NumpyBackend:
         shape = density.shape
         order_slot = {k: j for j, k in enumerate(orders)}
         rays_per = max(1, self.chunk_paths // N)
+        C = G * M                                      # joint (g, σ) sampling components
+        log_hg_norm = np.log((1.0 - g * g) * INV_4PI)  # (G,)
         for c0 in range(0, R, rays_per):
             c1 = min(R, c0 + rays_per)
             r = c1 - c0
-            ray = np.repeat(np.arange(r), N)           # path → local ray
+            ray = np.repeat(np.arange(r), N)           # path → local ray (stays sorted)
             P = ray.size
-            comp_g = rng.integers(0, G, P)
-            comp_s = rng.integers(0, M, P)
+            # component of each path: stratified within a ray (and across neighbouring
+            # rays when `strata` says where each ray sits), uniform marginal thanks to
+            # a random global offset, so the mixture weights below stay exact
+            if strata is not None:
+                base = np.asarray(strata, np.int64)[c0:c1][ray] * N
+            else:
+                base = rng.integers(0, C, r)[ray]
+            comp = (base + np.tile(np.arange(N), r) + int(rng.integers(0, C))) % C
+            comp_g, comp_s = comp % G, comp // G
             rate = sig_mix[comp_s]
-            w_world = dirs[c0:c1] @ A.T
-            w_world /= np.linalg.norm(w_world, axis=1, keepdims=True)
-            w = w_world[ray]                           # walk direction (world unit)
+            gs = g[comp_g]
+            w = dirs[c0:c1] @ A.T
+            w /= np.linalg.norm(w, axis=1, keepdims=True)
+            w = w[ray]                                 # walk direction (world unit)
             pos = origins[c0:c1][ray] + t0[c0:c1][ray, None] * dirs[c0:c1][ray]
             seg_end = (t1[c0:c1] - t0[c0:c1])[ray]
             d_idx = dirs[c0:c1][ray]
+            # x_1 is forced onto the view segment: u_1 ~ Exp(σ_m) truncated to the
+            # segment's optical depth Dv, so the path pdf gains 1/(1 - e^{-σ_m Dv})
+            Dv_ray = march_depth(rho_g, origins[c0:c1] + t0[c0:c1, None] * dirs[c0:c1], dirs[c0:c1],
+                                 t1[c0:c1] - t0[c0:c1], h, cancel)
+            Dv = Dv_ray[ray]
             U = np.zeros(P)                            # Σ optical depth per unit σ
-            log_vg = np.zeros((P, G))                  # log Π HG(cos_i, g_j)
-            alive = np.arange(P)
+            log_vg = np.zeros((P, G))                  # log Π HG(cos_i, g_j), max-normalised
             for k in range(1, k_top + 1):
                 if cancel is not None and cancel():
                     raise Cancelled("precompute cancelled")
-                if alive.size == 0:
+                if ray.size == 0:
                     break
-                u = rng.exponential(1.0, alive.size) / rate[alive]
-                if k > 1:
-                    d_idx = w[alive] @ Ainv.T
-                    seg_end = box_exit(pos[alive], d_idx, shape)
-                    o_seg = pos[alive]
+                if k == 1:
+                    q = -np.expm1(-rate * Dv)
+                    u = -np.log1p(-rng.random(ray.size) * q) / np.where(rate > 0, rate, 1.0)
+                    u = np.minimum(u, Dv * (1 - 1e-6))
+                    ok = Dv > 0
+                    if not ok.all():
+                        ray, rate, gs, w, pos, U, log_vg, d_idx, seg_end, Dv, u = (
+                            a[ok] for a in (ray, rate, gs, w, pos, U, log_vg, d_idx, seg_end, Dv, u))
+                    log_q = np.log(-np.expm1(-sig_mix[None] * Dv[:, None]))   # (n, M)
                 else:
-                    o_seg = pos[alive]
-                    d_idx = d_idx[alive] if d_idx.shape[0] != alive.size else d_idx
-                    seg_end = seg_end[alive] if seg_end.shape[0] != alive.size else seg_end
-                th, hit = march_to_depth(rho_g, o_seg, d_idx, seg_end, u, h, cancel)
-                alive_h = alive[hit]
-                pos[alive_h] = o_seg[hit] + th[hit, None] * d_idx[hit]
-                U[alive_h] += u[hit]
-                alive = alive_h
-                if alive.size == 0:
+                    u = rng.exponential(1.0, ray.size) / rate
+                if k > 1:
+                    d_idx = w @ Ainv.T
+                    seg_end = box_exit(pos, d_idx, shape)
+                th, hit = march_to_depth(rho_g, pos, d_idx, seg_end, u, h, cancel)
+                if not hit.all():                      # escaped paths leave for good
+                    ray, rate, gs, w, pos, U, log_vg, d_idx, th, u, log_q = (
+                        a[hit] for a in (ray, rate, gs, w, pos, U, log_vg, d_idx, th, u, log_q))
+                if ray.size == 0:
                     break
-                # sun connection at x_k
-                p = pos[alive].astype(np.float32)
-                Ds = sun_g.sample(p[:, 0], p[:, 1], p[:, 2]).astype(np.float64)
+                pos = pos + th[:, None] * d_idx
+                U = U + u
                 if k >= 2 and (k in order_slot or (tb is not None and k > n_m)):
-                    cos_sun = -(w[alive] @ sun_travel)     # dot(sun dir, -w_in)
-                    lg = log_vg[alive]
-                    lmax = lg.max(axis=1, keepdims=True)
-                    vg = np.exp(lg - lmax)
+                    # sun connection at x_k: phase × transmittance, per node
+                    p = pos.astype(np.float32)
+                    Ds = sun_g.sample(p[:, 0], p[:, 1], p[:, 2]).astype(np.float64)
+                    cos_sun = w @ sun_w                    # dot(sun direction, -w_in)
+                    vg = np.exp(log_vg)
                     gw = vg / vg.mean(axis=1, keepdims=True) * hg_phase(cos_sun[:, None], g[None])
-                    Ua = U[alive][:, None]
-                    ls = k * log_sig[None] - sigma[None] * Ua               # (n, S)
-                    lm = k * log_mix[None] - sig_mix[None] * Ua             # (n, M)
+                    Ua = U[:, None]
+                    lm = k * log_mix[None] - sig_mix[None] * Ua - log_q     # (n, M)
                     lmm = lm.max(axis=1, keepdims=True)
                     log_mean = lmm + np.log(np.exp(lm - lmm).mean(axis=1, keepdims=True))
-                    sw = np.exp(ls - log_mean - sigma[None] * Ds[:, None])
-                    contrib = _per_ray(ray[alive], gw, sw, r) / N           # (r, G, S)
-                    contrib = np.moveaxis(contrib, 0, -1)                   # (G, S, r)
+                    sw = np.exp(k * log_sig[None] - sigma[None] * (Ua + Ds[:, None]) - log_mean)
+                    contrib = np.moveaxis(_per_ray(ray, gw, sw, r) / N, 0, -1)   # (G, S, r)
                     if k in order_slot:
                         multiple[order_slot[k], :, :, c0:c1] += contrib
                     elif tb is not None:
                         tail[:, :, :, c0:c1] += (tb ** k)[:, None, None, None] * contrib
                 if k == k_top:
                     break
-                # scatter: HG lobe of the path's own g node, around the walk direction
-                n = alive.size
-                cos_t = sample_hg_cos(g[comp_g[alive]], rng.random(n))
-                w_new = rotate_dirs(w[alive], cos_t, rng.random(n) * 2.0 * np.pi)
-                log_vg[alive] += np.log(hg_phase(cos_t[:, None], g[None]))
-                w[alive] = w_new
+                # scatter: the path's own HG lobe about the walk direction
+                n = ray.size
+                cos_t = sample_hg_cos(gs, rng.random(n))
+                w = rotate_dirs(w, cos_t, rng.random(n) * (2.0 * np.pi))
+                denom = 1.0 + g * g - 2.0 * g * cos_t[:, None]
+                log_vg = log_vg + (log_hg_norm - 1.5 * np.log(denom))
+                log_vg -= log_vg.max(axis=1, keepdims=True)  # ratios only: keep it in range
             if progress is not None:
                 progress(c1 / R)
         return multiple if tb is None else (multiple, tail)

@@ -18,6 +18,7 @@ from .colour import linear_to_srgb
 
 CHROMA_MIN, CHROMA_MAX = 0.05, 0.15   # bounds of the local chroma threshold (sRGB units)
 MIX_FRACTION = 0.55                    # sky if chroma ≥ this fraction of the local sky chroma
+CLEAR_FRACTION = 0.8                   # confidently clear sky (the Laplace fill's anchor)
 ENV_FLOOR = 0.4                        # local sky chroma ≥ this fraction of the photo's typical
 SAT_FLOOR = 0.10                       # and at least this HSV saturation
 HUE_SKY = (175.0, 300.0)               # degrees: cyan-blue through violet
@@ -75,7 +76,17 @@ def classify(linear: np.ndarray, region: np.ndarray) -> tuple[np.ndarray, np.nda
     return cloud, sky, info
 
 
-def chroma_threshold(sky_chroma: np.ndarray, cand: np.ndarray) -> np.ndarray:
+def clear_sky(linear: np.ndarray, sky: np.ndarray) -> np.ndarray:
+    """The confidently clear part of the sky mask (H, W) bool: chroma at least
+    CLEAR_FRACTION of the local sky chroma. Thin cloud and haloes that pass the sky test
+    keep part of the cloud's white; anchoring the Laplace fill to them would pull the
+    sky behind the clouds towards white."""
+    hue, chroma, sat = hue_chroma(linear)
+    thr = chroma_threshold(np.where(sky, chroma, 0.0), sky, fraction=CLEAR_FRACTION)
+    return sky & (chroma >= thr)
+
+
+def chroma_threshold(sky_chroma: np.ndarray, cand: np.ndarray, fraction: float | None = None) -> np.ndarray:
     """Per-pixel chroma threshold (H, W): a fraction of the chroma of the clear sky at
     that elevation.
 
@@ -85,8 +96,10 @@ def chroma_threshold(sky_chroma: np.ndarray, cand: np.ndarray) -> np.ndarray:
     percentile of the chroma of blue-hued region pixels in the band, interpolated across
     bands with too few of them, and floored by a fraction of the photo's typical sky
     chroma so that wide cloud decks with no clear sky in their band stay cloud.
-    sky_chroma (H, W) chroma where ``cand`` (H, W) bool, anything elsewhere.
+    sky_chroma (H, W) chroma where ``cand`` (H, W) bool, anything elsewhere; fraction of
+    the local sky chroma (default MIX_FRACTION).
     """
+    fraction = MIX_FRACTION if fraction is None else fraction
     h, w = sky_chroma.shape
     typical = float(np.percentile(sky_chroma[cand], 90)) if cand.sum() >= 50 else 0.2
     n_bands = int(min(32, max(4, h // 8)))
@@ -100,5 +113,5 @@ def chroma_threshold(sky_chroma: np.ndarray, cand: np.ndarray) -> np.ndarray:
     rows = np.arange(h) + 0.5
     prof = np.interp(rows, centres, env) if centres else np.full(h, typical)
     prof = np.maximum(prof, ENV_FLOOR * typical)
-    thr = np.clip(MIX_FRACTION * prof, CHROMA_MIN, CHROMA_MAX).astype(np.float32)
+    thr = np.clip(fraction * prof, CHROMA_MIN, CHROMA_MAX * fraction / MIX_FRACTION).astype(np.float32)
     return np.broadcast_to(thr[:, None], (h, w))

@@ -43,6 +43,21 @@ _MAGIC = (
 )
 
 
+_SRGB8_LUT = None
+
+
+def linear_to_srgb8(linear: np.ndarray) -> np.ndarray:
+    """Linear values → 8-bit sRGB (same shape, uint8), through a 65536-entry table (the
+    curve evaluated per pixel costs more than the rest of writing a large image)."""
+    global _SRGB8_LUT
+    if _SRGB8_LUT is None:
+        _SRGB8_LUT = (linear_to_srgb(np.arange(65536, dtype=np.float32) / 65535.0) * 255.0 + 0.5).astype(np.uint8)
+    idx = np.clip(np.asarray(linear, np.float32), 0.0, 1.0)
+    idx *= 65535.0
+    idx += 0.5
+    return _SRGB8_LUT[idx.astype(np.uint16)]
+
+
 @dataclass
 class Photo:
     """A decoded photograph.
@@ -103,8 +118,12 @@ def decode_image(data: bytes, name: str = "photo") -> tuple[np.ndarray, dict]:
     except cv2.error as e:
         raise CloudInverseError(f"photo {name} could not be decoded ({kind}): {str(e).strip().splitlines()[-1]}") from None
     if img is None or img.size == 0:
-        hint = " (OpenEXR support is off in this OpenCV build)" if kind == "exr" else ""
-        raise CloudInverseError(f"photo {name} is not a readable image (format: {kind}){hint}")
+        if kind == "exr":
+            raise CloudInverseError(
+                f"photo {name} is OpenEXR, which this OpenCV build cannot decode (built without OpenEXR); "
+                "convert it to a 16-bit PNG/TIFF or Radiance .hdr, or load it in the Blender add-on, "
+                "which reads EXR through Blender's own image loader")
+        raise CloudInverseError(f"photo {name} is not a readable image (format: {kind})")
     if img.ndim == 3 and img.shape[2] >= 3:
         img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGBA if img.shape[2] == 4 else cv2.COLOR_BGR2RGB)
     info = {"format": kind, "dtype": str(img.dtype), "channels": 1 if img.ndim == 2 else int(img.shape[2]),
@@ -129,6 +148,26 @@ def _to_float(img: np.ndarray) -> tuple[np.ndarray, str]:
         f = np.clip(img.astype(np.float32) / float(info.max), 0, 1)
         return srgb_to_linear(f), f"sRGB ({img.dtype}, assumed)"
     raise CloudInverseError(f"unsupported pixel type {img.dtype}")
+
+
+def _block_mean_linear(img: np.ndarray, k: int) -> tuple[np.ndarray, str]:
+    """Integer sRGB image (H, W, 3) → linear float32 (ceil(H/k), ceil(W/k), 3), each
+    output pixel the mean of a k×k block in linear light (edge blocks partial)."""
+    h, w, c = img.shape
+    bits = 8 if img.dtype == np.uint8 else 16
+    lut = srgb_to_linear(np.arange(1 << bits, dtype=np.float32) / float((1 << bits) - 1))
+    hk, wk = -(-h // k), -(-w // k)
+    out = np.empty((hk, wk, c), np.float32)
+    strip = max(1, 256 // k)                  # output rows per strip
+    cols = np.minimum(np.arange(wk) * k, w)
+    counts_x = np.minimum((np.arange(wk) + 1) * k, w) - cols
+    for r0 in range(0, hk, strip):
+        r1 = min(hk, r0 + strip)
+        rows = lut[img[r0 * k: min(h, r1 * k)]]                       # (rows, W, c) linear
+        ry = np.minimum((np.arange(r0, r1) + 1) * k, h) - np.arange(r0, r1) * k
+        sums = np.add.reduceat(np.add.reduceat(rows, np.arange(0, rows.shape[0], k), axis=0), cols, axis=1)
+        out[r0:r1] = sums / (ry[:, None, None] * counts_x[None, :, None])
+    return out, f"sRGB ({bits}-bit, assumed)"
 
 
 def photo_from_array(img: np.ndarray, max_side: int = WORK_MAX_SIDE, name: str = "array",
@@ -159,9 +198,13 @@ def photo_from_array(img: np.ndarray, max_side: int = WORK_MAX_SIDE, name: str =
         f = np.clip(np.nan_to_num(img.astype(np.float32)), 0, 1)
         lin, space = srgb_to_linear(f), "sRGB (float, stated by caller)"
     else:
-        lin, space = _to_float(img)
-    if not np.any(lin > 0):
-        raise CloudInverseError(f"photo {name} is entirely black; nothing to analyse")
+        k = int(max(h0, w0) // max_side)
+        if img.dtype in (np.uint8, np.uint16) and k >= 2:
+            # a large photo: average k×k blocks in linear light strip by strip, so no
+            # full-size float copy is ever made (an 8000×6000 one would take 576 MB)
+            lin, space = _block_mean_linear(img, k)
+        else:
+            lin, space = _to_float(img)
 
     valid_full = None
     if alpha is not None:
@@ -182,17 +225,19 @@ def photo_from_array(img: np.ndarray, max_side: int = WORK_MAX_SIDE, name: str =
     elif img.dtype == np.uint16:
         full_srgb = (img >> 8).astype(np.uint8)
     else:
-        full_srgb = (linear_to_srgb(lin) * 255.0 + 0.5).astype(np.uint8)
+        full_srgb = linear_to_srgb8(lin)
 
     scale = min(1.0, max_side / max(h0, w0))
     if scale < 1.0:
         size = (max(1, round(w0 * scale)), max(1, round(h0 * scale)))
-        work = cv2.resize(lin, size, interpolation=cv2.INTER_AREA)
+        work = cv2.resize(lin, size, interpolation=cv2.INTER_AREA) if lin.shape[:2] != (size[1], size[0]) else lin
         valid = (cv2.resize(valid_full.astype(np.float32), size, interpolation=cv2.INTER_AREA) > 0.5
                  if valid_full is not None else np.ones(work.shape[:2], bool))
     else:
         work = np.ascontiguousarray(lin, dtype=np.float32)
         valid = valid_full.copy() if valid_full is not None else np.ones(work.shape[:2], bool)
+    if not np.any(work > 0):
+        raise CloudInverseError(f"photo {name} is entirely black; nothing to analyse")
     info.update({"name": name, "colour_space": space, "width": int(w0), "height": int(h0),
                  "work_width": int(work.shape[1]), "work_height": int(work.shape[0]),
                  "has_alpha": alpha is not None,
@@ -241,7 +286,7 @@ def cloud_histogram(linear: np.ndarray, mask: np.ndarray, n_levels: int = 64) ->
 # Analysis (paper §4.1): sky region → cloud mask → sky behind the clouds → c_in, h_usr
 
 OVERCAST_SKY_FRACTION = 0.02   # below this share of clear sky in the region: overcast
-MIN_CLOUD_PIXELS = 50          # fewer cloud pixels (working resolution): clear sky, refused
+MIN_CLOUD_SHARE = 0.002        # fewer cloud pixels than this share of the region (and < 4): clear sky
 CLIPPED = 0.999                # linear value treated as clipped (8-bit 255)
 
 
@@ -250,7 +295,10 @@ class PhotoAnalysis:
     """Everything the estimator needs from a photograph, at the working resolution.
 
     mask        (H, W) bool   cloud pixels (True = cloud)
-    sky_mask    (H, W) bool   clear-sky pixels (the Laplace fill's boundary)
+    sky_mask    (H, W) bool   clear-sky pixels
+    anchor      (H, W) bool   the clear-sky pixels the Laplace fill keeps (sky_mask at full
+                              sky chroma, less its edge band and small islands); sky_linear
+                              is the photo there
     region      (H, W) bool   the sky region (cloud | sky_mask == region)
     sky_linear  (H, W, 3) float32  L_sky: the photo at clear-sky pixels, the harmonic fill
                               (∇²L = 0) behind clouds and outside the region
@@ -264,6 +312,7 @@ class PhotoAnalysis:
     """
     mask: np.ndarray
     sky_mask: np.ndarray
+    anchor: np.ndarray
     region: np.ndarray
     sky_linear: np.ndarray
     c_in: np.ndarray
@@ -295,25 +344,27 @@ class PhotoAnalysis:
         if (h0, w0) == self.mask.shape:
             m = self.mask.copy()
         else:
-            m = cv2.resize(self.mask.astype(np.float32), (w0, h0), interpolation=cv2.INTER_LINEAR) > 0.5
+            m = cv2.resize(self.mask.astype(np.uint8) * 255, (w0, h0), interpolation=cv2.INTER_LINEAR) > 127
         if self.photo.valid_full is not None:
             m &= self.photo.valid_full
         return m
 
     def sky_full_srgb8(self) -> np.ndarray:
         """The sky behind the clouds at the photo's own size (H0, W0, 3) uint8 sRGB: the
-        photograph itself at clear-sky pixels, the upsampled fill everywhere else."""
+        photograph itself at the fill's anchor pixels (reliable clear sky), the upsampled
+        fill everywhere else."""
         h0, w0 = self.photo.full_size
-        fill = self.sky_linear
-        if (h0, w0) != fill.shape[:2]:
-            fill = cv2.resize(fill, (w0, h0), interpolation=cv2.INTER_LINEAR)
-        out = (linear_to_srgb(fill) * 255.0 + 0.5).astype(np.uint8)
+        # encode at working resolution, then upsample the 8-bit image: the fill is smooth,
+        # and the sRGB curve on the full-size float image would cost more than the rest
+        out = linear_to_srgb8(self.sky_linear)
+        if (h0, w0) != out.shape[:2]:
+            out = cv2.resize(out, (w0, h0), interpolation=cv2.INTER_LINEAR)
         if not self.overcast:
-            sky = self.sky_mask if (h0, w0) == self.sky_mask.shape else cv2.resize(
-                self.sky_mask.astype(np.float32), (w0, h0), interpolation=cv2.INTER_LINEAR) > 0.5
+            sky = self.anchor.copy() if (h0, w0) == self.anchor.shape else cv2.resize(
+                self.anchor.astype(np.uint8), (w0, h0), interpolation=cv2.INTER_NEAREST) > 0
             if self.photo.valid_full is not None:
                 sky &= self.photo.valid_full
-            out[sky] = self.photo.full_srgb[sky]
+            np.copyto(out, self.photo.full_srgb, where=sky[..., None])
         return out
 
     def report(self) -> dict:
@@ -334,6 +385,19 @@ class PhotoAnalysis:
             "warnings": list(self.warnings),
             "timings": {k: round(float(v), 4) for k, v in self.timings.items()},
         }
+
+
+def _reliable_sky(sky: np.ndarray) -> np.ndarray:
+    """The clear-sky pixels the Laplace fill is anchored to (H, W) bool: the (clear) sky less
+    a 2-pixel band at its edge (mixed cloud/sky pixels there would pin the fill to cloud
+    colours) and less islands smaller than 0.05 % of the frame (thin cloud that passed
+    the chroma test). Falls back to the whole sky mask when nothing would remain."""
+    er = cv2.erode(sky.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=2)
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(er, connectivity=4)
+    keep = np.zeros(n, bool)
+    keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= max(4, 0.0005 * sky.size)
+    out = keep[lab]
+    return out if out.any() else sky
 
 
 def estimate_c_in(linear: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, dict]:
@@ -430,19 +494,23 @@ def analyze_photo(photo, region: "RegionSpec | None" = None, n_levels: int = 64,
                         "whole region is taken as cloud, c_in is grey (1, 1, 1) and the sky behind the clouds "
                         "is a uniform fallback (the median colour of the sky region)")
     n_cloud = int(cloud.sum())
-    if n_cloud < MIN_CLOUD_PIXELS:
+    if n_cloud < max(4, MIN_CLOUD_SHARE * n_region):
         raise CloudInverseError(
             f"no clouds found in the photo's sky region ({n_cloud} cloud pixels of {n_region}): a clear sky "
             "cannot be analysed; pick a photo with clouds, or paint a cloud mask")
 
     t = time.perf_counter()
     if overcast:
+        anchor = np.zeros_like(sky)
         fallback = np.median(lin[region_mask], axis=0).astype(np.float32)
         sky_lin = np.broadcast_to(fallback, lin.shape).copy()
         fill_info = {"method": "uniform fallback (overcast)", "colour_linear": [round(float(v), 6) for v in fallback]}
     else:
-        sky_lin, finfo = laplace_fill(lin, ~sky, tol=fill_tol, max_side=fill_max_side)
-        fill_info = {"method": "Laplace fill, Jacobi-PCG coarse to fine", **finfo}
+        from .cloud_mask import clear_sky
+        anchor = _reliable_sky(clear_sky(lin, sky) if cloud_mask is None else sky)
+        sky_lin, finfo = laplace_fill(lin, ~anchor, tol=fill_tol, max_side=fill_max_side)
+        fill_info = {"method": "Laplace fill, Jacobi-PCG coarse to fine", "boundary_pixels": int(anchor.sum()),
+                     **finfo}
     timings["sky_fill_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -459,7 +527,7 @@ def analyze_photo(photo, region: "RegionSpec | None" = None, n_levels: int = 64,
     if not overcast and cloud_fraction > 0.95:
         warnings.append("almost the whole photo is marked cloud: check the mask")
     timings["total_s"] = time.perf_counter() - t0
-    return PhotoAnalysis(mask=cloud, sky_mask=sky, region=region_mask, sky_linear=sky_lin.astype(np.float32),
+    return PhotoAnalysis(mask=cloud, sky_mask=sky, anchor=anchor, region=region_mask, sky_linear=sky_lin.astype(np.float32),
                          c_in=np.asarray(c_in, np.float64), cloud_fraction=cloud_fraction, histogram=hist,
                          n_levels=int(n_levels), overcast=bool(overcast), photo=ph, region_info=sr.info,
                          classify_info=cls_info, c_in_info=c_info, fill_info=fill_info, warnings=warnings,

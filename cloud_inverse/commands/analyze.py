@@ -1,0 +1,91 @@
+"""``analyze --photo P --out DIR [--json]``: photograph analysis alone (SPEC §3, §7).
+
+Writes DIR/mask.png (8-bit, 255 = cloud, the photo's own size), DIR/sky.png (the sky
+behind the clouds, 8-bit sRGB, the photo's size) and DIR/analysis.json (c_in,
+cloud_fraction, sky region, warnings, timings). Region options are in the photo's own
+pixel coordinates, row 0 at the top. A mask.png corrected by painting can be fed back
+with --mask.
+"""
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+from ..core.errors import CloudInverseError
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--photo", required=True, help="photograph (PNG, JPEG, TIFF, EXR, HDR, …)")
+    p.add_argument("--out", required=True, help="output folder (created if missing)")
+    p.add_argument("--json", action="store_true", help="also print analysis.json to stdout")
+    p.add_argument("--crop", nargs=4, type=float, metavar=("X0", "Y0", "X1", "Y1"),
+                   help="keep only this rectangle of the photo as sky region")
+    p.add_argument("--horizon", nargs="+", type=float, metavar="V",
+                   help="sky is above this line: a row Y, or two points X0 Y0 X1 Y1")
+    p.add_argument("--region-mask", metavar="PNG", help="sky region image (white = sky region)")
+    p.add_argument("--mask", metavar="PNG",
+                   help="cloud mask to use instead of the classifier (white = cloud), e.g. a painted mask.png")
+    p.add_argument("--levels", type=int, default=64, help="histogram levels n_L (default 64)")
+
+
+def _read_grey(path: str, what: str):
+    from ..core.photo import decode_image
+
+    p = Path(path)
+    if not p.is_file():
+        raise CloudInverseError(f"{what} not found: {p}")
+    img, _ = decode_image(p.read_bytes(), p.name)
+    return img
+
+
+def run(args) -> int:
+    import cv2
+    import numpy as np
+
+    from ..core.photo import analyze_photo
+    from ..core.sky_region import RegionSpec
+
+    t0 = time.perf_counter()
+    if args.horizon is not None and len(args.horizon) not in (1, 4):
+        raise CloudInverseError("--horizon takes one value (a row) or four (x0 y0 x1 y1)")
+    if args.levels < 2 or args.levels > 65536:
+        raise CloudInverseError(f"--levels must be between 2 and 65536, got {args.levels}")
+    spec = RegionSpec(
+        crop=tuple(args.crop) if args.crop else None,
+        horizon=(args.horizon[0] if len(args.horizon) == 1 else tuple(args.horizon)) if args.horizon else None,
+        mask=_read_grey(args.region_mask, "region mask") if args.region_mask else None,
+    )
+    user_mask = _read_grey(args.mask, "cloud mask") if args.mask else None
+    a = analyze_photo(args.photo, region=spec, n_levels=args.levels, cloud_mask=user_mask)
+
+    t = time.perf_counter()
+    out = Path(args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise CloudInverseError(f"cannot create output folder {out}: {e.strerror or e}") from None
+    mask8 = a.mask_full().astype(np.uint8) * 255
+    sky8 = a.sky_full_srgb8()
+    # fast PNG settings: these are large and read back by tools, not archived
+    params = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
+    if not cv2.imwrite(str(out / "mask.png"), mask8, params):
+        raise CloudInverseError(f"cannot write {out / 'mask.png'}")
+    if not cv2.imwrite(str(out / "sky.png"), cv2.cvtColor(sky8, cv2.COLOR_RGB2BGR), params):
+        raise CloudInverseError(f"cannot write {out / 'sky.png'}")
+    a.timings["write_s"] = time.perf_counter() - t
+    a.timings["command_s"] = time.perf_counter() - t0
+    report = a.report()
+    report["files"] = {"mask": str(out / "mask.png"), "sky": str(out / "sky.png"),
+                       "analysis": str(out / "analysis.json")}
+    text = json.dumps(report, indent=1)
+    (out / "analysis.json").write_text(text + "\n")
+    for w in a.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    if args.json:
+        print(text)
+    else:
+        print(f"cloud fraction {a.cloud_fraction:.3f}, c_in {[round(float(v), 3) for v in a.c_in]}, "
+              f"{len(a.warnings)} warning(s); wrote {out}/mask.png, sky.png, analysis.json")
+    return 0

@@ -14,6 +14,7 @@ import pytest
 from cloud_inverse.core.errors import Cancelled, CloudInverseError
 from cloud_inverse.core.job import CANCELLED, DONE, FAILED, Job
 
+from blender_subprocess import needs_openvdb
 from conftest import REPO
 
 #: what "within a second" is checked against: the requirement plus slack for a loaded
@@ -104,7 +105,8 @@ def test_cancel_mid_search_within_a_second():
                           ga=GASettings(n_individuals=20, n_max=100000, eps_O=0.0, n_suc=100000))
     job = Job(lambda p, c: estimate(pre, st, target_hist=hist, c_in=(1, 1, 1), sky=sky, progress=p, cancel=c),
               name="estimate").start()
-    dt = _cancel_when(job, lambda j: j.fraction > 0.0005 or (time.perf_counter() - j.started_at) > 2.0)
+    # once a few generations ran (set-up such as an OpenCL kernel build is not search)
+    dt = _cancel_when(job, lambda j: j.stage == "ga" and j.fraction > 2.5e-5)
     print(f"search cancelled {dt * 1000:.0f} ms after the request")
     assert job.state == CANCELLED
     assert dt < CANCEL_LIMIT_S
@@ -157,7 +159,7 @@ def cancel_at(pred):
 out = {{}}
 before = snapshot()
 for name, pred in (("precompute", lambda j: j.stage == "multiple scattering"),
-                   ("search", lambda j: j.fraction >= 0.7)):
+                   ("search", lambda j: j.stage == "ga" and j.fraction > 0.7)):
     cancel_at(pred)
     t = time.perf_counter()
     r = bpy.ops.cloud_inverse.estimate()
@@ -168,6 +170,7 @@ print("RESULT " + json.dumps(out))
 
 
 @pytest.mark.blender
+@needs_openvdb
 def test_cancelled_estimate_leaves_every_datablock_as_it_was():
     import json
     # separate process: the operators register classes and load files (global state)

@@ -1,0 +1,63 @@
+"""Keyframed parameter sets (paper Fig. 13): a daytime set at frame 1 and a sunset set at
+frame 250 evaluate to each set at their frames and interpolate in between."""
+from __future__ import annotations
+
+import pytest
+
+from blender_subprocess import run_bpy
+
+pytestmark = pytest.mark.blender
+
+SCRIPT = """
+from cloud_inverse.blender import keyframes
+# no .vdb needed to keyframe (and the bpy 4.2 wheel cannot write one): an empty Volume
+sc = bpy.context.scene
+vol_ob = bpy.data.objects.new("Cloud", bpy.data.volumes.new("Cloud")); sc.collection.objects.link(vol_ob)
+sun_ob = bpy.data.objects.new("Sun", bpy.data.lights.new("Sun", "SUN")); sc.collection.objects.link(sun_ob)
+obs = {"volume": vol_ob, "sun": sun_ob}
+s = bpy.context.scene.cloud_inverse
+day = dict(L_in=6.0, g=0.7, sigma_t=2.0, beta=0.95, L_amb=0.05, c_in=(1.0, 0.98, 0.95), kappa_a=(0, 0, 0))
+sunset = dict(L_in=2.5, g=0.4, sigma_t=3.0, beta=0.8, L_amb=0.2, c_in=(1.0, 0.55, 0.3), kappa_a=(0, 0, 0))
+for i, p in enumerate((day, sunset)):
+    c = s.candidates.add(); c.rank = i + 1; c.k_max = 4
+    for k, v in p.items():
+        setattr(c, k, v)
+r1 = bpy.ops.cloud_inverse.keyframe_candidate(index=0, frame=1)
+r2 = bpy.ops.cloud_inverse.keyframe_candidate(index=1, frame=250)
+vol, sun = obs["volume"], obs["sun"]
+out = {"ops": [sorted(r1), sorted(r2)],
+       "at": {f: keyframes.evaluate_params(vol, sun, f) for f in (1, 60, 125.5, 200, 250)}}
+# what the scene holds at a frame (not only the F-curves): frame_set drives the sockets
+bpy.context.scene.frame_set(125)
+from cloud_inverse.blender import apply
+out["scene_125"] = apply.read_applied(vol, sun)
+emit(out)
+"""
+
+
+def test_two_keyframed_sets_interpolate():
+    out = run_bpy(SCRIPT)
+    assert out["ops"] == [["FINISHED"], ["FINISHED"]]
+    at = out["at"]
+    day = dict(L_in=6.0, g=0.7, sigma_t=2.0, beta=0.95, L_amb=0.05, c_in=(1.0, 0.98, 0.95))
+    sunset = dict(L_in=2.5, g=0.4, sigma_t=3.0, beta=0.8, L_amb=0.2, c_in=(1.0, 0.55, 0.3))
+    for frame, want in (("1", day), ("250", sunset)):
+        for k, v in want.items():
+            got = at[frame][k]
+            if k == "c_in":
+                assert got == pytest.approx(list(v), abs=1e-5), (frame, k)
+                assert at[frame]["sun_color"] == pytest.approx(list(v), abs=1e-5)
+            else:
+                assert got == pytest.approx(v, abs=1e-5), (frame, k, got)
+    for k in ("L_in", "g", "sigma_t", "beta", "L_amb"):
+        a, b = day[k], sunset[k]
+        vals = [at[f][k] for f in ("1", "60", "125.5", "200", "250")]
+        lo, hi = min(a, b), max(a, b)
+        assert all(lo - 1e-6 <= v <= hi + 1e-6 for v in vals), (k, vals)
+        # monotone from one set to the other, and halfway at the midpoint (Bezier, symmetric keys)
+        d = [y - x for x, y in zip(vals, vals[1:])]
+        assert all(x * (b - a) >= -1e-9 for x in d), (k, vals)
+        assert vals[2] == pytest.approx(0.5 * (a + b), rel=1e-3), (k, vals)
+    # green of c_in (Emission Color and sun colour) fades 0.98 → 0.55
+    assert 0.55 < at["125.5"]["c_in"][1] < 0.98
+    assert out["scene_125"]["sigma_t"] == pytest.approx(at["125.5"]["sigma_t"], abs=0.05)

@@ -233,13 +233,40 @@ inline float march_to_depth(__global const float *density, __global const uchar 
     return -1.0f;
 }
 
+// Optical depth per unit sigma of p + t d over [0, tmax], with march_to_depth's rule
+// (same lattice and sums, so a u below it is always reached there).
+inline float march_depth(__global const float *density, __global const uchar *macro,
+                         grid_t G, float3 p, float3 d, float tmax, float step) {
+    if (tmax <= 0.0f) return 0.0f;
+    int n = (int)ceil(tmax / step);
+    float3 inv_d = safe_inv(d);
+    float D = 0.0f;
+    int i = 0;
+    while (i < n) {
+        float t = i * step;
+        float h = fmin(step, tmax - t);
+        if (h <= 0.0f) break;
+        float tm = t + 0.5f * h;
+        float3 x = p + d * tm;
+        float e = empty_exit(macro, G, x, inv_d);
+        if (e >= 0.0f) {
+            i = max(i + 1, (int)floor((tm + e) / step));
+            continue;
+        }
+        D += trilinear(density, G, x) * h;
+        ++i;
+    }
+    return D;
+}
+
 // ---- multiple scattering --------------------------------------------------------
 // Estimator of precompute.py (path-level one-sample MIS): each path takes a σ node m
 // (of the M nodes with σ > 0) and a g node j ONCE, as the joint component
 // (comp_base[ray] + path) mod G·M (stratified, uniform marginal), then
-// samples every u_i ~ Exp(σ_m) and every direction from HG(g_j). At vertex k, with
-// U = Σ u_i, the weights are
-//   σ-node s: σ_s^k e^{-σ_s U} / ((1/M) Σ_m σ_m^k e^{-σ_m U}) · e^{-σ_s D_sun(x_k)}
+// samples every u_i ~ Exp(σ_m) (u_1 truncated to the view segment's optical depth
+// Dv: the first vertex is forced into the cloud, q_m = 1 - e^{-σ_m Dv}) and every
+// direction from HG(g_j). At vertex k, with U = Σ u_i, the weights are
+//   σ-node s: σ_s^k e^{-σ_s U} / ((1/M) Σ_m σ_m^k e^{-σ_m U} / q_m) · e^{-σ_s D_sun(x_k)}
 //   g-node n: Π_{i<k} p(cos_i, g_n) / ((1/G) Σ_j Π_{i<k} p(cos_i, g_j)) · p(cos_sun, g_n)
 // and the order-k contribution is their outer product.
 // One work item per ray, looping over its paths (no atomics; the RNG counter is
@@ -284,12 +311,15 @@ __kernel void random_walk(__global const float *density, __global const float *s
     float3 ts = to_sun.xyz;
 
     int M = 0;
-    float lsig[NS];
+    float lsig[NS], lq[NS];
+    float3 p0 = o + d0 * t0;
+    float Dv = march_depth(density, macro, G, p0, d0, t1 - t0, step);
     for (int s = 0; s < NS; ++s) {
         lsig[s] = sigma[s] > 0.0f ? log(sigma[s]) : -INFINITY;
+        lq[s] = sigma[s] > 0.0f ? log(-expm1(-sigma[s] * Dv)) : 0.0f;  // log q_s
         if (sigma[s] > 0.0f) ++M;
     }
-    if (M > 0 && t1 > t0) {
+    if (M > 0 && t1 > t0 && Dv > 0.0f) {
         float wg[NG], gv[NG], sv[NS];
         for (int path = 0; path < n_paths; ++path) {
             // joint (g, σ) component, stratified over the ray's paths (base: host)
@@ -299,11 +329,17 @@ __kernel void random_walk(__global const float *density, __global const float *s
             for (int s = 0, c = 0; s < NS; ++s) if (sigma[s] > 0.0f) { if (c == m) sig_m = sigma[s]; ++c; }
             float g_l = gnode[jl];
             for (int j = 0; j < NG; ++j) wg[j] = 1.0f;   // Π p(cos_i, g_j), renormalised
-            float3 p = o + d0 * t0, di = d0, dw = w0;
+            float3 p = p0, di = d0, dw = w0;
             float tmax = t1 - t0, U = 0.0f;
             for (int k = 1; k <= KMAX; ++k) {
                 uint4 rnd = philox((uint4)(r, path, (uint)k, 0xD1EC7u), key);
-                float u = -log(u01(rnd.x)) / sig_m;
+                float u;
+                if (k == 1) {  // Exp(σ_m) truncated to [0, Dv]
+                    float q = -expm1(-sig_m * Dv);
+                    u = fmin(-log1p(-(1.0f - u01(rnd.x)) * q) / sig_m, Dv * (1.0f - 1e-6f));
+                } else {
+                    u = -log(u01(rnd.x)) / sig_m;
+                }
                 float t = march_to_depth(density, macro, G, p, di, tmax, step, u);
                 if (t < 0.0f) break;  // escaped
                 p = p + di * t;
@@ -311,9 +347,9 @@ __kernel void random_walk(__global const float *density, __global const float *s
                 if (k >= 2 && (slot[k] >= 0 || k > TAIL_AFTER)) {
                     // σ weights, in logs: σ^k underflows/overflows float at high k
                     float lmax = -INFINITY;
-                    for (int s = 0; s < NS; ++s) if (sigma[s] > 0.0f) lmax = fmax(lmax, k * lsig[s] - sigma[s] * U);
+                    for (int s = 0; s < NS; ++s) if (sigma[s] > 0.0f) lmax = fmax(lmax, k * lsig[s] - sigma[s] * U - lq[s]);
                     float mean = 0.0f;
-                    for (int s = 0; s < NS; ++s) if (sigma[s] > 0.0f) mean += exp(k * lsig[s] - sigma[s] * U - lmax);
+                    for (int s = 0; s < NS; ++s) if (sigma[s] > 0.0f) mean += exp(k * lsig[s] - sigma[s] * U - lq[s] - lmax);
                     float lden = lmax + log(mean / M);
                     float ds = trilinear(sun_depth, G, p);
                     for (int s = 0; s < NS; ++s)

@@ -93,3 +93,33 @@ def test_hg_sampling_matches_the_phase_function(g):
     mid = 0.5 * (edges[1:] + edges[:-1])
     if g < 0.8:
         np.testing.assert_allclose(hist, 2 * np.pi * hg_phase(mid, g), rtol=0.06)
+
+
+def test_energy_furnace_all_orders_average_over_sun_directions():
+    """Energy: with albedo 1, lighting averaged over every sun direction is a
+    uniform environment of radiance E/4π, and a non-absorbing medium in it looks
+    exactly like it: τ_b/4π + <Σ_k L_k>_sun = 1/4π, so single + all orders averaged
+    over the sphere of sun directions must equal (1 − e^{−σ·depth})/4π."""
+    from cloud_inverse.core.scene import Sun
+    sigma, g = np.array([0.0, 0.6, 1.2]), np.array([0.0, 0.5])
+    n_dir = 32
+    i = np.arange(n_dir) + 0.5
+    z = 1 - 2 * i / n_dir
+    phi = np.pi * (1 + 5 ** 0.5) * i
+    suns = np.stack([np.sqrt(1 - z * z) * np.cos(phi), np.sqrt(1 - z * z) * np.sin(phi), z], 1)
+    be = NumpyBackend()
+    pix = [40, 42, 22]                                   # centre, right of it, above it
+    acc = 0.0
+    for j, l in enumerate(suns):
+        sc = sphere_scene(n=32, radius=1.2, width=9, height=9, lens_mm=900.0)
+        sc.sun = Sun(-l)
+        geo = prepare_geometry(sc)
+        a = (geo.density, geo.sun_depth, geo.origins[pix], geo.dirs[pix], geo.t0[pix], geo.t1[pix])
+        prim = be.march_primary(*a, 0.05, sigma)
+        m, tail = be.random_walk(*a, sc.sun.to_sun, sigma, g, ORDERS, 300, j, k_max=16, tail_beta=[1.0],
+                                 linear=geo.index_to_world[:3, :3])
+        cos = geo.dirs_world[pix] @ -sc.sun.direction
+        single = hg_phase(cos[None, :], g[:, None])[:, None, :] * prim["single"][None]
+        acc = acc + single + m.sum(axis=0) + tail[0]
+    want = (1 - np.exp(-sigma[:, None] * prim["depth"][None])) / (4 * np.pi)
+    np.testing.assert_allclose((acc / n_dir)[:, 1:], np.broadcast_to(want[1:], (2, 2, 3)), rtol=0.03)

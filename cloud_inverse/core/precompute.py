@@ -51,7 +51,9 @@ up to an odd window w, so the filter is centred) each cloud pixel gets spp/w²
 paths and the MS arrays are box-filtered over w×w cloud pixels (normalised over the
 cloud mask) — the cost of a 1/w-resolution pass, the noise of spp paths, and no
 holes at the silhouette. The paths of the w×w pixels of any window take distinct
-(g, σ) sampling components (stratified by pixel position modulo w).
+(g, σ) sampling components (stratified by pixel position modulo w). Higher orders
+are smoother and noisier, so order k is filtered over w + ms_window_growth·(k−2)
+pixels and the tail over ``tail_window`` (defaults 5, 7, 9 and 11 at 320×240).
 """
 from __future__ import annotations
 
@@ -67,7 +69,7 @@ from .scene import Scene
 from .terms import Precomputed
 
 #: bump when the algorithm or its defaults change meaning (invalidates caches)
-CODE_VERSION = 2
+CODE_VERSION = 3
 
 DEFAULT_TAIL_BETA = (0.0, 0.3, 0.45, 0.55, 0.65, 0.73, 0.8, 0.86, 0.91, 0.95, 0.98, 1.0)
 
@@ -78,8 +80,10 @@ class PrecomputeConfig:
 
     sigma_max None → params.default_ranges(volume).sigma_t[1]; g_range None →
     params.Ranges().g. step / ms_step in BU (None → 0.5 / 1 voxel). spp is the
-    effective number of multiple-scattering paths per pixel (after the ms_scale
-    filter). k_max None or == n_m → paper mode (no tail).
+    effective number of multiple-scattering paths per pixel in the order-2 filter
+    window (ms_scale); higher orders and the tail average wider windows
+    (ms_window_growth, tail_window; None = ms_scale). k_max None or == n_m → paper
+    mode (no tail).
     """
 
     n_sigma: int = 11
@@ -91,6 +95,8 @@ class PrecomputeConfig:
     tail_beta: tuple = DEFAULT_TAIL_BETA
     spp: int = 400
     ms_scale: int = 5
+    ms_window_growth: int = 2
+    tail_window: int | None = 11
     step: float | None = None
     ms_step: float | None = None
     seed: int = 0
@@ -117,8 +123,8 @@ class PrecomputeConfig:
             raise CloudInverseError(f"n_m must be ≥ 1, got {self.n_m}")
         if self.k_max is not None and self.k_max < self.n_m:
             raise CloudInverseError(f"k_max ({self.k_max}) must be ≥ n_m ({self.n_m})")
-        if self.spp < 1 or self.ms_scale < 1:
-            raise CloudInverseError("spp and ms_scale must be ≥ 1")
+        if self.spp < 1 or self.ms_scale < 1 or self.ms_window_growth < 0:
+            raise CloudInverseError("spp and ms_scale must be ≥ 1, ms_window_growth ≥ 0")
         if self.sigma_max is not None and not (self.sigma_max > 0):
             raise CloudInverseError(f"sigma_max must be > 0, got {self.sigma_max}")
         for name in ("step", "ms_step"):
@@ -247,6 +253,25 @@ def sun_depth_volume(density: np.ndarray, to_sun_idx: np.ndarray, cancel=None) -
     if flip:
         out = out[::-1]
     return np.ascontiguousarray(np.moveaxis(out, 0, a), dtype=np.float32)
+
+
+def order_windows(cfg: PrecomputeConfig, orders) -> list[int]:
+    """Filter window per stored order: ms_scale for order 2, growing by
+    ms_window_growth pixels per order (higher orders are spatially smoother and
+    noisier), never above the tail's window."""
+    base = ms_window(cfg.ms_scale)
+    if base == 1:                                   # ms_scale = 1: no filtering at all
+        return [1 for _ in orders]
+    top = ms_window(cfg.tail_window) if cfg.tail_window is not None else base
+    return [min(max(base, ms_window(base + cfg.ms_window_growth * (int(k) - 2))), max(top, base))
+            for k in orders]
+
+
+def tail_window(cfg: PrecomputeConfig) -> int:
+    base = ms_window(cfg.ms_scale)
+    if base == 1 or cfg.tail_window is None:
+        return base
+    return max(base, ms_window(cfg.tail_window))
 
 
 def ms_window(ms_scale: int) -> int:
@@ -417,10 +442,13 @@ def precompute(scene: Scene, config: PrecomputeConfig | None = None, backend="au
     check()
     t = time.perf_counter()
     pixels = rays.astype(np.int32)
-    if win > 1:
-        multiple = _box_filter_masked(multiple.reshape(-1, P), pixels, H, W, win).reshape(multiple.shape)
-        if tail is not None:
-            tail = _box_filter_masked(tail.reshape(-1, P), pixels, H, W, win).reshape(tail.shape)
+    wins = order_windows(cfg, orders)
+    for j in range(K):
+        if wins[j] > 1:
+            multiple[j] = _box_filter_masked(multiple[j].reshape(-1, P), pixels, H, W, wins[j]).reshape(G, S, P)
+    tail_win = tail_window(cfg)
+    if tail is not None and tail_win > 1:
+        tail = _box_filter_masked(tail.reshape(-1, P), pixels, H, W, tail_win).reshape(tail.shape)
     timings["filter_s"] = time.perf_counter() - t
     ms_dtype = np.float16 if cfg.store_float16 else np.float32
     timings["total_s"] = time.perf_counter() - t_start
@@ -437,7 +465,8 @@ def precompute(scene: Scene, config: PrecomputeConfig | None = None, backend="au
         tail_beta=tail_beta,
         meta={"backend": getattr(be, "name", str(be)), "k_max": k_max, "code_version": CODE_VERSION,
               "config": cfg.to_dict(), "paths_per_pixel": n_paths, "effective_spp": n_paths * win ** 2,
-              "ms_window": win,
+              "ms_window": win, "order_windows": order_windows(cfg, orders),
+              "tail_window": tail_window(cfg),
               "step_bu": step, "ms_step_bu": ms_step, "volume_shape": list(vol.shape),
               "cropped_shape": list(rho.shape), "timings": timings,
               "peak_memory_mb_estimate": peak_bytes / 2 ** 20,

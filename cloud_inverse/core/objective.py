@@ -163,10 +163,10 @@ class TermTable:
                 b0, wb = model._grid_weights_irregular(pre.tail_beta, beta)
                 b1 = np.minimum(b0 + 1, self.B - 1)
                 slots += [(self.K + b0, 1 - wb), (self.K + b1, wb)]
-            for j, coef in slots:
-                for gi, si, w in corners:
-                    rows = (j * self.G + gi) * self.S + si
-                    lit += self.table[rows] * (L_in * coef * w)[:, None].astype(np.float32)
+            rows = np.stack([(j * self.G + gi) * self.S + si for j, _ in slots for gi, si, _ in corners], 1)
+            wts = np.stack([L_in * coef * w for _, coef in slots for _, _, w in corners], 1).astype(np.float32)
+            # one gather (N, R, P) and a batched weighted sum: (N, 1, R) @ (N, R, P)
+            lit += np.matmul(wts[:, None, :], self.table[rows])[:, 0]
         amb = (1 - wsf) * self.ambient[s0] + wsf * self.ambient[s1]
         lit += amb * L_amb[:, None].astype(np.float32)
         trans = np.exp(-sig[:, None].astype(np.float32) * self.depth[None, :])

@@ -4,8 +4,11 @@ a small numpy implementation in the normalised box [0, 1]^5.
 
 Box constraint: candidates are evaluated clipped into the box, with a quadratic
 penalty on the distance outside, so the distribution is pulled back inside.
-Restarts (IPOP: population doubled) when the step size collapses or the best
-stalls, until the evaluation budget is spent. λ = 20 by default, the GA's n.
+Restarts when the step size collapses or the best stalls, until the evaluation
+budget is spent, alternating global ones (random mean, IPOP: population doubled)
+and local ones (around the best so far, σ = ``local_sigma``): the histogram
+objective is piecewise constant at fine scales, so a converged run often sits on a
+plateau next to a better one. λ = 20 by default, the GA's n.
 """
 from __future__ import annotations
 
@@ -14,7 +17,7 @@ import numpy as np
 from .problem import BudgetExhausted, Problem, SearchResult
 
 
-def _one_run(problem, rng, lam, sigma0, history, max_stall=30, tol_sigma=1e-7):
+def _one_run(problem, rng, lam, sigma0, history, m0=None, max_stall=15, tol_sigma=1e-7, tol_o=1e-4):
     n = 5
     mu = lam // 2
     w = np.log(mu + 0.5) - np.log(np.arange(1, mu + 1))
@@ -26,7 +29,7 @@ def _one_run(problem, rng, lam, sigma0, history, max_stall=30, tol_sigma=1e-7):
     cmu = min(1 - c1, 2 * (mueff - 2 + 1 / mueff) / ((n + 2) ** 2 + mueff))
     damps = 1 + 2 * max(0.0, np.sqrt((mueff - 1) / (n + 1)) - 1) + cs
     chin = np.sqrt(n) * (1 - 1 / (4 * n) + 1 / (21 * n * n))
-    m = rng.random(n)
+    m = rng.random(n) if m0 is None else np.array(m0, np.float64)
     sigma = sigma0
     C = np.eye(n)
     pc, ps = np.zeros(n), np.zeros(n)
@@ -43,7 +46,7 @@ def _one_run(problem, rng, lam, sigma0, history, max_stall=30, tol_sigma=1e-7):
         problem.report(problem.n_evals / max(problem.budget, 1), "cmaes")
         gen += 1
         idx = np.argsort(f)[:mu]
-        if f[idx[0]] < best_run - 1e-12:
+        if f[idx[0]] < best_run - tol_o:
             best_run, stall = f[idx[0]], 0
         else:
             stall += 1
@@ -65,15 +68,22 @@ def _one_run(problem, rng, lam, sigma0, history, max_stall=30, tol_sigma=1e-7):
             return
 
 
-def run(problem: Problem, seed: int = 0, lam: int = 20, sigma0: float = 0.3, **_) -> SearchResult:
+def run(problem: Problem, seed: int = 0, lam: int = 20, sigma0: float = 0.3, local_sigma: float = 0.05,
+        **_) -> SearchResult:
     rng = np.random.default_rng(seed)
     if problem.budget is None:
         raise ValueError("CMA-ES needs an evaluation budget")
     history, restarts = [], 0
     total = problem.remaining()
+    n_global = 0
     try:
         while problem.remaining() > 0:
-            _one_run(problem, rng, lam * 2 ** restarts, sigma0, history)
+            if restarts % 2 == 1 and problem.best_u is not None:
+                # local restart: a small search around the best so far (plateaus stall CSA)
+                _one_run(problem, rng, lam, local_sigma, history, m0=problem.best_u)
+            else:
+                _one_run(problem, rng, lam * 2 ** n_global, sigma0, history)
+                n_global += 1
             restarts += 1
             problem.report(1 - problem.remaining() / total, "cmaes")
     except BudgetExhausted:

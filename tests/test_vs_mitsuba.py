@@ -133,3 +133,165 @@ def test_harness_depth_counting():
     np.testing.assert_allclose(o[1][0] + o[2][0] + o[3][0], o[(1, 3)][0], atol=1e-6)
     direct = mr.render(sc, 1.5, 0.9, 0.3, max_depth=1, spp=4, sun_irradiance=1.0)
     assert direct.max() == 0.0
+
+
+# --------------------------------------------------------------------------- precompute
+from tests.reference import compare, golden  # noqa: E402
+
+CASE = golden.CI_CASE
+N_RUNS = 4            # precompute seeds: their spread is our side's noise
+LIVE_SPP = 96         # Mitsuba samples when the stored reference is missing or stale
+#: the estimator's physics with a narrow (3×3) MS filter for every order, so that
+#: per-pixel differences are noise, not blur; 64 paths per pixel
+PHYSICS = dict(sigma_max=16.0, spp=576, ms_scale=3, ms_window_growth=0, tail_window=3)
+#: the product's defaults (only sigma_max set, so σ = 6.4 and g = 0.63 are nodes)
+DEFAULTS = dict(sigma_max=16.0)
+
+
+def _comparison(config):
+    pc = pytest.importorskip("cloud_inverse.core.precompute")
+    scene = golden.scene_for(CASE)
+    try:
+        runs = [pc.precompute(scene, pc.PrecomputeConfig(seed=s, **config), backend="numpy")
+                for s in range(N_RUNS)]
+    except TypeError as e:  # a config field renamed under us: say so rather than crash obscurely
+        pytest.fail(f"PrecomputeConfig no longer takes {sorted(config)}: {e}")
+    ref = golden.load(CASE)
+    source = f"stored {CASE['spp']} spp"
+    if ref is None:
+        ref = golden.render_case(CASE, spp=LIVE_SPP, tau_spp=4 * LIVE_SPP)
+        source = f"live {LIVE_SPP} spp"
+    ours = [compare.model_order_images(p, CASE["sigma_t"], CASE["g"], CASE["albedo"]) for p in runs]
+    return {"ref": ref, "ours": ours, "runs": runs, "mask": runs[0].mask(), "source": source}
+
+
+@pytest.fixture(scope="module")
+def physics():
+    return _comparison(PHYSICS)
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    return _comparison(DEFAULTS)
+
+
+def _stats(bc, ref_key, our_key):
+    m, e = bc["ref"][ref_key]
+    s = compare.term_stats(m, e, [o[our_key] for o in bc["ours"]], bc["mask"])
+    print(f"[Mitsuba {bc['source']}] " + compare.format_stats(str(our_key), s))
+    return s
+
+
+def _check_mean(s, mean_tol):
+    # a mean check means something only when the noise is well below the tolerance;
+    # when it is not (few runs, live reference) the tolerance widens to 3σ
+    tol = max(mean_tol, 3.0 * s["rel_mean_noise"])
+    assert abs(s["rel_mean"]) <= tol, (
+        f"mean over cloud pixels off by {s['rel_mean']:+.2%} (tolerance {tol:.2%}, noise "
+        f"{s['rel_mean_noise']:.2%})")
+
+
+def _check_pixels(s, z_max=1.25):
+    assert s["z_rms"] <= z_max, (
+        f"per-pixel difference is {s['z_rms']:.2f}× the combined Monte Carlo noise "
+        f"(rel RMSE {s['rel_rmse']:.2%}, noise ref {s['rel_noise_ref']:.2%}, ours {s['rel_noise_ours']:.2%})")
+
+
+TERMS = [("tau", "tau", 0.01), (1, 1, 0.015), (2, 2, 0.03), (3, 3, 0.03), (4, 4, 0.03),
+         ((5, 32), "tail", 0.03), ((1, 32), "sun", 0.03)]
+TERM_IDS = ["transmittance", "single", "order2", "order3", "order4", "tail5-32", "sun_total"]
+
+
+@pytest.mark.parametrize("ref_key,our_key,tol", TERMS, ids=TERM_IDS)
+def test_term_vs_mitsuba(physics, ref_key, our_key, tol):
+    """Each term against Mitsuba, mean over cloud pixels and per pixel: τ to the
+    background (eq. 9), single scattering (eq. 5), β^k f^(k) for k = 2..4 (eq. 7),
+    the tail 5..k_max at albedo β, and everything the sun lights as
+    model.cloud_terms composes it."""
+    if our_key == "tail":
+        assert physics["runs"][0].k_max == 32
+    s = _stats(physics, ref_key, our_key)
+    _check_mean(s, tol)
+    _check_pixels(s, 1.2 if our_key in ("tau", 1) else 1.25)
+
+
+@pytest.mark.parametrize("ref_key,our_key,tol", TERMS[2:], ids=TERM_IDS[2:])
+def test_term_mean_vs_mitsuba_at_defaults(shipped, ref_key, our_key, tol):
+    """As shipped (default spp, MS filter windows): the mean over cloud pixels."""
+    _check_mean(_stats(shipped, ref_key, our_key), tol)
+
+
+@pytest.mark.xfail(strict=False, reason=(
+    "MS filter blur at low resolution: the default windows (5, 7, 9 px for orders 2-4, 11 px "
+    "for the tail) are large against a ~50 px cloud at 96×72, so MS light spreads from the "
+    "interior to the silhouette (measured, spp 1600: pixels 4-8 px from the edge +16% total sun "
+    "light, +62% tail; interior -7%; z_rms 2.0) while the means stay within 1-2%"))
+def test_composed_sun_light_per_pixel_at_defaults(shipped):
+    _check_pixels(_stats(shipped, (1, 32), "sun"))
+
+
+def test_compose_image_vs_mitsuba_terms(physics):
+    """model.compose_image at a coloured parameter set against the same image built
+    from Mitsuba's terms: L = τ·L_sky + L_in·c_in·(orders 1..32), κ_a = 0."""
+    from cloud_inverse.core.model import compose_image
+    from cloud_inverse.core.params import Params
+    bc = physics
+    sky = np.broadcast_to(np.array([0.2, 0.35, 0.7]), (CASE["height"], CASE["width"], 3)).copy()
+    p = Params(L_in=3.0, g=CASE["g"], sigma_t=CASE["sigma_t"], beta=CASE["albedo"], L_amb=0.0,
+               c_in=(1.0, 0.9, 0.8))
+    tau_ref, sun_ref = bc["ref"]["tau"][0], bc["ref"][(1, 32)][0]
+    ref = tau_ref[..., None] * sky + p.L_in * sun_ref[..., None] * np.array(p.c_in)
+    mask = bc["mask"]
+    ours = np.mean([compose_image(pre, p, sky) for pre in bc["runs"]], axis=0)
+    assert np.allclose(ours[~mask], sky[~mask])
+    for c in range(3):
+        rel = ours[..., c][mask].mean() / ref[..., c][mask].mean() - 1
+        assert abs(rel) < 0.02, f"channel {c}: composed image mean off by {rel:+.2%}"
+
+
+# --------------------------------------------------------------------------- bigger, opt-in
+full_only = pytest.mark.skipif(not FULL, reason="set CLOUD_INVERSE_FULL_CHECKS=1 for the issue-sized checks")
+
+
+def _assert_all(stats, mean_tol=0.03):
+    bad = []
+    for term, s in stats.items():
+        tol = 0.01 if term == "tau" else (0.015 if term == 1 else mean_tol)
+        tol = max(tol, 3.0 * s["rel_mean_noise"])
+        if abs(s["rel_mean"]) > tol or s["z_rms"] > 1.25:
+            bad.append(f"{term}: mean {s['rel_mean']:+.2%} (tol {tol:.2%}), z_rms {s['z_rms']:.2f}")
+    assert not bad, "; ".join(bad)
+
+
+@full_only
+@pytest.mark.parametrize("backend", ["numpy", "opencl"])
+def test_full_blob_orders_vs_mitsuba(backend):
+    """The issue's size: blob 96³ at 160×120, Mitsuba 256 spp, default 11×11 grid,
+    narrow MS filter (PHYSICS)."""
+    if backend == "opencl":
+        from cloud_inverse.core import backends
+        if "opencl" not in backends.available():
+            pytest.skip("no OpenCL device")
+    scene = blob.blob_scene(n=96, width=160, height=120)
+    stats = compare.run_comparison(scene, 6.4, 0.63, 0.9, spp=256, n_runs=N_RUNS, backend=backend,
+                                   config=PHYSICS)
+    _assert_all(stats)
+
+
+@full_only
+def test_full_disney_cloud_orders_vs_mitsuba():
+    """The Disney cloud (1/16 resolution, 126×86×154) at 160×120: a real cloud's
+    structure, optical depth ~10 through the core, β = 0.95."""
+    from tests.conftest import shared_file
+    vdb = pytest.importorskip("cloud_inverse.core.vdb")
+    from cloud_inverse.core.scene import Camera, Scene, Sun
+    vol = vdb.read_vdb(shared_file("volumes/wdas_cloud_sixteenth.vdb"))
+    lo, hi = vol.world_bounds()
+    c = 0.5 * (lo + hi)
+    cam = Camera(blob.look_at(c + np.array([220.0, 110.0, 1000.0]), c, up=(0.0, 1.0, 0.0)),
+                 width=160, height=120, lens_mm=50.0, clip_end=1e5)
+    scene = Scene(vol, cam, Sun(np.array([-0.4, -0.8, -0.45])))
+    # σ_t = 0.032 (node 4 of sigma_max 0.08): a column of ρ ~ 300 BU → optical depth ~10
+    stats = compare.run_comparison(scene, 0.032, 0.63, 0.95, spp=128, n_runs=N_RUNS,
+                                   config=dict(PHYSICS, sigma_max=0.08))
+    _assert_all(stats)

@@ -1,0 +1,123 @@
+"""Per-order images from a Precomputed, and the statistics used to compare them
+with a Monte Carlo reference.
+
+The model side uses core/model.py's own interpolation (the product's code path),
+so a (g, σ) off the grid nodes also tests the look-up.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from cloud_inverse.core import model
+
+
+def _to_image(pre, values: np.ndarray, fill: float = 0.0) -> np.ndarray:
+    img = np.full(pre.height * pre.width, fill, dtype=np.float64)
+    img[pre.pixels] = values
+    return img.reshape(pre.height, pre.width)
+
+
+def model_order_images(pre, sigma_t: float, g: float, beta: float, L_in: float = 1.0) -> dict:
+    """{'tau': τ to the background (1 off the cloud), 1: single scattering,
+    k: order k for k in pre.orders, 'tail': orders n_max+1..k_max (when held),
+    'sun': everything lit by the sun (= the sum)}, each (H, W) float64, radiance
+    for a grey sun of irradiance L_in and albedo beta."""
+    s0, ws = model._grid_weights(pre.sigma, np.array([sigma_t]))
+    g0, wg = model._grid_weights(pre.g, np.array([g]))
+    ws2, wg2 = ws[:, None], wg[:, None]
+    s1 = min(int(s0[0]) + 1, pre.sigma.size - 1)
+    single = (1 - ws) * pre.single[s0[0]] + ws * pre.single[s1]
+    phase = model.hg_phase(pre.cos_theta.astype(np.float64), g)
+    out = {"tau": _to_image(pre, np.exp(-sigma_t * pre.depth.astype(np.float64)), 1.0),
+           1: _to_image(pre, L_in * beta * phase * single)}
+    for j, k in enumerate(pre.orders):
+        f = model._bilinear(pre.multiple[j], g0, wg2, s0, ws2)[0]
+        out[int(k)] = _to_image(pre, L_in * beta ** int(k) * f)
+    if pre.tail is not None:
+        b0, wb = model._grid_weights_irregular(pre.tail_beta, np.array([beta]))
+        b1 = min(int(b0[0]) + 1, pre.tail_beta.size - 1)
+        t = ((1 - wb[0]) * model._bilinear(pre.tail[b0[0]], g0, wg2, s0, ws2)[0]
+             + wb[0] * model._bilinear(pre.tail[b1], g0, wg2, s0, ws2)[0])
+        out["tail"] = _to_image(pre, L_in * t)
+    # the product's own composition of everything the sun lights, for the total
+    sun, _, _ = model.cloud_terms(pre, np.array([[L_in, g, sigma_t, beta, 0.0]]))
+    out["sun"] = _to_image(pre, sun[0])
+    return out
+
+
+def term_stats(ref: np.ndarray, ref_err: np.ndarray, runs: list, mask: np.ndarray) -> dict:
+    """Compare a reference image (with per-pixel standard error, pixels independent)
+    with the mean of N ≥ 2 independent runs of ours (different seeds), over mask.
+
+    rel_mean: mean(ours)/mean(ref) - 1; rel_mean_noise: its 1-σ noise, both sides
+    (ours from the spread of the runs' means, which keeps the precompute's
+    pixel-to-pixel correlation — its MS arrays are box-filtered — in the figure);
+    rel_rmse: RMS(ours - ref)/mean(ref); rel_noise_ref / rel_noise_ours: RMS of each
+    side's per-pixel standard error / mean(ref) (ours: sample variance over runs / N);
+    z_rms: RMS(ours - ref) over the combined per-pixel noise (≈ 1 when the
+    difference is all noise, > 1 with a bias).
+    """
+    runs = np.stack([r[mask] for r in runs])
+    N = runs.shape[0]
+    ours = runs.mean(axis=0)
+    r = ref[mask]
+    m = r.mean()
+    d = ours - r
+    var_ours = runs.var(axis=0, ddof=1) / N
+    var_ref = ref_err[mask] ** 2
+    n = int(mask.sum())
+    mean_noise_ours = runs.mean(axis=1).std(ddof=1) / np.sqrt(N)
+    mean_noise_ref = np.sqrt(var_ref.sum()) / n
+    return {
+        "pixels": n,
+        "mean_ref": float(m),
+        "mean_ours": float(ours.mean()),
+        "rel_mean": float(ours.mean() / m - 1.0),
+        "rel_mean_noise": float(np.hypot(mean_noise_ours, mean_noise_ref) / m),
+        "rel_rmse": float(np.sqrt((d ** 2).mean()) / m),
+        "rel_noise_ref": float(np.sqrt(var_ref.mean()) / m),
+        "rel_noise_ours": float(np.sqrt(var_ours.mean()) / m),
+        "rel_noise_one_run": float(np.sqrt(var_ours.mean() * N) / m),
+        "z_rms": float(np.sqrt((d ** 2).mean() / max(var_ref.mean() + var_ours.mean(), 1e-300))),
+    }
+
+
+def format_stats(name: str, s: dict) -> str:
+    return (f"{name:>8}: mean ref {s['mean_ref']:.4g} ours {s['mean_ours']:.4g} "
+            f"({s['rel_mean']:+.2%} ± {s['rel_mean_noise']:.2%}); rel RMSE {s['rel_rmse']:.2%} "
+            f"vs noise ref {s['rel_noise_ref']:.2%} ours {s['rel_noise_ours']:.2%} "
+            f"(one run {s['rel_noise_one_run']:.2%}) "
+            f"(z_rms {s['z_rms']:.2f}, {s['pixels']} px)")
+
+
+def run_comparison(scene, sigma_t: float, g: float, albedo: float, *, spp: int, n_runs: int = 2,
+                   k_max: int = 32, backend: str = "numpy", seed: int = 1000, config: dict | None = None,
+                   log=print) -> dict:
+    """Render Mitsuba's per-order reference live and precompute n_runs times, then
+    compare every term. Returns {term: term_stats dict} and logs one line per term
+    with the wall times. config: extra PrecomputeConfig fields (choose sigma_max and
+    g_range so that sigma_t and g sit on grid nodes)."""
+    import time
+    from cloud_inverse.core.precompute import PrecomputeConfig, precompute
+    from . import mitsuba_ref as mr
+    t = time.perf_counter()
+    runs = [precompute(scene, PrecomputeConfig(seed=s, k_max=k_max, **(config or {})), backend=backend)
+            for s in range(n_runs)]
+    t_pre = (time.perf_counter() - t) / n_runs
+    ours = [model_order_images(p, sigma_t, g, albedo) for p in runs]
+    t = time.perf_counter()
+    tau = mr.transmittance(scene, sigma_t, spp=4 * spp, seed=seed + 7919)
+    ref = {"tau": (tau, np.sqrt(np.maximum(tau * (1 - tau), 0.0) / (4 * spp)))}
+    ref.update(mr.order_images(scene, sigma_t, albedo, g, orders=[1, 2, 3, 4, (5, k_max), (1, k_max)],
+                               spp=spp, seed=seed))
+    t_mi = time.perf_counter() - t
+    mask = runs[0].mask()
+    log(f"scene {scene.volume.name} {scene.volume.shape} at {scene.camera.width}×{scene.camera.height}, "
+        f"σ_t={sigma_t} g={g} β={albedo}; Mitsuba {spp} spp in {t_mi:.0f} s; precompute "
+        f"({backend}, {runs[0].meta['effective_spp']} spp, ms_scale {runs[0].meta['config']['ms_scale']}) "
+        f"{t_pre:.1f} s per run × {n_runs}; {int(mask.sum())} cloud px")
+    out = {}
+    for rk, ok in [("tau", "tau"), (1, 1), (2, 2), (3, 3), (4, 4), ((5, k_max), "tail"), ((1, k_max), "sun")]:
+        out[ok] = term_stats(ref[rk][0], ref[rk][1], [o[ok] for o in ours], mask)
+        log(format_stats(str(ok), out[ok]))
+    return out

@@ -207,12 +207,15 @@ class OpenCLBackend:
         cl = self.cl
         sigma = np.asarray(sigma, np.float64).reshape(-1)
         S = sigma.size
-        (bd, bs, bm), grid = self._volumes(density, sun_depth)
-        R, bray = self._rays(origins, dirs, t0, t1)
-        out = {"t_c": np.zeros(R, np.float32), "depth": np.zeros(R, np.float32),
+        if not step > 0:
+            raise CloudInverseError(f"march step must be > 0 BU, got {step}")
+        R = int(np.asarray(origins).reshape(-1, 3).shape[0])
+        out = {"t_c": np.asarray(t1, np.float32).reshape(R).copy(), "depth": np.zeros(R, np.float32),
                "single": np.zeros((S, R), np.float32), "ambient": np.zeros((S, R), np.float32)}
         if R == 0:
             return out
+        (bd, bs, bm), grid = self._volumes(density, sun_depth)
+        R, bray = self._rays(origins, dirs, t0, t1)
         mf = cl.mem_flags
         bo = {k: cl.Buffer(self.ctx, mf.WRITE_ONLY, size=v.nbytes) for k, v in out.items()}
         bsig = self._const(sigma)
@@ -273,6 +276,8 @@ class OpenCLBackend:
             w2i = np.linalg.inv(i2w)
         if step is None:
             step = 1.0 / float(np.mean(np.linalg.norm(dirs, axis=1)))
+        if not step > 0:
+            raise CloudInverseError(f"march step must be > 0 BU, got {step}")
         to_sun = np.asarray(to_sun, np.float64).reshape(3)
         to_sun = to_sun / np.linalg.norm(to_sun)
 

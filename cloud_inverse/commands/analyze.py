@@ -47,7 +47,7 @@ def run(args) -> int:
     from ..core.photo import analyze_photo
     from ..core.sky_region import RegionSpec
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     if args.horizon is not None and len(args.horizon) not in (1, 4):
         raise CloudInverseError("--horizon takes one value (a row) or four (x0 y0 x1 y1)")
     if args.levels < 2 or args.levels > 65536:
@@ -69,13 +69,17 @@ def run(args) -> int:
     mask8 = a.mask_full().astype(np.uint8) * 255
     sky8 = a.sky_full_srgb8()
     # fast PNG settings: these are large and read back by tools, not archived
-    params = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
+    # (adaptive filtering, the default, costs 3× more here than the SUB filter)
+    params = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE,
+              cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
     if not cv2.imwrite(str(out / "mask.png"), mask8, params):
         raise CloudInverseError(f"cannot write {out / 'mask.png'}")
     if not cv2.imwrite(str(out / "sky.png"), cv2.cvtColor(sky8, cv2.COLOR_RGB2BGR), params):
         raise CloudInverseError(f"cannot write {out / 'sky.png'}")
     a.timings["write_s"] = time.perf_counter() - t
     a.timings["command_s"] = time.perf_counter() - t0
+    # CPU seconds of this process (all threads): on a busy machine wall time says little
+    a.timings["command_cpu_s"] = time.process_time() - c0
     report = a.report()
     report["files"] = {"mask": str(out / "mask.png"), "sky": str(out / "sky.png"),
                        "analysis": str(out / "analysis.json")}

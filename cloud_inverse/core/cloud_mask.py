@@ -26,19 +26,18 @@ HUE_SKY = (175.0, 300.0)               # degrees: cyan-blue through violet
 
 def hue_chroma(linear: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """HSV hue (degrees, 0..360), chroma (max − min, 0..1) and saturation (0..1) of the
-    display (sRGB) values. linear (..., 3) → three arrays (...,).
-    """
-    s = linear_to_srgb(linear)
-    r, g, b = s[..., 0], s[..., 1], s[..., 2]
-    mx = np.maximum(np.maximum(r, g), b)
-    mn = np.minimum(np.minimum(r, g), b)
-    c = mx - mn
-    sat = np.where(mx > 1e-6, c / np.maximum(mx, 1e-6), 0.0)
-    safe = np.where(c > 1e-6, c, 1.0)
-    h = np.where(mx == r, ((g - b) / safe) % 6.0,
-                 np.where(mx == g, (b - r) / safe + 2.0, (r - g) / safe + 4.0)) * 60.0
-    h = np.where(c > 1e-6, h, 0.0)
-    return h.astype(np.float32), c.astype(np.float32), sat.astype(np.float32)
+    display (sRGB) values. linear (H, W, 3) → three (H, W) float32 arrays.
+
+    Computed on the 8-bit display codes (what the photograph holds; hue to 1.4°)."""
+    from .photo import linear_to_srgb8
+
+    s8 = linear_to_srgb8(linear)
+    hsv = cv2.cvtColor(np.ascontiguousarray(s8.reshape(-1, 1, 3) if s8.ndim != 3 else s8), cv2.COLOR_RGB2HSV_FULL)
+    hsv = hsv.reshape(s8.shape)
+    hue = hsv[..., 0].astype(np.float32) * (360.0 / 256.0)
+    sat = hsv[..., 1].astype(np.float32) / 255.0
+    chroma = sat * (hsv[..., 2].astype(np.float32) / 255.0)
+    return hue, chroma, sat
 
 
 def otsu_threshold(values: np.ndarray, bins: int = 256, lo: float = 0.0, hi: float = 1.0) -> float:
@@ -67,13 +66,21 @@ def classify(linear: np.ndarray, region: np.ndarray) -> tuple[np.ndarray, np.nda
     Returns (cloud (H, W) bool, sky (H, W) bool, info with the threshold used);
     cloud | sky == region, cloud & sky is empty.
     """
+    cloud, sky, _, info = classify_with_clear(linear, region)
+    return cloud, sky, info
+
+
+def classify_with_clear(linear: np.ndarray, region: np.ndarray):
+    """classify, plus the confidently clear part of the sky (see ``clear_sky``):
+    (cloud, sky, clear, info), the masks (H, W) bool."""
     hue, chroma, sat = hue_chroma(linear)
     cand = region & (hue >= HUE_SKY[0]) & (hue <= HUE_SKY[1]) & (sat >= SAT_FLOOR)
     thr = chroma_threshold(np.where(cand, chroma, 0.0), cand)
     sky = cand & (chroma >= thr)
     cloud = region & ~sky
     info = {"chroma_threshold_range": [round(float(thr[region].min()), 4), round(float(thr[region].max()), 4)]}
-    return cloud, sky, info
+    clear = sky & (chroma >= chroma_threshold(np.where(sky, chroma, 0.0), sky, fraction=CLEAR_FRACTION))
+    return cloud, sky, clear, info
 
 
 def clear_sky(linear: np.ndarray, sky: np.ndarray) -> np.ndarray:

@@ -30,6 +30,7 @@ from .errors import CloudInverseError  # noqa: E402
 WORK_MAX_SIDE = 1024   # working resolution: longest side, pixels
 MIN_SIDE = 16          # smaller photos are refused: nothing to classify
 MAX_PIXELS = 200_000_000  # refused above this (decoded float copies would not fit)
+BLOCK_MEAN_PIXELS = 16_000_000  # above this, integer photos are reduced strip by strip
 
 _MAGIC = (
     (b"\xff\xd8\xff", "jpeg"),
@@ -152,21 +153,22 @@ def _to_float(img: np.ndarray) -> tuple[np.ndarray, str]:
 
 def _block_mean_linear(img: np.ndarray, k: int) -> tuple[np.ndarray, str]:
     """Integer sRGB image (H, W, 3) → linear float32 (ceil(H/k), ceil(W/k), 3), each
-    output pixel the mean of a k×k block in linear light (edge blocks partial)."""
+    output pixel the mean of a k×k block in linear light, strip by strip (the last
+    row/column of blocks is padded by repeating the edge)."""
     h, w, c = img.shape
     bits = 8 if img.dtype == np.uint8 else 16
     lut = srgb_to_linear(np.arange(1 << bits, dtype=np.float32) / float((1 << bits) - 1))
     hk, wk = -(-h // k), -(-w // k)
     out = np.empty((hk, wk, c), np.float32)
     strip = max(1, 256 // k)                  # output rows per strip
-    cols = np.minimum(np.arange(wk) * k, w)
-    counts_x = np.minimum((np.arange(wk) + 1) * k, w) - cols
     for r0 in range(0, hk, strip):
         r1 = min(hk, r0 + strip)
         rows = lut[img[r0 * k: min(h, r1 * k)]]                       # (rows, W, c) linear
-        ry = np.minimum((np.arange(r0, r1) + 1) * k, h) - np.arange(r0, r1) * k
-        sums = np.add.reduceat(np.add.reduceat(rows, np.arange(0, rows.shape[0], k), axis=0), cols, axis=1)
-        out[r0:r1] = sums / (ry[:, None, None] * counts_x[None, :, None])
+        ph, pw = (r1 - r0) * k - rows.shape[0], wk * k - w
+        if ph or pw:
+            rows = np.pad(rows, ((0, ph), (0, pw), (0, 0)), mode="edge")
+        # INTER_AREA with an integer factor is the exact k×k box mean
+        out[r0:r1] = cv2.resize(rows, (wk, r1 - r0), interpolation=cv2.INTER_AREA)
     return out, f"sRGB ({bits}-bit, assumed)"
 
 
@@ -199,7 +201,7 @@ def photo_from_array(img: np.ndarray, max_side: int = WORK_MAX_SIDE, name: str =
         lin, space = srgb_to_linear(f), "sRGB (float, stated by caller)"
     else:
         k = int(max(h0, w0) // max_side)
-        if img.dtype in (np.uint8, np.uint16) and k >= 2:
+        if img.dtype in (np.uint8, np.uint16) and k >= 2 and h0 * w0 > BLOCK_MEAN_PIXELS:
             # a large photo: average k×k blocks in linear light strip by strip, so no
             # full-size float copy is ever made (an 8000×6000 one would take 576 MB)
             lin, space = _block_mean_linear(img, k)
@@ -445,7 +447,7 @@ def analyze_photo(photo, region: "RegionSpec | None" = None, n_levels: int = 64,
     """
     import time
 
-    from .cloud_mask import classify
+    from .cloud_mask import classify_with_clear
     from .poisson import laplace_fill
     from .sky_region import RegionSpec, find_sky_region
 
@@ -477,10 +479,11 @@ def analyze_photo(photo, region: "RegionSpec | None" = None, n_levels: int = 64,
         m = cv2.resize(m.astype(np.float32) / full, (w, h), interpolation=cv2.INTER_AREA) > 0.5
         cloud = m & ph.valid
         sky = sr.region & ~cloud
+        clear = sky
         region_mask = sr.region | cloud
         cls_info = {"source": "user cloud mask"}
     else:
-        cloud, sky, cls_info = classify(lin, sr.region)
+        cloud, sky, clear, cls_info = classify_with_clear(lin, sr.region)
         region_mask = sr.region
         cls_info["source"] = "chroma classifier"
     timings["classify_s"] = time.perf_counter() - t
@@ -506,8 +509,7 @@ def analyze_photo(photo, region: "RegionSpec | None" = None, n_levels: int = 64,
         sky_lin = np.broadcast_to(fallback, lin.shape).copy()
         fill_info = {"method": "uniform fallback (overcast)", "colour_linear": [round(float(v), 6) for v in fallback]}
     else:
-        from .cloud_mask import clear_sky
-        anchor = _reliable_sky(clear_sky(lin, sky) if cloud_mask is None else sky)
+        anchor = _reliable_sky(clear)
         sky_lin, finfo = laplace_fill(lin, ~anchor, tol=fill_tol, max_side=fill_max_side)
         fill_info = {"method": "Laplace fill, Jacobi-PCG coarse to fine", "boundary_pixels": int(anchor.sum()),
                      **finfo}

@@ -126,6 +126,7 @@ class OpenCLBackend:
         # device memory for the walk's per-ray sums: bounds the rays per launch
         self.walk_bytes = int(min(dev.global_mem_size // 8, 512 << 20)) if self.is_gpu else 96 << 20
         self.chunk_seconds = chunk_seconds
+        self.local_size = None  # work-group size; None: 64 on GPUs, 1 on CPUs (measured best on pocl)
         self._programs = {}
         self._vol_cache = None
         self._grid_t = np.dtype([(k, np.int32) for k in ("nx", "ny", "nz", "mx", "my", "mz")])
@@ -183,7 +184,7 @@ class OpenCLBackend:
         """Enqueue ``launch(r0, n, local)`` over [0, R) in chunks of at most ``cap`` rays
         that take ~chunk_seconds each, checking ``cancel`` between them."""
         r0, n = 0, max(1, int(first))
-        local = 64 if self.is_gpu else 1
+        local = self.local_size or (64 if self.is_gpu else 1)
         while r0 < R:
             if cancel is not None and cancel():
                 raise Cancelled("precompute cancelled")

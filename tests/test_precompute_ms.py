@@ -21,6 +21,7 @@ def sphere():
 
 
 def _walk(sc, geo, pix, sigma, g, n, seeds, **kw):
+    kw.setdefault("sun_mis", True)
     be = NumpyBackend()
     runs = [be.random_walk(geo.density, geo.sun_depth, geo.origins[pix], geo.dirs[pix], geo.t0[pix],
                            geo.t1[pix], sc.sun.to_sun, sigma, g, ORDERS, n, s,
@@ -31,10 +32,10 @@ def _walk(sc, geo, pix, sigma, g, n, seeds, **kw):
 PIX = [5 * 12 + 5, 4 * 12 + 6, 2 * 12 + 6]
 
 
-@pytest.mark.parametrize("gi,si", [(1, 2), (0, 1)])
-def test_orders_match_independent_analog_walk(sphere, gi, si):
+@pytest.mark.parametrize("gi,si,mis", [(1, 2, True), (3, 3, True), (0, 1, False)])
+def test_orders_match_independent_analog_walk(sphere, gi, si, mis):
     sc, geo = sphere
-    ours = _walk(sc, geo, PIX, SIGMA, G, 4000, seeds=range(4))[:, :, gi, si, :].mean(axis=-1)  # (seeds, K)
+    ours = _walk(sc, geo, PIX, SIGMA, G, 3000, seeds=range(4), sun_mis=mis)[:, :, gi, si, :].mean(axis=-1)  # (seeds, K)
     for j, k in enumerate(ORDERS):
         refs = [analog_sphere_walk(sc, p, SIGMA[si], G[gi], ORDERS, 12000, seed=10 + i)[k] for i, p in enumerate(PIX)]
         ref = np.mean([r[0] for r in refs])
@@ -117,7 +118,7 @@ def test_energy_furnace_all_orders_average_over_sun_directions():
         a = (geo.density, geo.sun_depth, geo.origins[pix], geo.dirs[pix], geo.t0[pix], geo.t1[pix])
         prim = be.march_primary(*a, 0.05, sigma)
         m, tail = be.random_walk(*a, sc.sun.to_sun, sigma, g, ORDERS, 300, j, k_max=16, tail_beta=[1.0],
-                                 linear=geo.index_to_world[:3, :3])
+                                 linear=geo.index_to_world[:3, :3], sun_mis=True)
         cos = geo.dirs_world[pix] @ -sc.sun.direction
         single = hg_phase(cos[None, :], g[:, None])[:, None, :] * prim["single"][None]
         acc = acc + single + m.sum(axis=0) + tail[0]

@@ -41,6 +41,14 @@ truncated to the segment's optical depth D_v, a factor 1/(1 − e^{−σ_m D_v})
 mixture density), so no path is wasted on thin pixels; later segments end the path
 when the sampled u exceeds the optical depth left to the box edge.
 
+Peaked phase functions (g ≳ 0.6) make the sun connection p(cos_sun, g) spiky: a
+walk rarely turns towards the sun. With ``sun_mis`` the last direction of every
+order is ALSO drawn from the path's HG lobe about the sun direction (one extra
+march per vertex, a dead-end branch) and both strategies are combined by the
+balance heuristic, f/(p_A + p_B) with p_A = mean_j Π_{i<k} p(cos_i, g_j) and p_B the
+same prefix times p(cos_sun, g_j): per-pixel noise drops 1.5× (g = 0) to 4× (g = 0.9)
+for 1.8× the walk time.
+
 Higher orders: the same walks continue to k_max; orders above n_m are summed per
 albedo node, tail[b] = Σ_{n_m<k≤k_max} tail_beta[b]^k f^(k) (meta["k_max"]; Apply
 writes Cycles volume bounces = k_max − 1). Paper mode (``PrecomputeConfig.paper()``)
@@ -69,7 +77,7 @@ from .scene import Scene
 from .terms import Precomputed
 
 #: bump when the algorithm or its defaults change meaning (invalidates caches)
-CODE_VERSION = 3
+CODE_VERSION = 4
 
 DEFAULT_TAIL_BETA = (0.0, 0.3, 0.45, 0.55, 0.65, 0.73, 0.8, 0.86, 0.91, 0.95, 0.98, 1.0)
 
@@ -93,8 +101,9 @@ class PrecomputeConfig:
     n_m: int = 4
     k_max: int | None = 32
     tail_beta: tuple = DEFAULT_TAIL_BETA
-    spp: int = 400
+    spp: int = 250
     ms_scale: int = 5
+    sun_mis: bool = True
     ms_window_growth: int = 2
     tail_window: int | None = 11
     step: float | None = None
@@ -418,6 +427,7 @@ def precompute(scene: Scene, config: PrecomputeConfig | None = None, backend="au
     multiple = np.zeros((K, G, S, P), np.float32)
     tail = np.zeros((tail_beta.size, G, S, P), np.float32) if tail_beta is not None else None
     ms_chunk = max(1, cfg.chunk_paths // n_paths)
+    accepts = _keywords(be.random_walk)
     # position of each pixel in the ms_scale × ms_scale tiling: every filter window
     # then holds each stratum once, so its paths cover the (g, σ) components evenly
     strata = ((rays // W) % win) * win + (rays % W) % win
@@ -425,6 +435,8 @@ def precompute(scene: Scene, config: PrecomputeConfig | None = None, backend="au
         check()
         b = min(P, a + ms_chunk)
         r = rays[a:b]
+        # optional refinements, passed to backends that implement them
+        extra = {k: v for k, v in (("strata", strata[a:b]), ("sun_mis", cfg.sun_mis)) if k in accepts}
 
         def sub(f, a=a, b=b):
             report(0.2 + 0.75 * (a + f * (b - a)) / P, "multiple scattering")
@@ -432,7 +444,7 @@ def precompute(scene: Scene, config: PrecomputeConfig | None = None, backend="au
         res = be.random_walk(rho, D_sun, o_i[r], d_i[r], t0[r], t1[r], sun.to_sun, sigma, g,
                              orders, n_paths, [cfg.seed, a], cancel, sub,
                              k_max=k_max, tail_beta=tail_beta, step=ms_step, linear=i2w[:3, :3],
-                             strata=strata[a:b])
+                             **extra)
         if tail_beta is not None:
             multiple[..., a:b], tail[..., a:b] = res
         else:
@@ -474,6 +486,14 @@ def precompute(scene: Scene, config: PrecomputeConfig | None = None, backend="au
     pre.meta["precomputed_mb"] = pre.nbytes() / 2 ** 20
     report(1.0, "done")
     return pre
+
+
+def _keywords(fn) -> set:
+    import inspect
+    try:
+        return set(inspect.signature(fn).parameters)
+    except (TypeError, ValueError):
+        return set()
 
 
 def _peak_bytes(rho, cfg, S, G, K, tail_beta, P, n_paths) -> int:

@@ -246,7 +246,7 @@ class NumpyBackend:
     # ------------------------------------------------------------------ kernel 2
     def random_walk(self, density, sun_depth, origins, dirs, t0, t1, to_sun, sigma, g, orders,
                     n_paths, seed, cancel=None, progress=None, *, k_max=None, tail_beta=None,
-                    step=None, linear=None, strata=None):
+                    step=None, linear=None, strata=None, sun_mis=False):
         """See backends/__init__.py; estimator in precompute.py.
 
         Extra keywords: k_max (highest order walked, default max(orders)); tail_beta
@@ -255,7 +255,10 @@ class NumpyBackend:
         map (None: index space is world up to a uniform scale, angles preserved);
         strata (R,) int: ray r's paths take the joint (g, σ) components
         strata[r]·N + 0..N-1 (mod G·M, plus one random offset), so rays averaged
-        together later cover the components evenly (None: a random start per ray).
+        together later cover the components evenly (None: a random start per ray);
+        sun_mis: also sample the last direction of every order from an HG lobe about
+        the sun and combine both strategies by the balance heuristic (cuts the
+        variance of peaked phase functions, g ≳ 0.6, at the cost of one more march).
         Returns multiple (K, G, S, R) float32, or (multiple, tail (B, G, S, R)) when
         tail_beta is given.
         """
@@ -330,59 +333,102 @@ class NumpyBackend:
             Dv = Dv_ray[ray]
             U = np.zeros(P)                            # Σ optical depth per unit σ
             log_vg = np.zeros((P, G))                  # log Π HG(cos_i, g_j), max-normalised
+            log_vg_prev = log_vg.copy()                # before the last direction
+            w_prev = w.copy()                          # direction arriving at x_{k-1}
+            cos_last = np.ones(P)                      # cos of the last sampled turn
+            log_q = np.zeros((P, M))
+            names = ("ray", "rate", "gs", "w", "pos", "U", "log_vg", "log_vg_prev", "w_prev",
+                     "cos_last", "d_idx", "seg_end", "Dv", "log_q")
+            st = dict(ray=ray, rate=rate, gs=gs, w=w, pos=pos, U=U, log_vg=log_vg,
+                      log_vg_prev=log_vg_prev, w_prev=w_prev, cos_last=cos_last, d_idx=d_idx,
+                      seg_end=seg_end, Dv=Dv, log_q=log_q)
+
+            def keep(mask):
+                for nm in names:
+                    st[nm] = st[nm][mask]
+
+            def add(k, ray_, gw, U_, Ds, log_q_):
+                Ua = U_[:, None]
+                lm = k * log_mix[None] - sig_mix[None] * Ua - log_q_              # (n, M)
+                lmm = lm.max(axis=1, keepdims=True)
+                log_mean = lmm + np.log(np.exp(lm - lmm).mean(axis=1, keepdims=True))
+                sw = np.exp(k * log_sig[None] - sigma[None] * (Ua + Ds[:, None]) - log_mean)
+                contrib = np.moveaxis(_per_ray(ray_, gw, sw, r) / N, 0, -1)        # (G, S, r)
+                if k in order_slot:
+                    multiple[order_slot[k], :, :, c0:c1] += contrib
+                elif tb is not None:
+                    tail[:, :, :, c0:c1] += (tb ** k)[:, None, None, None] * contrib
+
+            def sun_ds(x):
+                x = x.astype(np.float32)
+                return sun_g.sample(x[:, 0], x[:, 1], x[:, 2]).astype(np.float64)
+
             for k in range(1, k_top + 1):
                 if cancel is not None and cancel():
                     raise Cancelled("precompute cancelled")
-                if ray.size == 0:
+                if st["ray"].size == 0:
                     break
+                wanted = k >= 2 and (k in order_slot or (tb is not None and k > n_m))
+                if wanted and sun_mis:
+                    # strategy B for the last direction: a lobe about the sun direction
+                    n = st["ray"].size
+                    wb = rotate_dirs(np.broadcast_to(sun_w, (n, 3)), sample_hg_cos(st["gs"], rng.random(n)),
+                                     rng.random(n) * (2.0 * np.pi))
+                    ub = rng.exponential(1.0, n) / st["rate"]
+                    db = wb @ Ainv.T
+                    thb, hb = march_to_depth(rho_g, st["pos"], db, box_exit(st["pos"], db, shape), ub, h, cancel)
+                    if hb.any():
+                        xb = st["pos"][hb] + thb[hb, None] * db[hb]
+                        vprev = np.exp(st["log_vg_prev"][hb])
+                        hg_turn = hg_phase(np.einsum("ij,ij->i", st["w_prev"][hb], wb[hb])[:, None], g[None])
+                        hg_sun = hg_phase((wb[hb] @ sun_w)[:, None], g[None])
+                        pa = (vprev * hg_turn).mean(axis=1, keepdims=True)
+                        pb = (vprev * hg_sun).mean(axis=1, keepdims=True)
+                        add(k, st["ray"][hb], vprev * hg_turn * hg_sun / (pa + pb),
+                            st["U"][hb] + ub[hb], sun_ds(xb), st["log_q"][hb])
                 if k == 1:
-                    q = -np.expm1(-rate * Dv)
-                    u = -np.log1p(-rng.random(ray.size) * q) / np.where(rate > 0, rate, 1.0)
-                    u = np.minimum(u, Dv * (1 - 1e-6))
-                    ok = Dv > 0
+                    rate_, Dv_ = st["rate"], st["Dv"]
+                    q = -np.expm1(-rate_ * Dv_)
+                    u = -np.log1p(-rng.random(rate_.size) * q) / np.where(rate_ > 0, rate_, 1.0)
+                    u = np.minimum(u, Dv_ * (1 - 1e-6))
+                    ok = Dv_ > 0
                     if not ok.all():
-                        ray, rate, gs, w, pos, U, log_vg, d_idx, seg_end, Dv, u = (
-                            a[ok] for a in (ray, rate, gs, w, pos, U, log_vg, d_idx, seg_end, Dv, u))
-                    log_q = np.log(-np.expm1(-sig_mix[None] * Dv[:, None]))   # (n, M)
+                        keep(ok)
+                        u = u[ok]
+                    st["log_q"] = np.log(-np.expm1(-sig_mix[None] * st["Dv"][:, None]))   # (n, M)
                 else:
-                    u = rng.exponential(1.0, ray.size) / rate
-                if k > 1:
-                    d_idx = w @ Ainv.T
-                    seg_end = box_exit(pos, d_idx, shape)
-                th, hit = march_to_depth(rho_g, pos, d_idx, seg_end, u, h, cancel)
+                    u = rng.exponential(1.0, st["ray"].size) / st["rate"]
+                    st["d_idx"] = st["w"] @ Ainv.T
+                    st["seg_end"] = box_exit(st["pos"], st["d_idx"], shape)
+                th, hit = march_to_depth(rho_g, st["pos"], st["d_idx"], st["seg_end"], u, h, cancel)
                 if not hit.all():                      # escaped paths leave for good
-                    ray, rate, gs, w, pos, U, log_vg, d_idx, th, u, log_q = (
-                        a[hit] for a in (ray, rate, gs, w, pos, U, log_vg, d_idx, th, u, log_q))
-                if ray.size == 0:
+                    keep(hit)
+                    th, u = th[hit], u[hit]
+                if st["ray"].size == 0:
                     break
-                pos = pos + th[:, None] * d_idx
-                U = U + u
-                if k >= 2 and (k in order_slot or (tb is not None and k > n_m)):
-                    # sun connection at x_k: phase × transmittance, per node
-                    p = pos.astype(np.float32)
-                    Ds = sun_g.sample(p[:, 0], p[:, 1], p[:, 2]).astype(np.float64)
-                    cos_sun = w @ sun_w                    # dot(sun direction, -w_in)
-                    vg = np.exp(log_vg)
-                    gw = vg / vg.mean(axis=1, keepdims=True) * hg_phase(cos_sun[:, None], g[None])
-                    Ua = U[:, None]
-                    lm = k * log_mix[None] - sig_mix[None] * Ua - log_q     # (n, M)
-                    lmm = lm.max(axis=1, keepdims=True)
-                    log_mean = lmm + np.log(np.exp(lm - lmm).mean(axis=1, keepdims=True))
-                    sw = np.exp(k * log_sig[None] - sigma[None] * (Ua + Ds[:, None]) - log_mean)
-                    contrib = np.moveaxis(_per_ray(ray, gw, sw, r) / N, 0, -1)   # (G, S, r)
-                    if k in order_slot:
-                        multiple[order_slot[k], :, :, c0:c1] += contrib
-                    elif tb is not None:
-                        tail[:, :, :, c0:c1] += (tb ** k)[:, None, None, None] * contrib
+                st["pos"] = st["pos"] + th[:, None] * st["d_idx"]
+                st["U"] = st["U"] + u
+                if wanted:
+                    # strategy A: sun connection at the walk's own vertex x_k
+                    vprev = np.exp(st["log_vg_prev"])
+                    hg_turn = hg_phase(st["cos_last"][:, None], g[None])
+                    hg_sun = hg_phase((st["w"] @ sun_w)[:, None], g[None])   # dot(sun dir, -w_in)
+                    den = (vprev * hg_turn).mean(axis=1, keepdims=True)
+                    if sun_mis:
+                        den = den + (vprev * hg_sun).mean(axis=1, keepdims=True)
+                    add(k, st["ray"], vprev * hg_turn * hg_sun / den, st["U"], sun_ds(st["pos"]), st["log_q"])
                 if k == k_top:
                     break
                 # scatter: the path's own HG lobe about the walk direction
-                n = ray.size
-                cos_t = sample_hg_cos(gs, rng.random(n))
-                w = rotate_dirs(w, cos_t, rng.random(n) * (2.0 * np.pi))
+                n = st["ray"].size
+                cos_t = sample_hg_cos(st["gs"], rng.random(n))
+                st["w_prev"] = st["w"]
+                st["w"] = rotate_dirs(st["w"], cos_t, rng.random(n) * (2.0 * np.pi))
+                st["cos_last"] = cos_t
+                st["log_vg_prev"] = st["log_vg"]
                 denom = 1.0 + g * g - 2.0 * g * cos_t[:, None]
-                log_vg = log_vg + (log_hg_norm - 1.5 * np.log(denom))
-                log_vg -= log_vg.max(axis=1, keepdims=True)  # ratios only: keep it in range
+                lv = st["log_vg"] + (log_hg_norm - 1.5 * np.log(denom))
+                st["log_vg"] = lv - lv.max(axis=1, keepdims=True)   # ratios only: keep in range
             if progress is not None:
                 progress(c1 / R)
         return multiple if tb is None else (multiple, tail)

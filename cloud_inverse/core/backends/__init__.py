@@ -32,6 +32,15 @@ random_walk(density, sun_depth, origins, dirs, t0, t1, to_sun, sigma, g, orders,
       step       BU step of the optical-depth → distance inversion (default 1 voxel)
       linear     (3, 3) index→world linear map, so that phase angles are measured in
                  world space (None: index space is world up to a uniform scale)
+      strata     (R,) int, optional: ray r's paths take the joint (g, σ) sampling
+                 components strata[r]·N + 0..N−1 (mod G·M, one random offset), so
+                 the rays of one MS filter window cover the components evenly
+      sun_mis    bool, optional: also draw the last direction of every order from
+                 the path's HG lobe about the sun, combined by the balance heuristic
+                 (precompute.py); the precompute passes these two only to backends
+                 whose random_walk accepts them (both estimators are unbiased)
+    The first vertex is drawn on the view segment (truncated exponential), see
+    precompute.py.
     seed may be an int or a sequence of ints (numpy SeedSequence entropy).
     progress(fraction) with fraction in [0, 1] of this call's rays.
 """

@@ -45,8 +45,18 @@ def run_in_fresh_blender(code: str, env: dict | None = None, timeout: float = 60
         sys.path.insert(0, {str(REPO)!r})
         def report(d):
             print({RESULT_TAG!r} + json.dumps(d), flush=True)
+        def _finish():
+            # The bpy 4.2 MODULE segfaults at interpreter exit once a Python class with
+            # methods has been registered (an Operator or Panel still registered, or any
+            # PropertyGroup with a method, even unregistered); 5.x exits cleanly.
+            # The work is done and reported: skip that teardown.
+            import os, sys
+            bpy = sys.modules.get("bpy")
+            if bpy is not None and not bpy.app.binary_path and bpy.app.version < (4, 3, 0):
+                sys.stdout.flush(); sys.stderr.flush()
+                os._exit(0)
     """)
-    full = prelude + textwrap.dedent(code)
+    full = prelude + textwrap.dedent(code) + "\n_finish()\n"
     e = dict(os.environ)
     e.pop("PYTHONSTARTUP", None)
     if env:

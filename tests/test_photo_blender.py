@@ -62,6 +62,25 @@ def test_exr_is_read_through_blender(bpy_scene, tmp_path):
     rgb, alpha, note = images.image_to_linear(img)
     assert note.startswith("linear")
     assert np.allclose(rgb, data, rtol=2e-3, atol=1e-4)          # half float at worst
+    # the core's loader reads Blender's EXR too (its own reader when OpenCV has no OpenEXR)
+    from cloud_inverse.core.errors import CloudInverseError
+    from cloud_inverse.core.photo import load_photo
+    try:
+        core = load_photo(path)
+    except CloudInverseError as e:   # a codec the built-in reader lacks: said in one line
+        assert "Blender" in str(e) and "\n" not in str(e)
+    else:
+        assert np.allclose(core.linear, rgb, rtol=1e-6, atol=1e-7)
+    # Blender's default EXR codec (ZIP), half and full float, read by the core exactly
+    settings = bpy_scene.render.image_settings
+    settings.file_format = "OPEN_EXR"
+    settings.exr_codec = "ZIP"
+    for depth, tol in (("16", 2e-3), ("32", 0.0)):
+        settings.color_depth = depth
+        zpath = tmp_path / f"zip{depth}.exr"
+        src.save_render(str(zpath), scene=bpy_scene)
+        core = load_photo(zpath)
+        assert np.allclose(core.linear, data, rtol=tol, atol=1e-7 if tol == 0 else 1e-4)
 
 
 def test_analysis_results_become_editable_images(bpy_scene):

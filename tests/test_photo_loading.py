@@ -59,45 +59,72 @@ def test_16bit_png(tmp_path):
     assert photo.full_srgb.dtype == np.uint8 and np.array_equal(photo.full_srgb, (img >> 8).astype(np.uint8))
 
 
-def _minimal_exr(img: np.ndarray) -> bytes:
-    """A valid uncompressed scanline OpenEXR file (FLOAT channels B, G, R) built by hand,
-    so the test does not depend on an EXR writer being installed."""
+def _minimal_exr(img: np.ndarray, compression: int = 0, half: bool = False) -> bytes:
+    """A valid scanline OpenEXR file (channels B, G, R) built by hand, uncompressed (0)
+    or ZIP (3, 16 lines per chunk), FLOAT or HALF, so the test needs no EXR writer."""
+    import zlib
+
     h, w, _ = img.shape
+    ptype, dt = (1, "<f2") if half else (2, "<f4")
 
     def attr(name, typ, data):
         return name.encode() + b"\0" + typ.encode() + b"\0" + struct.pack("<i", len(data)) + data
 
-    chl = b"".join(c.encode() + b"\0" + struct.pack("<iB3xii", 2, 0, 1, 1) for c in "BGR") + b"\0"
+    chl = b"".join(c.encode() + b"\0" + struct.pack("<iB3xii", ptype, 0, 1, 1) for c in "BGR") + b"\0"
     box = struct.pack("<iiii", 0, 0, w - 1, h - 1)
     header = b"v/1\x01" + struct.pack("<i", 2)
-    header += attr("channels", "chlist", chl) + attr("compression", "compression", b"\0")
+    header += attr("channels", "chlist", chl) + attr("compression", "compression", bytes([compression]))
     header += attr("dataWindow", "box2i", box) + attr("displayWindow", "box2i", box)
     header += attr("lineOrder", "lineOrder", b"\0") + attr("pixelAspectRatio", "float", struct.pack("<f", 1))
     header += attr("screenWindowCenter", "v2f", struct.pack("<ff", 0, 0))
     header += attr("screenWindowWidth", "float", struct.pack("<f", 1)) + b"\0"
-    line = 8 + 3 * 4 * w
-    start = len(header) + 8 * h
-    table = b"".join(struct.pack("<Q", start + y * line) for y in range(h))
-    body = b""
-    for y in range(h):
-        px = b"".join(img[y, :, c].astype("<f4").tobytes() for c in (2, 1, 0))
-        body += struct.pack("<ii", y, len(px)) + px
-    return header + table + body
+    lines = 16 if compression == 3 else 1
+    chunks = []
+    for y0 in range(0, h, lines):
+        raw = b"".join(img[y, :, c].astype(dt).tobytes() for y in range(y0, min(h, y0 + lines)) for c in (2, 1, 0))
+        if compression == 3:
+            b_ = np.frombuffer(raw, np.uint8)
+            t = np.concatenate([b_[0::2], b_[1::2]]).astype(np.int64)
+            d = t.copy()
+            d[1:] = (t[1:] - t[:-1] + 128) % 256
+            packed = zlib.compress(d.astype(np.uint8).tobytes())
+            raw = packed if len(packed) < len(raw) else raw    # the format's rule
+        chunks.append(struct.pack("<ii", y0, len(raw)) + raw)
+    start = len(header) + 8 * len(chunks)
+    table, off = b"", start
+    for c in chunks:
+        table += struct.pack("<Q", off)
+        off += len(c)
+    return header + table + b"".join(chunks)
 
 
-def test_float_exr_is_read_as_linear_or_refused_clearly(tmp_path):
-    rng = np.random.default_rng(2)
-    img = (rng.random((36, 48, 3)) * 3).astype(np.float32)   # HDR values above 1 allowed
+@pytest.mark.parametrize("compression,half", [(0, False), (3, True), (3, False)])
+def test_float_exr_is_read_as_linear(tmp_path, compression, half):
+    y, x = np.mgrid[0:37, 0:48] / 48.0
+    img = np.stack([3 * x, 0.5 + y, 0.2 + x * y], -1).astype(np.float32)   # HDR values above 1 allowed
     path = tmp_path / "a.exr"
-    path.write_bytes(_minimal_exr(img))
-    try:
-        photo = ph.load_photo(path)
-    except CloudInverseError as e:
-        # this OpenCV build has no OpenEXR: the message must say so and what to do instead
-        assert "OpenEXR" in str(e) and "Blender" in str(e) and "\n" not in str(e)
-        return
+    data = _minimal_exr(img, compression, half)
+    if compression:
+        assert len(data) < 37 * 48 * 3 * (2 if half else 4)    # really compressed
+    path.write_bytes(data)
+    photo = ph.load_photo(path)
     assert photo.info["format"] == "exr" and photo.info["colour_space"].startswith("linear")
-    assert np.allclose(photo.linear, img, rtol=1e-3)
+    want = img.astype(np.float16).astype(np.float32) if half else img
+    assert np.allclose(photo.linear, want, rtol=1e-6, atol=1e-7)
+
+
+def test_unsupported_or_cut_exr_is_refused_in_one_line(tmp_path):
+    img = np.ones((20, 24, 3), np.float32)
+    data = bytearray(_minimal_exr(img, 0))
+    i = data.index(b"compression\0compression\0") + len(b"compression\0compression\0") + 4
+    data[i] = 4                                                 # claim PIZ
+    (tmp_path / "piz.exr").write_bytes(bytes(data))
+    with pytest.raises(CloudInverseError, match="PIZ is not supported.*Blender"):
+        ph.load_photo(tmp_path / "piz.exr")
+    full = _minimal_exr(img, 3)
+    (tmp_path / "cut.exr").write_bytes(full[: len(full) - 40])
+    with pytest.raises(CloudInverseError, match="truncated|wrong size|decompress"):
+        ph.load_photo(tmp_path / "cut.exr")
 
 
 def test_radiance_hdr(tmp_path):

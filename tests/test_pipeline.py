@@ -101,3 +101,22 @@ def test_reinhard_transfer_matches_target_statistics_on_cloud_pixels_only():
     assert np.allclose(lab_o.std(0), lab_t.std(0), rtol=1e-2)
     x = rng.random((50, 3)) * 0.8 + 0.05
     assert np.allclose(colour_transfer.lab_to_rgb(colour_transfer.rgb_to_lab(x)), x, atol=1e-9)
+
+
+def test_experiment_command_json(tmp_path):
+    """`experiment optimizers --json` on a tiny procedural case: one JSON line with
+    mean and std per optimiser, equal budgets (precompute through a temporary cache)."""
+    import json
+    import subprocess
+    import sys
+    pytest.importorskip("cloud_inverse.core.procedural")
+    from conftest import REPO
+    r = subprocess.run([sys.executable, "-m", "cloud_inverse", "experiment", "optimizers", "--runs", "2",
+                        "--grid", "32", "--width", "48", "--height", "36", "--spp", "8", "--generations", "3",
+                        "--optimizers", "ga,gd,cmaes,random", "--cache", str(tmp_path), "--json"],
+                       cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["budget"] == 20 + 3 * 19 and set(out["results"]) == {"ga", "gd", "cmaes", "random"}
+    for v in out["results"].values():
+        assert 0 <= v["mean"] <= 2 and v["std"] >= 0 and v["mean_evals"] <= out["budget"]

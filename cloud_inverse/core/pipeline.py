@@ -127,5 +127,7 @@ def estimate(pre: Precomputed, settings: EstimateSettings | None = None, analysi
     t3 = time.perf_counter()
     return Estimate(cands, res, {"setup_s": t1 - t0, "search_s": t2 - t1, "images_s": t3 - t2,
                                  "n_evals": res.n_evals, "n_iterations": res.n_iterations,
-                                 "ga_iteration_ms": 1000 * (t2 - t1) / max(res.n_iterations, 1)
-                                 if s.optimizer == "ga" else None})
+                                 # generations evaluated = the initial one + n_iterations
+                                 "ga_iteration_ms": 1000 * (t2 - t1) / (res.n_iterations + 1)
+                                 if s.optimizer == "ga" else None,
+                                 "objective_backend": obj.backend})

@@ -6,9 +6,16 @@ precompute's terms are compared order by order on a small procedural cloud.
 
 Statistics: for each term we compare the mean over cloud pixels (within 3%) and
 the per-pixel RMSE against the Monte Carlo noise of both sides, which we measure:
-Mitsuba's from the spread over its independent samples, the precompute's from two
-runs with different seeds. CI-sized by default; CLOUD_INVERSE_FULL_CHECKS=1 runs
-the issue's size (128³ grid is not needed for a smooth blob: 96³, 160×120).
+Mitsuba's from the spread over its independent samples, the precompute's from
+N_RUNS runs with different seeds. The CI case reads a stored 1024-spp Mitsuba
+reference (tests/reference/golden.py; rendered live at fewer samples when stale).
+CLOUD_INVERSE_FULL_CHECKS=1 adds the issue's size (blob 96³ at 160×120, both
+backends) and the Disney cloud, rendered live (minutes each).
+
+Mitsuba averages each pixel over its area, the precompute takes the pixel centre:
+on this smooth cloud that differs only at the silhouette (measured: single
+scattering -22% in the outer 2 px of the mask, -3% at 2-4 px, both gone when the
+precompute is supersampled 3×3), which the means and z_rms absorb.
 """
 from __future__ import annotations
 

@@ -90,6 +90,9 @@ def format_stats(name: str, s: dict) -> str:
             f"(z_rms {s['z_rms']:.2f}, {s['pixels']} px)")
 
 
+_REF_CACHE: dict = {}
+
+
 def run_comparison(scene, sigma_t: float, g: float, albedo: float, *, spp: int, n_runs: int = 2,
                    k_max: int = 32, backend: str = "numpy", seed: int = 1000, config: dict | None = None,
                    log=print) -> dict:
@@ -106,10 +109,16 @@ def run_comparison(scene, sigma_t: float, g: float, albedo: float, *, spp: int, 
     t_pre = (time.perf_counter() - t) / n_runs
     ours = [model_order_images(p, sigma_t, g, albedo) for p in runs]
     t = time.perf_counter()
-    tau = mr.transmittance(scene, sigma_t, spp=4 * spp, seed=seed + 7919)
-    ref = {"tau": (tau, np.sqrt(np.maximum(tau * (1 - tau), 0.0) / (4 * spp)))}
-    ref.update(mr.order_images(scene, sigma_t, albedo, g, orders=[1, 2, 3, 4, (5, k_max), (1, k_max)],
-                               spp=spp, seed=seed))
+    key = (scene.volume.content_hash(), scene.camera.camera_to_world.tobytes(), scene.camera.view_plane(),
+           scene.camera.width, scene.camera.height, scene.sun.direction.tobytes(),
+           sigma_t, g, albedo, spp, k_max, seed)
+    if key not in _REF_CACHE:  # one reference serves several backends in a session
+        tau = mr.transmittance(scene, sigma_t, spp=4 * spp, seed=seed + 7919)
+        ref = {"tau": (tau, np.sqrt(np.maximum(tau * (1 - tau), 0.0) / (4 * spp)))}
+        ref.update(mr.order_images(scene, sigma_t, albedo, g,
+                                   orders=[1, 2, 3, 4, (5, k_max), (1, k_max)], spp=spp, seed=seed))
+        _REF_CACHE[key] = ref
+    ref = _REF_CACHE[key]
     t_mi = time.perf_counter() - t
     mask = runs[0].mask()
     log(f"scene {scene.volume.name} {scene.volume.shape} at {scene.camera.width}×{scene.camera.height}, "

@@ -5,11 +5,18 @@
   concatenated into one 160-bit string.
 - n = 20 individuals, initialised with random bits.
 - Fitness 1/(O+1) (O after the per-channel κ_a linear search, done inside the objective).
-- Selection: roulette wheel (fitness-proportionate, Goldberg's SGA) on linearly scaled
-  fitness (Goldberg §3: the best expects ``c_mult`` = 2 copies, the mean 1, none
-  negative). Without scaling, 1/(O+1) ∈ [0.33, 1] gives almost no selection pressure.
+- Selection (the paper names none): binary tournament on fitness by default;
+  ``selection="roulette"`` is Goldberg's SGA roulette wheel on linearly scaled fitness
+  (the best expects ``c_mult`` = 2 copies, the mean 1, none negative; unscaled,
+  1/(O+1) ∈ [0.33, 1] gives almost no selection pressure).
+- The 32-bit strings are reflected Gray codes by default (``gray=False``: plain
+  binary): a one-bit mutation then moves a parameter to a neighbouring level
+  instead of across a Hamming cliff.
 - Two-point crossover with probability ``p_crossover``; bit-flip mutation with
-  probability ``p_mutation`` per bit (default 1/160, one flip per genome on average).
+  probability ``p_mutation`` per bit (default 0.05).
+- Defaults chosen on the synthetic-source experiment (160×120, 6 seeds, forced 100
+  generations): binary + scaled roulette + 1/160 mutation gave O = 0.19 ± 0.04 (20
+  seeds), 0.05 mutation 0.08 ± 0.03, Gray + tournament + 0.05 0.076 ± 0.012.
 - Elitism: the best individual is carried over unchanged (and not re-evaluated).
 - Stop: best O < eps_O, or the best unchanged for n_suc generations, or n_max
   generations (paper 0.5, 20, 100); ``force_n_max`` runs all n_max (paper §5.1).
@@ -31,11 +38,11 @@ _WEIGHTS = (2.0 ** np.arange(BITS - 1, -1, -1)) / (2.0 ** BITS - 1)
 class GASettings:
     n_individuals: int = 20
     p_crossover: float = 0.9
-    p_mutation: float = 1.0 / (BITS * N_PARAMS)
+    p_mutation: float = 0.05
     c_mult: float = 2.0
-    selection: str = "roulette"      # or "tournament" (size ``tournament``)
+    selection: str = "tournament"    # or "roulette" (Goldberg's, on scaled fitness)
     tournament: int = 2
-    gray: bool = False               # Gray-coded strings (no Hamming cliffs for bit mutation)
+    gray: bool = True                # Gray-coded strings (no Hamming cliffs for bit mutation)
     eps_O: float = 0.5
     n_suc: int = 20
     n_max: int = 100

@@ -397,7 +397,8 @@ def cloud_histogram(linear: np.ndarray, mask: np.ndarray, n_levels: int = 64) ->
 # ---------------------------------------------------------------------------------------
 # Analysis (paper §4.1): sky region → cloud mask → sky behind the clouds → c_in, h_usr
 
-OVERCAST_SKY_FRACTION = 0.02   # below this share of clear sky in the region: overcast
+OVERCAST_SKY_FRACTION = 0.05   # below this share of clear sky in the region: overcast
+# (shared photos: the overcast one has 1.8 %, the cloudy ones 22–63 %)
 MIN_CLOUD_SHARE = 0.002        # fewer cloud pixels than this share of the region (and < 4): clear sky
 CLIPPED = 0.999                # linear value treated as clipped (8-bit 255)
 

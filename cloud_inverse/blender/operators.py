@@ -41,24 +41,6 @@ def _prefs(context):
     return prefs.get(context)
 
 
-def image_to_array(img) -> tuple[np.ndarray, bool]:
-    """A bpy Image → ((H, W, C) float32 with row 0 at the top, is_linear)."""
-    if img is None:
-        raise CloudInverseError("no photograph chosen: pick an image in the Cloud Inverse panel")
-    try:
-        w, h = img.size
-        ch = img.channels
-    except Exception as e:  # pragma: no cover - broken datablock
-        raise CloudInverseError(f"photo '{img.name}' is unreadable: {e}") from None
-    if w == 0 or h == 0 or not img.has_data and not _try_load(img):
-        raise CloudInverseError(f"photo '{img.name}' could not be loaded (missing or unreadable file "
-                                f"{img.filepath or '(none)'})")
-    w, h = img.size
-    buf = np.empty(w * h * ch, np.float32)
-    img.pixels.foreach_get(buf)
-    return buf.reshape(h, w, ch)[::-1], bool(img.is_float)
-
-
 def _try_load(img) -> bool:
     try:
         img.reload()
@@ -70,26 +52,29 @@ def _try_load(img) -> bool:
 
 def photo_input(img):
     """What core.photo.analyze_photo accepts: the file on disk when there is one (full
-    fidelity, any format), else the image's pixels."""
+    fidelity), else the image as Blender decoded it (blender/images.py: EXR included)."""
     if img is None:
         raise CloudInverseError("no photograph chosen: pick an image in the Cloud Inverse panel")
     if img.source == "FILE" and img.packed_file is None and img.filepath:
         path = bpy.path.abspath(img.filepath, library=img.library)
-        if os.path.isfile(path):
+        if not os.path.isfile(path):
+            raise CloudInverseError(f"photo '{img.name}': file not found: {path}")
+        if not path.lower().endswith((".exr", ".hdr")):
             return path
-        raise CloudInverseError(f"photo '{img.name}': file not found: {path}")
-    arr, linear = image_to_array(img)
-    from ..core.photo import photo_from_array
-    return photo_from_array(arr[..., :4] if arr.shape[2] >= 3 else arr[..., 0], name=img.name,
-                            linear_input=linear)
+    if not img.has_data and not _try_load(img):
+        raise CloudInverseError(f"photo '{img.name}' could not be loaded (unreadable image)")
+    from . import images
+    return images.image_to_photo(img)
 
 
 def region_spec(s, photo_size=None):
     from ..core.sky_region import RegionSpec
     mask = None
     if s.mask is not None:
-        arr, _ = image_to_array(s.mask)
-        mask = arr[..., :3].mean(axis=2) if arr.shape[2] >= 3 else arr[..., 0]
+        from . import images
+        if not s.mask.has_data and not _try_load(s.mask):
+            raise CloudInverseError(f"sky mask '{s.mask.name}' could not be loaded")
+        mask = images.image_to_mask(s.mask).astype(np.float32)
     crop = horizon = None
     if photo_size is not None:
         h, w = photo_size

@@ -1,0 +1,161 @@
+"""Apply (SPEC §5): the Principled Volume mapping, and the check that makes the product
+worth anything — a Cycles render of an applied candidate reproduces the model's
+predicted image (core/model.compose_image from the precompute).
+
+Term by term this was checked on a 32³ sphere against an independent ray march
+(transmittance with β = 0, emission alone, single scattering with volume bounces 0: all
+within 1–2 %), then on the procedural cloud with orders 1..2, 1..4 and 1..8 (mean ratio
+Cycles / model 0.998–1.007). The CI case below is the 1..4 one.
+"""
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from blender_subprocess import needs_openvdb, run_bpy
+
+pytestmark = pytest.mark.blender
+
+MAPPING = """
+from cloud_inverse.blender import apply
+from cloud_inverse.core.params import Params
+sc = bpy.context.scene
+vol_ob = bpy.data.objects.new("Cloud", bpy.data.volumes.new("Cloud")); sc.collection.objects.link(vol_ob)
+sun_ob = bpy.data.objects.new("Sun", bpy.data.lights.new("Sun", "SUN")); sc.collection.objects.link(sun_ob)
+# a user material with their own nodes, a Surface shader and a note: kept, not destroyed
+mat = bpy.data.materials.new("UserCloud")
+if bpy.app.version < (5, 0, 0):
+    mat.use_nodes = True
+nt = mat.node_tree
+note = nt.nodes.new("ShaderNodeValue"); note.name = "My Value"; note.outputs[0].default_value = 7.0
+vol_ob.data.materials.append(mat)
+assert sc.world is None
+p = Params(L_in=4.5, g=0.35, sigma_t=2.5, beta=0.9, L_amb=0.2, kappa_a=(0.0, 0.0, 0.0), c_in=(1.0, 0.8, 0.6))
+bad = None
+try:
+    apply.apply_candidate(sc, None, sun_ob, p, 8)
+except Exception as e:
+    bad = str(e)
+untouched = sc.world is None and len(nt.nodes) == 3 - (bpy.app.version < (5, 0, 0) and 0)
+w = apply.apply_candidate(sc, vol_ob, sun_ob, p, 8, np.full((6, 8, 3), 0.3, np.float32))
+n_nodes = len(nt.nodes)
+w2 = apply.apply_candidate(sc, vol_ob, sun_ob, Params(L_in=1.0, kappa_a=(0.1, 0.2, 0.3)), 4, None)
+p2 = apply.read_applied(vol_ob, sun_ob)
+apply.apply_candidate(sc, vol_ob, sun_ob, p, 8, np.full((6, 8, 3), 0.3, np.float32))
+pv = next(n for n in nt.nodes if n.get("cloud_inverse") == "Principled Volume")
+inp = {s.identifier: s for s in pv.inputs}
+out_node = next(n for n in nt.nodes if n.bl_idname == "ShaderNodeOutputMaterial")
+es = inp["Emission Strength"].links[0].from_node
+chain = [es.operation, [l.from_node.bl_idname for s in es.inputs for l in s.links]]
+amb = next(n for n in nt.nodes if n.get("cloud_inverse") == "Ambient")
+wt = sc.world.node_tree
+bg = next(n for n in wt.nodes if n.get("cloud_inverse") == "Background")
+mix = bg.inputs["Color"].links[0].from_node
+fac = [s for s in mix.inputs if s.identifier == "Factor_Float"][0]
+emit({
+    "bad": bad, "untouched": untouched,
+    "density": inp["Density"].default_value, "color": list(inp["Color"].default_value),
+    "absorption": list(inp["Absorption Color"].default_value), "anisotropy": inp["Anisotropy"].default_value,
+    "emission_color": list(inp["Emission Color"].default_value), "density_attr": inp["Density Attribute"].default_value,
+    "chain": chain, "ambient": amb.inputs[1].default_value,
+    "attr": [n.attribute_name for n in nt.nodes if n.bl_idname == "ShaderNodeAttribute"],
+    "volume_linked": out_node.inputs["Volume"].links[0].from_node == pv,
+    "surface_links": len(out_node.inputs["Surface"].links),
+    "user_value_kept": "My Value" in nt.nodes and nt.nodes["My Value"].outputs[0].default_value == 7.0,
+    "same_nodes_on_reapply": len(nt.nodes) == n_nodes,
+    "sun": [sun_ob.data.energy, list(sun_ob.data.color), sun_ob.data.angle],
+    "world_is_camera_only": fac.links[0].from_socket.name == "Is Camera Ray",
+    "world_output": wt.nodes[[n.bl_idname for n in wt.nodes].index("ShaderNodeOutputWorld")].inputs["Surface"].links[0].from_node == bg,
+    "bounces": [sc.cycles.volume_bounces, sc.cycles.max_bounces], "engine": sc.render.engine,
+    "view": [sc.view_settings.view_transform, sc.view_settings.look, sc.view_settings.exposure, sc.view_settings.gamma],
+    "warnings": [w, w2], "reapplied": p2,
+})
+"""
+
+
+def test_principled_volume_mapping():
+    r = run_bpy(MAPPING)
+    assert r["bad"] and "Volume object" in r["bad"] and r["untouched"], "a bad target must write nothing"
+    assert r["density"] == pytest.approx(2.5)
+    assert r["color"][:3] == pytest.approx([0.9] * 3)
+    assert r["absorption"][:3] == [0.0, 0.0, 0.0]
+    assert r["anisotropy"] == pytest.approx(0.35)
+    assert r["emission_color"][:3] == pytest.approx([1.0, 0.8, 0.6])
+    assert r["density_attr"] == "density" and r["attr"] == ["density"]
+    # Emission Strength = (L_amb × density attribute) × Is Camera Ray
+    assert r["chain"][0] == "MULTIPLY" and sorted(r["chain"][1]) == ["ShaderNodeLightPath", "ShaderNodeMath"]
+    assert r["ambient"] == pytest.approx(0.2)
+    assert r["volume_linked"] and r["surface_links"] == 0
+    assert r["user_value_kept"] and r["same_nodes_on_reapply"]
+    assert r["sun"][0] == pytest.approx(4.5) and r["sun"][1] == pytest.approx([1.0, 0.8, 0.6]) and r["sun"][2] == 0.0
+    assert r["world_is_camera_only"] and r["world_output"]
+    assert r["bounces"][0] == 7 and r["bounces"][1] >= 7 and r["engine"] == "CYCLES"
+    assert r["view"] == ["Standard", "None", 0.0, 1.0]
+    assert r["warnings"][0] == [] and "not rendered" in r["warnings"][1][0]
+    assert r["reapplied"]["L_in"] == pytest.approx(1.0) and r["reapplied"]["sigma_t"] == pytest.approx(1.0)
+
+
+RENDER_VS_MODEL = """
+import cv2
+from cloud_inverse.core import procedural, precompute as pc, model, objective
+from cloud_inverse.core.params import Params
+from cloud_inverse.blender import scene_io, apply, render
+W, H, SPP, K = {W}, {H}, {spp}, {k_max}
+sc_core = procedural.default_scene(shape=(48, 30, 48), width=W, height=H, seed=0)
+# σ_t and g on grid nodes: the comparison is about the Blender mapping, not interpolation
+cfg = pc.PrecomputeConfig(n_sigma=3, sigma_max=3.0, n_g=3, g_range=(0.0, 0.8), n_m=min(K, 4),
+                          k_max=K if K > 4 else None, spp={pspp}, ms_scale=2, seed=1,
+                          tail_beta=(0.0, 0.5, 0.9, 1.0))
+pre = pc.precompute(sc_core, cfg, backend="auto")
+yy, xx = np.mgrid[0:H, 0:W]
+sky = np.stack([0.15 + 0.1 * xx / W, 0.25 + 0.05 * yy / H, 0.6 + 0 * xx], -1).astype(np.float32)
+p = Params(L_in=4.0, g=0.4, sigma_t=1.5, beta=0.9, L_amb=0.05, c_in=(1.0, 0.9, 0.8))
+pred = model.compose_image(pre, p, sky)
+obs = scene_io.build_scene(sc_core, TMP, density=None)
+apply.apply_candidate(bpy.context.scene, obs["volume"], obs["sun"], p, pre.k_max, sky)
+img, wall = render.render(samples=SPP, filter_size=0.01, seed=3)
+cyc = img[..., :3]
+m = pre.mask()
+def stats(a, b):
+    h1 = objective.histograms(np.moveaxis(a[m], -1, 0), 64)
+    h2 = objective.histograms(np.moveaxis(b[m], -1, 0), 64)
+    rmse = np.sqrt(np.mean((a[m] - b[m]) ** 2)) / np.sqrt(np.mean(b[m] ** 2))
+    return objective.objective(h1, h2), float(rmse)
+O_raw, rmse_raw = stats(cyc, pred)
+# a 3×3 box blur of BOTH images takes out most Monte Carlo noise (Cycles' and the
+# precompute's); a wrong mapping (a missing order, a factor, a colour) survives it
+O_blur, rmse_blur = stats(cv2.blur(cyc, (3, 3)), cv2.blur(pred, (3, 3)))
+emit({{"O_raw": O_raw, "rmse_raw": rmse_raw, "O_blur": O_blur, "rmse_blur": rmse_blur,
+      "ratio": float(cyc[m].mean() / pred[m].mean()), "pixels": int(m.sum()), "render_s": wall,
+      "bounces": bpy.context.scene.cycles.volume_bounces, "k_max": pre.k_max}})
+"""
+
+#: CI size: 96×72, Cycles 128 spp, orders 1..4. Here O is dominated by Monte Carlo
+#: noise, not by the mapping: ~1400 cloud pixels over ~15 occupied levels, per-pixel
+#: noise about half a display level (64 levels), gives O ≈ 0.2 even when the mean agrees
+#: to 1 % (measured: O 0.23 raw / 0.20 blurred, RMSE 6.3 % raw / 3.0 % blurred, mean
+#: ratio within 1 %). The CI limit on O is therefore a gross check only; the O ≤ 0.05
+#: check runs at a size where noise is small (test_cycles_reproduces_model_full).
+CI_CASE = dict(W=96, H=72, spp=128, k_max=4, pspp=1024)
+CI_O_LIMIT = 0.25
+
+
+@needs_openvdb
+def test_cycles_reproduces_model():
+    r = run_bpy(RENDER_VS_MODEL.format(**CI_CASE))
+    print(r)
+    assert r["bounces"] == r["k_max"] - 1
+    assert 0.97 <= r["ratio"] <= 1.03, r
+    assert r["rmse_blur"] <= 0.05, r
+    assert r["O_blur"] <= CI_O_LIMIT, r
+
+
+@needs_openvdb
+@pytest.mark.skipif(not os.environ.get("CLOUD_INVERSE_FULL_CHECK"),
+                    reason="several minutes on 2 cores: set CLOUD_INVERSE_FULL_CHECK=1")
+def test_cycles_reproduces_model_full():
+    r = run_bpy(RENDER_VS_MODEL.format(W=240, H=180, spp=256, k_max=8, pspp=2048), timeout=3000)
+    print(r)
+    assert r["rmse_raw"] <= 0.05, r
+    assert r["O_blur"] <= 0.05, r

@@ -5,7 +5,13 @@ one does. Kernels live in ``kernels.cl`` beside this module. Work is enqueued in
 chunks of rays sized to take ~0.25 s each, so ``progress`` is reported and ``cancel``
 honoured between chunks. Random numbers are Philox4x32-10 keyed by the seed with
 counter (ray, path, vertex): results do not depend on the chunking or the device's
-work-group layout.
+work-group layout. The estimator, step lattice and keywords follow the NumPy
+reference (numpy_backend.py; estimator described in precompute.py) exactly, so the
+two agree to float rounding on the primary terms and within Monte Carlo noise on
+the walk.
+
+Memory: the volumes (density, sun depth, a uint8 macro-cell grid for empty-space
+skipping) plus ≤ 96 MB (CPU) / ≤ 512 MB (GPU) of per-ray sums per launch.
 """
 from __future__ import annotations
 

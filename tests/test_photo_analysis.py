@@ -158,6 +158,10 @@ def test_user_horizon_crop_and_masks_override_the_automatic_region():
     u = analyze_photo(img, cloud_mask=painted)
     assert not u.mask[:, :100].any() and u.classify_info["source"] == "user cloud mask"
     assert np.array_equal(u.mask[:, 110:], full.mask[:, 110:])
+    # a painted mask covering the whole region leaves no sky to fill from: uniform fallback
+    everything = analyze_photo(img, cloud_mask=np.full((240, 320), 255, np.uint8))
+    assert any("no clear sky" in w for w in everything.warnings)
+    assert np.allclose(everything.sky_linear, everything.sky_linear[0, 0])
     with pytest.raises(CloudInverseError, match="outside"):
         analyze_photo(img, region=RegionSpec(horizon=1000))
     with pytest.raises(CloudInverseError, match="no area"):

@@ -614,11 +614,14 @@ def analyze_photo(photo, region: "RegionSpec | None" = None, n_levels: int = 64,
             "cannot be analysed; pick a photo with clouds, or paint a cloud mask")
 
     t = time.perf_counter()
-    if overcast:
+    if overcast or not clear.any():
+        if not overcast:
+            warnings.append("no clear sky is left outside the painted cloud mask: the sky behind the clouds is a "
+                            "uniform fallback (the median colour of the sky region)")
         anchor = np.zeros_like(sky)
         fallback = np.median(lin[region_mask], axis=0).astype(np.float32)
         sky_lin = np.broadcast_to(fallback, lin.shape).copy()
-        fill_info = {"method": "uniform fallback (overcast)", "colour_linear": [round(float(v), 6) for v in fallback]}
+        fill_info = {"method": "uniform fallback (no clear sky)", "colour_linear": [round(float(v), 6) for v in fallback]}
     else:
         anchor = _reliable_sky(clear)
         sky_lin, finfo = laplace_fill(lin, ~anchor, tol=fill_tol, max_side=fill_max_side)

@@ -14,7 +14,6 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .colour import linear_to_srgb
 
 CHROMA_MIN, CHROMA_MAX = 0.05, 0.15   # bounds of the local chroma threshold (sRGB units)
 MIX_FRACTION = 0.55                    # sky if chroma ≥ this fraction of the local sky chroma

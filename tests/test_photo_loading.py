@@ -248,3 +248,16 @@ def test_histogram_levels_follow_display_levels():
     # R: display 0 → level 0, 0.26 → 1; G: 0.5 → 2, 0.74 → 2; B: 1.0 → 3 (clipped), 0.999 → 3
     assert np.allclose(h[0], [0.5, 0.5, 0, 0]) and np.allclose(h[1], [0, 0, 1, 0]) and np.allclose(h[2], [0, 0, 0, 1])
     assert np.array_equal(ph.cloud_histogram(lin, ~mask, 8), np.zeros((3, 8)))
+
+
+def test_16bit_tiff_and_lossless_webp(tmp_path):
+    rng = np.random.default_rng(5)
+    img16 = rng.integers(0, 65536, (30, 40, 3), dtype=np.uint16)
+    p = _write(tmp_path / "a.tif", img16)
+    photo = ph.load_photo(p)
+    assert photo.info["format"] == "tiff" and photo.info["dtype"] == "uint16"
+    assert np.allclose(photo.linear, srgb_to_linear(img16 / 65535.0), atol=1e-5)
+    img8 = synthetic_sky(40, 50)
+    w = _write(tmp_path / "a.webp", img8, (cv2.IMWRITE_WEBP_QUALITY, 101))   # > 100: lossless
+    photo = ph.load_photo(w)
+    assert photo.info["format"] == "webp" and np.array_equal(photo.full_srgb, img8)

@@ -253,3 +253,18 @@ def test_no_volume_and_two_volumes(scene, tmp_path):
     sio.add_volume_object(core.volume, tmp_path, scene, name="B")
     _expect_error(scene, lambda: sio.find_volume_object(scene), "2 Volume objects")
     assert sio.find_volume_object(scene, "B").name == "B"
+
+
+@needs_openvdb
+def test_frame_sequence_reads_the_current_frame(scene, tmp_path):
+    sio = _sio()
+    for f in (1, 2, 3):
+        vdb.write_vdb(cumulus((16 + 4 * f, 12, 16), seed=f), tmp_path / f"cloud_{f:04d}.vdb")
+    ob = sio.add_volume_from_file(tmp_path / "cloud_0001.vdb", scene, name="Seq")
+    ob.data.is_sequence = True
+    ob.data.frame_start, ob.data.frame_duration = 1, 3
+    for f in (3, 1, 2):
+        scene.frame_set(f)
+        got = sio.volume_from_object(ob, scene)
+        want = vdb.read_vdb(tmp_path / f"cloud_{f:04d}.vdb")
+        assert got.shape == want.shape and np.array_equal(got.density, want.density)

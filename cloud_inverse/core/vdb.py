@@ -94,8 +94,11 @@ def have_openvdb() -> bool:
 
 def _transform_matrix(transform) -> np.ndarray:
     """4×4 index→world matrix (column-vector convention) of a linear VDB transform."""
-    if not transform.isLinear:
-        raise CloudInverseError(f"VDB grid has a non-linear ({transform.typeName}) transform; "
+    # Properties in openvdb (nanobind); kept callable-safe for the older pyopenvdb.
+    linear, kind = transform.isLinear, transform.typeName
+    linear, kind = (linear() if callable(linear) else linear), (kind() if callable(kind) else kind)
+    if not linear:
+        raise CloudInverseError(f"VDB grid has a non-linear ({kind}) transform; "
                                 "only linear (affine) transforms are supported")
     o = np.array(transform.indexToWorld((0.0, 0.0, 0.0)), dtype=np.float64)
     m = np.eye(4)
@@ -210,7 +213,8 @@ def write_vdb(volume: Volume, path: str | os.PathLike, grid_name: str = "density
     g.copyFromArray(np.ascontiguousarray(volume.density, dtype=np.float32), tolerance=float(tolerance))
     g.transform = vdb.createLinearTransform(m.T.tolist())  # OpenVDB: row vectors, translation last row
     g.name = grid_name
-    g.gridClass = vdb.GridClass.FOG_VOLUME
+    grid_class = getattr(vdb, "GridClass", None)
+    g.gridClass = getattr(grid_class, "FOG_VOLUME", "fog volume")
     g.saveFloatAsHalf = bool(half_float)
     try:
         vdb.write(str(p), [g])

@@ -36,9 +36,9 @@ class PaddedGrid:
 
     def sample(self, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
         """Values at index coordinates (float32 arrays of equal shape) → float32."""
-        x = np.clip(x + 1.0, 0.0, self.hi[0], dtype=np.float32)
-        y = np.clip(y + 1.0, 0.0, self.hi[1], dtype=np.float32)
-        z = np.clip(z + 1.0, 0.0, self.hi[2], dtype=np.float32)
+        x = np.clip(x + np.float32(1.0), 0.0, self.hi[0], dtype=np.float32)
+        y = np.clip(y + np.float32(1.0), 0.0, self.hi[1], dtype=np.float32)
+        z = np.clip(z + np.float32(1.0), 0.0, self.hi[2], dtype=np.float32)
         i = x.astype(np.int64)
         j = y.astype(np.int64)
         k = z.astype(np.int64)
@@ -353,11 +353,28 @@ class NumpyBackend:
                 lmm = lm.max(axis=1, keepdims=True)
                 log_mean = lmm + np.log(np.exp(lm - lmm).mean(axis=1, keepdims=True))
                 sw = np.exp(k * log_sig[None] - sigma[None] * (Ua + Ds[:, None]) - log_mean)
-                contrib = np.moveaxis(_per_ray(ray_, gw, sw, r) / N, 0, -1)        # (G, S, r)
+                contrib = _per_ray(ray_, gw, sw, r)                               # (r, G, S)
                 if k in order_slot:
-                    multiple[order_slot[k], :, :, c0:c1] += contrib
+                    multiple[order_slot[k], :, :, c0:c1] += np.moveaxis(contrib / N, 0, -1)
                 elif tb is not None:
-                    tail[:, :, :, c0:c1] += (tb ** k)[:, None, None, None] * contrib
+                    # tail orders go through a small ring, folded into the albedo
+                    # nodes by one matrix product per RING orders (one pass, not B)
+                    ring[ring_k.__len__()] = contrib.reshape(r, -1)
+                    ring_k.append(k)
+                    if len(ring_k) == RING:
+                        flush()
+
+            RING = 8
+            if tb is not None:
+                ring = np.empty((RING, r, G * S), np.float32)
+                ring_k = []
+                tail_acc = np.zeros((tb.size, r * G * S), np.float32)
+
+                def flush():
+                    if ring_k:
+                        coef = (tb[:, None] ** np.array(ring_k)[None, :] / N).astype(np.float32)
+                        tail_acc[:] += coef @ ring[:len(ring_k)].reshape(len(ring_k), -1)
+                        ring_k.clear()
 
             def sun_ds(x):
                 x = x.astype(np.float32)
@@ -429,6 +446,9 @@ class NumpyBackend:
                 denom = 1.0 + g * g - 2.0 * g * cos_t[:, None]
                 lv = st["log_vg"] + (log_hg_norm - 1.5 * np.log(denom))
                 st["log_vg"] = lv - lv.max(axis=1, keepdims=True)   # ratios only: keep in range
+            if tb is not None:
+                flush()
+                tail[:, :, :, c0:c1] = tail_acc.reshape(tb.size, r, G, S).transpose(0, 2, 3, 1)
             if progress is not None:
                 progress(c1 / R)
         return multiple if tb is None else (multiple, tail)

@@ -1,6 +1,7 @@
 """Photographs: loading any image a user may bring, and the photo-side histogram.
 
-Loading goes through OpenCV. Colour spaces, stated once:
+Loading goes through OpenCV (and a built-in scanline OpenEXR reader where the OpenCV
+build has no OpenEXR, as the pip wheels here do not). Colour spaces, stated once:
 - 8- and 16-bit images (PNG, JPEG, TIFF, WebP, BMP …) are taken as sRGB-encoded
   (what cameras and the web write) and decoded to linear Rec.709 with the sRGB curve;
 - float images (OpenEXR, Radiance HDR, float TIFF) are taken as scene-linear Rec.709,

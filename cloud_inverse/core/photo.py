@@ -1,4 +1,5 @@
-"""Photographs: loading any image a user may bring, and the photo-side histogram.
+"""Photographs: loading any image a user may bring, and its analysis (paper §4.1: cloud
+mask, sky behind the clouds, c_in, the histogram h_usr) in ``analyze_photo``.
 
 Loading goes through OpenCV (and a built-in scanline OpenEXR reader where the OpenCV
 build has no OpenEXR, as the pip wheels here do not). Colour spaces, stated once:

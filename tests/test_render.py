@@ -108,12 +108,11 @@ def test_render_procedural_volume(tmp_path):
     _render_and_check(scene, ob, volume)
 
 
-@pytest.mark.skipif(not vdb.have_openvdb(), reason="writing a .vdb needs OpenVDB's Python module")
 def test_render_without_world_is_not_black_and_restores_settings(tmp_path):
     import bpy
     from cloud_inverse.blender import render, scene_io
     scene = fresh_scene()
-    ob = scene_io.add_volume_object(cumulus((32, 20, 32), seed=0), tmp_path, scene, name="Cumulus")
+    ob = scene_io.add_volume_from_file(shared_file(SHARED_VDBS[0]), scene)
     _frame_object(scene, ob)
     scene.world = None
     scene.render.film_transparent = False

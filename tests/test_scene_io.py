@@ -268,3 +268,20 @@ def test_frame_sequence_reads_the_current_frame(scene, tmp_path):
         got = sio.volume_from_object(ob, scene)
         want = vdb.read_vdb(tmp_path / f"cloud_{f:04d}.vdb")
         assert got.shape == want.shape and np.array_equal(got.density, want.density)
+
+
+@needs_openvdb
+def test_packed_volume_is_read_from_the_blend(scene, tmp_path):
+    import shutil
+    import bpy
+    sio = _sio()
+    src = tmp_path / "dragon.vdb"
+    shutil.copy(shared_file(SHARED_VDBS[0]), src)
+    ob = sio.add_volume_from_file(src, scene, density=None)
+    want = sio.volume_from_object(ob, scene)
+    bpy.ops.file.pack_all()
+    assert ob.data.packed_file is not None
+    src.unlink()
+    got = sio.volume_from_object(ob, scene)
+    assert np.array_equal(got.density, want.density)
+    assert np.allclose(got.index_to_world, want.index_to_world)

@@ -81,7 +81,7 @@ def read_exr(path: str | os.PathLike) -> np.ndarray:
 def render(scene=None, samples: int = 16, resolution: tuple[int, int] | None = None,
            volume_bounces: int | None = None, seed: int = 0, threads: int | None = None,
            film_transparent: bool | None = None, filter_size: float | None = None,
-           volume_biased: bool | None = None, adaptive: bool = False,
+           volume_biased: bool | None = None, adaptive: bool = False, compositor: bool | None = None,
            out_path: str | os.PathLike | None = None) -> tuple[np.ndarray, float]:
     """Render ``scene`` (default: the context scene) with Cycles on the CPU.
 
@@ -89,7 +89,8 @@ def render(scene=None, samples: int = 16, resolution: tuple[int, int] | None = N
     resolution: (width, height) in pixels at 100 %; default: the scene's own.
     volume_bounces, seed, threads (None: Blender's automatic count), film_transparent
     (alpha = 1 − transmittance), filter_size (pixel filter width, px), volume_biased
-    (5.x ray marching; ignored on 4.x): None leaves the scene's value.
+    (5.x ray marching; ignored on 4.x), compositor (run the scene's compositor on the
+    image: render.use_compositing, in 4.2 and 5.x alike): None leaves the scene's value.
     out_path: keep the EXR there (default: a temporary file, deleted).
     Returns (image (H, W, 4) float32 linear RGBA, row 0 at the top; wall seconds of
     the render call).
@@ -118,6 +119,8 @@ def render(scene=None, samples: int = 16, resolution: tuple[int, int] | None = N
             s.set(cy, "filter_width", float(filter_size))
         if film_transparent is not None:
             s.set(r, "film_transparent", bool(film_transparent))
+        if compositor is not None:
+            s.set(r, "use_compositing", bool(compositor))
         if threads is not None:
             s.set(r, "threads_mode", "FIXED")
             s.set(r, "threads", int(threads))

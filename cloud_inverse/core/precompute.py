@@ -296,7 +296,19 @@ def _box_filter_masked(vals: np.ndarray, pixels: np.ndarray, H: int, W: int, s: 
         raise ValueError("the MS filter window must be odd (centred)")
     r0 = r1 = s // 2                            # window [-r, r]: no half-pixel shift
 
+    try:
+        import cv2
+    except ImportError:                         # the NumPy path below is the fallback
+        cv2 = None
+
     def box(img):                               # (..., H, W) window sums, zero outside
+        if cv2 is not None:
+            flat = img.reshape(-1, *img.shape[-2:]).astype(np.float32, copy=False)
+            out = np.empty_like(flat)
+            for i in range(flat.shape[0]):
+                out[i] = cv2.boxFilter(flat[i], -1, (s, s), normalize=False,
+                                       borderType=cv2.BORDER_CONSTANT)
+            return out.reshape(img.shape)
         c = np.cumsum(np.pad(img, [(0, 0)] * (img.ndim - 2) + [(r0 + 1, r1), (r0 + 1, r1)]),
                       axis=-2, dtype=np.float64)
         c = c[..., s:, :] - c[..., :-s, :]

@@ -96,7 +96,9 @@ def test_opencl_and_numpy_paths_give_the_same_scores(case):
     except CloudInverseError:
         pytest.skip("no OpenCL device")
     p5 = np.random.default_rng(5).random((7, 5)) * [10, 0.9, 1, 1, 1]
-    assert np.allclose(a.channel_scores(p5), b.channel_scores(p5), atol=1e-12)
+    sa, sb = a.channel_scores(p5), b.channel_scores(p5)
+    # float32 sums in another order may move a pixel across a level boundary
+    assert np.abs(sa - sb).max() <= 4.0 / pre.n_pixels and np.abs(sa - sb).mean() < 0.2 / pre.n_pixels
 
 
 def test_term_table_matches_model_cloud_terms():

@@ -142,17 +142,17 @@ class TermTable:
         self.cos = pre.cos_theta.astype(np.float64)
         self.depth = pre.depth.astype(np.float32)
 
-    def __call__(self, p5: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """p5 (N, 5) → (lit = sun + amb (N, P), trans (N, P)) float32."""
+    def coefficients(self, p5: np.ndarray) -> dict:
+        """Per-individual look-up indices and weights (shared by NumPy and OpenCL paths):
+        s0, s1 (N,) σ rows, ws (N,) upper σ weight, rows (N, R) table rows and wts (N, R)
+        their weights (L_in included), L_in·β, g, σ, L_amb (N,)."""
         pre = self.pre
         p5 = np.atleast_2d(np.asarray(p5, np.float64))
         L_in, g, sig, beta, L_amb = (p5[:, i] for i in range(5))
         s0, ws = model._grid_weights(pre.sigma, sig)
         s1 = np.minimum(s0 + 1, self.S - 1)
-        wsf = ws[:, None].astype(np.float32)
-        single = (1 - wsf) * self.single[s0] + wsf * self.single[s1]
-        phase = model.hg_phase(self.cos[None, :], g[:, None]).astype(np.float32)
-        lit = single * phase * (L_in * beta)[:, None].astype(np.float32)
+        N = p5.shape[0]
+        rows, wts = np.zeros((N, 0), np.intp), np.zeros((N, 0), np.float32)
         if self.K:
             g0, wg = model._grid_weights(pre.g, g)
             g1 = np.minimum(g0 + 1, self.G - 1)
@@ -165,11 +165,22 @@ class TermTable:
                 slots += [(self.K + b0, 1 - wb), (self.K + b1, wb)]
             rows = np.stack([(j * self.G + gi) * self.S + si for j, _ in slots for gi, si, _ in corners], 1)
             wts = np.stack([L_in * coef * w for _, coef in slots for _, _, w in corners], 1).astype(np.float32)
+        return dict(s0=s0, s1=s1, ws=ws, rows=rows, wts=wts, Lb=L_in * beta, g=g, sig=sig, L_amb=L_amb)
+
+    def __call__(self, p5: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """p5 (N, 5) → (lit = sun + amb (N, P), trans (N, P)) float32."""
+        c = self.coefficients(p5)
+        s0, s1 = c["s0"], c["s1"]
+        wsf = c["ws"][:, None].astype(np.float32)
+        single = (1 - wsf) * self.single[s0] + wsf * self.single[s1]
+        phase = model.hg_phase(self.cos[None, :], c["g"][:, None]).astype(np.float32)
+        lit = single * phase * c["Lb"][:, None].astype(np.float32)
+        if c["rows"].shape[1]:
             # one gather (N, R, P) and a batched weighted sum: (N, 1, R) @ (N, R, P)
-            lit += np.matmul(wts[:, None, :], self.table[rows])[:, 0]
+            lit += np.matmul(c["wts"][:, None, :], self.table[c["rows"]])[:, 0]
         amb = (1 - wsf) * self.ambient[s0] + wsf * self.ambient[s1]
-        lit += amb * L_amb[:, None].astype(np.float32)
-        trans = np.exp(-sig[:, None].astype(np.float32) * self.depth[None, :])
+        lit += amb * c["L_amb"][:, None].astype(np.float32)
+        trans = np.exp(-c["sig"][:, None].astype(np.float32) * self.depth[None, :])
         return lit, trans
 
 
@@ -219,7 +230,7 @@ class KappaObjective:
         if backend != "numpy" and metric != "pixel" and self.n_levels <= 65535:
             try:
                 from .objective_cl import KappaHistCL
-                self.cl = KappaHistCL(self.sky, self.att, self.lut, self.n_levels)
+                self.cl = KappaHistCL(self.sky, self.att, self.lut, self.n_levels, terms=self.terms)
             except Exception as e:  # no pyopencl / no device: the NumPy path always works
                 if backend == "opencl":
                     raise CloudInverseError(f"OpenCL objective unavailable: {e}") from e
@@ -248,9 +259,12 @@ class KappaObjective:
         p5 = np.atleast_2d(np.asarray(p5, np.float64))
         N = p5.shape[0]
         if self.cl is not None:
-            lit, trans = self.terms(p5)
-            h = self.cl.counts(lit, trans, self.c_in) / float(self.pre.n_pixels)   # (N, K, 3, L)
-            return hist_distance(h, self.target[None, None], self.metric)
+            if self.cl.fused:
+                h = self.cl.counts_fused(self.terms.coefficients(p5), self.c_in)
+            else:
+                lit, trans = self.terms(p5)
+                h = self.cl.counts(lit, trans, self.c_in)
+            return hist_distance(h / float(self.pre.n_pixels), self.target[None, None], self.metric)
         if self._pool is None or N < 2:
             return self._scores(p5)
         parts = np.array_split(np.arange(N), self.threads)

@@ -42,13 +42,69 @@ __kernel void kappa_hist(__global const float *lit,    /* (N, P) sun + ambient  
     __global uint *o = out + ((size_t)((i * 3 + c) * C + chunk)) * K * L;
     for (int j = 0; j < K * L; ++j) o[j] = h[j];
 }
+
+/* Fused: the cloud terms (objective.TermTable) and the κ histograms of all three
+   channels in one pass over the pixels, per (chunk, individual). */
+__kernel void fused_hist(__global const float *table,  /* (J, P) orders + tail     */
+                         __global const float *single, /* (S, P)                   */
+                         __global const float *ambient,/* (S, P)                   */
+                         __global const float *cosq,   /* (P,)                     */
+                         __global const float *depth,  /* (P,)                     */
+                         __global const float *sky,    /* (3, P)                   */
+                         __global const float *att,    /* (P, K)                   */
+                         __global const ushort *lut,
+                         __global const int *rows,     /* (N, R)                   */
+                         __global const float *wts,    /* (N, R)                   */
+                         __global const float *ind,    /* (N, 6): s0, s1, ws, Lb, g, sig; */
+                         __global const float *lamb,   /* (N,)                     */
+                         __global uint *out,           /* (N, C, 3, K, L)          */
+                         const int P, const int C, const int R,
+                         const float cr, const float cg, const float cb, const float M)
+{
+    const int chunk = get_global_id(0), i = get_global_id(1);
+    const int per = (P + C - 1) / C;
+    const int p0 = chunk * per, p1 = min(P, p0 + per);
+    uint h[3 * K * L];
+    for (int j = 0; j < 3 * K * L; ++j) h[j] = 0;
+    __global const float *iv = ind + i * 6;
+    const int s0 = (int)iv[0], s1 = (int)iv[1];
+    const float ws = iv[2], Lb = iv[3], g = iv[4], sig = iv[5], La = lamb[i];
+    const float a1 = (1.0f - g * g) * 0.07957747154594767f, g2 = 1.0f + g * g;
+    __global const int *ri = rows + i * R;
+    __global const float *wi = wts + i * R;
+    for (int p = p0; p < p1; ++p) {
+        const float sg = (1.0f - ws) * single[(size_t)s0 * P + p] + ws * single[(size_t)s1 * P + p];
+        const float am = (1.0f - ws) * ambient[(size_t)s0 * P + p] + ws * ambient[(size_t)s1 * P + p];
+        const float den = fmax(g2 - 2.0f * g * cosq[p], 1e-12f);
+        const float phase = a1 / (den * sqrt(den));
+        float lit = Lb * phase * sg + La * am;
+        for (int r = 0; r < R; ++r) lit += wi[r] * table[(size_t)ri[r] * P + p];
+        const float tr = exp(-sig * depth[p]);
+        __global const float *a = att + (size_t)p * K;
+        for (int c = 0; c < 3; ++c) {
+            const float s = sky[(size_t)c * P + p];
+            const float cin = c == 0 ? cr : (c == 1 ? cg : cb);
+            const float d = lit * cin + (tr - 1.0f) * s;
+            for (int k = 0; k < K; ++k) {
+                const float v = clamp(s + d * a[k], 0.0f, 1.0f);
+                h[(c * K + k) * L + lut[(int)(v * M)]] += 1u;
+            }
+        }
+    }
+    __global uint *o = out + ((size_t)(i * C + chunk)) * 3 * K * L;
+    for (int j = 0; j < 3 * K * L; ++j) o[j] = h[j];
+}
 """
+
+#: the fused kernel keeps 3·K·L counters per work-item: above this, the two-step path
+FUSED_MAX_COUNTERS = 8192
 
 
 class KappaHistCL:
     """Holds the context, the compiled kernel and the per-run constant buffers."""
 
-    def __init__(self, sky: np.ndarray, att: np.ndarray, lut: np.ndarray, n_levels: int, chunks: int = 8):
+    def __init__(self, sky: np.ndarray, att: np.ndarray, lut: np.ndarray, n_levels: int, chunks: int = 8,
+                 terms=None):
         import pyopencl as cl
         self.cl = cl
         devs = [d for p in cl.get_platforms() for d in p.get_devices()]
@@ -65,6 +121,17 @@ class KappaHistCL:
         self.lut = cl.Buffer(self.ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(lut, np.uint16))
         self.M = np.float32(lut.size - 1)
         self._n = 0
+        self.fused = terms is not None and 3 * self.K * self.L <= FUSED_MAX_COUNTERS
+        if self.fused:
+            ro = mf.READ_ONLY | mf.COPY_HOST_PTR
+            t = terms
+            self.kfused = cl.Kernel(self.prg, "fused_hist")
+            table = t.table if t.table.size else np.zeros((1, self.P), np.float32)
+            self.t_table = cl.Buffer(self.ctx, ro, hostbuf=np.ascontiguousarray(table))
+            self.t_single = cl.Buffer(self.ctx, ro, hostbuf=np.ascontiguousarray(t.single))
+            self.t_amb = cl.Buffer(self.ctx, ro, hostbuf=np.ascontiguousarray(t.ambient))
+            self.t_cos = cl.Buffer(self.ctx, ro, hostbuf=np.ascontiguousarray(t.cos, np.float32))
+            self.t_depth = cl.Buffer(self.ctx, ro, hostbuf=np.ascontiguousarray(t.depth, np.float32))
 
     def _alloc(self, n):
         if n > self._n:
@@ -74,6 +141,35 @@ class KappaHistCL:
             self.out = self.cl.Buffer(self.ctx, mf.WRITE_ONLY, 4 * n * 3 * self.C * self.K * self.L)
             self.host = np.empty(n * 3 * self.C * self.K * self.L, np.uint32)
             self._n = n
+
+    def counts_fused(self, co: dict, c_in) -> np.ndarray:
+        """TermTable.coefficients(p5) → (N, K, 3, L) uint32 counts, terms computed on the device."""
+        cl = self.cl
+        n = co["s0"].shape[0]
+        R = max(co["rows"].shape[1], 1)
+        rows = np.zeros((n, R), np.int32)
+        wts = np.zeros((n, R), np.float32)
+        rows[:, :co["rows"].shape[1]] = co["rows"]
+        wts[:, :co["wts"].shape[1]] = co["wts"]
+        ind = np.stack([co["s0"], co["s1"], co["ws"], co["Lb"], co["g"], co["sig"]], 1).astype(np.float32)
+        mf = cl.mem_flags
+        ro = mf.READ_ONLY | mf.COPY_HOST_PTR
+        b_rows = cl.Buffer(self.ctx, ro, hostbuf=rows)
+        b_wts = cl.Buffer(self.ctx, ro, hostbuf=wts)
+        b_ind = cl.Buffer(self.ctx, ro, hostbuf=ind)
+        b_lamb = cl.Buffer(self.ctx, ro, hostbuf=np.ascontiguousarray(co["L_amb"], np.float32))
+        m = n * self.C * 3 * self.K * self.L
+        if getattr(self, "_fn", 0) < n:
+            self.f_out = cl.Buffer(self.ctx, mf.WRITE_ONLY, 4 * m)
+            self.f_host = np.empty(m, np.uint32)
+            self._fn = n
+        c = np.asarray(c_in, np.float32)
+        self.kfused(self.queue, (self.C, n), None, self.t_table, self.t_single, self.t_amb, self.t_cos,
+                    self.t_depth, self.sky, self.att, self.lut, b_rows, b_wts, b_ind, b_lamb, self.f_out,
+                    np.int32(self.P), np.int32(self.C), np.int32(R), c[0], c[1], c[2], self.M)
+        cl.enqueue_copy(self.queue, self.f_host[:m], self.f_out)
+        h = self.f_host[:m].reshape(n, self.C, 3, self.K, self.L).sum(axis=1, dtype=np.uint32)
+        return h.transpose(0, 2, 1, 3)
 
     def counts(self, lit: np.ndarray, trans: np.ndarray, c_in) -> np.ndarray:
         """(N, P) float32 lit and trans → (N, K, 3, L) uint32 histogram counts."""

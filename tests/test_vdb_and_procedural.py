@@ -179,3 +179,32 @@ def test_default_scene_frames_the_cloud():
     # The cloud covers a good part of the frame, and the sun lights from above.
     assert np.ptp(px[:, 0]) > 0.4 * 160
     assert sc.sun.direction[2] < -0.3
+
+
+@pytest.mark.parametrize("scale", [0.05, 1.0, 40.0])
+def test_scene_for_volume_frames_any_volume(scale):
+    from cloud_inverse.core.procedural import scene_for_volume
+    from cloud_inverse.core.scene import Volume
+    base = cumulus((32, 20, 32), seed=4)
+    m = base.index_to_world.copy()
+    m[:3] *= scale  # the same cloud, scaled (and moved) in world space
+    vol = Volume(density=base.density, index_to_world=m)
+    sc = scene_for_volume(vol, 96, 64)
+    idx = np.argwhere(vol.density > 0.05)
+    px = sc.camera.project(idx @ m[:3, :3].T + m[:3, 3])
+    assert (px > 0).all() and (px[:, 0] < 96).all() and (px[:, 1] < 64).all()
+    assert np.ptp(px[:, 0]) > 0.3 * 96
+    lo, hi = vol.world_bounds()
+    d = np.linalg.norm(sc.camera.position - 0.5 * (lo + hi))
+    assert sc.camera.clip_start < 0.5 * d < sc.camera.clip_end
+
+
+@needs_openvdb
+def test_scene_for_shared_volume():
+    from cloud_inverse.core.procedural import scene_for_volume
+    vol = vdb.read_vdb(shared_file("volumes/wdas_cloud_sixteenth.vdb"))
+    sc = scene_for_volume(vol, 64, 48)
+    idx = np.argwhere(vol.density > 0.1)
+    px = sc.camera.project(idx @ vol.index_to_world[:3, :3].T + vol.index_to_world[:3, 3])
+    inside = (px[:, 0] > 0) & (px[:, 0] < 64) & (px[:, 1] > 0) & (px[:, 1] < 48)
+    assert inside.mean() > 0.99

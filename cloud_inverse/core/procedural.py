@@ -138,23 +138,35 @@ def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
     return m
 
 
-def default_scene(shape: tuple[int, int, int] = DEFAULT_SHAPE, width: int = 320, height: int = 240,
-                  seed: int = 0) -> Scene:
-    """The demo / bench / test scene: a procedural cumulus seen from slightly below,
-    the sun high behind the camera's left shoulder (the cloud's visible side is lit).
+def scene_for_volume(volume: Volume, width: int = 320, height: int = 240, name: str = "Sun") -> Scene:
+    """A camera and sun for any volume, framed as in :func:`default_scene`.
 
-    The camera (35 mm lens, 36 mm sensor) stands 22 BU in front of the 20-BU cloud,
-    which fills about two thirds of the frame width, whatever the grid resolution.
+    The camera (35 mm lens, 36 mm sensor) looks along +Y at the volume's world box
+    from slightly below its middle, at 1.1 × the box's largest horizontal size
+    (enlarged when the box is tall for the frame); the sun is high behind the
+    camera's left shoulder so the visible side is lit.
     """
-    vol = cumulus(shape, seed=seed)
-    lo, hi = vol.world_bounds()
+    lo, hi = volume.world_bounds()
+    size = hi - lo
     centre = 0.5 * (lo + hi)
-    eye = np.array([centre[0], centre[1] - 22.0, lo[2] + 0.25 * (hi[2] - lo[2])])
-    target = np.array([centre[0], centre[1], lo[2] + 0.45 * (hi[2] - lo[2])])
+    dist = 1.1 * max(size[0], size[1], size[2] * width / max(height, 1))
+    eye = np.array([centre[0], centre[1] - dist, lo[2] + 0.25 * size[2]])
+    target = np.array([centre[0], centre[1], lo[2] + 0.45 * size[2]])
     cam = Camera(camera_to_world=look_at(eye, target), width=int(width), height=int(height),
                  lens_mm=35.0, sensor_width_mm=36.0, sensor_height_mm=24.0, sensor_fit="AUTO",
-                 clip_start=0.1, clip_end=1000.0)
+                 clip_start=min(0.1, 0.01 * dist), clip_end=max(1000.0, 10.0 * dist))
     to_sun = np.array([-0.45, -0.55, 0.70])
-    sun = Sun(direction=-to_sun / np.linalg.norm(to_sun), name="Sun")
-    return Scene(volume=vol, camera=cam, sun=sun,
-                 meta={"source": "procedural", "seed": int(seed), "shape": tuple(int(s) for s in shape)})
+    sun = Sun(direction=-to_sun / np.linalg.norm(to_sun), name=name)
+    return Scene(volume=volume, camera=cam, sun=sun, meta={"source": volume.name})
+
+
+def default_scene(shape: tuple[int, int, int] = DEFAULT_SHAPE, width: int = 320, height: int = 240,
+                  seed: int = 0) -> Scene:
+    """The demo / bench / test scene: a procedural cumulus (:func:`cumulus`) framed by
+    :func:`scene_for_volume`: the camera stands 22 BU in front of the 20-BU cloud,
+    seen from slightly below, the sun high behind the camera's left shoulder.
+    Any grid resolution gives the same framing.
+    """
+    sc = scene_for_volume(cumulus(shape, seed=seed), width, height)
+    sc.meta = {"source": "procedural", "seed": int(seed), "shape": tuple(int(v) for v in shape)}
+    return sc

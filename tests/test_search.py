@@ -83,7 +83,7 @@ def test_ga_stop_criteria(obj):
     assert all(a >= b for a, b in zip(r.history, r.history[1:]))
 
 
-@pytest.mark.parametrize("name", ["ga", "gd", "gd1", "cmaes", "random"])
+@pytest.mark.parametrize("name", ["ga", "ga_sga", "gd", "gd1", "cmaes", "random"])
 def test_every_optimizer_respects_budget_and_reports(obj, name):
     seen = []
     p = Problem(obj, synthetic_ranges(), TRUE.c_in, budget=None if name == "ga" else 120,

@@ -22,7 +22,7 @@ import numpy as np
 from ..core.errors import CloudInverseError
 from ..core.params import Params, Ranges
 
-DEFAULT_OPTIMIZERS = "ga,gd,gd1,cmaes,random"
+DEFAULT_OPTIMIZERS = "ga,ga_sga,gd,gd1,cmaes,random"
 
 
 def add_arguments(p):

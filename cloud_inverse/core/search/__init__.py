@@ -12,5 +12,15 @@ from .problem import Problem, SearchResult, kappa_grid  # noqa: F401
 def optimizers() -> dict:
     """name → run function; imported lazily so a caller pays only for what it uses."""
     from . import cmaes, ga, gd, random_search
-    return {"ga": ga.run, "gd": gd.run, "gd1": gd.run_single, "cmaes": cmaes.run,
+
+    def ga_sga(problem, seed=0, **kw):
+        """Goldberg's simple GA (plain binary, scaled roulette, 1/L mutation), run
+        until the problem's budget is spent: the GA variant closest to the textbook."""
+        kw.update(selection="roulette", gray=False, p_mutation=1.0 / 160, eps_O=0.0,
+                  force_n_max=True, n_max=10 ** 9)
+        r = ga.run(problem, seed, **kw)
+        r.optimizer = "ga_sga"
+        return r
+
+    return {"ga": ga.run, "ga_sga": ga_sga, "gd": gd.run, "gd1": gd.run_single, "cmaes": cmaes.run,
             "random": random_search.run}

@@ -25,7 +25,7 @@ def add_arguments(p):
     p.add_argument("--height", type=int, default=120, help="image height in pixels (default 120)")
     p.add_argument("--spp", type=int, default=256, help="precompute multiple-scattering paths per pixel")
     p.add_argument("--k-max", type=int, default=16, help="highest scattering order (Cycles bounces = k_max - 1)")
-    p.add_argument("--samples", type=int, default=64, help="Cycles samples per pixel")
+    p.add_argument("--samples", type=int, default=128, help="Cycles samples per pixel (default 128)")
     p.add_argument("--generations", type=int, default=100, help="GA iterations at most")
     p.add_argument("--eps", type=float, default=0.05,
                    help="GA stops below this O (paper: 0.5, which stops a noise-free synthetic source early)")

@@ -33,6 +33,12 @@ def test_histograms_are_the_display_levels_normalised():
     assert np.allclose(h[1], np.bincount(lv, minlength=16) / 500)
 
 
+def test_rgb_histograms_take_pixels_last_channel():
+    px = np.random.default_rng(7).random((2, 300, 3))
+    h = objective.rgb_histograms(px, 8)
+    assert h.shape == (2, 3, 8) and np.allclose(h[1, 2], objective.histograms(px[1, :, 2], 8))
+
+
 def test_photo_histogram_agrees_when_present():
     photo = pytest.importorskip("cloud_inverse.core.photo")
     rng = np.random.default_rng(1)

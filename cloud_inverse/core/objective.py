@@ -61,6 +61,12 @@ def histograms(linear: np.ndarray, n_levels: int) -> np.ndarray:
     return (h / max(P, 1)).reshape(*lead, n_levels)
 
 
+def rgb_histograms(pixels: np.ndarray, n_levels: int) -> np.ndarray:
+    """(..., P, 3) linear RGB pixels → (..., 3, n_levels) normalised display histograms
+    (the layout of h_usr); ``histograms`` takes channels first: (..., P) rows."""
+    return histograms(np.moveaxis(np.asarray(pixels), -1, -2), n_levels)
+
+
 # -- per-channel distances between normalised histograms --------------------------
 def hist_distance(h: np.ndarray, target: np.ndarray, metric: str = "l1") -> np.ndarray:
     """Distance per histogram row: h (..., n_L) against target broadcastable → (...)."""

@@ -115,24 +115,26 @@ WALK = dict(sigma=np.array([0.0, 0.5, 1.0, 2.0]), g=np.array([0.0, 0.4, 0.8]), o
 WALK_KW = dict(k_max=6, tail_beta=[0.5, 0.9], step=0.5, linear=np.eye(3))
 
 
-def _walk_batches(backend, n_batches, n_paths, rho, sd, to_sun, o, d, t0, t1, strata=None):
+def _walk_batches(backend, n_batches, n_paths, rho, sd, to_sun, o, d, t0, t1, strata=None,
+                  sun_mis=False):
     """(n_batches, K+B, G, S, R): independent runs (different seeds)."""
     out = []
     for s in range(n_batches):
         m, t = backend.random_walk(rho, sd, o, d, t0, t1, to_sun, WALK["sigma"], WALK["g"],
-                                   WALK["orders"], n_paths, 1000 + s, strata=strata, **WALK_KW)
+                                   WALK["orders"], n_paths, 1000 + s, strata=strata,
+                                   sun_mis=sun_mis, **WALK_KW)
         out.append(np.concatenate([m, t]))
     return np.array(out, np.float64)
 
 
 @needs_cl
-@pytest.mark.parametrize("stratified", [False, True])
-def test_random_walk_matches_numpy_within_noise(be, nb, stratified):
+@pytest.mark.parametrize("stratified,sun_mis", [(False, False), (True, False), (True, True)])
+def test_random_walk_matches_numpy_within_noise(be, nb, stratified, sun_mis):
     rho, sd, to_sun = _blob(16)
     o, d, t0, t1 = _rays(16, 4, seed=3)
     strata = np.arange(4) if stratified else None   # as precompute's ms_scale tiling
-    a = _walk_batches(nb, 8, 500, rho, sd, to_sun, o, d, t0, t1, strata).mean(-1)   # over rays
-    b = _walk_batches(be, 8, 500, rho, sd, to_sun, o, d, t0, t1, strata).mean(-1)
+    a = _walk_batches(nb, 8, 500, rho, sd, to_sun, o, d, t0, t1, strata, sun_mis).mean(-1)   # over rays
+    b = _walk_batches(be, 8, 500, rho, sd, to_sun, o, d, t0, t1, strata, sun_mis).mean(-1)
     assert np.all(a[:, :, :, 0] == 0) and np.all(b[:, :, :, 0] == 0)   # σ = 0: no scattering
     ma, mb = a.mean(0)[..., 1:], b.mean(0)[..., 1:]
     se = np.sqrt(a.var(0, ddof=1) / 8 + b.var(0, ddof=1) / 8)[..., 1:]
@@ -144,20 +146,36 @@ def test_random_walk_matches_numpy_within_noise(be, nb, stratified):
 
 
 @needs_cl
+def test_sun_mis_same_expectation_less_noise(be):
+    """The sun-lobe MIS estimator is unbiased (same mean as the plain walk, per node
+    within noise) and cuts the seed-to-seed spread, most at the peaked g node."""
+    rho, sd, to_sun = _blob(16)
+    o, d, t0, t1 = _rays(16, 4, seed=3)
+    a = _walk_batches(be, 8, 400, rho, sd, to_sun, o, d, t0, t1, np.arange(4), False)[..., 1:, :]
+    b = _walk_batches(be, 8, 400, rho, sd, to_sun, o, d, t0, t1, np.arange(4), True)[..., 1:, :]
+    ma, mb = a.mean((0, -1)), b.mean((0, -1))
+    se = np.sqrt(a.mean(-1).var(0, ddof=1) / 8 + b.mean(-1).var(0, ddof=1) / 8)
+    assert np.abs((mb - ma) / np.maximum(se, 1e-12)).max() < 5.0
+    # per-pixel relative spread over seeds, order 2, g = 0.8 (index 2)
+    rel = lambda x: (x.std(0, ddof=1) / np.maximum(x.mean(0), 1e-12))[0, 2].mean()
+    assert rel(b) < 0.7 * rel(a), (rel(a), rel(b))
+
+
+@needs_cl
 def test_random_walk_reproducible_and_layout_independent(be):
     rho, sd, to_sun = _blob(12)
     o, d, t0, t1 = _rays(12, 9, seed=1)
     args = (rho, sd, o, d, t0, t1, to_sun, WALK["sigma"], WALK["g"], WALK["orders"], 64)
-    m1, t1_ = be.random_walk(*args, 7, **WALK_KW)
+    m1, t1_ = be.random_walk(*args, 7, sun_mis=True, **WALK_KW)   # the default estimator
     small = ob.OpenCLBackend(chunk_seconds=1e-6)   # one ray per launch, other layout
-    m2, t2_ = small.random_walk(*args, 7, **WALK_KW)
+    m2, t2_ = small.random_walk(*args, 7, sun_mis=True, **WALK_KW)
     np.testing.assert_array_equal(m1, m2)
     np.testing.assert_array_equal(t1_, t2_)
     gpu_layout = ob.OpenCLBackend(interleave=not be.interleave)   # the other memory layout
-    m5, t5 = gpu_layout.random_walk(*args, 7, **WALK_KW)
+    m5, t5 = gpu_layout.random_walk(*args, 7, sun_mis=True, **WALK_KW)
     np.testing.assert_allclose(m5, m1, rtol=1e-5, atol=1e-9)
     np.testing.assert_allclose(t5, t1_, rtol=1e-5, atol=1e-9)
-    m3, _ = be.random_walk(*args, 8, **WALK_KW)
+    m3, _ = be.random_walk(*args, 8, sun_mis=True, **WALK_KW)
     assert not np.array_equal(m1, m3)
     m4, _ = be.random_walk(*args, [7, 3], **WALK_KW)   # sequence seeds, as precompute passes
     assert not np.array_equal(m1, m4) and np.all(np.isfinite(m4))

@@ -6,6 +6,8 @@
 //   KMAX highest order walked           NM  highest order held per order (max(orders))
 //   MB   macro-cell size in voxels (empty-space skipping)
 //   REG_SIGMA 1 when sigma is a regular grid (march_primary's fast exponentials)
+//   SUN_MIS 1: random_walk also draws the last direction of each order from the HG
+//   lobe about the sun (balance heuristic with the walk's own direction)
 
 //   INTERLEAVE 1: per-ray sums stored element-major (stride = rays per launch) so a
 //   GPU's neighbouring work items touch neighbouring addresses; 0: ray-major (CPU)
@@ -268,12 +270,30 @@ inline float march_depth(__global const float *density, __global const uchar *ma
 // direction from HG(g_j). At vertex k, with U = Σ u_i, the weights are
 //   σ-node s: σ_s^k e^{-σ_s U} / ((1/M) Σ_m σ_m^k e^{-σ_m U} / q_m) · e^{-σ_s D_sun(x_k)}
 //   g-node n: Π_{i<k} p(cos_i, g_n) / ((1/G) Σ_j Π_{i<k} p(cos_i, g_j)) · p(cos_sun, g_n)
-// and the order-k contribution is their outer product.
+// and the order-k contribution is their outer product. With SUN_MIS, the direction
+// leaving x_{k-1} is also drawn from HG(g_j) about the sun (strategy B, ending at its
+// own x_k); both strategies are weighted by the balance heuristic: the g-node n
+// factor becomes Π_{i<k-1} p_i(g_n) p(cos_turn, g_n) p(cos_sun, g_n) / ((1/G) Σ_j
+// Π_{i<k-1} p_i(g_j) [p(cos_turn, g_j) + p(cos_sun, g_j)]), as numpy_backend.py.
 // One work item per ray, looping over its paths (no atomics; the RNG counter is
 // (ray, path, vertex), so results do not depend on the launch layout). Per ray a
 // scratch of the sums for every order 2..KMAX (KMAX-1, NG, NS); at the end
 // out (NK+NB, NG, NS) gets the held orders and the tail Σ_{k>NM} β_b^k F_k, still
 // summed over paths (the host divides by n_paths).
+// σ-node weights of a vertex of order k at optical depth U (per unit σ) whose sun
+// depth is ds: sv[s] = σ_s^k e^{-σ_s (U + ds)} / ((1/M) Σ_m σ_m^k e^{-σ_m U} / q_m),
+// in logs (σ^k under/overflows float at high k); 0 at σ = 0.
+inline void sigma_weights(__constant float *sigma, const float *lsig, const float *lq, int M,
+                          int k, float U, float ds, float *sv) {
+    float lmax = -INFINITY;
+    for (int s = 0; s < NS; ++s) if (sigma[s] > 0.0f) lmax = fmax(lmax, k * lsig[s] - sigma[s] * U - lq[s]);
+    float mean = 0.0f;
+    for (int s = 0; s < NS; ++s) if (sigma[s] > 0.0f) mean += exp(k * lsig[s] - sigma[s] * U - lq[s] - lmax);
+    float lden = lmax + log(mean / M);
+    for (int s = 0; s < NS; ++s)
+        sv[s] = sigma[s] > 0.0f ? exp(k * lsig[s] - sigma[s] * (U + ds) - lden) : 0.0f;
+}
+
 #define NO (KMAX - 1)
 __kernel void random_walk(__global const float *density, __global const float *sun_depth,
                           __global const uchar *macro, grid_t G,
@@ -321,6 +341,9 @@ __kernel void random_walk(__global const float *density, __global const float *s
     }
     if (M > 0 && t1 > t0 && Dv > 0.0f) {
         float wg[NG], gv[NG], sv[NS];
+#if SUN_MIS
+        float wgp[NG];  // Π p(cos_i, g_j) BEFORE the last turn, in wg's normalisation
+#endif
         for (int path = 0; path < n_paths; ++path) {
             // joint (g, σ) component, stratified over the ray's paths (base: host)
             int comp = (int)(((uint)comp_base[r] + (uint)path) % (uint)(NG * M));
@@ -329,10 +352,45 @@ __kernel void random_walk(__global const float *density, __global const float *s
             for (int s = 0, c = 0; s < NS; ++s) if (sigma[s] > 0.0f) { if (c == m) sig_m = sigma[s]; ++c; }
             float g_l = gnode[jl];
             for (int j = 0; j < NG; ++j) wg[j] = 1.0f;   // Π p(cos_i, g_j), renormalised
+#if SUN_MIS
+            for (int j = 0; j < NG; ++j) wgp[j] = 1.0f;
+            float3 dwp = w0;  // direction arriving at the current vertex x_{k-1}
+#endif
             float3 p = p0, di = d0, dw = w0;
             float tmax = t1 - t0, U = 0.0f;
             for (int k = 1; k <= KMAX; ++k) {
                 uint4 rnd = philox((uint4)(r, path, (uint)k, 0xD1EC7u), key);
+                const int wanted = k >= 2 && (slot[k] >= 0 || k > TAIL_AFTER);
+#if SUN_MIS
+                if (wanted) {
+                    // strategy B: the direction leaving x_{k-1} drawn from the path's HG
+                    // lobe about the sun instead of the walk's own turn (a dead-end
+                    // branch); balance heuristic with strategy A below
+                    uint4 rb = philox((uint4)(r, path, (uint)k, 0x5A11u), key);
+                    float3 wb = rotate_dir(ts, hg_sample_cos(g_l, u01(rb.x)), TWO_PI * u01(rb.y));
+                    float ub = -log(u01(rb.z)) / sig_m;
+                    float3 db = (float3)(w2i[0] * wb.x + w2i[1] * wb.y + w2i[2] * wb.z,
+                                         w2i[3] * wb.x + w2i[4] * wb.y + w2i[5] * wb.z,
+                                         w2i[6] * wb.x + w2i[7] * wb.y + w2i[8] * wb.z);
+                    float tb = march_to_depth(density, macro, G, p, db, box_exit(G, p, safe_inv(db)),
+                                              step, ub);
+                    if (tb >= 0.0f) {
+                        float3 xb = p + db * tb;
+                        sigma_weights(sigma, lsig, lq, M, k, U + ub, trilinear(sun_depth, G, xb), sv);
+                        float ct = dot(dwp, wb), cs = dot(wb, ts), den = 0.0f;
+                        for (int j = 0; j < NG; ++j) {
+                            float pa = wgp[j] * hg(ct, gnode[j]);
+                            float hs = hg(cs, gnode[j]);
+                            den += pa + wgp[j] * hs;
+                            gv[j] = pa * hs;
+                        }
+                        float id = NG / den;
+                        const int a = (k - 2) * NGS;
+                        for (int j = 0; j < NG; ++j)
+                            for (int s = 0; s < NS; ++s) AT(F, a + j * NS + s) += gv[j] * id * sv[s];
+                    }
+                }
+#endif
                 float u;
                 if (k == 1) {  // Exp(σ_m) truncated to [0, Dv]
                     float q = -expm1(-sig_m * Dv);
@@ -344,31 +402,37 @@ __kernel void random_walk(__global const float *density, __global const float *s
                 if (t < 0.0f) break;  // escaped
                 p = p + di * t;
                 U += u;
-                if (k >= 2 && (slot[k] >= 0 || k > TAIL_AFTER)) {
-                    // σ weights, in logs: σ^k underflows/overflows float at high k
-                    float lmax = -INFINITY;
-                    for (int s = 0; s < NS; ++s) if (sigma[s] > 0.0f) lmax = fmax(lmax, k * lsig[s] - sigma[s] * U - lq[s]);
-                    float mean = 0.0f;
-                    for (int s = 0; s < NS; ++s) if (sigma[s] > 0.0f) mean += exp(k * lsig[s] - sigma[s] * U - lq[s] - lmax);
-                    float lden = lmax + log(mean / M);
-                    float ds = trilinear(sun_depth, G, p);
-                    for (int s = 0; s < NS; ++s)
-                        sv[s] = sigma[s] > 0.0f ? exp(k * lsig[s] - sigma[s] * (U + ds) - lden) : 0.0f;
-                    float gm = 0.0f;
-                    for (int j = 0; j < NG; ++j) gm += wg[j];
-                    float ig = NG / gm, cs = dot(dw, ts);
-                    for (int j = 0; j < NG; ++j) gv[j] = wg[j] * ig * hg(cs, gnode[j]);
+                if (wanted) {
+                    // strategy A: sun connection at the walk's own vertex x_k
+                    sigma_weights(sigma, lsig, lq, M, k, U, trilinear(sun_depth, G, p), sv);
+                    float cs = dot(dw, ts), den = 0.0f;
+                    for (int j = 0; j < NG; ++j) {
+                        float hs = hg(cs, gnode[j]);
+                        den += wg[j];
+#if SUN_MIS
+                        den += wgp[j] * hs;
+#endif
+                        gv[j] = wg[j] * hs;
+                    }
+                    float id = NG / den;
                     const int a = (k - 2) * NGS;
                     for (int j = 0; j < NG; ++j)
-                        for (int s = 0; s < NS; ++s) AT(F, a + j * NS + s) += gv[j] * sv[s];
+                        for (int s = 0; s < NS; ++s) AT(F, a + j * NS + s) += gv[j] * id * sv[s];
                 }
                 if (k == KMAX) break;
                 float c = hg_sample_cos(g_l, u01(rnd.y));
                 float3 nw = rotate_dir(dw, c, TWO_PI * u01(rnd.z));
                 float mx = 0.0f;
+#if SUN_MIS
+                for (int j = 0; j < NG; ++j) wgp[j] = wg[j];
+                dwp = dw;
+#endif
                 for (int j = 0; j < NG; ++j) { wg[j] *= hg(c, gnode[j]); mx = fmax(mx, wg[j]); }
                 float im = 1.0f / mx;
                 for (int j = 0; j < NG; ++j) wg[j] *= im;
+#if SUN_MIS
+                for (int j = 0; j < NG; ++j) wgp[j] *= im;
+#endif
                 dw = nw;
                 di = (float3)(w2i[0] * nw.x + w2i[1] * nw.y + w2i[2] * nw.z,
                               w2i[3] * nw.x + w2i[4] * nw.y + w2i[5] * nw.z,

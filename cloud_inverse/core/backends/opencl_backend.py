@@ -228,7 +228,7 @@ class OpenCLBackend:
         bsig = self._const(sigma)
         reg = S < 3 or np.allclose(np.diff(sigma), sigma[1] - sigma[0], rtol=1e-6, atol=0)
         knl = self._program(NS=S, NG=1, NK=0, NB=0, KMAX=1, NM=1, REG_SIGMA=int(reg),
-                            INTERLEAVE=0)["march_primary"]
+                            INTERLEAVE=0, SUN_MIS=0)["march_primary"]
 
         def launch(r0, n, local):
             gs = ((n + local - 1) // local) * local
@@ -243,7 +243,7 @@ class OpenCLBackend:
 
     def random_walk(self, density, sun_depth, origins, dirs, t0, t1, to_sun, sigma, g, orders,
                     n_paths, seed, cancel=None, progress=None, *, k_max=None, tail_beta=None,
-                    step=None, linear=None, strata=None):
+                    step=None, linear=None, strata=None, sun_mis=False):
         """f_m^(k) for k in ``orders`` and, with ``tail_beta``, the tail table.
 
         Same keywords and estimator as the NumPy reference: k_max (highest order
@@ -252,7 +252,10 @@ class OpenCLBackend:
         linear (3, 3) index→world linear map (None: index space is world up to a
         uniform scale); strata (R,) int: ray r's paths take the joint (g, σ)
         components strata[r]·N + 0..N-1 (mod G·M, plus one random offset; None: a
-        random start per ray). to_sun: (3,) WORLD vector. seed: int or int sequence.
+        random start per ray); sun_mis: also draw the last direction of every order
+        from the path's HG lobe about the sun, balance heuristic with the walk's own
+        (the NumPy reference's estimator; ~1.8× the walk time, far less noise at
+        high g). to_sun: (3,) WORLD vector. seed: int or int sequence.
         Returns multiple (K, G, S, R) float32, or (multiple, tail (B, G, S, R)).
         """
         cl = self.cl
@@ -308,7 +311,7 @@ class OpenCLBackend:
         base = ((base + int(crng.integers(0, C))) % C).astype(np.int32)
         args.append(self._const(base, np.int32))
         knl = self._program(NS=S, NG=G, NK=K, NB=B, KMAX=k_max, NM=n_m, REG_SIGMA=0,
-                            INTERLEAVE=int(self.interleave))["random_walk"]
+                            INTERLEAVE=int(self.interleave), SUN_MIS=int(bool(sun_mis)))["random_walk"]
         nacc, nscr = (K + B) * G * S, (k_max - 1) * G * S
         acc_host = np.zeros((R, K + B, G, S), np.float32)
         cap = int(np.clip(self.walk_bytes // ((nacc + nscr) * 4), 64, 1 << 18))

@@ -112,12 +112,27 @@ def run_comparison(scene, sigma_t: float, g: float, albedo: float, *, spp: int, 
     key = (scene.volume.content_hash(), scene.camera.camera_to_world.tobytes(), scene.camera.view_plane(),
            scene.camera.width, scene.camera.height, scene.sun.direction.tobytes(),
            sigma_t, g, albedo, spp, k_max, seed)
+    import hashlib
+    import os
+    disk = os.environ.get("CLOUD_INVERSE_REF_CACHE")  # optional folder: keep live references
+    fname = None
+    if disk:
+        h = hashlib.sha256(repr(key).encode()).hexdigest()[:16]
+        fname = os.path.join(disk, f"mitsuba_ref_{h}.npz")
+        if key not in _REF_CACHE and os.path.exists(fname):
+            with np.load(fname, allow_pickle=False) as z:
+                _REF_CACHE[key] = {k: (z[f"{i}_m"], z[f"{i}_e"]) for i, k in
+                                   enumerate(["tau", 1, 2, 3, 4, (5, k_max), (1, k_max)])}
     if key not in _REF_CACHE:  # one reference serves several backends in a session
         tau = mr.transmittance(scene, sigma_t, spp=4 * spp, seed=seed + 7919)
         ref = {"tau": (tau, np.sqrt(np.maximum(tau * (1 - tau), 0.0) / (4 * spp)))}
         ref.update(mr.order_images(scene, sigma_t, albedo, g,
                                    orders=[1, 2, 3, 4, (5, k_max), (1, k_max)], spp=spp, seed=seed))
         _REF_CACHE[key] = ref
+        if fname:
+            os.makedirs(disk, exist_ok=True)
+            np.savez_compressed(fname, **{f"{i}_{c}": ref[k][j] for i, k in enumerate(ref)
+                                          for j, c in ((0, "m"), (1, "e"))})
     ref = _REF_CACHE[key]
     t_mi = time.perf_counter() - t
     mask = runs[0].mask()

@@ -36,3 +36,28 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "blender" in item.keywords:
             item.add_marker(skip)
+
+
+def _bpy_wheel_version() -> tuple:
+    try:
+        from importlib.metadata import version
+        return tuple(int(x) for x in version("bpy").split(".")[:2])
+    except Exception:
+        return ()
+
+
+_EXIT_STATUS = {}
+
+
+def pytest_sessionfinish(session, exitstatus):
+    _EXIT_STATUS["status"] = int(exitstatus)
+
+
+def pytest_unconfigure(config):
+    # The bpy 4.2 module segfaults at interpreter exit once add-on classes were
+    # registered in-process; leave with pytest's own status instead of exit 139.
+    v = _bpy_wheel_version()
+    if v and v < (4, 3) and "bpy" in __import__("sys").modules and "status" in _EXIT_STATUS:
+        import sys
+        sys.stdout.flush(); sys.stderr.flush()
+        os._exit(_EXIT_STATUS["status"])

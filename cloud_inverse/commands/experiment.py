@@ -120,6 +120,12 @@ def _ranges(scene):
 def run(args) -> int:
     if args.runs < 1:
         raise CloudInverseError("--runs must be at least 1")
+    from ..core.search import optimizers
+    bad = [n for n in args.optimizers.split(",") if n.strip() and n.strip() not in optimizers()]
+    if bad:
+        raise CloudInverseError(f"unknown optimizer(s) {bad} (choose from {', '.join(optimizers())})")
+    if args.photo and not __import__("os").path.isfile(args.photo):
+        raise CloudInverseError(f"photo not found: {args.photo}")
     log = (lambda m: print(m, file=sys.stderr)) if args.json else print
     scene = scene_for(args)
     pre = precomputed_for(scene, args, log)

@@ -124,3 +124,24 @@ def test_energy_furnace_all_orders_average_over_sun_directions():
         acc = acc + single + m.sum(axis=0) + tail[0]
     want = (1 - np.exp(-sigma[:, None] * prim["depth"][None])) / (4 * np.pi)
     np.testing.assert_allclose((acc / n_dir)[:, 1:], np.broadcast_to(want[1:], (2, 2, 3)), rtol=0.03)
+
+
+def test_auto_sample_count_follows_the_backend():
+    """spp=None ('auto') takes the backend's count (more paths where the walk is
+    faster), records it in meta, and resolved() gives it to a cache key."""
+    from cloud_inverse.core import backends
+    from cloud_inverse.core.precompute import AUTO_SPP, auto_spp
+    sc = sphere_scene(width=6, height=6)
+    cfg = PrecomputeConfig(sigma_max=2.0, n_sigma=2, n_g=2, n_m=2, k_max=3, tail_beta=(0.5, 1.0), seed=1)
+    assert cfg.spp is None and cfg.to_dict()["spp"] is None
+    for name in backends.available():
+        be = backends.get(name)
+        pre = precompute(sc, cfg, backend=be)
+        want = AUTO_SPP["opencl-gpu" if getattr(be, "is_gpu", False) else name]
+        assert auto_spp(be) == want and pre.meta["spp"] == want and pre.meta["spp_auto"]
+        assert pre.meta["paths_per_pixel"] == round(want / 25)          # ms_scale 5: 5×5 window
+        assert cfg.resolved(be).spp == want and cfg.resolved(be).to_dict() != cfg.to_dict()
+        assert np.all(np.isfinite(pre.multiple.astype(float))) and pre.multiple.max() > 0
+    assert AUTO_SPP["opencl"] > AUTO_SPP["numpy"]
+    fixed = PrecomputeConfig(spp=64)
+    assert fixed.resolved("numpy") is fixed

@@ -77,7 +77,13 @@ from .scene import Scene
 from .terms import Precomputed
 
 #: bump when the algorithm or its defaults change meaning (invalidates caches)
-CODE_VERSION = 4
+CODE_VERSION = 5
+
+#: effective multiple-scattering paths per pixel when ``spp`` is None ('auto'), by
+#: backend: what keeps the paper-sized case (194×122×194 procedural cloud, 320×240,
+#: 11×11 nodes, k_max 32, sun_mis) within 60 s on a 2-core CPU, measured for numpy
+#: and OpenCL on pocl (CPU); the GPU count is a scaled guess, not measured here.
+AUTO_SPP = {"numpy": 1000, "opencl": 4000, "opencl-gpu": 16000}
 
 DEFAULT_TAIL_BETA = (0.0, 0.3, 0.45, 0.55, 0.65, 0.73, 0.8, 0.86, 0.91, 0.95, 0.98, 1.0)
 
@@ -90,8 +96,9 @@ class PrecomputeConfig:
     params.Ranges().g. step / ms_step in BU (None → 0.5 / 1 voxel). spp is the
     effective number of multiple-scattering paths per pixel in the order-2 filter
     window (ms_scale); higher orders and the tail average wider windows
-    (ms_window_growth, tail_window; None = ms_scale). k_max None or == n_m → paper
-    mode (no tail).
+    (ms_window_growth, tail_window; None = ms_scale); None = 'auto', the backend's
+    count (``AUTO_SPP``: more paths where the walk is faster), recorded in
+    meta["spp"]. k_max None or == n_m → paper mode (no tail).
     """
 
     n_sigma: int = 11
@@ -101,7 +108,7 @@ class PrecomputeConfig:
     n_m: int = 4
     k_max: int | None = 32
     tail_beta: tuple = DEFAULT_TAIL_BETA
-    spp: int = 250
+    spp: int | None = None
     ms_scale: int = 5
     sun_mis: bool = True
     ms_window_growth: int = 2
@@ -132,7 +139,7 @@ class PrecomputeConfig:
             raise CloudInverseError(f"n_m must be ≥ 1, got {self.n_m}")
         if self.k_max is not None and self.k_max < self.n_m:
             raise CloudInverseError(f"k_max ({self.k_max}) must be ≥ n_m ({self.n_m})")
-        if self.spp < 1 or self.ms_scale < 1 or self.ms_window_growth < 0:
+        if (self.spp is not None and self.spp < 1) or self.ms_scale < 1 or self.ms_window_growth < 0:
             raise CloudInverseError("spp and ms_scale must be ≥ 1, ms_window_growth ≥ 0")
         if self.sigma_max is not None and not (self.sigma_max > 0):
             raise CloudInverseError(f"sigma_max must be > 0, got {self.sigma_max}")
@@ -144,6 +151,23 @@ class PrecomputeConfig:
     @property
     def has_tail(self) -> bool:
         return self.k_max is not None and self.k_max > self.n_m
+
+    def resolved(self, backend) -> "PrecomputeConfig":
+        """A copy with spp fixed to ``backend``'s automatic count when it is None
+        (backend: a name or an instance), e.g. to key a cache by the real count."""
+        if self.spp is not None:
+            return self
+        from dataclasses import replace
+        be = backends.get(backend) if isinstance(backend, str) else backend
+        return replace(self, spp=auto_spp(be))
+
+
+def auto_spp(backend) -> int:
+    """``AUTO_SPP`` entry of a backend instance (unknown backends: the NumPy count)."""
+    name = getattr(backend, "name", "numpy")
+    if name == "opencl" and getattr(backend, "is_gpu", False):
+        name = "opencl-gpu"
+    return int(AUTO_SPP.get(name, AUTO_SPP["numpy"]))
 
 
 def sigma_grid(config: PrecomputeConfig, volume) -> np.ndarray:
@@ -435,7 +459,8 @@ def precompute(scene: Scene, config: PrecomputeConfig | None = None, backend="au
     t = time.perf_counter()
     K, G = orders.size, g.size
     win = ms_window(cfg.ms_scale)
-    n_paths = max(1, int(round(cfg.spp / win ** 2)))
+    spp = int(cfg.spp) if cfg.spp is not None else auto_spp(be)
+    n_paths = max(1, int(round(spp / win ** 2)))
     multiple = np.zeros((K, G, S, P), np.float32)
     tail = np.zeros((tail_beta.size, G, S, P), np.float32) if tail_beta is not None else None
     ms_chunk = max(1, cfg.chunk_paths // n_paths)
@@ -488,13 +513,15 @@ def precompute(scene: Scene, config: PrecomputeConfig | None = None, backend="au
         tail=None if tail is None else tail.astype(ms_dtype),
         tail_beta=tail_beta,
         meta={"backend": getattr(be, "name", str(be)), "k_max": k_max, "code_version": CODE_VERSION,
-              "config": cfg.to_dict(), "paths_per_pixel": n_paths, "effective_spp": n_paths * win ** 2,
+              "config": cfg.to_dict(), "spp": spp, "spp_auto": cfg.spp is None,
+              "paths_per_pixel": n_paths, "effective_spp": n_paths * win ** 2,
               "ms_window": win, "order_windows": order_windows(cfg, orders),
               "tail_window": tail_window(cfg),
               "step_bu": step, "ms_step_bu": ms_step, "volume_shape": list(vol.shape),
               "cropped_shape": list(rho.shape), "timings": timings,
               "peak_memory_mb_estimate": peak_bytes / 2 ** 20,
-              "estimator": "path-level one-sample MIS over (g, sigma) nodes"})
+              "estimator": "path-level one-sample MIS over (g, sigma) nodes"
+                           + (", sun-lobe MIS at the last vertex" if cfg.sun_mis else "")})
     pre.meta["precomputed_mb"] = pre.nbytes() / 2 ** 20
     report(1.0, "done")
     return pre

@@ -1,48 +1,59 @@
 """Compute backends for the precompute's two expensive kernels.
 
 Every backend module (``numpy_backend``, ``opencl_backend``) provides a class with
-``name`` and the two methods below, with the same answers within Monte Carlo noise.
-``precompute.py`` does the geometry (rays → index space, clipping to the volume
-box, the sun optical-depth volume) and calls these.
+``name`` ('numpy' / 'opencl') and the two methods below, with the same answers
+within Monte Carlo noise (the same estimator, sampled with different random
+streams). ``precompute.py`` does the geometry (rays → index space, clipping to the
+volume box, the sun optical-depth volume) and calls these. A module whose backend
+needs a device also has ``devices() -> list[str]`` (labels, best first; [] when
+none), which ``available()`` uses; its instances say ``device_label`` and
+``is_gpu`` (``precompute.auto_spp`` gives GPUs more paths). ``get(name, **kw)``
+passes kw to the class (OpenCL: device, fast_math, chunk_seconds, interleave).
 
 Coordinates: the volume is sampled in INDEX space with trilinear interpolation of
 voxel-centred values (voxel (i,j,k) at index (i,j,k); zero outside). A ray is
 ``o + t·d`` with o in index coordinates and d the index-space image of a WORLD unit
 vector, so ``t`` is a distance in Blender units and ∫ρ dt is in BU.
 
-march_primary(density, sun_depth, origins, dirs, t0, t1, step, sigma, cancel) ->
-    dict(t_c (R,), depth (R,), single (S, R), ambient (S, R)) float32
+march_primary(density, sun_depth, origins, dirs, t0, t1, step, sigma, cancel=None
+              [, progress=None]) -> dict(t_c (R,), depth (R,), single (S, R), ambient (S, R)) float32
     density, sun_depth: (nx, ny, nz) float32; sun_depth[i,j,k] = ∫ρ ds (BU) from that
     voxel centre towards the sun; origins/dirs (R, 3) float64; t0/t1 (R,) the segment
     inside the volume box; step in BU; sigma (S,) the σ_t grid.
     single[s]  = ∫ σ_s ρ exp(-σ_s (D_view(t) + D_sun(x(t)))) dt
     ambient[s] = ∫ ρ exp(-σ_s D_view(t)) dt,  D_view(t) = ∫_t0^t ρ dt'
     depth = D_view(t1); t_c = first t with ρ > 0 (t1 when none).
+    (progress: OpenCL only; the precompute does not pass it.)
 
 random_walk(density, sun_depth, origins, dirs, t0, t1, to_sun, sigma, g, orders,
-            n_paths, seed, cancel, progress) -> (K, G, S, R) float32
-    f_m^(k) of eq. 7 for k in orders, for every (g, σ) node, one set of sampled paths
-    re-weighted per node (see precompute.py for the estimator).
-    to_sun: (3,) WORLD unit vector towards the sun. Keyword-only extensions (added
-    by the precompute; callers that omit them get the behaviour above):
+            n_paths, seed, cancel=None, progress=None, *, k_max=None, tail_beta=None,
+            step=None, linear=None, strata=None, sun_mis=False)
+    -> multiple (K, G, S, R) float32, or the tuple (multiple, tail (B, G, S, R))
+       when tail_beta is given
+    multiple[k] = f_m^(k) of eq. 7 for k in orders (all ≥ 2), for every (g, σ)
+    node, one set of sampled paths re-weighted per node (estimator: precompute.py).
+    to_sun: (3,) WORLD unit vector towards the sun. Keyword-only:
       k_max      highest order walked (default max(orders))
-      tail_beta  (B,) albedo nodes: also return tail (B, G, S, R) float32,
-                 tail[b] = Σ_{max(orders)<k≤k_max} tail_beta[b]^k f^(k); the return
-                 is then the tuple (multiple, tail)
+      tail_beta  (B,) increasing albedo nodes: tail[b] = Σ_{max(orders)<k≤k_max}
+                 tail_beta[b]^k f^(k)
       step       BU step of the optical-depth → distance inversion (default 1 voxel)
       linear     (3, 3) index→world linear map, so that phase angles are measured in
                  world space (None: index space is world up to a uniform scale)
-      strata     (R,) int, optional: ray r's paths take the joint (g, σ) sampling
-                 components strata[r]·N + 0..N−1 (mod G·M, one random offset), so
-                 the rays of one MS filter window cover the components evenly
-      sun_mis    bool, optional: also draw the last direction of every order from
-                 the path's HG lobe about the sun, combined by the balance heuristic
-                 (precompute.py); the precompute passes these two only to backends
-                 whose random_walk accepts them (both estimators are unbiased)
+      strata     (R,) int: ray r's paths take the joint (g, σ) sampling components
+                 strata[r]·N + 0..N−1 (mod G·M, one random offset), so the rays of
+                 one MS filter window cover the components evenly (None: a random
+                 start per ray)
+      sun_mis    also draw the last direction of every order from the path's HG
+                 lobe about the sun, combined with the walk's own direction by the
+                 balance heuristic (precompute.py). Both estimators are unbiased;
+                 both backends implement both. The precompute passes strata and
+                 sun_mis only to backends whose random_walk accepts them, so a
+                 third-party backend without them still works.
     The first vertex is drawn on the view segment (truncated exponential), see
-    precompute.py.
-    seed may be an int or a sequence of ints (numpy SeedSequence entropy).
-    progress(fraction) with fraction in [0, 1] of this call's rays.
+    precompute.py. seed: an int or a sequence of ints (numpy SeedSequence
+    entropy); the same seed gives the same result on the same backend.
+    progress(fraction) with fraction in [0, 1] of this call's rays; cancel() → True
+    raises errors.Cancelled between chunks.
 """
 from __future__ import annotations
 

@@ -120,7 +120,7 @@ def test_topk_keeps_distinct_best():
 # -- synthetic recovery (paper Fig. 5): a source composed by the model from known
 # parameters. Measured on this CI-sized case (48×64, 967 cloud pixels, n_L = 32,
 # equal budget of 1920 evaluations): CMA-ES reaches O ≤ 0.02 in about 60 % of seeds
-# (the rest 0.02–0.05), the paper's GA in none (O ≈ 0.08–0.12). The target,
+# (the rest 0.02–0.05), the GA in none of 8 (O = 0.07–0.19). The target,
 # O ≤ 0.02 in 95 of 100 seeds, is NOT met yet; it runs with CLOUD_INVERSE_FULL_RECOVERY=1.
 import os  # noqa: E402
 

@@ -151,6 +151,9 @@ def test_cycles_reproduces_model():
     assert r["O_blur"] <= CI_O_LIMIT, r
 
 
+#: The SPEC target at a larger size. Measured here (05:50 UTC, 2 loaded cores, 336 s render):
+#: 8590 cloud pixels, orders 1..8, mean ratio 1.003, RMSE 4.8 % raw / 2.6 % blurred, but
+#: O 0.154 raw / 0.117 blurred — the O ≤ 0.05 target is NOT met yet (this test fails).
 @needs_openvdb
 @pytest.mark.skipif(not os.environ.get("CLOUD_INVERSE_FULL_CHECK"),
                     reason="several minutes on 2 cores: set CLOUD_INVERSE_FULL_CHECK=1")

@@ -26,13 +26,14 @@ def nb():
     return NumpyBackend()
 
 
-def _blob(n=16):
-    """Smooth sphere of density ≤ 1 in an n³ grid, with its sun optical depth."""
+def _blob(n=16, to_sun=(0.3, 0.2, 0.93)):
+    """Smooth sphere of density ≤ 1 in an n³ grid, with its sun optical depth. The
+    rays of _rays look along +z: the default sun is behind the cloud."""
     from cloud_inverse.core.precompute import sun_depth_volume
     x = np.arange(n) - (n - 1) / 2
     X, Y, Z = np.meshgrid(x, x, x, indexing="ij")
     rho = np.clip(1 - np.sqrt(X ** 2 + Y ** 2 + Z ** 2) / (0.45 * n), 0, None).astype(np.float32)
-    to_sun = np.array([0.3, 0.2, 0.93])
+    to_sun = np.array(to_sun, np.float64)
     to_sun /= np.linalg.norm(to_sun)
     return rho, sun_depth_volume(rho, to_sun), to_sun
 
@@ -128,7 +129,7 @@ def _walk_batches(backend, n_batches, n_paths, rho, sd, to_sun, o, d, t0, t1, st
 
 
 @needs_cl
-@pytest.mark.parametrize("stratified,sun_mis", [(False, False), (True, False), (True, True)])
+@pytest.mark.parametrize("stratified,sun_mis", [(False, 0), (True, 0), (True, 1), (True, 2)])
 def test_random_walk_matches_numpy_within_noise(be, nb, stratified, sun_mis):
     rho, sd, to_sun = _blob(16)
     o, d, t0, t1 = _rays(16, 4, seed=3)
@@ -147,18 +148,23 @@ def test_random_walk_matches_numpy_within_noise(be, nb, stratified, sun_mis):
 
 @needs_cl
 def test_sun_mis_same_expectation_less_noise(be):
-    """The sun-lobe MIS estimator is unbiased (same mean as the plain walk, per node
-    within noise) and cuts the seed-to-seed spread, most at the peaked g node."""
-    rho, sd, to_sun = _blob(16)
+    """The sun-lobe MIS estimators are unbiased (same mean as the plain walk, per
+    node within noise) and cut the seed-to-seed spread at the peaked g node: level 1
+    at order 2, level 2 (two sun-lobe directions) at order 3 too. Sun behind the
+    camera, as in the default scene: a peaked lobe must turn the light around."""
+    rho, sd, to_sun = _blob(16, to_sun=(0.3, 0.2, -0.93))
     o, d, t0, t1 = _rays(16, 4, seed=3)
-    a = _walk_batches(be, 8, 400, rho, sd, to_sun, o, d, t0, t1, np.arange(4), False)[..., 1:, :]
-    b = _walk_batches(be, 8, 400, rho, sd, to_sun, o, d, t0, t1, np.arange(4), True)[..., 1:, :]
-    ma, mb = a.mean((0, -1)), b.mean((0, -1))
-    se = np.sqrt(a.mean(-1).var(0, ddof=1) / 8 + b.mean(-1).var(0, ddof=1) / 8)
-    assert np.abs((mb - ma) / np.maximum(se, 1e-12)).max() < 5.0
-    # per-pixel relative spread over seeds, order 2, g = 0.8 (index 2)
-    rel = lambda x: (x.std(0, ddof=1) / np.maximum(x.mean(0), 1e-12))[0, 2].mean()
-    assert rel(b) < 0.7 * rel(a), (rel(a), rel(b))
+    runs = [_walk_batches(be, 8, 400, rho, sd, to_sun, o, d, t0, t1, np.arange(4), lvl)[..., 1:, :]
+            for lvl in (0, 1, 2)]
+    a = runs[0]
+    for b in runs[1:]:
+        ma, mb = a.mean((0, -1)), b.mean((0, -1))
+        se = np.sqrt(a.mean(-1).var(0, ddof=1) / 8 + b.mean(-1).var(0, ddof=1) / 8)
+        assert np.abs((mb - ma) / np.maximum(se, 1e-12)).max() < 5.0
+    # per-pixel relative spread over seeds at g = 0.8 (index 2), order 2 / order 3
+    rel = lambda x, j: (x.std(0, ddof=1) / np.maximum(x.mean(0), 1e-12))[j, 2].mean()
+    assert rel(runs[1], 0) < 0.7 * rel(a, 0), (rel(a, 0), rel(runs[1], 0))
+    assert rel(runs[2], 1) < 0.8 * rel(runs[1], 1), (rel(runs[1], 1), rel(runs[2], 1))
 
 
 @needs_cl
@@ -166,16 +172,16 @@ def test_random_walk_reproducible_and_layout_independent(be):
     rho, sd, to_sun = _blob(12)
     o, d, t0, t1 = _rays(12, 9, seed=1)
     args = (rho, sd, o, d, t0, t1, to_sun, WALK["sigma"], WALK["g"], WALK["orders"], 64)
-    m1, t1_ = be.random_walk(*args, 7, sun_mis=True, **WALK_KW)   # the default estimator
+    m1, t1_ = be.random_walk(*args, 7, sun_mis=2, **WALK_KW)   # the default estimator
     small = ob.OpenCLBackend(chunk_seconds=1e-6)   # one ray per launch, other layout
-    m2, t2_ = small.random_walk(*args, 7, sun_mis=True, **WALK_KW)
+    m2, t2_ = small.random_walk(*args, 7, sun_mis=2, **WALK_KW)
     np.testing.assert_array_equal(m1, m2)
     np.testing.assert_array_equal(t1_, t2_)
     gpu_layout = ob.OpenCLBackend(interleave=not be.interleave)   # the other memory layout
-    m5, t5 = gpu_layout.random_walk(*args, 7, sun_mis=True, **WALK_KW)
+    m5, t5 = gpu_layout.random_walk(*args, 7, sun_mis=2, **WALK_KW)
     np.testing.assert_allclose(m5, m1, rtol=1e-5, atol=1e-9)
     np.testing.assert_allclose(t5, t1_, rtol=1e-5, atol=1e-9)
-    m3, _ = be.random_walk(*args, 8, sun_mis=True, **WALK_KW)
+    m3, _ = be.random_walk(*args, 8, sun_mis=2, **WALK_KW)
     assert not np.array_equal(m1, m3)
     m4, _ = be.random_walk(*args, [7, 3], **WALK_KW)   # sequence seeds, as precompute passes
     assert not np.array_equal(m1, m4) and np.all(np.isfinite(m4))

@@ -21,7 +21,7 @@ def sphere():
 
 
 def _walk(sc, geo, pix, sigma, g, n, seeds, **kw):
-    kw.setdefault("sun_mis", True)
+    kw.setdefault("sun_mis", 2)
     be = NumpyBackend()
     runs = [be.random_walk(geo.density, geo.sun_depth, geo.origins[pix], geo.dirs[pix], geo.t0[pix],
                            geo.t1[pix], sc.sun.to_sun, sigma, g, ORDERS, n, s,
@@ -32,7 +32,7 @@ def _walk(sc, geo, pix, sigma, g, n, seeds, **kw):
 PIX = [5 * 12 + 5, 4 * 12 + 6, 2 * 12 + 6]
 
 
-@pytest.mark.parametrize("gi,si,mis", [(1, 2, True), (3, 3, True), (0, 1, False)])
+@pytest.mark.parametrize("gi,si,mis", [(1, 2, 2), (3, 3, 2), (3, 3, 1), (0, 1, 0)])
 def test_orders_match_independent_analog_walk(sphere, gi, si, mis):
     sc, geo = sphere
     ours = _walk(sc, geo, PIX, SIGMA, G, 3000, seeds=range(4), sun_mis=mis)[:, :, gi, si, :].mean(axis=-1)  # (seeds, K)

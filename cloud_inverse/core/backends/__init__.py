@@ -43,10 +43,11 @@ random_walk(density, sun_depth, origins, dirs, t0, t1, to_sun, sigma, g, orders,
                  strata[r]·N + 0..N−1 (mod G·M, one random offset), so the rays of
                  one MS filter window cover the components evenly (None: a random
                  start per ray)
-      sun_mis    also draw the last direction of every order from the path's HG
-                 lobe about the sun, combined with the walk's own direction by the
-                 balance heuristic (precompute.py). Both estimators are unbiased;
-                 both backends implement both. The precompute passes strata and
+      sun_mis    0/False: plain walk; 1/True: also draw the last direction of
+                 every order from the path's HG lobe about the sun; 2: also the
+                 last two; the strategies are combined by the balance heuristic
+                 (precompute.py). All levels are unbiased; both backends implement
+                 all three. The precompute passes strata and
                  sun_mis only to backends whose random_walk accepts them, so a
                  third-party backend without them still works.
     The first vertex is drawn on the view segment (truncated exponential), see

@@ -7,7 +7,8 @@
 //   MB   macro-cell size in voxels (empty-space skipping)
 //   REG_SIGMA 1 when sigma is a regular grid (march_primary's fast exponentials)
 //   SUN_MIS 1: random_walk also draws the last direction of each order from the HG
-//   lobe about the sun (balance heuristic with the walk's own direction)
+//   lobe about the sun (balance heuristic with the walk's own direction); 2: also
+//   the last two (strategy C), three strategies under the balance heuristic
 
 //   INTERLEAVE 1: per-ray sums stored element-major (stride = rays per launch) so a
 //   GPU's neighbouring work items touch neighbouring addresses; 0: ray-major (CPU)
@@ -295,6 +296,7 @@ inline void sigma_weights(__constant float *sigma, const float *lsig, const floa
 }
 
 #define NO (KMAX - 1)
+#define WANTED(k) ((k) >= 2 && (slot[k] >= 0 || (k) > TAIL_AFTER))
 __kernel void random_walk(__global const float *density, __global const float *sun_depth,
                           __global const uchar *macro, grid_t G,
                           __global const float *ray,     // (R, 8): o, d (index), t0, t1
@@ -344,6 +346,9 @@ __kernel void random_walk(__global const float *density, __global const float *s
 #if SUN_MIS
         float wgp[NG];  // Π p(cos_i, g_j) BEFORE the last turn, in wg's normalisation
 #endif
+#if SUN_MIS >= 2
+        float wgpp[NG]; // ... and before the one before
+#endif
         for (int path = 0; path < n_paths; ++path) {
             // joint (g, σ) component, stratified over the ray's paths (base: host)
             int comp = (int)(((uint)comp_base[r] + (uint)path) % (uint)(NG * M));
@@ -356,13 +361,24 @@ __kernel void random_walk(__global const float *density, __global const float *s
             for (int j = 0; j < NG; ++j) wgp[j] = 1.0f;
             float3 dwp = w0;  // direction arriving at the current vertex x_{k-1}
 #endif
+#if SUN_MIS >= 2
+            for (int j = 0; j < NG; ++j) wgpp[j] = 1.0f;
+#endif
             float3 p = p0, di = d0, dw = w0;
             float tmax = t1 - t0, U = 0.0f;
             for (int k = 1; k <= KMAX; ++k) {
                 uint4 rnd = philox((uint4)(r, path, (uint)k, 0xD1EC7u), key);
-                const int wanted = k >= 2 && (slot[k] >= 0 || k > TAIL_AFTER);
+                const int wanted = WANTED(k);
+#if SUN_MIS >= 2
+                // strategy C of order k+1 continues B's branch of order k
+                const int c_next = k >= 2 && k < KMAX && WANTED(k + 1);
+#endif
 #if SUN_MIS
+#if SUN_MIS >= 2
+                if (wanted || c_next) {
+#else
                 if (wanted) {
+#endif
                     // strategy B: the direction leaving x_{k-1} drawn from the path's HG
                     // lobe about the sun instead of the walk's own turn (a dead-end
                     // branch); balance heuristic with strategy A below
@@ -374,14 +390,20 @@ __kernel void random_walk(__global const float *density, __global const float *s
                                          w2i[6] * wb.x + w2i[7] * wb.y + w2i[8] * wb.z);
                     float tb = march_to_depth(density, macro, G, p, db, box_exit(G, p, safe_inv(db)),
                                               step, ub);
-                    if (tb >= 0.0f) {
+                    if (tb >= 0.0f && wanted) {  // B's own sample of order k
                         float3 xb = p + db * tb;
                         sigma_weights(sigma, lsig, lq, M, k, U + ub, trilinear(sun_depth, G, xb), sv);
                         float ct = dot(dwp, wb), cs = dot(wb, ts), den = 0.0f;
+#if SUN_MIS >= 2
+                        float cps = dot(dwp, ts);
+#endif
                         for (int j = 0; j < NG; ++j) {
                             float pa = wgp[j] * hg(ct, gnode[j]);
                             float hs = hg(cs, gnode[j]);
                             den += pa + wgp[j] * hs;
+#if SUN_MIS >= 2
+                            if (k >= 3) den += wgpp[j] * hg(cps, gnode[j]) * hs;  // C's density
+#endif
                             gv[j] = pa * hs;
                         }
                         float id = NG / den;
@@ -389,6 +411,37 @@ __kernel void random_walk(__global const float *density, __global const float *s
                         for (int j = 0; j < NG; ++j)
                             for (int s = 0; s < NS; ++s) AT(F, a + j * NS + s) += gv[j] * id * sv[s];
                     }
+#if SUN_MIS >= 2
+                    if (tb >= 0.0f && c_next) {
+                        // strategy C, order k+1: a second direction about the sun from
+                        // B's vertex y1 (x_{k-1} → y1 → y2 → sun)
+                        float3 y1 = p + db * tb;
+                        uint4 rc = philox((uint4)(r, path, (uint)k, 0xC2C2u), key);
+                        float3 v2 = rotate_dir(ts, hg_sample_cos(g_l, u01(rc.x)), TWO_PI * u01(rc.y));
+                        float u2 = -log(u01(rc.z)) / sig_m;
+                        float3 d2 = (float3)(w2i[0] * v2.x + w2i[1] * v2.y + w2i[2] * v2.z,
+                                             w2i[3] * v2.x + w2i[4] * v2.y + w2i[5] * v2.z,
+                                             w2i[6] * v2.x + w2i[7] * v2.y + w2i[8] * v2.z);
+                        float t2 = march_to_depth(density, macro, G, y1, d2, box_exit(G, y1, safe_inv(d2)),
+                                                  step, u2);
+                        if (t2 >= 0.0f) {
+                            float3 y2 = y1 + d2 * t2;
+                            sigma_weights(sigma, lsig, lq, M, k + 1, U + ub + u2, trilinear(sun_depth, G, y2), sv);
+                            float c1 = dot(dwp, wb), c12 = dot(wb, v2), cs2 = dot(v2, ts), cs1 = dot(wb, ts);
+                            float den = 0.0f;
+                            for (int j = 0; j < NG; ++j) {
+                                float gj = gnode[j];
+                                float h1 = hg(c1, gj), h12 = hg(c12, gj), hs2 = hg(cs2, gj);
+                                den += wgp[j] * (h1 * h12 + h1 * hs2 + hg(cs1, gj) * hs2);
+                                gv[j] = wgp[j] * h1 * h12 * hs2;
+                            }
+                            float id = NG / den;
+                            const int a = (k - 1) * NGS;
+                            for (int j = 0; j < NG; ++j)
+                                for (int s = 0; s < NS; ++s) AT(F, a + j * NS + s) += gv[j] * id * sv[s];
+                        }
+                    }
+#endif
                 }
 #endif
                 float u;
@@ -406,11 +459,17 @@ __kernel void random_walk(__global const float *density, __global const float *s
                     // strategy A: sun connection at the walk's own vertex x_k
                     sigma_weights(sigma, lsig, lq, M, k, U, trilinear(sun_depth, G, p), sv);
                     float cs = dot(dw, ts), den = 0.0f;
+#if SUN_MIS >= 2
+                    float cps = dot(dwp, ts);
+#endif
                     for (int j = 0; j < NG; ++j) {
                         float hs = hg(cs, gnode[j]);
                         den += wg[j];
 #if SUN_MIS
                         den += wgp[j] * hs;
+#endif
+#if SUN_MIS >= 2
+                        if (k >= 3) den += wgpp[j] * hg(cps, gnode[j]) * hs;
 #endif
                         gv[j] = wg[j] * hs;
                     }
@@ -423,6 +482,9 @@ __kernel void random_walk(__global const float *density, __global const float *s
                 float c = hg_sample_cos(g_l, u01(rnd.y));
                 float3 nw = rotate_dir(dw, c, TWO_PI * u01(rnd.z));
                 float mx = 0.0f;
+#if SUN_MIS >= 2
+                for (int j = 0; j < NG; ++j) wgpp[j] = wgp[j];
+#endif
 #if SUN_MIS
                 for (int j = 0; j < NG; ++j) wgp[j] = wg[j];
                 dwp = dw;
@@ -432,6 +494,9 @@ __kernel void random_walk(__global const float *density, __global const float *s
                 for (int j = 0; j < NG; ++j) wg[j] *= im;
 #if SUN_MIS
                 for (int j = 0; j < NG; ++j) wgp[j] *= im;
+#endif
+#if SUN_MIS >= 2
+                for (int j = 0; j < NG; ++j) wgpp[j] *= im;
 #endif
                 dw = nw;
                 di = (float3)(w2i[0] * nw.x + w2i[1] * nw.y + w2i[2] * nw.z,

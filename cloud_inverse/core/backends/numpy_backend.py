@@ -256,9 +256,12 @@ class NumpyBackend:
         strata (R,) int: ray r's paths take the joint (g, σ) components
         strata[r]·N + 0..N-1 (mod G·M, plus one random offset), so rays averaged
         together later cover the components evenly (None: a random start per ray);
-        sun_mis: also sample the last direction of every order from an HG lobe about
-        the sun and combine both strategies by the balance heuristic (cuts the
-        variance of peaked phase functions, g ≳ 0.6, at the cost of one more march).
+        sun_mis: 1/True also samples the last direction of every order from an HG
+        lobe about the sun and combines both strategies by the balance heuristic
+        (cuts the variance of peaked phase functions, g ≳ 0.6, at the cost of one
+        more march); 2 continues that branch with a second sun-lobe direction,
+        strategy C of the next order, three strategies under the balance heuristic
+        (precompute.py; one more march per vertex).
         Returns multiple (K, G, S, R) float32, or (multiple, tail (B, G, S, R)) when
         tail_beta is given.
         """
@@ -287,6 +290,7 @@ class NumpyBackend:
             A = np.asarray(linear, np.float64)        # index → world
             Ainv = np.linalg.inv(A)                   # world → index
         rng = np.random.default_rng(seed)
+        mis2 = int(sun_mis) >= 2                       # also strategy C (two sun-lobe directions)
         # sampling mixture: σ nodes > 0, every g node
         sig_mix = sigma[sigma > 0]
         M = sig_mix.size
@@ -336,11 +340,12 @@ class NumpyBackend:
             log_vg_prev = log_vg.copy()                # before the last direction
             w_prev = w.copy()                          # direction arriving at x_{k-1}
             cos_last = np.ones(P)                      # cos of the last sampled turn
+            cos_last2 = np.ones(P)                     # ... and of the one before
             log_q = np.zeros((P, M))
             names = ("ray", "rate", "gs", "w", "pos", "U", "log_vg", "log_vg_prev", "w_prev",
-                     "cos_last", "d_idx", "seg_end", "Dv", "log_q")
+                     "cos_last", "cos_last2", "d_idx", "seg_end", "Dv", "log_q")
             st = dict(ray=ray, rate=rate, gs=gs, w=w, pos=pos, U=U, log_vg=log_vg,
-                      log_vg_prev=log_vg_prev, w_prev=w_prev, cos_last=cos_last, d_idx=d_idx,
+                      log_vg_prev=log_vg_prev, w_prev=w_prev, cos_last=cos_last, cos_last2=cos_last2, d_idx=d_idx,
                       seg_end=seg_end, Dv=Dv, log_q=log_q)
 
             def keep(mask):
@@ -380,13 +385,19 @@ class NumpyBackend:
                 x = x.astype(np.float32)
                 return sun_g.sample(x[:, 0], x[:, 1], x[:, 2]).astype(np.float64)
 
+            def want(k):
+                return k >= 2 and (k in order_slot or (tb is not None and k > n_m))
+
             for k in range(1, k_top + 1):
                 if cancel is not None and cancel():
                     raise Cancelled("precompute cancelled")
                 if st["ray"].size == 0:
                     break
-                wanted = k >= 2 and (k in order_slot or (tb is not None and k > n_m))
-                if wanted and sun_mis:
+                wanted = want(k)
+                # strategy C of order k+1 continues B's branch of order k: march it
+                # whenever either needs it
+                c_next = mis2 and k >= 2 and k < k_top and want(k + 1)
+                if (wanted or c_next) and sun_mis:
                     # strategy B for the last direction: a lobe about the sun direction
                     n = st["ray"].size
                     wb = rotate_dirs(np.broadcast_to(sun_w, (n, 3)), sample_hg_cos(st["gs"], rng.random(n)),
@@ -401,8 +412,37 @@ class NumpyBackend:
                         hg_sun = hg_phase((wb[hb] @ sun_w)[:, None], g[None])
                         pa = (vprev * hg_turn).mean(axis=1, keepdims=True)
                         pb = (vprev * hg_sun).mean(axis=1, keepdims=True)
-                        add(k, st["ray"][hb], vprev * hg_turn * hg_sun / (pa + pb),
-                            st["U"][hb] + ub[hb], sun_ds(xb), st["log_q"][hb])
+                        den = pa + pb
+                        if mis2 and k >= 3:      # strategy C's density of this path
+                            vpp = vprev / hg_phase(st["cos_last2"][hb][:, None], g[None])
+                            den = den + (vpp * hg_phase((st["w_prev"][hb] @ sun_w)[:, None], g[None])
+                                         * hg_sun).mean(axis=1, keepdims=True)
+                        if wanted:
+                            add(k, st["ray"][hb], vprev * hg_turn * hg_sun / den,
+                                st["U"][hb] + ub[hb], sun_ds(xb), st["log_q"][hb])
+                        if c_next:
+                            # strategy C for order k+1: B's branch continues with a
+                            # second direction about the sun (x_{k-1} → y1 → y2 → sun)
+                            m_ = hb.sum()
+                            v1 = wb[hb]
+                            v2 = rotate_dirs(np.broadcast_to(sun_w, (m_, 3)),
+                                             sample_hg_cos(st["gs"][hb], rng.random(m_)),
+                                             rng.random(m_) * (2.0 * np.pi))
+                            u2 = rng.exponential(1.0, m_) / st["rate"][hb]
+                            d2 = v2 @ Ainv.T
+                            th2, h2 = march_to_depth(rho_g, xb, d2, box_exit(xb, d2, shape), u2, h, cancel)
+                            if h2.any():
+                                y2 = xb[h2] + th2[h2, None] * d2[h2]
+                                vp = vprev[h2]
+                                h1 = hg_turn[h2]                                   # turn at x_{k-1}
+                                h12 = hg_phase(np.einsum("ij,ij->i", v1[h2], v2[h2])[:, None], g[None])
+                                hs2 = hg_phase((v2[h2] @ sun_w)[:, None], g[None])
+                                hs1 = hg_sun[h2]                                   # v1 about the sun
+                                den2 = ((vp * h1 * h12).mean(axis=1, keepdims=True)
+                                        + (vp * h1 * hs2).mean(axis=1, keepdims=True)
+                                        + (vp * hs1 * hs2).mean(axis=1, keepdims=True))
+                                add(k + 1, st["ray"][hb][h2], vp * h1 * h12 * hs2 / den2,
+                                    st["U"][hb][h2] + ub[hb][h2] + u2[h2], sun_ds(y2), st["log_q"][hb][h2])
                 if k == 1:
                     rate_, Dv_ = st["rate"], st["Dv"]
                     q = -np.expm1(-rate_ * Dv_)
@@ -433,6 +473,10 @@ class NumpyBackend:
                     den = (vprev * hg_turn).mean(axis=1, keepdims=True)
                     if sun_mis:
                         den = den + (vprev * hg_sun).mean(axis=1, keepdims=True)
+                    if mis2 and k >= 3:
+                        vpp = vprev / hg_phase(st["cos_last2"][:, None], g[None])
+                        den = den + (vpp * hg_phase((st["w_prev"] @ sun_w)[:, None], g[None])
+                                     * hg_sun).mean(axis=1, keepdims=True)
                     add(k, st["ray"], vprev * hg_turn * hg_sun / den, st["U"], sun_ds(st["pos"]), st["log_q"])
                 if k == k_top:
                     break
@@ -441,6 +485,7 @@ class NumpyBackend:
                 cos_t = sample_hg_cos(st["gs"], rng.random(n))
                 st["w_prev"] = st["w"]
                 st["w"] = rotate_dirs(st["w"], cos_t, rng.random(n) * (2.0 * np.pi))
+                st["cos_last2"] = st["cos_last"]
                 st["cos_last"] = cos_t
                 st["log_vg_prev"] = st["log_vg"]
                 denom = 1.0 + g * g - 2.0 * g * cos_t[:, None]

@@ -252,10 +252,10 @@ class OpenCLBackend:
         linear (3, 3) index→world linear map (None: index space is world up to a
         uniform scale); strata (R,) int: ray r's paths take the joint (g, σ)
         components strata[r]·N + 0..N-1 (mod G·M, plus one random offset; None: a
-        random start per ray); sun_mis: also draw the last direction of every order
-        from the path's HG lobe about the sun, balance heuristic with the walk's own
-        (the NumPy reference's estimator; ~1.8× the walk time, far less noise at
-        high g). to_sun: (3,) WORLD vector. seed: int or int sequence.
+        random start per ray); sun_mis: 1/True also draws the last direction of
+        every order from the path's HG lobe about the sun, 2 the last two (the
+        NumPy reference's strategies B and C under the balance heuristic; far less
+        noise at high g). to_sun: (3,) WORLD vector. seed: int or int sequence.
         Returns multiple (K, G, S, R) float32, or (multiple, tail (B, G, S, R)).
         """
         cl = self.cl
@@ -311,7 +311,7 @@ class OpenCLBackend:
         base = ((base + int(crng.integers(0, C))) % C).astype(np.int32)
         args.append(self._const(base, np.int32))
         knl = self._program(NS=S, NG=G, NK=K, NB=B, KMAX=k_max, NM=n_m, REG_SIGMA=0,
-                            INTERLEAVE=int(self.interleave), SUN_MIS=int(bool(sun_mis)))["random_walk"]
+                            INTERLEAVE=int(self.interleave), SUN_MIS=min(int(sun_mis), 2))["random_walk"]
         nacc, nscr = (K + B) * G * S, (k_max - 1) * G * S
         acc_host = np.zeros((R, K + B, G, S), np.float32)
         cap = int(np.clip(self.walk_bytes // ((nacc + nscr) * 4), 64, 1 << 18))

@@ -88,9 +88,11 @@ CODE_VERSION = 5
 
 #: effective multiple-scattering paths per pixel when ``spp`` is None ('auto'), by
 #: backend: what keeps the paper-sized case (194×122×194 procedural cloud, 320×240,
-#: 11×11 nodes, k_max 32, sun_mis) within 60 s on a 2-core CPU, measured for numpy
-#: and OpenCL on pocl (CPU); the GPU count is a scaled guess, not measured here.
-AUTO_SPP = {"numpy": 1000, "opencl": 4000, "opencl-gpu": 16000}
+#: 11×11 nodes, k_max 32, sun_mis 2) within 60 s of CPU time, so within 60 s on a
+#: 2-core machine even when the OpenCL pool gets only one core (measured: numpy
+#: single-threaded, OpenCL on pocl ~20 CPU-s per 1000 spp); the GPU count is a
+#: guess scaled from the CPU one, not measured here.
+AUTO_SPP = {"numpy": 800, "opencl": 3000, "opencl-gpu": 12000}
 
 DEFAULT_TAIL_BETA = (0.0, 0.3, 0.45, 0.55, 0.65, 0.73, 0.8, 0.86, 0.91, 0.95, 0.98, 1.0)
 

@@ -1,0 +1,175 @@
+"""``bench``: measure the precompute, the search and Cycles on one case (SPEC §7, §9).
+
+Default case: the paper's Fig. 1 size, a procedural cloud of 194×122×194 voxels
+seen at 320×240, 11×11 (g, σ_t) grid, n_m = 4 plus the higher-order tail, the best
+available backend. The source image is synthetic (composed by the model from known
+parameters, paper Fig. 5) so the bench needs no photograph; ``--photo`` uses one.
+
+Prints progress on stderr and one JSON object on the last line of stdout. A field
+that could not be measured is null, with the reason under "notes".
+"""
+from __future__ import annotations
+
+import json
+import platform
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+from ..core import model, objective, procedural
+from ..core.errors import CloudInverseError
+from ..core.params import Params, default_ranges
+
+#: the parameters the synthetic source is made with (a bright, fairly thick cumulus)
+TRUE_PARAMS = dict(L_in=4.0, g=0.6, beta=0.95, L_amb=0.05)
+
+
+def add_arguments(p):
+    p.add_argument("--json", action="store_true", help="(always on) print the JSON object last")
+    p.add_argument("--volume", help="a .vdb instead of the procedural cloud")
+    p.add_argument("--shape", type=int, nargs=3, default=list(procedural.DEFAULT_SHAPE),
+                   metavar=("NX", "NY", "NZ"), help="procedural volume size (default 194 122 194)")
+    p.add_argument("--width", type=int, default=320)
+    p.add_argument("--height", type=int, default=240)
+    p.add_argument("--backend", default="auto", help="auto | numpy | opencl | all (each timed)")
+    p.add_argument("--spp", type=int, default=None, help="multiple-scattering paths per pixel")
+    p.add_argument("--paper", action="store_true", help="orders 2..4 only (the paper's n_m = 4, no tail)")
+    p.add_argument("--photo", help="estimate against this photograph instead of a synthetic source")
+    p.add_argument("--cycles-samples", type=int, default=64, help="Cycles samples per pixel")
+    p.add_argument("--no-cycles", action="store_true", help="skip the Cycles render")
+    p.add_argument("--seed", type=int, default=0)
+
+
+def _log(msg):
+    print(f"bench: {msg}", file=sys.stderr, flush=True)
+
+
+def _scene(args):
+    if args.volume:
+        from ..core import vdb
+        vol = vdb.read_vdb(args.volume)
+        return procedural.scene_for_volume(vol, args.width, args.height), list(vol.shape)
+    sc = procedural.default_scene(tuple(args.shape), args.width, args.height, seed=args.seed)
+    return sc, list(sc.volume.shape)
+
+
+def _synthetic_sky(h, w):
+    """A plain daylight gradient (linear RGB), brighter towards the horizon."""
+    t = np.linspace(0.0, 1.0, h, dtype=np.float32)[:, None, None]
+    top, bottom = np.array([0.05, 0.12, 0.35], np.float32), np.array([0.35, 0.45, 0.6], np.float32)
+    return np.broadcast_to(top + (bottom - top) * t, (h, w, 3)).copy()
+
+
+def _source(args, pre, ranges):
+    """(target histogram (3, n_L), c_in (3,), sky (H, W, 3), true Params or None)."""
+    n_levels = 64
+    if args.photo:
+        from ..core import photo as ph
+        an = ph.analyze_photo(ph.load_photo(args.photo), n_levels=n_levels)
+        return an.histogram, np.asarray(an.c_in), an.sky_for_frame(pre.height, pre.width), None
+    sky = _synthetic_sky(pre.height, pre.width)
+    sig = 0.35 * ranges.sigma_t[1]
+    true = Params(sigma_t=sig, kappa_a=(0.0, 0.0, 0.0), c_in=(1.0, 0.95, 0.85), **TRUE_PARAMS)
+    img = model.compose_image(pre, true, sky)
+    hist = objective.rgb_histograms(img.reshape(-1, 3)[pre.pixels], n_levels)
+    return hist, np.asarray(true.c_in), sky, true
+
+
+def compare_images(pred: np.ndarray, ref: np.ndarray, mask: np.ndarray, n_levels: int = 64) -> tuple[float, float]:
+    """(O, relative RMSE) of a reference render against the model over cloud pixels.
+
+    pred, ref: (H, W, 3) linear; mask (H, W) bool. O is eq. 2 in display space;
+    RMSE is over linear RGB, relative to the RMS of the reference.
+    """
+    a, b = pred[mask], ref[mask]
+    ha = objective.rgb_histograms(a, n_levels)
+    hb = objective.rgb_histograms(b, n_levels)
+    O = float(objective.objective(ha, hb))
+    rmse = float(np.sqrt(np.mean((a - b) ** 2)) / max(np.sqrt(np.mean(b ** 2)), 1e-12))
+    return O, rmse
+
+
+def _cycles(core_scene, pre, cand, sky, samples, seed):
+    """Render the applied candidate in Cycles; returns (image (H, W, 3), seconds)."""
+    import bpy
+    from ..blender import apply, render, scene_io
+    bpy.ops.wm.read_homefile(use_empty=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        obs = scene_io.build_scene(core_scene, tmp)
+        apply.apply_candidate(bpy.context.scene, obs["volume"], obs["sun"], cand.params,
+                              k_max=pre.k_max, sky_image=sky)
+        img, secs = render.render(bpy.context.scene, samples=samples, seed=seed,
+                                  resolution=(pre.width, pre.height))
+    return img[..., :3], secs
+
+
+def run(args) -> int:
+    from ..core import precompute as pc
+    from ..core import backends, pipeline
+
+    notes = {}
+    out = dict(precompute_s=None, precompute_backend=None, precomputed_mb=None, ga_iteration_ms=None,
+               estimate_s=None, cycles_render_s=None, speedup_per_candidate=None, speedup_end_to_end=None,
+               model_vs_cycles_O=None, model_vs_cycles_rmse=None, volume=None, image=[args.width, args.height])
+    scene, shape = _scene(args)
+    out["volume"] = shape
+    ranges = default_ranges(scene.volume, scene.camera)
+    kw = {} if args.spp is None else {"spp": args.spp}
+    cfg = pc.PrecomputeConfig.paper(seed=args.seed, **kw) if args.paper else pc.PrecomputeConfig(seed=args.seed, **kw)
+    names = backends.available() if args.backend == "all" else [args.backend]
+    per_backend = {}
+    pre = None
+    for name in names:
+        _log(f"precompute on {name} …")
+        t0 = time.perf_counter()
+        p = pc.precompute(scene, cfg, backend=name)
+        dt = time.perf_counter() - t0
+        per_backend[p.meta.get("backend", name)] = round(dt, 3)
+        _log(f"  {dt:.1f} s, {p.nbytes() / 1e6:.1f} MB, {p.n_pixels} cloud pixels")
+        if pre is None:
+            pre, out["precompute_s"], out["precompute_backend"] = p, dt, p.meta.get("backend", name)
+    out["precompute_backends_s"] = per_backend
+    out["precomputed_mb"] = pre.nbytes() / 1e6
+    out["cloud_pixels"] = pre.n_pixels
+    out["k_max"] = pre.k_max
+    out["ms_noise"] = pre.meta.get("ms_noise")
+
+    hist, c_in, sky, true = _source(args, pre, ranges)
+    settings = pipeline.EstimateSettings(ranges=ranges, seed=args.seed)
+    _log("estimate (GA) …")
+    t0 = time.perf_counter()
+    est = pipeline.estimate(pre, settings, target_hist=hist, c_in=c_in, sky=sky)
+    out["estimate_s"] = time.perf_counter() - t0
+    out["ga_iteration_ms"] = est.timings.get("ga_iteration_ms")
+    out["ga_iterations"] = est.timings.get("n_iterations")
+    out["best_O"] = est.candidates[0].O if est.candidates else None
+    _log(f"  {out['estimate_s']:.2f} s, {out['ga_iterations']} iterations, best O {out['best_O']}")
+
+    if args.no_cycles:
+        notes["cycles"] = "skipped (--no-cycles)"
+    else:
+        try:
+            _log(f"Cycles render of the best candidate ({args.cycles_samples} spp) …")
+            ref, secs = _cycles(scene, pre, est.candidates[0], pipeline.resize_sky(sky, pre.height, pre.width),
+                                args.cycles_samples, args.seed)
+            out["cycles_render_s"] = secs
+            O, rmse = compare_images(est.candidates[0].image, ref, pre.mask())
+            out["model_vs_cycles_O"], out["model_vs_cycles_rmse"] = O, rmse
+            out["cycles_samples"] = args.cycles_samples
+            _log(f"  {secs:.1f} s; model vs Cycles O {O:.4f}, relative RMSE {rmse:.4f}")
+        except ImportError as e:
+            notes["cycles"] = f"bpy not importable: {e}"
+        except CloudInverseError as e:
+            notes["cycles"] = str(e)
+
+    if out["cycles_render_s"] and out["ga_iteration_ms"]:
+        per_candidate_s = out["ga_iteration_ms"] / 1000.0 / settings.ga.n_individuals
+        out["speedup_per_candidate"] = out["cycles_render_s"] / per_candidate_s
+        out["speedup_end_to_end"] = 1000 * out["cycles_render_s"] / (out["precompute_s"] + out["estimate_s"])
+    out["machine"] = {"python": platform.python_version(), "cpu_count": __import__("os").cpu_count()}
+    if notes:
+        out["notes"] = notes
+    print(json.dumps(out, default=lambda o: float(o) if isinstance(o, np.floating) else str(o)))
+    return 0

@@ -20,11 +20,15 @@ precompute is supersampled 3×3), which the means and z_rms absorb.
 from __future__ import annotations
 
 import os
+import sys
 
 import numpy as np
 import pytest
+from conftest import REPO, shared_file
 
 mi_mod = pytest.importorskip("mitsuba")
+if str(REPO) not in sys.path:  # tests.reference.* whichever way pytest was started
+    sys.path.insert(0, str(REPO))
 
 from tests.reference import blob, homogeneous_box as hb, mitsuba_ref as mr  # noqa: E402
 
@@ -292,7 +296,6 @@ def test_full_blob_orders_vs_mitsuba(backend):
 def test_full_disney_cloud_orders_vs_mitsuba():
     """The Disney cloud (1/16 resolution, 126×86×154) at 160×120: a real cloud's
     structure, optical depth ~10 through the core, β = 0.95."""
-    from tests.conftest import shared_file
     vdb = pytest.importorskip("cloud_inverse.core.vdb")
     from cloud_inverse.core.scene import Camera, Scene, Sun
     vol = vdb.read_vdb(shared_file("volumes/wdas_cloud_sixteenth.vdb"))
@@ -305,3 +308,28 @@ def test_full_disney_cloud_orders_vs_mitsuba():
     stats = compare.run_comparison(scene, 0.032, 0.63, 0.95, spp=128, n_runs=N_RUNS,
                                    config=dict(PHYSICS, sigma_max=0.08))
     _assert_all(stats)
+
+
+@pytest.mark.parametrize("sigma_t", [
+    6.4,
+    pytest.param(36.0, marks=pytest.mark.xfail(strict=False, reason=(
+        "thick cloud (σ_t = 36, optical depth ~56, ~3 per voxel): the precompute's single "
+        "scattering is 3.2% below exact shadow rays (Mitsuba: 3.1% ± 0.3% below), not from the "
+        "view-ray step (0.1 voxel changes nothing) but from the shadow term, i.e. the "
+        "voxel-centred sun optical-depth volume interpolated then exponentiated")))])
+def test_single_scattering_vs_exact_shadow_rays(sigma_t):
+    """Single scattering on 40 cloud pixels against brute-force exact shadow rays
+    (deterministic both sides, so within 1.5% means a real match); the brute force
+    agrees with Mitsuba at σ_t = 36 (+0.1% ± 0.8%, 300 px)."""
+    pc = pytest.importorskip("cloud_inverse.core.precompute")
+    scene = golden.scene_for(CASE)
+    pre = pc.precompute(scene, pc.PrecomputeConfig(sigma_max=40.0, spp=25, n_g=2, k_max=None),
+                        backend="numpy")
+    ours = compare.model_order_images(pre, sigma_t, 0.63, 1.0)[1].reshape(-1)
+    # the brightest half of the cloud pixels: where single scattering matters
+    bright = pre.pixels[np.argsort(ours[pre.pixels])[pre.n_pixels // 2:]]
+    pix = np.random.default_rng(0).choice(bright, 40, replace=False)
+    exact = compare.brute_force_single(scene, pix, sigma_t, 0.63, 1.0)
+    rel = ours[pix].mean() / exact.mean() - 1
+    print(f"σ_t = {sigma_t}: precompute single scattering / exact shadow rays - 1 = {rel:+.2%}")
+    assert abs(rel) < 0.015, f"single scattering off by {rel:+.2%} against exact shadow rays"

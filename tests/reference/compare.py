@@ -145,3 +145,70 @@ def run_comparison(scene, sigma_t: float, g: float, albedo: float, *, spp: int, 
         out[ok] = term_stats(ref[rk][0], ref[rk][1], [o[ok] for o in ours], mask)
         log(format_stats(str(ok), out[ok]))
     return out
+
+
+def _box_exit(o, d, lo, hi):
+    """(t0, t1) of rays o + t d (N, 3) inside the world AABB [lo, hi], t ≥ 0."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ta, tb = (lo - o) / d, (hi - o) / d
+    t0 = np.nanmax(np.minimum(ta, tb), axis=-1).clip(0)
+    t1 = np.nanmin(np.maximum(ta, tb), axis=-1)
+    return t0, np.maximum(t1, t0)
+
+
+def brute_force_single(scene, pixels, sigma_t: float, g: float, albedo: float,
+                       n_view: int = 600, n_sun: int = 400) -> np.ndarray:
+    """Single scattering at pixel centres with EXACT shadow rays: midpoint marching
+    of the view ray's segment in the density's box (n_view steps) and, from every
+    view sample, of its shadow ray to the box edge (n_sun steps), density trilinear
+    with zero outside. Slow (tens of pixels) but free of any precomputed sun-depth
+    volume; needs an axis-aligned volume.
+    pixels: flat indices; returns (len(pixels),) radiance for a sun of irradiance 1.
+    (Checked against Mitsuba on the thick blob: +0.1% ± 0.8% over 300 pixels.)"""
+    from cloud_inverse.core.model import hg_phase
+    vol = scene.volume
+    w2i = vol.world_to_index
+    pad = np.pad(vol.density.astype(np.float64), 1)
+
+    def dens(pw):
+        q = pw @ w2i[:3, :3].T + w2i[:3, 3] + 1.0
+        i0 = np.floor(q).astype(int)
+        f = q - i0
+        out = np.zeros(len(q))
+        for dx in (0, 1):
+            for dy in (0, 1):
+                for dz in (0, 1):
+                    idx = i0 + (dx, dy, dz)
+                    ok = np.all((idx >= 0) & (idx < pad.shape), axis=1)
+                    w = (np.where(dx, f[:, 0], 1 - f[:, 0]) * np.where(dy, f[:, 1], 1 - f[:, 1])
+                         * np.where(dz, f[:, 2], 1 - f[:, 2]))
+                    v = np.zeros(len(q))
+                    v[ok] = pad[idx[ok, 0], idx[ok, 1], idx[ok, 2]]
+                    out += w * v
+        return out
+
+    i2w = vol.index_to_world
+    n = np.array(vol.shape, float)
+    corners = np.array([[x, y, z] for x in (-1, n[0]) for y in (-1, n[1]) for z in (-1, n[2])])
+    cw = corners @ i2w[:3, :3].T + i2w[:3, 3]
+    lo, hi = cw.min(axis=0), cw.max(axis=0)  # the field's support (zero beyond)
+    o, d = scene.camera.rays()
+    o, d = o.reshape(-1, 3)[pixels], d.reshape(-1, 3)[pixels]
+    t0, t1 = _box_exit(o, d, lo, hi)
+    to_sun = scene.sun.to_sun
+    frac_v = (np.arange(n_view) + 0.5) / n_view
+    frac_s = (np.arange(n_sun) + 0.5) / n_sun
+    out = np.zeros(len(pixels))
+    for i in range(len(pixels)):
+        dt = (t1[i] - t0[i]) / n_view
+        P = o[i] + (t0[i] + frac_v * (t1[i] - t0[i]))[:, None] * d[i]
+        r = dens(P)
+        sel = r > 0
+        if not sel.any():
+            continue
+        Dv = np.cumsum(r) * dt - 0.5 * r * dt
+        _, L = _box_exit(P[sel], np.broadcast_to(to_sun, P[sel].shape), lo, hi)
+        Q = P[sel][:, None, :] + (L[:, None] * frac_s[None, :])[..., None] * to_sun
+        Ds = dens(Q.reshape(-1, 3)).reshape(sel.sum(), -1).sum(1) * (L / n_sun)
+        out[i] = (sigma_t * r[sel] * np.exp(-sigma_t * (Dv[sel] + Ds))).sum() * dt
+    return albedo * hg_phase(-(d @ scene.sun.direction), g) * out

@@ -103,9 +103,11 @@ from cloud_inverse.core.params import Params
 from cloud_inverse.blender import scene_io, apply, render
 W, H, SPP, K = {W}, {H}, {spp}, {k_max}
 sc_core = procedural.default_scene(shape=(48, 30, 48), width=W, height=H, seed=0)
-# σ_t and g on grid nodes: the comparison is about the Blender mapping, not interpolation
+# σ_t and g on grid nodes: the comparison is about the Blender mapping, not interpolation.
+# ms_scale=1: the precompute's multiple-scattering box filter (ms_scale ≥ 2) measurably
+# blurs structure Cycles keeps (120×90: O 0.18 with ms_scale 2, 0.13 with 1, same mean)
 cfg = pc.PrecomputeConfig(n_sigma=3, sigma_max=3.0, n_g=3, g_range=(0.0, 0.8), n_m=min(K, 4),
-                          k_max=K if K > 4 else None, spp={pspp}, ms_scale=2, seed=1,
+                          k_max=K if K > 4 else None, spp={pspp}, ms_scale={ms}, seed=1,
                           tail_beta=(0.0, 0.5, 0.9, 1.0))
 pre = pc.precompute(sc_core, cfg, backend="auto")
 yy, xx = np.mgrid[0:H, 0:W]
@@ -134,11 +136,11 @@ emit({{"O_raw": O_raw, "rmse_raw": rmse_raw, "O_blur": O_blur, "rmse_blur": rmse
 #: CI size: 96×72, Cycles 128 spp, orders 1..4. Here O is dominated by Monte Carlo
 #: noise, not by the mapping: ~1400 cloud pixels over ~15 occupied levels, per-pixel
 #: noise about half a display level (64 levels), gives O ≈ 0.2 even when the mean agrees
-#: to 1 % (measured: O 0.23 raw / 0.20 blurred, RMSE 6.3 % raw / 3.0 % blurred, mean
-#: ratio within 1 %). The CI limit on O is therefore a gross check only; the O ≤ 0.05
+#: to 1 % (measured with ms_scale=1: O 0.137 raw / 0.107 blurred, RMSE 5.6 % raw / 2.1 %
+#: blurred, mean ratio 1.001). The CI limit on O is therefore a gross check only; the O ≤ 0.05
 #: check runs at a size where noise is small (test_cycles_reproduces_model_full).
-CI_CASE = dict(W=96, H=72, spp=128, k_max=4, pspp=1024)
-CI_O_LIMIT = 0.25
+CI_CASE = dict(W=96, H=72, spp=128, k_max=4, pspp=1024, ms=1)
+CI_O_LIMIT = 0.2
 
 
 @needs_openvdb
@@ -153,12 +155,13 @@ def test_cycles_reproduces_model():
 
 #: The SPEC target at a larger size. Measured here (05:50 UTC, 2 loaded cores, 336 s render):
 #: 8590 cloud pixels, orders 1..8, mean ratio 1.003, RMSE 4.8 % raw / 2.6 % blurred, but
-#: O 0.154 raw / 0.117 blurred — the O ≤ 0.05 target is NOT met yet (this test fails).
+#: O 0.154 raw / 0.117 blurred — the O ≤ 0.05 target is NOT met yet (this test fails;
+#: that run used ms_scale=2; Cycles against itself, two seeds at 120×90: O 0.077 / 0.053).
 @needs_openvdb
 @pytest.mark.skipif(not os.environ.get("CLOUD_INVERSE_FULL_CHECK"),
                     reason="several minutes on 2 cores: set CLOUD_INVERSE_FULL_CHECK=1")
 def test_cycles_reproduces_model_full():
-    r = run_bpy(RENDER_VS_MODEL.format(W=240, H=180, spp=256, k_max=8, pspp=2048), timeout=3000)
+    r = run_bpy(RENDER_VS_MODEL.format(W=240, H=180, spp=256, k_max=8, pspp=2048, ms=1), timeout=3000)
     print(r)
     assert r["rmse_raw"] <= 0.05, r
     assert r["O_blur"] <= 0.05, r

@@ -118,7 +118,12 @@ def cached_precompute(scene, config: PrecomputeConfig | None = None, backend="au
     """precompute() through the cache: a valid entry for the same key is returned as
     is (meta["cache_hit"] = True); otherwise it is computed, stored and returned.
     A cancelled run stores nothing (errors.Cancelled propagates)."""
-    cfg = config or PrecomputeConfig()
+    from . import backends
+    # key by the real path count: 'auto' differs per backend, and a NumPy entry
+    # (fewer paths) must not be served to an OpenCL user
+    if isinstance(backend, str):
+        backend = backends.get(backend)
+    cfg = (config or PrecomputeConfig()).resolved(backend)
     cache = PrecomputeCache(folder)
     key = cache_key(scene, cfg)
     if use_cache:

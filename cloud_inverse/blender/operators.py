@@ -122,7 +122,7 @@ def read_inputs(context, need_photo=True, need_scene=True) -> dict:
 
 def precompute_config(s, ranges):
     from ..core.precompute import PrecomputeConfig
-    return PrecomputeConfig(n_m=s.n_m, k_max=s.k_max if s.k_max > s.n_m else None, spp=s.samples,
+    return PrecomputeConfig(n_m=s.n_m, k_max=s.k_max if s.k_max > s.n_m else None, spp=s.samples or None,
                             sigma_max=float(ranges.sigma_t[1]), g_range=tuple(float(x) for x in ranges.g),
                             seed=s.seed)
 

@@ -93,7 +93,8 @@ class CLOUDINVERSE_PG_settings(bpy.types.PropertyGroup):
     backend: EnumProperty(name="Backend", items=_backend_items)
     resolution_percent: IntProperty(name="Resolution %", default=100, min=1, max=100, subtype="PERCENTAGE",
                                     description="Precompute at this share of the render resolution")
-    samples: IntProperty(name="Samples", default=256, min=1, description="Multiple-scattering paths per pixel")
+    samples: IntProperty(name="Samples", default=0, min=0,
+                         description="Multiple-scattering paths per pixel (0: the backend's automatic count)")
     n_m: IntProperty(name="Orders n_m", default=4, min=1, max=16, description="Orders stored one by one")
     k_max: IntProperty(name="Orders k_max", default=32, min=1, max=256,
                        description="Highest scattering order (Cycles volume bounces = k_max − 1)")

@@ -23,7 +23,8 @@ def add_arguments(p):
     p.add_argument("--shape", default="97x61x97", help="procedural volume voxels NXxNYxNZ (default 97x61x97)")
     p.add_argument("--width", type=int, default=160, help="image width in pixels (default 160)")
     p.add_argument("--height", type=int, default=120, help="image height in pixels (default 120)")
-    p.add_argument("--spp", type=int, default=256, help="precompute multiple-scattering paths per pixel")
+    p.add_argument("--spp", type=int, default=None,
+                   help="precompute multiple-scattering paths per pixel (default: the backend's automatic count)")
     p.add_argument("--k-max", type=int, default=16, help="highest scattering order (Cycles bounces = k_max - 1)")
     p.add_argument("--samples", type=int, default=128, help="Cycles samples per pixel (default 128)")
     p.add_argument("--generations", type=int, default=100, help="GA iterations at most")

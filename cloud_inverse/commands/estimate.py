@@ -27,7 +27,8 @@ def add_arguments(p):
     p.add_argument("--eps", type=float, default=0.5, help="GA stop threshold ε_O (paper 0.5)")
     p.add_argument("--n-suc", type=int, default=20, help="GA stop after the best is unchanged this long")
     p.add_argument("--levels", type=int, default=64, help="histogram levels n_L")
-    p.add_argument("--spp", type=int, default=256, help="multiple-scattering paths per pixel (precompute)")
+    p.add_argument("--spp", type=int, default=None,
+                   help="multiple-scattering paths per pixel (default: the backend's automatic count)")
     p.add_argument("--width", type=int, help="model width (default: the scene's render size, ≤ 320)")
     p.add_argument("--cache", help="precompute cache folder (default: the user cache)")
     p.add_argument("--no-cache", action="store_true", help="recompute even when a cached entry exists")

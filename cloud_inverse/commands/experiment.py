@@ -22,7 +22,7 @@ import numpy as np
 from ..core.errors import CloudInverseError
 from ..core.params import Params, Ranges
 
-DEFAULT_OPTIMIZERS = "ga,ga_sga,gd,gd1,cmaes,random"
+DEFAULT_OPTIMIZERS = "memetic,ga,ga_sga,gd,gd1,cmaes,random"
 
 
 def add_arguments(p):
@@ -171,7 +171,7 @@ def optimizers_experiment(pre, ranges, hist, c_in, sky, args, log) -> dict:
             s = _settings(args, ranges, args.objective, name, seed)
             prob, obj = make_problem(pre, hist, c_in, sky, s, budget=None if name == "ga" else budget)
             try:
-                res = runs_by[name](prob, seed=seed, **({"settings": s.ga} if name == "ga" else {}))
+                res = runs_by[name](prob, seed=seed, **({"settings": s.ga} if name in ("ga", "memetic") else {}))
             finally:
                 obj.close()
             finals.append(res.O)
@@ -181,7 +181,7 @@ def optimizers_experiment(pre, ranges, hist, c_in, sky, args, log) -> dict:
                          "min": float(finals.min()), "max": float(finals.max()),
                          "mean_evals": float(np.mean(evals)), "seconds": time.perf_counter() - t}
         r = results[name]
-        log(f"{name:7s} O = {r['mean']:.4f} ± {r['std']:.4f}  (min {r['min']:.4f}, max {r['max']:.4f}, "
+        log(f"{name:8s} O = {r['mean']:.4f} ± {r['std']:.4f}  (min {r['min']:.4f}, max {r['max']:.4f}, "
             f"{r['mean_evals']:.0f} evals/run, {r['seconds']:.1f} s)")
     return {"experiment": "optimizers", "runs": args.runs, "budget": budget, "objective": args.objective,
             "generations": args.generations, "results": results}

@@ -23,7 +23,9 @@ from .terms import Precomputed
 @dataclass
 class EstimateSettings:
     ranges: Ranges = field(default_factory=Ranges)
-    optimizer: str = "ga"            # ga | cmaes | gd | gd1 | random
+    # memetic (default: the paper's GA, then a local CMA-ES polish, on the GA's budget) |
+    # ga (the paper's, stopping on ε_O / n_suc / n_max) | ga_sga | cmaes | gd | gd1 | random
+    optimizer: str = "memetic"
     ga: GASettings = field(default_factory=GASettings)
     objective: str = "l1"            # objective.METRICS
     seed: int = 0
@@ -34,6 +36,19 @@ class EstimateSettings:
 
     def eval_budget(self) -> int:
         return self.budget or self.ga.n_individuals + (self.ga.n_individuals - 1) * self.ga.n_max
+
+    @classmethod
+    def preset(cls, name: str = "default", **kw) -> "EstimateSettings":
+        """'default': the memetic search on the GA's full budget (n + (n−1)·n_max
+        evaluations; no ε_O stop, which on real photos ends the paper's GA within a few
+        generations because O is already below 0.5 there). 'paper': the paper's GA with
+        its stop rules ε_O = 0.5, n_suc = 20, n_max = 100 (§4.2, §5.1). kw override fields."""
+        if name == "default":
+            return cls(**kw)
+        if name == "paper":
+            kw.setdefault("ga", GASettings(eps_O=0.5, n_suc=20, n_max=100))
+            return cls(optimizer="ga", **kw)
+        raise CloudInverseError(f"unknown estimate preset '{name}' (default, paper)")
 
 
 @dataclass
@@ -119,7 +134,7 @@ def estimate(pre: Precomputed, settings: EstimateSettings | None = None, analysi
         if s.optimizer == "ga":
             res = runs["ga"](prob, seed=s.seed, settings=s.ga)
         else:
-            res = runs[s.optimizer](prob, seed=s.seed)
+            res = runs[s.optimizer](prob, seed=s.seed, **({"settings": s.ga} if s.optimizer == "memetic" else {}))
     finally:
         obj.close()
     t2 = time.perf_counter()

@@ -11,7 +11,7 @@ from .problem import Problem, SearchResult, kappa_grid  # noqa: F401
 
 def optimizers() -> dict:
     """name → run function; imported lazily so a caller pays only for what it uses."""
-    from . import cmaes, ga, gd, random_search
+    from . import cmaes, ga, gd, memetic, random_search
 
     def ga_sga(problem, seed=0, **kw):
         """Goldberg's simple GA (plain binary, scaled roulette, 1/L mutation), run
@@ -22,5 +22,5 @@ def optimizers() -> dict:
         r.optimizer = "ga_sga"
         return r
 
-    return {"ga": ga.run, "ga_sga": ga_sga, "gd": gd.run, "gd1": gd.run_single, "cmaes": cmaes.run,
+    return {"ga": ga.run, "memetic": memetic.run, "ga_sga": ga_sga, "gd": gd.run, "gd1": gd.run_single, "cmaes": cmaes.run,
             "random": random_search.run}

@@ -1,0 +1,100 @@
+"""Memetic search: the paper's GA, then a local polish of its best candidates, from
+several independent starts.
+
+The histogram objective is steep near the optimum (0.5 % in one parameter moves O by
+≈ 0.03 on the synthetic source), piecewise constant at fine scales and, because a
+histogram ignores where pixels are, it has long curved near-degenerate valleys
+(L_in, g and β trade off) and separate basins. A GA finds a basin but rarely its
+bottom; a local CMA-ES finds the bottom of the basin it starts in. So the budget is
+split into ``n_starts`` equal segments, each: the GA (``ga.run``: same genome,
+operators, κ_a search) for ``ga_fraction`` of the segment, then local CMA-ES runs
+(``cmaes._one_run``, λ = ``lam``, step ``sigma`` in the normalised box, restarted
+from the segment's best with the step shrunk by ``shrink`` down to ``sigma_min``)
+until the segment is spent. Independent segments make a wrong basin in one start
+cost one segment, not the run. Stops early once O ≤ ``o_stop``. Same Problem
+(top-k, progress, cancel, budget) as every other optimiser; reproducible per seed.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict
+
+import numpy as np
+
+from . import ga
+from .cmaes import _one_run
+from .problem import BudgetExhausted, Problem, SearchResult
+
+
+class _Segment:
+    """A view of the Problem with its own evaluation allowance and its own best."""
+
+    def __init__(self, problem: Problem, allowance: int):
+        self.p = problem
+        self.budget = min(allowance, problem.remaining())
+        self.n_evals = 0
+        self.best_o, self.best_u = np.inf, None
+
+    def remaining(self) -> int:
+        return self.budget - self.n_evals
+
+    def evaluate(self, u, partial=True):
+        u = np.atleast_2d(u)
+        left = self.remaining()
+        if left <= 0 or (not partial and left < u.shape[0]):
+            raise BudgetExhausted
+        m = min(u.shape[0], left)
+        o = np.full(u.shape[0], np.inf)
+        kap = np.zeros((u.shape[0], 3))
+        o[:m], kap[:m] = self.p.evaluate(u[:m], partial=False)
+        self.n_evals += m
+        i = int(np.argmin(o))
+        if o[i] < self.best_o:
+            self.best_o, self.best_u = float(o[i]), np.clip(u[i], 0, 1).copy()
+        return o, kap
+
+    def report(self, fraction, stage):
+        pass
+
+    def result(self, *a, **k):
+        return None
+
+
+def run(problem: Problem, seed: int = 0, settings: ga.GASettings | None = None, n_starts: int = 1,
+        ga_fraction: float = 0.1, lam: int = 20, sigma: float = 0.15, sigma_min: float = 0.01,
+        shrink: float = 0.5, o_stop: float = 0.0, **kw) -> SearchResult:
+    """settings/kw: the GA phase's GASettings (its ε_O is replaced by ``o_stop``);
+    budget: the problem's, or the GA's n + (n−1)·n_max when the problem has none."""
+    s = settings or ga.GASettings()
+    fields = asdict(s)
+    if kw:
+        s = ga.GASettings(**{**fields, **{k: v for k, v in kw.items() if k in fields}})
+    if problem.budget is None:
+        problem.budget = s.n_individuals + (s.n_individuals - 1) * s.n_max
+    total = problem.remaining()
+    share = max(total // max(int(n_starts), 1), s.n_individuals + lam)
+    n_gen = max(1, int((ga_fraction * share - s.n_individuals) // max(s.n_individuals - 1, 1)))
+    gs = ga.GASettings(**{**asdict(s), "n_max": min(s.n_max, n_gen), "eps_O": o_stop,
+                          "force_n_max": False})
+    rng = np.random.default_rng([seed, 1])
+    history, n_iter, start = [], 0, 0
+    try:
+        while problem.remaining() > 0 and problem.best_o > o_stop:
+            seg = _Segment(problem, share if start < n_starts - 1 else problem.remaining())
+            try:
+                ga.run(seg, seed=int(rng.integers(2 ** 31)), settings=gs)
+                history.append(problem.best_o)
+                step = sigma
+                while seg.remaining() > 0 and problem.best_o > o_stop:
+                    _one_run(seg, rng, lam, step, history, m0=seg.best_u)
+                    step = max(step * shrink, sigma_min)
+                    n_iter += 1
+            except BudgetExhausted:
+                pass
+            start += 1
+            history.append(problem.best_o)
+            problem.report(1 - problem.remaining() / max(total, 1), "memetic")
+    except BudgetExhausted:
+        pass
+    problem.report(1.0, "memetic")
+    history = list(np.minimum.accumulate(history)) if history else []
+    return problem.result("memetic", history, n_iter, seed, "o_stop" if problem.best_o <= o_stop else "budget")

@@ -117,25 +117,29 @@ WALK_KW = dict(k_max=6, tail_beta=[0.5, 0.9], step=0.5, linear=np.eye(3))
 
 
 def _walk_batches(backend, n_batches, n_paths, rho, sd, to_sun, o, d, t0, t1, strata=None,
-                  sun_mis=False):
+                  sun_mis=False, windows=None):
     """(n_batches, K+B, G, S, R): independent runs (different seeds)."""
     out = []
     for s in range(n_batches):
         m, t = backend.random_walk(rho, sd, o, d, t0, t1, to_sun, WALK["sigma"], WALK["g"],
                                    WALK["orders"], n_paths, 1000 + s, strata=strata,
-                                   sun_mis=sun_mis, **WALK_KW)
+                                   sun_mis=sun_mis, windows=windows, **WALK_KW)
         out.append(np.concatenate([m, t]))
     return np.array(out, np.float64)
 
 
 @needs_cl
-@pytest.mark.parametrize("stratified,sun_mis", [(False, 0), (True, 0), (True, 1), (True, 2)])
+@pytest.mark.parametrize("stratified,sun_mis", [(False, 0), (True, 0), (True, 1), (True, 2),
+                                                ("windows", 2)])
 def test_random_walk_matches_numpy_within_noise(be, nb, stratified, sun_mis):
     rho, sd, to_sun = _blob(16)
     o, d, t0, t1 = _rays(16, 4, seed=3)
     strata = np.arange(4) if stratified else None   # as precompute's ms_scale tiling
-    a = _walk_batches(nb, 8, 500, rho, sd, to_sun, o, d, t0, t1, strata, sun_mis).mean(-1)   # over rays
-    b = _walk_batches(be, 8, 500, rho, sd, to_sun, o, d, t0, t1, strata, sun_mis).mean(-1)
+    windows = None
+    if stratified == "windows":                     # two 1×2 windows, one offset each
+        strata, windows = np.array([0, 1, 0, 1]), np.array([0, 0, 1, 1])
+    a = _walk_batches(nb, 8, 500, rho, sd, to_sun, o, d, t0, t1, strata, sun_mis, windows).mean(-1)
+    b = _walk_batches(be, 8, 500, rho, sd, to_sun, o, d, t0, t1, strata, sun_mis, windows).mean(-1)
     assert np.all(a[:, :, :, 0] == 0) and np.all(b[:, :, :, 0] == 0)   # σ = 0: no scattering
     ma, mb = a.mean(0)[..., 1:], b.mean(0)[..., 1:]
     se = np.sqrt(a.var(0, ddof=1) / 8 + b.var(0, ddof=1) / 8)[..., 1:]
@@ -185,6 +189,31 @@ def test_random_walk_reproducible_and_layout_independent(be):
     assert not np.array_equal(m1, m3)
     m4, _ = be.random_walk(*args, [7, 3], **WALK_KW)   # sequence seeds, as precompute passes
     assert not np.array_equal(m1, m4) and np.all(np.isfinite(m4))
+
+
+@needs_cl
+def test_image_mean_noise_is_that_of_independent_pixels(be):
+    """Every pixel in stratum 0 (ms_scale = 1), 3 paths < 9 components: the seed-to-seed
+    noise of the image mean is the per-pixel noise / sqrt(P), as in the NumPy
+    reference, and one offset shared by all pixels (windows all 0: the old per-chunk
+    offset) shows the correlated noise the test must catch."""
+    rho, sd, to_sun = _blob(16)
+    o, d, t0, t1 = _rays(16, 1000, seed=4)
+    n = o.shape[0]
+
+    def noise(windows):
+        x = _walk_batches(be, 12, 3, rho, sd, to_sun, o, d, t0, t1, np.zeros(n, int), 2,
+                          windows)[:, :2, :, 1:].mean((2, 3))          # (seeds, K, R)
+        x = x[..., x.mean((0, 1)) > 0]
+        img = x.mean(-1)
+        return img.std(0, ddof=1), np.sqrt(x.var(0, ddof=1).sum(-1)) / x.shape[-1], x.shape[-1]
+
+    got, expect, P = noise(None)
+    assert P > 500
+    assert np.all(got < 1.7 * expect), (got, expect)   # 12 seeds: p > 0.998 if independent
+    shared, expect_s, _ = noise(np.zeros(n, int))
+    # measured 2.5–6× (order 2) and 2.2–3.7× (order 3) over ray layouts
+    assert shared[0] > 3.0 * expect_s[0] and shared[1] > 1.8 * expect_s[1], (shared, expect_s)
 
 
 @needs_cl

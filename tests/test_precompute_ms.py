@@ -145,3 +145,62 @@ def test_auto_sample_count_follows_the_backend():
     assert AUTO_SPP["opencl"] > AUTO_SPP["numpy"]
     fixed = PrecomputeConfig(spp=64)
     assert fixed.resolved("numpy") is fixed
+
+
+# ---- sampling components: stratified per window, independent across windows ----------
+def test_component_bases_stratify_windows_and_decorrelate_them():
+    from cloud_inverse.core.backends.numpy_backend import component_bases
+    win, N, C = 2, 4, 16                              # a 2×2 window's 4 rays × 4 paths = C
+    H = W = 20
+    pix = np.arange(H * W)
+    strata = ((pix // W) % win) * win + (pix % W) % win
+    windows = (pix // W // win) * (W // win) + (pix % W) // win
+    base = component_bases(pix.size, N, C, [3, 0], strata, windows)
+    comps = (base[:, None] + np.arange(N)) % C        # (R, N)
+    for w in np.unique(windows):                      # every window covers each component once
+        assert np.array_equal(np.sort(comps[windows == w].ravel()), np.arange(C))
+    # offsets (component of stratum 0) are independent across windows: all values appear
+    off = base[strata == 0]
+    counts = np.bincount(off, minlength=C)
+    assert counts.min() > 0 and counts.max() < 0.3 * off.size, counts
+    # a ray's base depends on (seed, window, stratum) only, not on the other rays of the call
+    sub = slice(37, 123)
+    np.testing.assert_array_equal(component_bases(86, N, C, [3, 0], strata[sub], windows[sub]), base[sub])
+    assert not np.array_equal(component_bases(pix.size, N, C, [4, 0], strata, windows), base)
+    # no windows: one window per ray, so the strata alone no longer tie rays together
+    solo = component_bases(pix.size, N, C, 3, np.zeros_like(pix))
+    assert np.unique(solo).size == C
+
+
+def _image_mean_noise(backend, sc, geo, n_seeds, **kw):
+    """(relative std over seeds of the image mean, the same expected if the pixels
+    were independent: sqrt(Σ_p var_p)/P), pooled over g and σ > 0, per order."""
+    pix = np.flatnonzero(geo.t1 > geo.t0)
+    a = (geo.density, geo.sun_depth, geo.origins[pix], geo.dirs[pix], geo.t0[pix], geo.t1[pix],
+         sc.sun.to_sun, SIGMA, G, [2, 3])
+    x = np.stack([backend.random_walk(*a, 6, [s, 0], linear=geo.index_to_world[:3, :3], **kw)
+                  for s in range(n_seeds)])[:, :, :, 1:].astype(np.float64).mean((2, 3))   # (seeds, K, P)
+    keep = x.mean((0, 1)) > 0                          # pixels the walk reaches
+    x = x[..., keep]
+    img = x.mean(-1)                                   # (seeds, K)
+    expect = np.sqrt(x.var(0, ddof=1).sum(-1)) / x.shape[-1]
+    return img.std(0, ddof=1) / img.mean(0), expect / img.mean(0), x.shape[-1]
+
+
+def test_image_mean_noise_is_that_of_independent_pixels():
+    """ms_scale = 1 (every pixel stratum 0, 6 paths < 16 components): the run-to-run
+    noise of the image mean must be the per-pixel noise / sqrt(P), not the noise of
+    one shared choice of components. Sharing one offset across the image (what
+    windows = 0 everywhere asks for: the old per-chunk offset) must fail the same test,
+    so the test has the power to see the defect."""
+    sc = sphere_scene(width=20, height=20)
+    geo = prepare_geometry(sc)
+    be = NumpyBackend()
+    n = int((geo.t1 > geo.t0).sum())
+    rel, expect, P = _image_mean_noise(be, sc, geo, 10, strata=np.zeros(n, int), sun_mis=2)
+    assert P > 200
+    # 10 seeds: the std ratio of independent pixels is < 1.7 with p ≈ 0.998
+    assert np.all(rel < 1.7 * expect), (rel, expect)
+    shared, expect_s, _ = _image_mean_noise(be, sc, geo, 10, strata=np.zeros(n, int),
+                                            windows=np.zeros(n, int), sun_mis=2)
+    assert np.all(shared > 3.0 * expect_s), (shared, expect_s)      # measured ≈ 9×

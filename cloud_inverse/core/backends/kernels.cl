@@ -265,7 +265,8 @@ inline float march_depth(__global const float *density, __global const uchar *ma
 // ---- multiple scattering --------------------------------------------------------
 // Estimator of precompute.py (path-level one-sample MIS): each path takes a σ node m
 // (of the M nodes with σ > 0) and a g node j ONCE, as the joint component
-// (comp_base[ray] + path) mod G·M (stratified, uniform marginal), then
+// (comp_base[ray] + path) mod G·M (stratified, uniform marginal; comp_base from the
+// host's numpy_backend.component_bases: one random offset per filter window), then
 // samples every u_i ~ Exp(σ_m) (u_1 truncated to the view segment's optical depth
 // Dv: the first vertex is forced into the cloud, q_m = 1 - e^{-σ_m Dv}) and every
 // direction from HG(g_j). At vertex k, with U = Σ u_i, the weights are

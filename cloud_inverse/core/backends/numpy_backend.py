@@ -170,6 +170,46 @@ def march_depth(grid: PaddedGrid, o, d, t_end, step, cancel=None) -> np.ndarray:
     return out
 
 
+_M64 = np.uint64(0xFFFFFFFFFFFFFFFF)
+
+
+def _splitmix64(x: np.ndarray) -> np.ndarray:
+    """SplitMix64 finaliser (uint64 → well-mixed uint64), elementwise, wrapping."""
+    with np.errstate(over="ignore"):
+        x = (x + np.uint64(0x9E3779B97F4A7C15)) & _M64
+        x = ((x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)) & _M64
+        x = ((x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)) & _M64
+    return x ^ (x >> np.uint64(31))
+
+
+def component_bases(R: int, n_paths: int, C: int, seed, strata=None, windows=None) -> np.ndarray:
+    """First joint (g, σ) sampling component (R,) int64 in [0, C) of each ray's paths.
+
+    Ray r's paths take components (base[r] + 0..n_paths-1) mod C, with
+    base[r] = strata[r]·n_paths + offset(windows[r]) (strata None: 0). The offset
+    is uniform on [0, C), drawn from (seed, window id) by a counter-based hash, so
+    rays of one window share it (a window whose pixels hold strata 0..w²-1 covers
+    the components evenly) while different windows get independent offsets: the
+    component errors do not correlate across the image, and a ray's base does not
+    depend on which other rays are in the call. windows None: every ray is its own
+    window (independent per pixel). Shared by both backends so that they sample the
+    same estimator. Marginally each path's component is uniform: the mixture
+    weights stay exact.
+    """
+    if C <= 0 or R == 0:
+        return np.zeros(R, np.int64)
+    ent = (None if seed is None else np.atleast_1d(np.asarray(seed, dtype=np.int64)).tolist()
+           if np.ndim(seed) else int(seed))
+    k0, k1 = np.random.SeedSequence(ent, spawn_key=(0x5742,)).generate_state(2, np.uint64)
+    wid = (np.arange(R, dtype=np.int64) if windows is None
+           else np.asarray(windows, np.int64).reshape(R))
+    h = _splitmix64(_splitmix64(wid.astype(np.uint64) ^ k0) ^ k1)
+    # top 53 bits → uniform in [0, 1) → offset in [0, C) (bias ~ C·2^-53)
+    off = np.minimum(((h >> np.uint64(11)).astype(np.float64) * 2.0 ** -53 * C).astype(np.int64), C - 1)
+    base = off if strata is None else np.asarray(strata, np.int64).reshape(R) * int(n_paths) + off
+    return base % C
+
+
 class NumpyBackend:
     name = "numpy"
 
@@ -246,7 +286,7 @@ class NumpyBackend:
     # ------------------------------------------------------------------ kernel 2
     def random_walk(self, density, sun_depth, origins, dirs, t0, t1, to_sun, sigma, g, orders,
                     n_paths, seed, cancel=None, progress=None, *, k_max=None, tail_beta=None,
-                    step=None, linear=None, strata=None, sun_mis=False):
+                    step=None, linear=None, strata=None, sun_mis=False, windows=None):
         """See backends/__init__.py; estimator in precompute.py.
 
         Extra keywords: k_max (highest order walked, default max(orders)); tail_beta
@@ -254,8 +294,11 @@ class NumpyBackend:
         the distance inversion (default 1 voxel); linear (3, 3) index→world linear
         map (None: index space is world up to a uniform scale, angles preserved);
         strata (R,) int: ray r's paths take the joint (g, σ) components
-        strata[r]·N + 0..N-1 (mod G·M, plus one random offset), so rays averaged
-        together later cover the components evenly (None: a random start per ray);
+        strata[r]·N + 0..N-1 (mod G·M, plus a random offset per window), so rays
+        averaged together later cover the components evenly (None: a random start
+        per ray); windows (R,) int: the MS filter window (tile) of each ray: rays of
+        one window share the offset, different windows draw independent ones
+        (None: one window per ray; ``component_bases``);
         sun_mis: 1/True also samples the last direction of every order from an HG
         lobe about the sun and combines both strategies by the balance heuristic
         (cuts the variance of peaked phase functions, g ≳ 0.6, at the cost of one
@@ -308,19 +351,17 @@ class NumpyBackend:
         rays_per = max(1, self.chunk_paths // N)
         C = G * M                                      # joint (g, σ) sampling components
         log_hg_norm = np.log((1.0 - g * g) * INV_4PI)  # (G,)
+        # first component of each ray's paths: stratified within a ray and across the
+        # rays of one filter window (strata), with an independent random offset per
+        # window, so component errors neither correlate across the image nor depend
+        # on the chunking; uniform marginal, so the mixture weights below stay exact
+        bases = component_bases(R, N, C, seed, strata, windows)
         for c0 in range(0, R, rays_per):
             c1 = min(R, c0 + rays_per)
             r = c1 - c0
             ray = np.repeat(np.arange(r), N)           # path → local ray (stays sorted)
             P = ray.size
-            # component of each path: stratified within a ray (and across neighbouring
-            # rays when `strata` says where each ray sits), uniform marginal thanks to
-            # a random global offset, so the mixture weights below stay exact
-            if strata is not None:
-                base = np.asarray(strata, np.int64)[c0:c1][ray] * N
-            else:
-                base = rng.integers(0, C, r)[ray]
-            comp = (base + np.tile(np.arange(N), r) + int(rng.integers(0, C))) % C
+            comp = (bases[c0:c1][ray] + np.tile(np.arange(N), r)) % C
             comp_g, comp_s = comp % G, comp // G
             rate = sig_mix[comp_s]
             gs = g[comp_g]

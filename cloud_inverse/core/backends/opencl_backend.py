@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import Cancelled, CloudInverseError
+from .numpy_backend import component_bases
 
 KERNEL_FILE = Path(__file__).with_name("kernels.cl")
 MACRO = 4             # macro-cell size (voxels) for empty-space skipping
@@ -243,7 +244,7 @@ class OpenCLBackend:
 
     def random_walk(self, density, sun_depth, origins, dirs, t0, t1, to_sun, sigma, g, orders,
                     n_paths, seed, cancel=None, progress=None, *, k_max=None, tail_beta=None,
-                    step=None, linear=None, strata=None, sun_mis=False):
+                    step=None, linear=None, strata=None, sun_mis=False, windows=None):
         """f_m^(k) for k in ``orders`` and, with ``tail_beta``, the tail table.
 
         Same keywords and estimator as the NumPy reference: k_max (highest order
@@ -251,8 +252,10 @@ class OpenCLBackend:
         max(orders)+1..k_max); step (BU) of the distance inversion (default 1 voxel);
         linear (3, 3) index→world linear map (None: index space is world up to a
         uniform scale); strata (R,) int: ray r's paths take the joint (g, σ)
-        components strata[r]·N + 0..N-1 (mod G·M, plus one random offset; None: a
-        random start per ray); sun_mis: 1/True also draws the last direction of
+        components strata[r]·N + 0..N-1 (mod G·M, plus a random offset per window;
+        None: a random start per ray); windows (R,) int: each ray's MS filter window,
+        rays of one window share the offset (None: one window per ray; the same
+        ``numpy_backend.component_bases`` as the reference); sun_mis: 1/True also draws the last direction of
         every order from the path's HG lobe about the sun, 2 the last two (the
         NumPy reference's strategies B and C under the balance heuristic; far less
         noise at high g). to_sun: (3,) WORLD vector. seed: int or int sequence.
@@ -303,12 +306,10 @@ class OpenCLBackend:
         ss = np.random.SeedSequence(np.atleast_1d(np.asarray(seed, dtype=np.int64)).tolist()
                                     if np.ndim(seed) else int(seed))
         key = ss.generate_state(2, np.uint32).view(cl.cltypes.uint2)[0]
-        # first joint (g, σ) component of each ray's paths (as the NumPy reference)
+        # first joint (g, σ) component of each ray's paths: the NumPy reference's
+        # rule (per-window random offsets, independent across windows)
         C = G * int(np.count_nonzero(sigma > 0))
-        crng = np.random.default_rng(ss.spawn(1)[0])
-        base = (np.asarray(strata, np.int64).reshape(R) * N if strata is not None
-                else crng.integers(0, C, R))
-        base = ((base + int(crng.integers(0, C))) % C).astype(np.int32)
+        base = component_bases(R, N, C, seed, strata, windows).astype(np.int32)
         args.append(self._const(base, np.int32))
         knl = self._program(NS=S, NG=G, NK=K, NB=B, KMAX=k_max, NM=n_m, REG_SIGMA=0,
                             INTERLEAVE=int(self.interleave), SUN_MIS=min(int(sun_mis), 2))["random_walk"]

@@ -1,18 +1,21 @@
-"""Memetic search: the paper's GA, then a local polish of its best candidates, from
-several independent starts.
+"""Memetic search: the paper's GA, then a local CMA-ES polish of its best candidate
 
 The histogram objective is steep near the optimum (0.5 % in one parameter moves O by
 ≈ 0.03 on the synthetic source), piecewise constant at fine scales and, because a
 histogram ignores where pixels are, it has long curved near-degenerate valleys
 (L_in, g and β trade off) and separate basins. A GA finds a basin but rarely its
-bottom; a local CMA-ES finds the bottom of the basin it starts in. So the budget is
-split into ``n_starts`` equal segments, each: the GA (``ga.run``: same genome,
-operators, κ_a search) for ``ga_fraction`` of the segment, then local CMA-ES runs
+bottom; a local CMA-ES finds the bottom of the basin it starts in, crawling along
+the valley, which takes most of the budget. So: the GA (``ga.run``: same genome,
+operators, κ_a search) for ``ga_fraction`` of the budget, then local CMA-ES runs
 (``cmaes._one_run``, λ = ``lam``, step ``sigma`` in the normalised box, restarted
-from the segment's best with the step shrunk by ``shrink`` down to ``sigma_min``)
-until the segment is spent. Independent segments make a wrong basin in one start
-cost one segment, not the run. Stops early once O ≤ ``o_stop``. Same Problem
-(top-k, progress, cancel, budget) as every other optimiser; reproducible per seed.
+from the best with the step shrunk by ``shrink`` down to ``sigma_min``) until the
+budget is spent or O ≤ ``o_stop``. ``n_starts`` > 1 splits the budget into
+independent (GA + polish) segments against wrong basins; measured on the synthetic
+recovery it loses (1 of 20 seeds at 48×64 with 2 starts against 13–16 with one):
+the crawl needs the whole budget, so the default is 1. Also measured and dropped:
+a longer GA phase (30–50 %: 2–5 of 20) and short probes from the GA's top-3
+candidates (6 of 20). Same Problem (top-k, progress, cancel, budget) as every other
+optimiser; reproducible per seed.
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Memetic search: the paper's GA, then a local CMA-ES polish of its best candidate
+"""Memetic search: the paper's GA, then a local CMA-ES polish of its best candidate.
 
 The histogram objective is steep near the optimum (0.5 % in one parameter moves O by
 ≈ 0.03 on the synthetic source), piecewise constant at fine scales and, because a

@@ -27,7 +27,7 @@ march_primary(density, sun_depth, origins, dirs, t0, t1, step, sigma, cancel=Non
 
 random_walk(density, sun_depth, origins, dirs, t0, t1, to_sun, sigma, g, orders,
             n_paths, seed, cancel=None, progress=None, *, k_max=None, tail_beta=None,
-            step=None, linear=None, strata=None, sun_mis=False)
+            step=None, linear=None, strata=None, sun_mis=False, windows=None)
     -> multiple (K, G, S, R) float32, or the tuple (multiple, tail (B, G, S, R))
        when tail_beta is given
     multiple[k] = f_m^(k) of eq. 7 for k in orders (all ≥ 2), for every (g, σ)
@@ -40,9 +40,12 @@ random_walk(density, sun_depth, origins, dirs, t0, t1, to_sun, sigma, g, orders,
       linear     (3, 3) index→world linear map, so that phase angles are measured in
                  world space (None: index space is world up to a uniform scale)
       strata     (R,) int: ray r's paths take the joint (g, σ) sampling components
-                 strata[r]·N + 0..N−1 (mod G·M, one random offset), so the rays of
-                 one MS filter window cover the components evenly (None: a random
-                 start per ray)
+                 strata[r]·N + 0..N−1 (mod G·M, plus a random offset per window),
+                 so the rays of one MS filter window cover the components evenly
+                 (None: a random start per ray)
+      windows    (R,) int: window id of each ray; rays of one window share the
+                 offset, windows draw independent ones from (seed, id) (None: one
+                 window per ray; numpy_backend.component_bases, both backends)
       sun_mis    0/False: plain walk; 1/True: also draw the last direction of
                  every order from the path's HG lobe about the sun; 2: also the
                  last two; the strategies are combined by the balance heuristic

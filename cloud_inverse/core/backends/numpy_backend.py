@@ -192,9 +192,11 @@ def component_bases(R: int, n_paths: int, C: int, seed, strata=None, windows=Non
     the components evenly) while different windows get independent offsets: the
     component errors do not correlate across the image, and a ray's base does not
     depend on which other rays are in the call. windows None: every ray is its own
-    window (independent per pixel). Shared by both backends so that they sample the
-    same estimator. Marginally each path's component is uniform: the mixture
-    weights stay exact.
+    window (independent per pixel; strata then only shift a uniform start). Measured
+    at ms_scale 5 (issue 4): per-tile windows gave no lower filtered per-pixel noise
+    than one window per ray, so precompute passes none. Shared by both backends so
+    that they sample the same estimator. Marginally each path's component is
+    uniform: the mixture weights stay exact.
     """
     if C <= 0 or R == 0:
         return np.zeros(R, np.int64)

@@ -134,10 +134,12 @@ def test_memetic_reproducible_and_spends_the_budget(obj):
 # The case matters: a histogram ignores where pixels are, so the objective has a long
 # curved near-degenerate valley (L_in, g, beta trade off) whose floor away from the
 # truth sits higher the fewer the cloud pixels. Measured (memetic, 1920 evals,
-# n_L = 32): 48x64 (967 px) 13-16 of 20 seeds; 72x96 (~2.2k px) 19 of 20, and
-# 100 seeds: see RECOVERY_MEASURED; the GA alone 0 of 8, CMA-ES ~60 % at 48x64.
-# CI runs RECOVERY_SEEDS seeds (what fits ~60 s on this 2-core machine; 100 seeds
-# take ~4 min: CLOUD_INVERSE_FULL_RECOVERY=1) and asserts the >= 95 % rate itself.
+# n_L = 32, CPU): 48x64 (967 px) 13-16 of 20 seeds; 72x96 (~2.2k px, this case)
+# 22 of 25 (seeds 16, 22, 23 miss: 0.0227, 0.0224, 0.091; most successes sit on the
+# valley floor at 0.01-0.02), so the >= 95 % target is NOT met and this test fails
+# until it is. The GA alone: 0 of 8 at 48x64; CMA-ES with restarts ~60 %.
+# CI runs RECOVERY_SEEDS seeds (~55 s CPU here; 100 seeds ~4 min:
+# CLOUD_INVERSE_FULL_RECOVERY=1) and asserts the >= 95 % rate itself.
 import os  # noqa: E402
 
 RECOVERY_BUDGET = 20 + 100 * 19

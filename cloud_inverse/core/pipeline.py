@@ -143,6 +143,9 @@ def estimate(pre: Precomputed, settings: EstimateSettings | None = None, analysi
     return Estimate(cands, res, {"setup_s": t1 - t0, "search_s": t2 - t1, "images_s": t3 - t2,
                                  "n_evals": res.n_evals, "n_iterations": res.n_iterations,
                                  # generations evaluated = the initial one + n_iterations
+                                 # memetic: per n_individuals evaluations (one GA generation's work)
                                  "ga_iteration_ms": 1000 * (t2 - t1) / (res.n_iterations + 1)
-                                 if s.optimizer == "ga" else None,
+                                 if s.optimizer == "ga" else
+                                 1000 * (t2 - t1) * s.ga.n_individuals / max(res.n_evals, 1)
+                                 if s.optimizer == "memetic" else None,
                                  "objective_backend": obj.backend})

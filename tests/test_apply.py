@@ -15,7 +15,6 @@ import pytest
 
 from blender_subprocess import needs_openvdb, run_bpy
 
-pytestmark = pytest.mark.blender
 
 MAPPING = """
 from cloud_inverse.blender import apply
@@ -74,6 +73,7 @@ emit({
 """
 
 
+@pytest.mark.blender
 def test_principled_volume_mapping():
     r = run_bpy(MAPPING)
     assert r["bad"] and "Volume object" in r["bad"] and r["untouched"], "a bad target must write nothing"
@@ -103,12 +103,12 @@ from cloud_inverse.core.params import Params
 from cloud_inverse.blender import scene_io, apply, render
 W, H, SPP, K = {W}, {H}, {spp}, {k_max}
 sc_core = procedural.default_scene(shape=(48, 30, 48), width=W, height=H, seed=0)
-# σ_t and g on grid nodes: the comparison is about the Blender mapping, not interpolation.
-# ms_scale=1: the precompute's multiple-scattering box filter (ms_scale ≥ 2) measurably
-# blurs structure Cycles keeps (120×90: O 0.18 with ms_scale 2, 0.13 with 1, same mean)
-cfg = pc.PrecomputeConfig(n_sigma=3, sigma_max=3.0, n_g=3, g_range=(0.0, 0.8), n_m=min(K, 4),
-                          k_max=K if K > 4 else None, spp={pspp}, ms_scale={ms}, seed=1,
-                          tail_beta=(0.0, 0.5, 0.9, 1.0))
+# σ_t and g on grid nodes (uniform σ grid here): the comparison is about the Blender
+# mapping, not interpolation. ms_scale=1: any MS filter (box or ratio, window ≥ 3)
+# measurably moves light between structures Cycles keeps apart (below)
+cfg = pc.PrecomputeConfig(n_sigma=3, sigma_max=3.0, sigma_spacing=1.0, n_g=3, g_range=(0.0, 0.8),
+                          n_m=min(K, 4), k_max=K if K > 4 else None, spp={pspp}, ms_scale={ms},
+                          seed=1, tail_beta=(0.0, 0.5, 0.9, 1.0))
 pre = pc.precompute(sc_core, cfg, backend="auto")
 yy, xx = np.mgrid[0:H, 0:W]
 sky = np.stack([0.15 + 0.1 * xx / W, 0.25 + 0.05 * yy / H, 0.6 + 0 * xx], -1).astype(np.float32)
@@ -133,16 +133,34 @@ emit({{"O_raw": O_raw, "rmse_raw": rmse_raw, "O_blur": O_blur, "rmse_blur": rmse
       "bounces": bpy.context.scene.cycles.volume_bounces, "k_max": pre.k_max}})
 """
 
-#: CI size: 96×72, Cycles 128 spp, orders 1..4. Here O is dominated by Monte Carlo
-#: noise, not by the mapping: ~1400 cloud pixels over ~15 occupied levels, per-pixel
-#: noise about half a display level (64 levels), gives O ≈ 0.2 even when the mean agrees
-#: to 1 % (measured with ms_scale=1: O 0.137 raw / 0.107 blurred, RMSE 5.6 % raw / 2.1 %
-#: blurred, mean ratio 1.001). The CI limit on O is therefore a gross check only; the O ≤ 0.05
-#: check runs at a size where noise is small (test_cycles_reproduces_model_full).
+#: CI size: 96×72 (1380 cloud pixels), Cycles 128 spp, orders 1..4. O here is set by Monte
+#: Carlo noise and by the finite pixel count, not by the mapping. Measured on this case
+#: (06:15 UTC, ms_scale=1, σ on a node):
+#:   Cycles 128 spp vs Cycles 1024 spp         O 0.135 raw / 0.079 blurred, RMSE 5.5 % / 2.1 %
+#:   Cycles 1024 vs 1024 (two seeds)           O 0.049 / 0.050,              RMSE 2.5 % / 0.8 %
+#:   model 1024 spp vs model 8192 spp          O 0.034 / 0.034,              RMSE 1.0 % / 0.3 %
+#:   model 8192 vs Cycles 2×1024 (converged)   O 0.097 / 0.095, RMSE 2.1 % / 1.4 %, mean 1.004
+#:   model 1024 vs Cycles 128 (this test)      O 0.173 / 0.118, RMSE 5.6 % / 2.3 %
+#: so even converged on both sides O ≈ 0.095 > 0.05: a real ±1.3 % pattern (thick interior,
+#: τ_b < 0.005: Cycles 1.3 % brighter, the known ~2-3 % low single scattering from the
+#: sun optical-depth volume at high optical depth; pixels 1.5-3 px inside the silhouette
+#: 1.2 % darker). Emission + transmittance alone (L_in = 0) agree to 0.1 % everywhere, so
+#: the pattern is the sun's: single scattering alone (volume bounces 0) shows it too, and
+#: brute-force exact shadow rays put our interior single scattering 2.8 % low — the sun
+#: optical-depth volume, whose sweep read D back across sun rays (D +3 % at voxel centres);
+#: with the 2× finer sweep lattice (precompute.sun_depth_volume) interior +1.3 % → +0.9 %,
+#: SS-only O 0.084 → 0.073; the rest is the kernels' trilinear look-up of D between voxel
+#: centres (exp(−σD) of an interpolated D), not fixed yet. Both MS filters bias (model 8192 filtered vs unfiltered, w = 3 / 5):
+#: box O 0.175 / 0.294, ratio (ambient-guided, total-preserving, now the default) O 0.084 /
+#: 0.148. This test measured O 0.134 raw / 0.105 blurred, RMSE 5.6 % / 2.0 %, mean 1.001
+#: (06:20 UTC). The CI limit on O is therefore a gross check; what it catches (model
+#: against itself, both blurred): order 4 dropped O 0.42, c_in white instead of
+#: (1, .9, .8) O 0.33, L_in +5 % O 0.18 (+2 %: 0.08, below the noise here).
 CI_CASE = dict(W=96, H=72, spp=128, k_max=4, pspp=1024, ms=1)
-CI_O_LIMIT = 0.2
+CI_O_LIMIT = 0.15
 
 
+@pytest.mark.blender
 @needs_openvdb
 def test_cycles_reproduces_model():
     r = run_bpy(RENDER_VS_MODEL.format(**CI_CASE))
@@ -153,10 +171,12 @@ def test_cycles_reproduces_model():
     assert r["O_blur"] <= CI_O_LIMIT, r
 
 
-#: The SPEC target at a larger size. Measured here (05:50 UTC, 2 loaded cores, 336 s render):
+#: The SPEC target at a larger size (not re-run after 06:00: the CI-size figures above show
+#: converged-vs-converged O ≈ 0.095, so it would still fail). Measured (05:50 UTC, 336 s render):
 #: 8590 cloud pixels, orders 1..8, mean ratio 1.003, RMSE 4.8 % raw / 2.6 % blurred, but
 #: O 0.154 raw / 0.117 blurred — the O ≤ 0.05 target is NOT met yet (this test fails;
 #: that run used ms_scale=2; Cycles against itself, two seeds at 120×90: O 0.077 / 0.053).
+@pytest.mark.blender
 @needs_openvdb
 @pytest.mark.skipif(not os.environ.get("CLOUD_INVERSE_FULL_CHECK"),
                     reason="several minutes on 2 cores: set CLOUD_INVERSE_FULL_CHECK=1")
@@ -165,3 +185,53 @@ def test_cycles_reproduces_model_full():
     print(r)
     assert r["rmse_raw"] <= 0.05, r
     assert r["O_blur"] <= 0.05, r
+
+
+def _primary_terms(sigma):
+    """single, ambient (S, P) float64 of the CI cloud at σ nodes ``sigma`` (no MS)."""
+    import numpy as np
+    from cloud_inverse.core import backends, precompute as pc, procedural
+    sc = procedural.default_scene(shape=(48, 30, 48), width=64, height=48, seed=0)
+    geo = pc.prepare_geometry(sc)
+    hit = np.flatnonzero(geo.t1 > geo.t0)
+    out = backends.get("numpy").march_primary(geo.density, geo.sun_depth, geo.origins[hit], geo.dirs[hit],
+                                              geo.t0[hit], geo.t1[hit], 0.5 * geo.voxel_bu,
+                                              np.asarray(sigma, np.float64))
+    cloud = out["depth"] > 0
+    return out["single"][:, cloud].astype(np.float64), out["ambient"][:, cloud].astype(np.float64)
+
+
+def test_sigma_grid_interpolation_error_off_nodes():
+    """Off-node σ_t: the model interpolates every term linearly between σ nodes (through
+    model._grid_weights, as the search's TermTable does). On a uniform 11-node grid over
+    [0, 5] the eq. 5 terms are far off at low σ (measured: image proxy 0.36·single +
+    0.05·ambient, mean up to 18 % off, ambient 20 %); the default quadratic grid keeps
+    the image within 3.3 % (per-pixel rms ≤ 2.6 %). Multiple scattering (measured
+    separately, 512 spp against a 41-node grid): sun term at σ 0.05 / 0.3 / 0.73 off by
+    −32 / −16 / −4.3 % uniform, −0.3 / −4.1 / −1.8 % quadratic."""
+    import numpy as np
+    from cloud_inverse.core import model, precompute as pc
+    dense = np.linspace(0.02, 5.0, 120)
+    sd, ad = _primary_terms(dense)
+
+    def worst(nodes):
+        sn, an = _primary_terms(nodes)
+        i0, w = model._grid_weights(nodes, dense)
+        errs = []
+        for j in range(dense.size):
+            img = 0.36 * ((1 - w[j]) * sn[i0[j]] + w[j] * sn[i0[j] + 1]) \
+                + 0.05 * ((1 - w[j]) * an[i0[j]] + w[j] * an[i0[j] + 1])
+            ref = 0.36 * sd[j] + 0.05 * ad[j]
+            errs.append((abs(img.mean() / ref.mean() - 1), np.sqrt(np.mean((img / ref - 1) ** 2))))
+        return np.max(errs, axis=0)
+
+    quad = pc.sigma_grid(pc.PrecomputeConfig(sigma_max=5.0), None)
+    assert quad[0] == 0 and np.all(np.diff(quad) > 0) and quad[1] < 0.1
+    uni = pc.sigma_grid(pc.PrecomputeConfig(sigma_max=5.0, sigma_spacing=1.0), None)
+    np.testing.assert_allclose(uni, np.linspace(0, 5, 11))
+    # the irregular-grid path of _grid_weights is the same interpolation as the regular one
+    a, b = model._grid_weights(uni, dense), model._grid_weights_irregular(uni, dense)
+    assert np.array_equal(a[0], b[0]) and np.allclose(a[1], b[1])
+    q, u = worst(quad), worst(uni)
+    assert q[0] <= 0.04 and q[1] <= 0.035, q
+    assert u[0] >= 3 * q[0], (u, q)

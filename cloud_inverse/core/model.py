@@ -26,11 +26,16 @@ def hg_phase(cos_theta: np.ndarray, g: np.ndarray) -> np.ndarray:
 
 
 def _grid_weights(grid: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Linear interpolation on a regular 1-D grid: (lower index, weight of upper), x clamped."""
+    """Linear interpolation on an increasing 1-D grid: (lower index, weight of upper),
+    x clamped to the grid. Regular grids take a closed-form index; irregular ones (the
+    σ grid is denser at low σ, precompute.sigma_grid) a binary search."""
+    grid = np.asarray(grid, dtype=np.float64)
     n = grid.size
     if n == 1:
         return np.zeros(np.shape(x), dtype=np.intp), np.zeros(np.shape(x))
     step = (grid[-1] - grid[0]) / (n - 1)
+    if not np.allclose(np.diff(grid), step, rtol=1e-9, atol=0.0):
+        return _grid_weights_irregular(grid, x)
     f = np.clip((np.asarray(x, dtype=np.float64) - grid[0]) / step, 0.0, n - 1)
     i0 = np.minimum(f.astype(np.intp), n - 2)
     return i0, f - i0

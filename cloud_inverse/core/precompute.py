@@ -63,9 +63,13 @@ stops at n_m with no tail.
 
 Multiple scattering is smooth across the image: with ``ms_scale`` = s > 1 (rounded
 up to an odd window w, so the filter is centred) each cloud pixel gets spp/w²
-paths and the MS arrays are box-filtered over w×w cloud pixels (normalised over the
+paths and the MS arrays are filtered over w×w cloud pixels (normalised over the
 cloud mask) — the cost of a 1/w-resolution pass, the noise of spp paths, and no
-holes at the silhouette. The paths of the w×w pixels of any window take distinct
+holes at the silhouette. ``ms_filter='ratio'`` (default) filters MS relative to the
+ambient term ∫ρτ (``_filter_ms``): a plain box filter ('box') blurs the cloud's
+structure into MS and so into the histogram (CI cloud at 96×72, 8192 spp, filtered
+against unfiltered: O 0.17 / 0.29 at w = 3 / 5; ratio 0.08 / 0.15). Any filter still
+biases structure at low resolution: ms_scale = 1 (none) is the exact choice. The paths of the w×w pixels of any window take distinct
 (g, σ) sampling components (stratified by pixel position modulo w). Higher orders
 are smoother and noisier, so order k is filtered over w + ms_window_growth·(k−2)
 pixels and the tail over ``tail_window`` (defaults 5, 7, 9 and 11 at 320×240).
@@ -84,7 +88,7 @@ from .scene import Scene
 from .terms import Precomputed
 
 #: bump when the algorithm or its defaults change meaning (invalidates caches)
-CODE_VERSION = 5
+CODE_VERSION = 6
 
 #: effective multiple-scattering paths per pixel when ``spp`` is None ('auto'), by
 #: backend: what keeps the paper-sized case (194×122×194 procedural cloud, 320×240,
@@ -94,6 +98,10 @@ CODE_VERSION = 5
 #: guess scaled from the CPU one, not measured here.
 AUTO_SPP = {"numpy": 800, "opencl": 3000, "opencl-gpu": 12000}
 
+#: 'box': mean of MS over the window; 'ratio': the window's MS/guide ratio times the
+#: pixel's own guide (see ``_filter_ms``)
+MS_FILTERS = ("box", "ratio")
+
 DEFAULT_TAIL_BETA = (0.0, 0.3, 0.45, 0.55, 0.65, 0.73, 0.8, 0.86, 0.91, 0.95, 0.98, 1.0)
 
 
@@ -101,7 +109,8 @@ DEFAULT_TAIL_BETA = (0.0, 0.3, 0.45, 0.55, 0.65, 0.73, 0.8, 0.86, 0.91, 0.95, 0.
 class PrecomputeConfig:
     """What to precompute. Width/height come from the Camera.
 
-    sigma_max None → params.default_ranges(volume).sigma_t[1]; g_range None →
+    sigma_max None → params.default_ranges(volume).sigma_t[1]; sigma_spacing: the
+    σ nodes' power law (``sigma_grid``; 1 = uniform); g_range None →
     params.Ranges().g. step / ms_step in BU (None → 0.5 / 1 voxel). spp is the
     effective number of multiple-scattering paths per pixel in the order-2 filter
     window (ms_scale); higher orders and the tail average wider windows
@@ -113,6 +122,7 @@ class PrecomputeConfig:
 
     n_sigma: int = 11
     sigma_max: float | None = None
+    sigma_spacing: float = 2.0
     n_g: int = 11
     g_range: tuple | None = None
     n_m: int = 4
@@ -120,6 +130,7 @@ class PrecomputeConfig:
     tail_beta: tuple = DEFAULT_TAIL_BETA
     spp: int | None = None
     ms_scale: int = 5
+    ms_filter: str = "ratio"
     sun_mis: int = 2
     ms_window_growth: int = 2
     tail_window: int | None = 11
@@ -132,8 +143,9 @@ class PrecomputeConfig:
 
     @classmethod
     def paper(cls, **kw) -> "PrecomputeConfig":
-        """The paper's setting: orders 2..4 only, no tail."""
+        """The paper's setting: orders 2..4 only, no tail, a regular σ grid."""
         kw.setdefault("k_max", None)
+        kw.setdefault("sigma_spacing", 1.0)
         return cls(**kw)
 
     def to_dict(self) -> dict:
@@ -145,6 +157,8 @@ class PrecomputeConfig:
     def validate(self) -> None:
         if self.n_sigma < 1 or self.n_g < 1:
             raise CloudInverseError("precompute needs at least one sigma_t and one g node")
+        if self.ms_filter not in MS_FILTERS:
+            raise CloudInverseError(f"ms_filter must be one of {', '.join(MS_FILTERS)}, got '{self.ms_filter}'")
         if int(self.sun_mis) not in (0, 1, 2):
             raise CloudInverseError(f"sun_mis must be 0, 1 or 2, got {self.sun_mis}")
         if self.n_m < 1:
@@ -153,6 +167,8 @@ class PrecomputeConfig:
             raise CloudInverseError(f"k_max ({self.k_max}) must be ≥ n_m ({self.n_m})")
         if (self.spp is not None and self.spp < 1) or self.ms_scale < 1 or self.ms_window_growth < 0:
             raise CloudInverseError("spp and ms_scale must be ≥ 1, ms_window_growth ≥ 0")
+        if not (self.sigma_spacing >= 1.0):
+            raise CloudInverseError(f"sigma_spacing must be ≥ 1 (1 = uniform), got {self.sigma_spacing}")
         if self.sigma_max is not None and not (self.sigma_max > 0):
             raise CloudInverseError(f"sigma_max must be > 0, got {self.sigma_max}")
         for name in ("step", "ms_step"):
@@ -183,8 +199,17 @@ def auto_spp(backend) -> int:
 
 
 def sigma_grid(config: PrecomputeConfig, volume) -> np.ndarray:
+    """σ_t nodes on [0, sigma_max]: σ_i = sigma_max·(i/(n−1))^sigma_spacing.
+
+    The terms bend most at low σ (ambient ∫ρτ is convex in σ, single scattering
+    concave), so a uniform grid interpolated linearly is far off there (11 nodes on
+    [0, 5], CI cloud: image mean up to 18 % off between nodes, ambient 20 %); the
+    quadratic default keeps it ≤ 3.3 % (per-pixel rms ≤ 2.6 %) for the same 11 nodes.
+    """
     hi = config.sigma_max if config.sigma_max is not None else default_ranges(volume).sigma_t[1]
-    return np.linspace(0.0, float(hi), config.n_sigma) if config.n_sigma > 1 else np.array([float(hi)])
+    if config.n_sigma == 1:
+        return np.array([float(hi)])
+    return float(hi) * np.linspace(0.0, 1.0, config.n_sigma) ** float(config.sigma_spacing)
 
 
 def g_grid(config: PrecomputeConfig) -> np.ndarray:
@@ -232,23 +257,25 @@ def clip_to_box(o: np.ndarray, d: np.ndarray, shape) -> tuple[np.ndarray, np.nda
     return t0, t1
 
 
-def _sample_plane(a: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
-    """Bilinear values of plane a (ny, nz), zero outside, on the lattice y[:, None] +
-    z[None, :] where y = y0 + arange, z = z0 + arange (one fractional offset each)."""
-    fy, fz = int(np.floor(y[0])), int(np.floor(z[0]))
-    wy, wz = float(y[0] - fy), float(z[0] - fz)
-    ny, nz = y.size, z.size
-    # window of a covering rows fy..fy+ny, cols fz..fz+nz, zero where outside a
-    win = np.zeros((ny + 1, nz + 1), np.float32)
-    ys, ye = max(fy, 0), min(fy + ny + 1, a.shape[0])
-    zs, ze = max(fz, 0), min(fz + nz + 1, a.shape[1])
-    if ys < ye and zs < ze:
-        win[ys - fy:ye - fy, zs - fz:ze - fz] = a[ys:ye, zs:ze]
-    return ((1 - wy) * ((1 - wz) * win[:-1, :-1] + wz * win[:-1, 1:])
-            + wy * ((1 - wz) * win[1:, :-1] + wz * win[1:, 1:]))
+def _sample_lattice(a: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """Bilinear values of plane a (ny, nz), zero outside (beyond one cell past the
+    edge, as trilinear-with-zeros), on the separable lattice y[:, None] × z[None, :]
+    (any spacing). Returns (y.size, z.size) float32."""
+    ny, nz = a.shape
+    ap = np.zeros((ny + 3, nz + 3), np.float32)
+    ap[1:ny + 1, 1:nz + 1] = a
+    # padded index y + 1 in [0, ny + 1]: rows 0 and ny + 1 (and ny + 2) are zero
+    yy = np.clip(np.asarray(y, np.float64) + 1.0, 0.0, ny + 1.0)
+    zz = np.clip(np.asarray(z, np.float64) + 1.0, 0.0, nz + 1.0)
+    fy, fz = np.floor(yy).astype(np.intp), np.floor(zz).astype(np.intp)
+    wy, wz = (yy - fy).astype(np.float32)[:, None], (zz - fz).astype(np.float32)[None, :]
+    r0, r1 = ap[fy], ap[fy + 1]
+    return ((1 - wy) * ((1 - wz) * r0[:, fz] + wz * r0[:, fz + 1])
+            + wy * ((1 - wz) * r1[:, fz] + wz * r1[:, fz + 1]))
 
 
-def sun_depth_volume(density: np.ndarray, to_sun_idx: np.ndarray, cancel=None) -> np.ndarray:
+def sun_depth_volume(density: np.ndarray, to_sun_idx: np.ndarray, cancel=None,
+                     supersample: int = 2) -> np.ndarray:
     """D_sun (nx, ny, nz) float32: ∫ρ ds (BU) from each voxel centre towards the sun.
 
     to_sun_idx: index-space image of the world unit vector towards the sun (so one
@@ -258,6 +285,10 @@ def sun_depth_volume(density: np.ndarray, to_sun_idx: np.ndarray, cancel=None) -
     D accumulates exactly along each ray (Simpson over each plane step of 1/|d_a|
     BU, trilinear density), and each plane of the output is read back from its
     lattice plane by ONE bilinear look-up (no diffusion builds up over the sweep).
+    That look-up interpolates D ACROSS sun rays, which overestimates D near the lit
+    surface where it rises sharply (1/1 voxel lattice, CI cloud: D +3 % on average at
+    voxel centres, exp(−3D) −2 %); the lattice is therefore ``supersample``× finer
+    laterally (error ~1/supersample², 2: exp(−3D) −0.5 %), exact for an axis-aligned sun.
     """
     d = np.asarray(to_sun_idx, np.float64)
     a = int(np.argmax(np.abs(d)))
@@ -269,32 +300,33 @@ def sun_depth_volume(density: np.ndarray, to_sun_idx: np.ndarray, cancel=None) -
     na, ny, nz = rho.shape
     s = 1.0 / abs(d[a])                          # BU per plane step
     dy, dz = d[others[0]] * s, d[others[1]] * s  # in-plane shift per plane (voxels)
-    if flip:
-        pass                                     # shifts are along the sweep: unchanged
     shifts_y = dy * np.arange(na + 1)
     shifts_z = dz * np.arange(na + 1)
-    # lattice columns y' cover y - i·dy for y in [-1, ny] and every plane i
+    # lattice columns y' cover y - i·dy for y in [-1, ny] and every plane i; an
+    # axis-aligned sun needs no finer lattice (the look-up is then exact)
+    sup = 1 if (abs(dy) < 1e-12 and abs(dz) < 1e-12) else max(1, int(supersample))
     ylo = int(np.floor(min(-1 - shifts_y.max(), -1 - shifts_y.min())))
     yhi = int(np.ceil(max(ny - shifts_y.min(), ny - shifts_y.max())))
     zlo = int(np.floor(min(-1 - shifts_z.max(), -1 - shifts_z.min())))
     zhi = int(np.ceil(max(nz - shifts_z.min(), nz - shifts_z.max())))
-    ly = np.arange(ylo, yhi + 1, dtype=np.float64)
-    lz = np.arange(zlo, zhi + 1, dtype=np.float64)
+    ly = ylo + np.arange((yhi - ylo) * sup + 1, dtype=np.float64) / sup
+    lz = zlo + np.arange((zhi - zlo) * sup + 1, dtype=np.float64) / sup
     out = np.empty_like(rho)
     D = np.zeros((ly.size, lz.size), np.float32)      # at plane i+1 (na: outside, 0)
     r_next = np.zeros_like(D)                         # density at plane i+1 on the lattice
     zero_plane = np.zeros((ny, nz), np.float32)
+    vy, vz = np.arange(ny, dtype=np.float64), np.arange(nz, dtype=np.float64)
     for i in range(na - 1, -1, -1):
         if cancel is not None and i % 16 == 0 and cancel():
             raise Cancelled("precompute cancelled")
-        r_i = _sample_plane(rho[i], ly + shifts_y[i], lz + shifts_z[i])
+        r_i = _sample_lattice(rho[i], ly + shifts_y[i], lz + shifts_z[i])
         hy, hz = ly + shifts_y[i] + 0.5 * dy, lz + shifts_z[i] + 0.5 * dz
         nxt = rho[i + 1] if i + 1 < na else zero_plane
-        mid = 0.5 * (_sample_plane(rho[i], hy, hz) + _sample_plane(nxt, hy, hz))
+        mid = 0.5 * (_sample_lattice(rho[i], hy, hz) + _sample_lattice(nxt, hy, hz))
         D = D + (s / 6.0) * (r_i + 4.0 * mid + r_next)
         r_next = r_i
-        # voxel (i, y, z) sits at lattice (y - i·dy - ylo, z - i·dz - zlo)
-        out[i] = _sample_plane(D, np.arange(ny) - shifts_y[i] - ylo, np.arange(nz) - shifts_z[i] - zlo)
+        # voxel (i, y, z) sits at lattice index ((y - i·dy - ylo)·sup, (z - i·dz - zlo)·sup)
+        out[i] = _sample_lattice(D, (vy - shifts_y[i] - ylo) * sup, (vz - shifts_z[i] - zlo) * sup)
     if flip:
         out = out[::-1]
     return np.ascontiguousarray(np.moveaxis(out, 0, a), dtype=np.float32)
@@ -367,6 +399,34 @@ def _box_filter_masked(vals: np.ndarray, pixels: np.ndarray, H: int, W: int, s: 
         img[:, local] = vals[a:b]
         out[a:b] = box(img.reshape(b - a, h, w)).reshape(b - a, -1)[:, local] / cnt
     return out
+
+
+def _filter_ms(ms: np.ndarray, guide: np.ndarray | None, pixels, H: int, W: int, s: int) -> np.ndarray:
+    """Filter one (G, S, P) multiple-scattering table over s×s cloud pixels.
+
+    guide None: the window mean (a plain box filter: it blurs the cloud's structure
+    into the MS image, and since MS is a large share of a thick cloud's light that
+    shows in the histogram). guide (S, P), the ambient term ∫ρτ dt at each σ node:
+    ratio filter MS_f = guide · box(MS) / box(guide), i.e. the window's ratio of MS
+    to the visible density times the pixel's own — MS/guide is far smoother than MS
+    (MS follows how much cloud the pixel sees), so the filter averages noise without
+    moving the silhouette's and the thin parts' light onto their neighbours; each
+    (g, σ) image is then rescaled to its unfiltered total (no light created or lost).
+    """
+    G, S, P = ms.shape
+    box = _box_filter_masked(ms.reshape(-1, P), pixels, H, W, s).reshape(G, S, P)
+    if guide is None:
+        return box
+    gb = _box_filter_masked(guide.astype(np.float32), pixels, H, W, s)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        f = np.where(gb > 0, guide / np.where(gb > 0, gb, 1.0), 1.0)
+    out = box * f[None]
+    # the ratio moves light between pixels but must not create any: keep each (g, σ)
+    # image's total over the cloud (the unfiltered sum is an unbiased estimate of it)
+    tot, tot_f = ms.sum(-1, dtype=np.float64), out.sum(-1, dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out *= np.where(tot_f > 0, tot / np.where(tot_f > 0, tot_f, 1.0), 1.0)[..., None]
+    return out.astype(ms.dtype)
 
 
 @dataclass
@@ -504,12 +564,13 @@ def precompute(scene: Scene, config: PrecomputeConfig | None = None, backend="au
     t = time.perf_counter()
     pixels = rays.astype(np.int32)
     wins = order_windows(cfg, orders)
+    guide = prim["ambient"][:, cloud] if cfg.ms_filter == "ratio" else None
     for j in range(K):
         if wins[j] > 1:
-            multiple[j] = _box_filter_masked(multiple[j].reshape(-1, P), pixels, H, W, wins[j]).reshape(G, S, P)
+            multiple[j] = _filter_ms(multiple[j], guide, pixels, H, W, wins[j])
     tail_win = tail_window(cfg)
     if tail is not None and tail_win > 1:
-        tail = _box_filter_masked(tail.reshape(-1, P), pixels, H, W, tail_win).reshape(tail.shape)
+        tail = np.stack([_filter_ms(t, guide, pixels, H, W, tail_win) for t in tail])
     timings["filter_s"] = time.perf_counter() - t
     ms_dtype = np.float16 if cfg.store_float16 else np.float32
     timings["total_s"] = time.perf_counter() - t_start

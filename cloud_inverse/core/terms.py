@@ -12,7 +12,7 @@ cos_theta  (P,)       float32 cosine of the phase angle of single scattering:
                               dot(sun.direction, -ray_direction); 1 = forward
 depth      (P,)       float32 ∫ρ dt along the whole ray, BU (optical depth per
                               unit sigma_t): τ to the background = exp(-σ·depth)
-sigma      (S,)       float64 regular grid of sigma_t, sigma[0] = 0 allowed
+sigma      (S,)       float64 increasing grid of sigma_t, sigma[0] = 0 allowed
 g          (G,)       float64 regular grid of g
 single     (S, P)     float32 ∫ σ ρ τ(x_l,x) τ(x_v,x) dt, σ = sigma[s]   (eq. 5, 1st)
 ambient    (S, P)     float32 ∫ ρ τ(x_v,x) dt                             (eq. 5, 2nd)

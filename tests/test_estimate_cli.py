@@ -31,6 +31,9 @@ def _run(*args, timeout=600):
 @pytest.fixture(scope="module")
 def blend(tmp_path_factory):
     pytest.importorskip("bpy")
+    from cloud_inverse.core import vdb
+    if not vdb.have_openvdb():
+        pytest.skip("OpenVDB's Python module is not available here (the bpy 4.2 wheel ships none)")
     d = tmp_path_factory.mktemp("scene")
     r = _run("-c", MAKE_BLEND, str(d / "scene.blend"), str(d))
     assert r.returncode == 0, r.stderr[-2000:]

@@ -136,7 +136,8 @@ def test_memetic_reproducible_and_spends_the_budget(obj):
 # truth sits higher the fewer the cloud pixels. Measured (memetic, 1920 evals,
 # n_L = 32, CPU): 48x64 (967 px) 13-16 of 20 seeds; 72x96 (~2.2k px, this case)
 # 22 of 25 (seeds 16, 22, 23 miss: 0.0227, 0.0224, 0.091; most successes sit on the
-# valley floor at 0.01-0.02); over 100 seeds 72 of 100 (251 s CPU). The >= 95 %
+# valley floor at 0.01-0.02); over 100 seeds 72 of 100 (251 s CPU); with twice the
+# budget (3840) 34 of 40 (seeds 25-64; misses at 0.020-0.024, still crawling). The >= 95 %
 # target is NOT met and this test fails until it is. The GA alone: 0 of 8 at 48x64; CMA-ES with restarts ~60 %.
 # CI runs RECOVERY_SEEDS seeds (~55 s CPU here; 100 seeds ~4 min:
 # CLOUD_INVERSE_FULL_RECOVERY=1) and asserts the >= 95 % rate itself.

@@ -205,6 +205,9 @@ def sigma_grid(config: PrecomputeConfig, volume) -> np.ndarray:
     concave), so a uniform grid interpolated linearly is far off there (11 nodes on
     [0, 5], CI cloud: image mean up to 18 % off between nodes, ambient 20 %); the
     quadratic default keeps it ≤ 3.3 % (per-pixel rms ≤ 2.6 %) for the same 11 nodes.
+    Cost: the walks' (g, σ) mixture is uniform over the nodes, so fewer paths are drawn
+    near the top of the range: MS noise at σ = sigma_max rises ~1.25× (CI cloud, 256 spp:
+    order 2 9.4 → 11.6 % per pixel, tail 17 → 22 %).
     """
     hi = config.sigma_max if config.sigma_max is not None else default_ranges(volume).sigma_t[1]
     if config.n_sigma == 1:

@@ -137,9 +137,13 @@ emit({{"O_raw": O_raw, "rmse_raw": rmse_raw, "O_blur": O_blur, "rmse_blur": rmse
 #: Carlo noise and by the finite pixel count, not by the mapping. Measured on this case
 #: (06:15 UTC, ms_scale=1, σ on a node):
 #:   Cycles 128 spp vs Cycles 1024 spp         O 0.135 raw / 0.079 blurred, RMSE 5.5 % / 2.1 %
-#:   Cycles 1024 vs 1024 (two seeds)           O 0.049 / 0.050,              RMSE 2.5 % / 0.8 %
+#:   Cycles 1024 vs 1024 (two seeds)           O 0.049-0.063 / 0.050,        RMSE 2.5 % / 0.8 %
+#:   Cycles 2048 vs 2048 (four seeds)          O 0.067 / 0.044,              RMSE 1.8 % / 0.6 %
 #:   model 1024 spp vs model 8192 spp          O 0.034 / 0.034,              RMSE 1.0 % / 0.3 %
 #:   model 8192 vs Cycles 2×1024 (converged)   O 0.097 / 0.095, RMSE 2.1 % / 1.4 %, mean 1.004
+#:   same, finer sun-depth sweep, vs 4×1024    O 0.094 / 0.080, RMSE 1.9 % / 1.3 %, mean 1.002
+#: (the reference's own floor at 1380 pixels does not fall below ~0.05 raw by 2048 spp:
+#: O ≤ 0.05 cannot be certified at a CI size on 2 cores; blurred figures are the signal)
 #:   model 1024 vs Cycles 128 (this test)      O 0.173 / 0.118, RMSE 5.6 % / 2.3 %
 #: so even converged on both sides O ≈ 0.095 > 0.05: a real ±1.3 % pattern (thick interior,
 #: τ_b < 0.005: Cycles 1.3 % brighter, the known ~2-3 % low single scattering from the

@@ -106,7 +106,7 @@ def test_cancel_mid_search_within_a_second():
     job = Job(lambda p, c: estimate(pre, st, target_hist=hist, c_in=(1, 1, 1), sky=sky, progress=p, cancel=c),
               name="estimate").start()
     # once a few generations ran (set-up such as an OpenCL kernel build is not search)
-    dt = _cancel_when(job, lambda j: j.stage == "ga" and j.fraction > 2.5e-5)
+    dt = _cancel_when(job, lambda j: j.stage in ("ga", "memetic") and j.fraction > 2.5e-5)
     print(f"search cancelled {dt * 1000:.0f} ms after the request")
     assert job.state == CANCELLED
     assert dt < CANCEL_LIMIT_S
@@ -159,7 +159,7 @@ def cancel_at(pred):
 out = {{}}
 before = snapshot()
 for name, pred in (("precompute", lambda j: j.stage == "multiple scattering"),
-                   ("search", lambda j: j.stage == "ga" and j.fraction > 0.7)):
+                   ("search", lambda j: j.stage in ("ga", "memetic") and j.fraction > 0.7)):
     cancel_at(pred)
     t = time.perf_counter()
     r = bpy.ops.cloud_inverse.estimate()

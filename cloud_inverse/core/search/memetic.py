@@ -53,10 +53,13 @@ class _Segment:
         i = int(np.argmin(o))
         if o[i] < self.best_o:
             self.best_o, self.best_u = float(o[i]), np.clip(u[i], 0, 1).copy()
+        self.report(0.0, "memetic")  # the CMA-ES phase reports nothing itself
         return o, kap
 
     def report(self, fraction, stage):
-        pass
+        # progress of the whole search by evaluations spent, whichever phase asks
+        b = self.p.budget or 1
+        self.p.report(1.0 - self.p.remaining() / b, "memetic")
 
     def result(self, *a, **k):
         return None

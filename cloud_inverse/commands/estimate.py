@@ -20,11 +20,13 @@ def add_arguments(p):
     p.add_argument("--sun", help="the sun lamp's name (default: the only one)")
     p.add_argument("--seed", type=int, default=0, help="random seed of the search")
     p.add_argument("--apply", action="store_true", help="write the best candidate and save applied.blend")
-    p.add_argument("--optimizer", default="ga", help="ga (the paper's), cmaes, gd, gd1, random")
+    p.add_argument("--optimizer", default="memetic",
+                   help="memetic (default: the GA, then a local CMA-ES polish), ga (the paper's), cmaes, gd, gd1, random")
     p.add_argument("--objective", default="l1", help="l1 (eq. 2), correlation, chi2, intersection, bhattacharyya, emd")
     p.add_argument("--top-k", type=int, default=5, help="candidates kept (distinct)")
     p.add_argument("--generations", type=int, default=100, help="GA n_max")
-    p.add_argument("--eps", type=float, default=0.5, help="GA stop threshold ε_O (paper 0.5)")
+    p.add_argument("--eps", type=float, default=None,
+                   help="stop threshold ε_O (default: 0.5, the paper's, for --optimizer ga; none otherwise)")
     p.add_argument("--n-suc", type=int, default=20, help="GA stop after the best is unchanged this long")
     p.add_argument("--levels", type=int, default=64, help="histogram levels n_L")
     p.add_argument("--spp", type=int, default=None,
@@ -97,7 +99,8 @@ def run(args) -> int:
     timings["precompute_cached"] = bool(pre.meta.get("cache_hit"))
 
     ranges = default_ranges(core_scene.volume, core_scene.camera)
-    ga = GASettings(n_max=args.generations, eps_O=args.eps, n_suc=args.n_suc)
+    eps = args.eps if args.eps is not None else (0.5 if args.optimizer == "ga" else 0.0)
+    ga = GASettings(n_max=args.generations, eps_O=eps, n_suc=args.n_suc)
     settings = EstimateSettings(ranges=ranges, optimizer=args.optimizer, ga=ga, objective=args.objective,
                                 seed=args.seed, top_k=args.top_k)
     sky = analysis.sky_for_frame(H, W)

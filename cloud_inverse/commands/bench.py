@@ -155,8 +155,15 @@ def run(args) -> int:
             ref, secs = _cycles(scene, pre, est.candidates[0], pipeline.resize_sky(sky, pre.height, pre.width),
                                 args.cycles_samples, args.seed)
             out["cycles_render_s"] = secs
-            O, rmse = compare_images(est.candidates[0].image, ref, pre.mask())
+            pred, mask = est.candidates[0].image, pre.mask()
+            O, rmse = compare_images(pred, ref, mask)
             out["model_vs_cycles_O"], out["model_vs_cycles_rmse"] = O, rmse
+            # Cycles' own noise at this sample count dominates the raw figures; the
+            # same 3×3 box on both images (as tests/test_apply.py) shows the model error
+            import cv2
+            Ob, rmseb = compare_images(cv2.blur(pred, (3, 3)), cv2.blur(ref, (3, 3)), mask)
+            out["model_vs_cycles_O_blur3"], out["model_vs_cycles_rmse_blur3"] = Ob, rmseb
+            out["model_vs_cycles_mean_ratio"] = float(ref[mask].mean() / max(pred[mask].mean(), 1e-12))
             out["cycles_samples"] = args.cycles_samples
             _log(f"  {secs:.1f} s; model vs Cycles O {O:.4f}, relative RMSE {rmse:.4f}")
         except ImportError as e:

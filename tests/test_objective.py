@@ -134,3 +134,25 @@ def test_bad_inputs_are_one_line_errors(case):
         objective.KappaObjective(pre, np.ones((8,)), TRUE.c_in, sky, [0.0])
     with pytest.raises(CloudInverseError):
         objective.KappaObjective(pre, np.ones((5, 3)), TRUE.c_in, sky, [0.0], metric="pixel")
+
+
+@pytest.mark.parametrize("n_kappa", [None, 20])   # the float16 κ-vector form and the scalar one (K > 16)
+def test_fused_kernel_counts_equal_the_per_pixel_reference_kernel(case, n_kappa):
+    """The blocked, κ-vectorised fused kernel counts exactly what the straightforward
+    per-pixel kernel counts, so O and the chosen κ are the same bit for bit."""
+    pre, _, sky, px = case
+    target = objective.histograms(px.T, 64)
+    kap = kappa_grid(synthetic_ranges())
+    if n_kappa:
+        kap = np.linspace(0.0, kap.max(), n_kappa)
+    try:
+        obj = objective.KappaObjective(pre, target, TRUE.c_in, sky, kap, backend="opencl")
+    except CloudInverseError:
+        pytest.skip("no OpenCL device")
+    assert obj.cl.fused
+    p5 = np.random.default_rng(8).random((6, 5)) * [10, 0.9, 1, 1, 1]
+    co = obj.terms.coefficients(p5)
+    fast = obj.cl.counts_fused(co, obj.c_in)
+    ref = obj.cl.counts_fused(co, obj.c_in, reference=True)
+    assert fast.shape == (6, kap.size, 3, 64) and (fast.sum(-1) == pre.n_pixels).all()
+    assert np.array_equal(fast, ref)

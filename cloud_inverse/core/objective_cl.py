@@ -109,7 +109,7 @@ __kernel void fused_hist(__global const float *table,  /* (J, P) orders + tail  
                 const float d = lit * cin + (tr - 1.0f) * s;
                 const float16 v = clamp((float16)(s) + (float16)(d) * av, 0.0f, 1.0f);
                 int ix[16];
-                vstore16(convert_int16_rtz(v * M), 0, ix);
+                vstore16(convert_int16(v * M), 0, ix);   /* float → int: round to zero, as (int) */
                 for (int k = 0; k < K; ++k) h[(c * K + k) * L + lut[ix[k]]] += 1u;
             }
 #else

@@ -30,30 +30,9 @@ mi_mod = pytest.importorskip("mitsuba")
 if str(REPO) not in sys.path:  # tests.reference.* whichever way pytest was started
     sys.path.insert(0, str(REPO))
 
-from tests.reference import blob, homogeneous_box as hb, mitsuba_ref as mr  # noqa: E402
+from tests.reference import blob, compare, homogeneous_box as hb, mitsuba_ref as mr  # noqa: E402
 
 FULL = os.environ.get("CLOUD_INVERSE_FULL_CHECKS") == "1"
-
-
-def trilinear_zero_outside(density: np.ndarray, p_index: np.ndarray) -> np.ndarray:
-    """Our Volume convention: trilinear of voxel-centred values, zero outside.
-    density (nx, ny, nz); p_index (N, 3) index coordinates → (N,)."""
-    pad = np.pad(density.astype(np.float64), 1)
-    q = p_index + 1.0
-    i0 = np.floor(q).astype(int)
-    f = q - i0
-    out = np.zeros(len(q))
-    for dx in (0, 1):
-        for dy in (0, 1):
-            for dz in (0, 1):
-                idx = i0 + (dx, dy, dz)
-                ok = np.all((idx >= 0) & (idx < pad.shape), axis=1)
-                w = (np.where(dx, f[:, 0], 1 - f[:, 0]) * np.where(dy, f[:, 1], 1 - f[:, 1])
-                     * np.where(dz, f[:, 2], 1 - f[:, 2]))
-                v = np.zeros(len(q))
-                v[ok] = pad[idx[ok, 0], idx[ok, 1], idx[ok, 2]]
-                out += w * v
-    return out
 
 
 def mean_rel_diff(a, a_err, ref, mask):
@@ -100,7 +79,7 @@ def test_harness_grid_equals_our_density_field():
     for p in p_w:
         si.p = mi.Point3f(*p)
         got.append(grid.eval_1(si))
-    np.testing.assert_allclose(np.array(got), trilinear_zero_outside(rho, p_idx), atol=2e-6)
+    np.testing.assert_allclose(np.array(got), compare.trilinear_zero_outside(rho, p_idx), atol=2e-6)
 
 
 def _box_scene(width=48, height=36):
@@ -147,7 +126,7 @@ def test_harness_depth_counting():
 
 
 # --------------------------------------------------------------------------- precompute
-from tests.reference import compare, golden  # noqa: E402
+from tests.reference import golden  # noqa: E402
 
 CASE = golden.CI_CASE
 N_RUNS = 4            # precompute seeds: their spread is our side's noise

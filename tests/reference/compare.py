@@ -168,24 +168,9 @@ def brute_force_single(scene, pixels, sigma_t: float, g: float, albedo: float,
     from cloud_inverse.core.model import hg_phase
     vol = scene.volume
     w2i = vol.world_to_index
-    pad = np.pad(vol.density.astype(np.float64), 1)
 
     def dens(pw):
-        q = pw @ w2i[:3, :3].T + w2i[:3, 3] + 1.0
-        i0 = np.floor(q).astype(int)
-        f = q - i0
-        out = np.zeros(len(q))
-        for dx in (0, 1):
-            for dy in (0, 1):
-                for dz in (0, 1):
-                    idx = i0 + (dx, dy, dz)
-                    ok = np.all((idx >= 0) & (idx < pad.shape), axis=1)
-                    w = (np.where(dx, f[:, 0], 1 - f[:, 0]) * np.where(dy, f[:, 1], 1 - f[:, 1])
-                         * np.where(dz, f[:, 2], 1 - f[:, 2]))
-                    v = np.zeros(len(q))
-                    v[ok] = pad[idx[ok, 0], idx[ok, 1], idx[ok, 2]]
-                    out += w * v
-        return out
+        return trilinear_zero_outside(vol.density, pw @ w2i[:3, :3].T + w2i[:3, 3])
 
     i2w = vol.index_to_world
     n = np.array(vol.shape, float)
@@ -212,3 +197,24 @@ def brute_force_single(scene, pixels, sigma_t: float, g: float, albedo: float,
         Ds = dens(Q.reshape(-1, 3)).reshape(sel.sum(), -1).sum(1) * (L / n_sun)
         out[i] = (sigma_t * r[sel] * np.exp(-sigma_t * (Dv[sel] + Ds))).sum() * dt
     return albedo * hg_phase(-(d @ scene.sun.direction), g) * out
+
+
+def trilinear_zero_outside(density: np.ndarray, p_index: np.ndarray) -> np.ndarray:
+    """Our Volume convention: trilinear of voxel-centred values, zero outside.
+    density (nx, ny, nz); p_index (N, 3) index coordinates → (N,)."""
+    pad = np.pad(density.astype(np.float64), 1)
+    q = p_index + 1.0
+    i0 = np.floor(q).astype(int)
+    f = q - i0
+    out = np.zeros(len(q))
+    for dx in (0, 1):
+        for dy in (0, 1):
+            for dz in (0, 1):
+                idx = i0 + (dx, dy, dz)
+                ok = np.all((idx >= 0) & (idx < pad.shape), axis=1)
+                w = (np.where(dx, f[:, 0], 1 - f[:, 0]) * np.where(dy, f[:, 1], 1 - f[:, 1])
+                     * np.where(dz, f[:, 2], 1 - f[:, 2]))
+                v = np.zeros(len(q))
+                v[ok] = pad[idx[ok, 0], idx[ok, 1], idx[ok, 2]]
+                out += w * v
+    return out

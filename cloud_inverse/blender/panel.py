@@ -107,11 +107,4 @@ class CLOUDINVERSE_PT_candidates(_Base, bpy.types.Panel):
 classes = (CLOUDINVERSE_UL_candidates, CLOUDINVERSE_PT_main, CLOUDINVERSE_PT_settings, CLOUDINVERSE_PT_candidates)
 
 
-def register():
-    for c in classes:
-        bpy.utils.register_class(c)
-
-
-def unregister():
-    for c in reversed(classes):
-        bpy.utils.unregister_class(c)
+register, unregister = bpy.utils.register_classes_factory(classes)

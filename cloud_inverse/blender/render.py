@@ -82,7 +82,7 @@ def render(scene=None, samples: int = 16, resolution: tuple[int, int] | None = N
            volume_bounces: int | None = None, seed: int = 0, threads: int | None = None,
            film_transparent: bool | None = None, filter_size: float | None = None,
            volume_biased: bool | None = None, adaptive: bool = False, compositor: bool | None = None,
-           out_path: str | os.PathLike | None = None) -> tuple[np.ndarray, float]:
+           denoise: bool = False, out_path: str | os.PathLike | None = None) -> tuple[np.ndarray, float]:
     """Render ``scene`` (default: the context scene) with Cycles on the CPU.
 
     samples: samples per pixel (adaptive sampling off unless ``adaptive``).
@@ -109,7 +109,11 @@ def render(scene=None, samples: int = 16, resolution: tuple[int, int] | None = N
         s.set(cy, "use_adaptive_sampling", bool(adaptive))
         s.set(cy, "seed", int(seed))
         s.set(cy, "use_animated_seed", False)
-        s.set(cy, "use_denoising", False)
+        s.set(cy, "use_denoising", bool(denoise))
+        if denoise:
+            s.set(cy, "denoiser", "OPENIMAGEDENOISE")
+            s.set(cy, "denoising_input_passes", "RGB_ALBEDO_NORMAL")
+            s.set(cy, "denoising_use_gpu", False)
         if volume_bounces is not None:
             s.set(cy, "volume_bounces", int(volume_bounces))
             s.set(cy, "max_bounces", max(int(cy.max_bounces), int(volume_bounces)))

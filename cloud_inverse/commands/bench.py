@@ -38,6 +38,10 @@ def add_arguments(p):
     p.add_argument("--paper", action="store_true", help="orders 2..4 only (the paper's n_m = 4, no tail)")
     p.add_argument("--photo", help="estimate against this photograph instead of a synthetic source")
     p.add_argument("--cycles-samples", type=int, default=64, help="Cycles samples per pixel")
+    p.add_argument("--cycles-denoise", action="store_true",
+                   help="OpenImageDenoise on the Cycles render (as an artist's final render)")
+    p.add_argument("--cycles-floor", action="store_true",
+                   help="render Cycles twice (two seeds) and report their own O: the reference's noise floor")
     p.add_argument("--no-cycles", action="store_true", help="skip the Cycles render")
     p.add_argument("--seed", type=int, default=0)
 
@@ -91,18 +95,23 @@ def compare_images(pred: np.ndarray, ref: np.ndarray, mask: np.ndarray, n_levels
     return O, rmse
 
 
-def _cycles(core_scene, pre, cand, sky, samples, seed):
-    """Render the applied candidate in Cycles; returns (image (H, W, 3), seconds)."""
+def _cycles(core_scene, pre, cand, sky, samples, seeds, denoise=False):
+    """Render the applied candidate in Cycles once per seed.
+
+    Returns a list of (image (H, W, 3) linear, seconds), one per seed."""
     import bpy
     from ..blender import apply, render, scene_io
     bpy.ops.wm.read_homefile(use_empty=True)
+    out = []
     with tempfile.TemporaryDirectory() as tmp:
         obs = scene_io.build_scene(core_scene, tmp)
         apply.apply_candidate(bpy.context.scene, obs["volume"], obs["sun"], cand.params,
                               k_max=pre.k_max, sky_image=sky)
-        img, secs = render.render(bpy.context.scene, samples=samples, seed=seed,
-                                  resolution=(pre.width, pre.height))
-    return img[..., :3], secs
+        for seed in seeds:
+            img, secs = render.render(bpy.context.scene, samples=samples, seed=seed,
+                                      resolution=(pre.width, pre.height), denoise=denoise)
+            out.append((img[..., :3], secs))
+    return out
 
 
 def run(args) -> int:
@@ -152,9 +161,12 @@ def run(args) -> int:
     else:
         try:
             _log(f"Cycles render of the best candidate ({args.cycles_samples} spp) …")
-            ref, secs = _cycles(scene, pre, est.candidates[0], pipeline.resize_sky(sky, pre.height, pre.width),
-                                args.cycles_samples, args.seed)
+            seeds = [args.seed, args.seed + 1] if args.cycles_floor else [args.seed]
+            renders = _cycles(scene, pre, est.candidates[0], pipeline.resize_sky(sky, pre.height, pre.width),
+                              args.cycles_samples, seeds, denoise=args.cycles_denoise)
+            (ref, secs) = renders[0]
             out["cycles_render_s"] = secs
+            out["cycles_denoise"] = bool(args.cycles_denoise)
             pred, mask = est.candidates[0].image, pre.mask()
             O, rmse = compare_images(pred, ref, mask)
             out["model_vs_cycles_O"], out["model_vs_cycles_rmse"] = O, rmse
@@ -165,6 +177,10 @@ def run(args) -> int:
             out["model_vs_cycles_O_blur3"], out["model_vs_cycles_rmse_blur3"] = Ob, rmseb
             out["model_vs_cycles_mean_ratio"] = float(ref[mask].mean() / max(pred[mask].mean(), 1e-12))
             out["cycles_samples"] = args.cycles_samples
+            if args.cycles_floor:
+                # what Cycles scores against itself at this sample count: O below it
+                # cannot be told apart from the reference's own noise
+                out["cycles_vs_cycles_O"], out["cycles_vs_cycles_rmse"] = compare_images(renders[1][0], ref, mask)
             _log(f"  {secs:.1f} s; model vs Cycles O {O:.4f}, relative RMSE {rmse:.4f}")
         except ImportError as e:
             notes["cycles"] = f"bpy not importable: {e}"

@@ -147,6 +147,25 @@ class TermTable:
         self.ambient = np.asarray(pre.ambient, np.float32)
         self.cos = pre.cos_theta.astype(np.float64)
         self.depth = pre.depth.astype(np.float32)
+        self._row_mean = self.table.mean(1, dtype=np.float64) if self.table.size else np.zeros(0)
+        self._amb_mean = self.ambient.mean(1, dtype=np.float64)
+
+    def mean_terms(self, p5: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pixel means of the two linear parts of the cloud's radiance: (A (N,), B (N,))
+        such that mean_p(sun + amb) = L_in·A + L_amb·B (per unit c_in; L_in and L_amb of
+        p5 are ignored). L_in·A and L_amb·B are what a histogram pins down hardest (the
+        cloud's brightness), so the polish searches in them (search.memetic)."""
+        p5 = np.array(np.atleast_2d(p5), np.float64)
+        p5[:, 0], p5[:, 4] = 1.0, 0.0
+        c = self.coefficients(p5)
+        s0, s1, ws = c["s0"], c["s1"], c["ws"][:, None]
+        phase = model.hg_phase(self.cos[None, :], c["g"][:, None])
+        single = ((1 - ws) * self.single[s0] + ws * self.single[s1]) * phase
+        A = single.mean(1) * c["Lb"]
+        if c["rows"].shape[1]:
+            A = A + (c["wts"].astype(np.float64) * self._row_mean[c["rows"]]).sum(1)
+        B = (1 - ws[:, 0]) * self._amb_mean[s0] + ws[:, 0] * self._amb_mean[s1]
+        return A, B
 
     def coefficients(self, p5: np.ndarray) -> dict:
         """Per-individual look-up indices and weights (shared by NumPy and OpenCL paths):
@@ -244,6 +263,11 @@ class KappaObjective:
         self.threads = max(1, int(threads))
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
         self.n_evals = 0
+
+    def mean_terms(self, p5: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """TermTable.mean_terms: pixel means of the sun-lit and ambient parts per unit
+        L_in and L_amb, (N,) each; not an evaluation (no histogram, not counted)."""
+        return self.terms.mean_terms(p5)
 
     def close(self):
         if self._pool is not None:

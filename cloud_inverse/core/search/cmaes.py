@@ -17,7 +17,12 @@ import numpy as np
 from .problem import BudgetExhausted, Problem, SearchResult
 
 
-def _one_run(problem, rng, lam, sigma0, history, m0=None, max_stall=15, tol_sigma=1e-7, tol_o=1e-4):
+def _one_run(problem, rng, lam, sigma0, history, m0=None, max_stall=15, tol_sigma=1e-7, tol_o=1e-4,
+             box=True):
+    """One CMA-ES run until the step collapses or the best stalls (``max_stall``
+    generations without a ``tol_o`` improvement). box: candidates clipped into [0, 1]^5
+    with a quadratic penalty outside; False: ``problem`` takes any point (its own
+    coordinates and constraint handling, memetic._BrightnessSpace)."""
     n = 5
     mu = lam // 2
     w = np.log(mu + 0.5) - np.log(np.arange(1, mu + 1))
@@ -39,7 +44,7 @@ def _one_run(problem, rng, lam, sigma0, history, m0=None, max_stall=15, tol_sigm
         z = rng.standard_normal((lam, n))
         y = z @ (B * D).T
         x = m + sigma * y
-        xc = np.clip(x, 0, 1)
+        xc = np.clip(x, 0, 1) if box else x
         o, _ = problem.evaluate(xc, partial=True)
         f = o + ((x - xc) ** 2).sum(1)
         history.append(problem.best_o)

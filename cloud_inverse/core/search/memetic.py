@@ -65,9 +65,70 @@ class _Segment:
         return None
 
 
+class _BrightnessSpace:
+    """The polish's coordinates: y = u with L_in and L_amb replaced by the cloud's mean
+    sun-lit and ambient brightness, L_in·A(g, σ, β) and L_amb·B(σ) (objective.TermTable
+    .mean_terms), scaled so that y = u at the reference point ``u_ref``.
+
+    Why: the histogram pins the cloud's brightness down within a fraction of a percent,
+    and in the box coordinates that constraint is a thin curved sheet (L_in against g and
+    β, L_amb against σ); here it is two axes, and the valley left is in (g, β) alone.
+    Points whose u leaves the box are evaluated clipped with a quadratic penalty, as
+    cmaes._one_run does in the box."""
+
+    def __init__(self, seg: "_Segment", mean_terms, u_ref):
+        self.seg, self.mean_terms = seg, mean_terms
+        lo, hi = seg.p.lo, seg.p.hi
+        self.lo, self.span = lo[[0, 4]], np.maximum(hi[[0, 4]] - lo[[0, 4]], 1e-300)
+        self.ref = np.maximum(self._ab(np.atleast_2d(u_ref)), 1e-30)[0]
+
+    def _ab(self, u):
+        a, b = self.mean_terms(self.seg.p.to_params(u))
+        return np.stack([a, b], 1)
+
+    def to_u(self, y):
+        y = np.atleast_2d(np.asarray(y, np.float64))
+        u = y.copy()
+        u[:, 1:4] = np.clip(y[:, 1:4], 0, 1)
+        ab = np.maximum(self._ab(u), 1e-30)
+        v = (self.lo + y[:, [0, 4]] * self.span) * self.ref / ab
+        u[:, [0, 4]] = (v - self.lo) / self.span
+        u[:, 1:4] = y[:, 1:4]
+        return u
+
+    def to_y(self, u):
+        u = np.atleast_2d(np.asarray(u, np.float64))
+        y = u.copy()
+        v = (self.lo + u[:, [0, 4]] * self.span) * self._ab(u) / self.ref
+        y[:, [0, 4]] = (v - self.lo) / self.span
+        return y
+
+    # the problem interface cmaes._one_run uses
+    @property
+    def best_o(self):
+        return self.seg.best_o
+
+    @property
+    def n_evals(self):
+        return self.seg.n_evals
+
+    @property
+    def budget(self):
+        return self.seg.budget
+
+    def report(self, fraction, stage):
+        self.seg.report(fraction, stage)
+
+    def evaluate(self, y, partial=True):
+        u = self.to_u(y)
+        uc = np.clip(u, 0, 1)
+        o, kap = self.seg.evaluate(uc, partial=partial)
+        return o + ((u - uc) ** 2).sum(1), kap
+
+
 def run(problem: Problem, seed: int = 0, settings: ga.GASettings | None = None, n_starts: int = 1,
         ga_fraction: float = 0.1, lam: int = 20, sigma: float = 0.15, sigma_min: float = 0.01,
-        shrink: float = 0.5, o_stop: float = 0.0, **kw) -> SearchResult:
+        shrink: float = 0.5, o_stop: float = 0.0, space: str = "brightness", max_stall: int = 15, **kw) -> SearchResult:
     """settings/kw: the GA phase's GASettings (its ε_O is replaced by ``o_stop``);
     budget: the problem's, or the GA's n + (n−1)·n_max when the problem has none."""
     s = settings or ga.GASettings()
@@ -90,8 +151,13 @@ def run(problem: Problem, seed: int = 0, settings: ga.GASettings | None = None, 
                 ga.run(seg, seed=int(rng.integers(2 ** 31)), settings=gs)
                 history.append(problem.best_o)
                 step = sigma
+                mean_terms = getattr(problem.objective, "mean_terms", None) if space == "brightness" else None
                 while seg.remaining() > 0 and problem.best_o > o_stop:
-                    _one_run(seg, rng, lam, step, history, m0=seg.best_u)
+                    if mean_terms is None:
+                        _one_run(seg, rng, lam, step, history, m0=seg.best_u, max_stall=max_stall)
+                    else:
+                        bs = _BrightnessSpace(seg, mean_terms, seg.best_u)
+                        _one_run(bs, rng, lam, step, history, m0=seg.best_u, box=False, max_stall=max_stall)
                     step = max(step * shrink, sigma_min)
                     n_iter += 1
             except BudgetExhausted:

@@ -27,15 +27,15 @@ def nb():
 
 
 def _blob(n=16, to_sun=(0.3, 0.2, 0.93)):
-    """Smooth sphere of density ≤ 1 in an n³ grid, with its sun optical depth. The
-    rays of _rays look along +z: the default sun is behind the cloud."""
-    from cloud_inverse.core.precompute import sun_depth_volume
+    """Smooth sphere of density ≤ 1 in an n³ grid, with its sun optical depth (on the
+    sun lattice). The rays of _rays look along +z: the default sun is behind the cloud."""
+    from cloud_inverse.core.precompute import sun_depth_lattice
     x = np.arange(n) - (n - 1) / 2
     X, Y, Z = np.meshgrid(x, x, x, indexing="ij")
     rho = np.clip(1 - np.sqrt(X ** 2 + Y ** 2 + Z ** 2) / (0.45 * n), 0, None).astype(np.float32)
     to_sun = np.array(to_sun, np.float64)
     to_sun /= np.linalg.norm(to_sun)
-    return rho, sun_depth_volume(rho, to_sun), to_sun
+    return rho, sun_depth_lattice(rho, to_sun), to_sun
 
 
 def _rays(n, m=6, seed=0):
@@ -97,9 +97,11 @@ def test_march_primary_homogeneous_box_closed_form(be):
 
 
 @needs_cl
-@pytest.mark.parametrize("irregular", [False, True])
-def test_march_primary_matches_numpy(be, nb, irregular):
+@pytest.mark.parametrize("irregular,voxels", [(False, False), (True, False), (False, True)])
+def test_march_primary_matches_numpy(be, nb, irregular, voxels):
     rho, sd, _ = _blob(20)
+    if voxels:  # a voxel-centred sun depth volume (trilinear look-ups) is accepted too
+        sd = sd.at_voxels()
     o, d, t0, t1 = _rays(20, 40)
     sig = np.linspace(0, 4, 9)
     if irregular:  # the kernel has a fast path for regular σ grids: check both

@@ -75,3 +75,39 @@ def test_empty_volume_and_bad_config_are_clear_errors():
     sc.camera.camera_to_world[:3, 3] = (0.0, 0.0, -60.0)      # looking away from the slab
     with pytest.raises(CloudInverseError, match="no camera ray"):
         precompute(sc, _primary_only(sigma_max=1.0))
+
+
+def test_sun_lattice_lookup_against_exact_shadow_rays():
+    """D_sun looked up anywhere in the cloud (not only at voxel centres) against exact
+    shadow rays (fine midpoint march, trilinear density). Measured on these 3000
+    points (CI cloud, sun oblique to every axis): transmittance e^{−σD} off by −0.19 %
+    (σ = 1.5 /BU) and −0.85 % (σ = 5) weighted by itself; the former voxel-centred
+    volume, trilinearly interpolated, +2.6 % / −4.5 % (and D rms 0.50 against 0.007 BU:
+    it fell to zero within one voxel of the crop's faces)."""
+    from cloud_inverse.core import procedural
+    from cloud_inverse.core.backends.numpy_backend import PaddedGrid, box_exit
+    from cloud_inverse.core.backends.sun_lattice import SunLattice
+    from cloud_inverse.core.precompute import sun_depth_lattice
+    sc = procedural.default_scene(shape=(48, 30, 48), width=32, height=24, seed=0)
+    rho, i2w = crop_to_density(sc.volume)
+    ts = np.linalg.inv(i2w)[:3, :3] @ sc.sun.to_sun
+    g = PaddedGrid(rho)
+    rng = np.random.default_rng(0)
+    P = rng.uniform(-1, np.array(rho.shape), (20000, 3))
+    P = P[g.sample(*P.T.astype(np.float32)) > 0.05][:3000]
+    te = box_exit(P, np.broadcast_to(ts, P.shape), rho.shape)
+    exact = np.zeros(len(P))
+    n = 800
+    for k in range(n):
+        Q = P + ((k + 0.5) / n * te)[:, None] * ts
+        exact += g.sample(*Q.T.astype(np.float32)) * te / n
+    lat = sun_depth_lattice(rho, ts)
+    D = lat.sample(*P.T, density=g)
+    old = PaddedGrid(lat.at_voxels()).sample(*P.T.astype(np.float32))
+    # the voxel-volume form of the same structure is plain trilinear interpolation
+    np.testing.assert_allclose(SunLattice.from_voxels(lat.at_voxels()).sample(*P.T), old, rtol=1e-5, atol=1e-5)
+    assert np.sqrt(np.mean((D - exact) ** 2)) < 0.02
+    for sig, tol in ((1.5, 0.005), (5.0, 0.02)):
+        err = np.exp(-sig * D).sum() / np.exp(-sig * exact).sum() - 1
+        err_old = np.exp(-sig * old).sum() / np.exp(-sig * exact).sum() - 1
+        assert abs(err) < tol and abs(err) < abs(err_old) / 3, (sig, err, err_old)

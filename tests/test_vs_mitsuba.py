@@ -290,13 +290,13 @@ def test_full_disney_cloud_orders_vs_mitsuba():
     _assert_all(stats)
 
 
-@pytest.mark.parametrize("sigma_t", [
-    6.4,
-    pytest.param(36.0, marks=pytest.mark.xfail(strict=False, reason=(
-        "thick cloud (σ_t = 36, optical depth ~56, ~3 per voxel): the precompute's single "
-        "scattering is 3.2% below exact shadow rays (Mitsuba: 3.1% ± 0.3% below), not from the "
-        "view-ray step (0.1 voxel changes nothing) but from the shadow term, i.e. the "
-        "voxel-centred sun optical-depth volume interpolated then exponentiated")))])
+#: σ_t = 36 is a thick cloud (optical depth ~56, ~3 per voxel), where the look-up of the
+#: sun optical depth matters: the former voxel-centred volume (interpolated, then
+#: exponentiated) put single scattering 3.2 % (1×1 sweep lattice) / 2.1 % (2×2) below
+#: exact shadow rays (Mitsuba agreed: 3.1 % ± 0.3 %); the sun lattice look-up
+#: (backends/sun_lattice.py) gives −0.39 % (σ_t = 6.4: −1.0 % before, −1.09 % now,
+#: which is not the shadow term). Measured 00:15 UTC 2026-12-15.
+@pytest.mark.parametrize("sigma_t", [6.4, 36.0])
 def test_single_scattering_vs_exact_shadow_rays(sigma_t):
     """Single scattering on 40 cloud pixels against brute-force exact shadow rays
     (deterministic both sides, so within 1.5% means a real match); the brute force

@@ -5,10 +5,11 @@ the index-space image of a world unit vector, so t is in BU; rays are clipped to
 box [-1, n] (trilinear with zeros outside reaches one voxel past the last centre);
 the density grid is first cropped to its non-zero bounding box (identical field,
 less empty space to march). The sun optical depth D_sun(x) = ∫ρ ds towards the sun
-is computed ONCE for every voxel by a plane sweep along the index axis most aligned
-with the sun (each plane from the previous one: bilinear look-up of D one plane
-further, plus a Simpson integral of ρ over that step), so every shadow ray later is
-one trilinear look-up.
+is computed ONCE by a plane sweep along the index axis most aligned with the sun, on
+a lattice of sun rays 2× finer than the voxels laterally (``sun_depth_lattice``), and
+kept on that lattice: every shadow ray later is one bilinear look-up on the next
+sweep plane towards the sun plus a 3-point Simpson piece to it
+(``backends/sun_lattice.py``).
 
 Kernels (``backends``): ``march_primary`` gives t_c, depth, and the two integrals of
 eq. 5 for every σ node (density constant within a step, integrated exactly);
@@ -85,10 +86,11 @@ from . import backends
 from .errors import Cancelled, CloudInverseError
 from .params import Ranges, default_ranges
 from .scene import Scene
+from .backends.sun_lattice import SunLattice
 from .terms import Precomputed
 
 #: bump when the algorithm or its defaults change meaning (invalidates caches)
-CODE_VERSION = 6
+CODE_VERSION = 7
 
 #: effective multiple-scattering paths per pixel when ``spp`` is None ('auto'), by
 #: backend: what keeps the paper-sized case (194×122×194 procedural cloud, 320×240,
@@ -277,62 +279,92 @@ def _sample_lattice(a: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
             + wy * ((1 - wz) * r1[:, fz] + wz * r1[:, fz + 1]))
 
 
-def sun_depth_volume(density: np.ndarray, to_sun_idx: np.ndarray, cancel=None,
-                     supersample: int = 2) -> np.ndarray:
-    """D_sun (nx, ny, nz) float32: ∫ρ ds (BU) from each voxel centre towards the sun.
+#: lateral steps per voxel of the sun lattice (``sun_depth_lattice``)
+SUN_SUPERSAMPLE = 2
+
+
+def sun_depth_lattice(density: np.ndarray, to_sun_idx: np.ndarray, cancel=None,
+                      supersample: int = SUN_SUPERSAMPLE) -> SunLattice:
+    """D_sun = ∫ρ ds (BU) towards the sun, on the sun's own lattice (``backends.sun_lattice``).
 
     to_sun_idx: index-space image of the world unit vector towards the sun (so one
     unit of the ray parameter is one BU). Sweep along the index axis a most aligned
     with the sun, on a lattice SHEARED along the sun direction: lattice column
     (y', z') is the sun ray through (i, y' + i·dy, z' + i·dz) for every plane i, so
     D accumulates exactly along each ray (Simpson over each plane step of 1/|d_a|
-    BU, trilinear density), and each plane of the output is read back from its
-    lattice plane by ONE bilinear look-up (no diffusion builds up over the sweep).
-    That look-up interpolates D ACROSS sun rays, which overestimates D near the lit
-    surface where it rises sharply (1/1 voxel lattice, CI cloud: D +3 % on average at
-    voxel centres, exp(−3D) −2 %); the lattice is therefore ``supersample``× finer
-    laterally (error ~1/supersample², 2: exp(−3D) −0.5 %), exact for an axis-aligned sun.
+    BU, trilinear density); ``supersample``× finer than the voxels laterally (exact,
+    sup = 1, for an axis-aligned sun). Every plane i = −1 … n_a keeps the window of
+    columns that a point of the box within one plane of it can need; the kernels
+    interpolate D linearly along the sun ray between two planes and bilinearly across
+    the lattice, so D is interpolated across sun rays once, at 1/sup voxel. (The
+    former voxel-centred volume interpolated twice, at 1 voxel then again at 1/2:
+    D too high under the lit surface, where it rises sharply — interior single
+    scattering 1-3 % low.)
+    Memory ≈ sup² × the crop (plus the shear's skew): 4× at sup = 2.
     """
     d = np.asarray(to_sun_idx, np.float64)
     a = int(np.argmax(np.abs(d)))
     others = [i for i in range(3) if i != a]
     rho = np.moveaxis(density.astype(np.float32), a, 0)
-    flip = d[a] < 0
+    flip = bool(d[a] < 0)
     if flip:
         rho = rho[::-1]
     na, ny, nz = rho.shape
     s = 1.0 / abs(d[a])                          # BU per plane step
     dy, dz = d[others[0]] * s, d[others[1]] * s  # in-plane shift per plane (voxels)
-    shifts_y = dy * np.arange(na + 1)
-    shifts_z = dz * np.arange(na + 1)
-    # lattice columns y' cover y - i·dy for y in [-1, ny] and every plane i; an
-    # axis-aligned sun needs no finer lattice (the look-up is then exact)
     sup = 1 if (abs(dy) < 1e-12 and abs(dz) < 1e-12) else max(1, int(supersample))
-    ylo = int(np.floor(min(-1 - shifts_y.max(), -1 - shifts_y.min())))
-    yhi = int(np.ceil(max(ny - shifts_y.min(), ny - shifts_y.max())))
-    zlo = int(np.floor(min(-1 - shifts_z.max(), -1 - shifts_z.min())))
-    zhi = int(np.ceil(max(nz - shifts_z.min(), nz - shifts_z.max())))
-    ly = ylo + np.arange((yhi - ylo) * sup + 1, dtype=np.float64) / sup
-    lz = zlo + np.arange((zhi - zlo) * sup + 1, dtype=np.float64) / sup
-    out = np.empty_like(rho)
-    D = np.zeros((ly.size, lz.size), np.float32)      # at plane i+1 (na: outside, 0)
-    r_next = np.zeros_like(D)                         # density at plane i+1 on the lattice
+    planes = np.arange(-1, na + 1, dtype=np.float64)          # sweep planes i = −1 … n_a
+
+    def windows(n, shift):
+        # plane i serves points with c in [i − 1, i + 1] and lateral index in [−1, n]:
+        # columns y' = y − c·shift in [−1 − i·shift − |shift|, n − i·shift + |shift|]
+        lo = -1.0 - planes * shift - abs(shift)
+        hi = n - planes * shift + abs(shift)
+        base = np.floor(lo.min()) - 1.0
+        off = np.floor((lo - base) * sup).astype(np.int64)
+        w = int((np.ceil((hi - base) * sup).astype(np.int64) - off).max()) + 2
+        lat = base + np.arange(int(off.max()) + w + 1, dtype=np.float64) / sup
+        return base, off, w, lat
+
+    ylo, offy, wy, ly = windows(ny, dy)
+    zlo, offz, wz, lz = windows(nz, dz)
+    table = np.zeros((planes.size, wy, wz), np.float32)   # plane n_a (last): D = 0
+    D = np.zeros((ly.size, lz.size), np.float32)          # at plane i+1
+    r_next = np.zeros_like(D)                             # density at plane i+1 on the lattice
     zero_plane = np.zeros((ny, nz), np.float32)
-    vy, vz = np.arange(ny, dtype=np.float64), np.arange(nz, dtype=np.float64)
-    for i in range(na - 1, -1, -1):
+    for i in range(na - 1, -2, -1):
         if cancel is not None and i % 16 == 0 and cancel():
             raise Cancelled("precompute cancelled")
-        r_i = _sample_lattice(rho[i], ly + shifts_y[i], lz + shifts_z[i])
-        hy, hz = ly + shifts_y[i] + 0.5 * dy, lz + shifts_z[i] + 0.5 * dz
+        cur = rho[i] if i >= 0 else zero_plane
         nxt = rho[i + 1] if i + 1 < na else zero_plane
-        mid = 0.5 * (_sample_lattice(rho[i], hy, hz) + _sample_lattice(nxt, hy, hz))
+        r_i = _sample_lattice(cur, ly + i * dy, lz + i * dz)
+        hy, hz = ly + (i + 0.5) * dy, lz + (i + 0.5) * dz
+        mid = 0.5 * (_sample_lattice(cur, hy, hz) + _sample_lattice(nxt, hy, hz))
         D = D + (s / 6.0) * (r_i + 4.0 * mid + r_next)
         r_next = r_i
-        # voxel (i, y, z) sits at lattice index ((y - i·dy - ylo)·sup, (z - i·dz - zlo)·sup)
-        out[i] = _sample_lattice(D, (vy - shifts_y[i] - ylo) * sup, (vz - shifts_z[i] - zlo) * sup)
-    if flip:
-        out = out[::-1]
-    return np.ascontiguousarray(np.moveaxis(out, 0, a), dtype=np.float32)
+        q = i + 1
+        table[q] = D[offy[q]:offy[q] + wy, offz[q]:offz[q] + wz]
+    # crop index p → (c, u, v): c the sweep-plane coordinate, (u, v) the lattice column
+    row_c = np.zeros(3)
+    row_c[a] = -1.0 if flip else 1.0
+    b_c = float(na - 1) if flip else 0.0
+    A = np.zeros((3, 3))
+    b = np.zeros(3)
+    A[0], b[0] = row_c, b_c
+    for r, (ax, sh, lo) in enumerate(((others[0], dy, ylo), (others[1], dz, zlo)), start=1):
+        e = np.zeros(3)
+        e[ax] = 1.0
+        A[r] = sup * (e - sh * row_c)
+        b[r] = sup * (-sh * b_c - lo)
+    return SunLattice(table=table, A=A, b=b, off=np.stack([offy, offz], 1).astype(np.int32),
+                      to_sun=d.copy(), step_bu=float(s), shape=tuple(int(n) for n in density.shape), sup=sup)
+
+
+def sun_depth_volume(density: np.ndarray, to_sun_idx: np.ndarray, cancel=None,
+                     supersample: int = SUN_SUPERSAMPLE) -> np.ndarray:
+    """D_sun (nx, ny, nz) float32 at the voxel centres (``sun_depth_lattice`` read back;
+    the backends also accept such a volume, interpolated trilinearly — less exact)."""
+    return sun_depth_lattice(density, to_sun_idx, cancel, supersample).at_voxels()
 
 
 def order_windows(cfg: PrecomputeConfig, orders) -> list[int]:
@@ -443,7 +475,7 @@ class Geometry:
     dirs_world: np.ndarray     # (H·W, 3) world unit vectors
     t0: np.ndarray             # (H·W,) BU, segment inside the box [-1, n]
     t1: np.ndarray
-    sun_depth: np.ndarray      # (nx, ny, nz) float32 D_sun, BU
+    sun_depth: SunLattice      # D_sun (BU) on the sun's lattice (backends/sun_lattice.py)
     voxel_bu: float
 
 
@@ -457,7 +489,7 @@ def prepare_geometry(scene: Scene, cancel=None) -> Geometry:
     o_i = o_w @ L.T + w2i[:3, 3]
     d_i = d_w @ L.T
     t0, t1 = clip_to_box(o_i, d_i, rho.shape)
-    D_sun = sun_depth_volume(rho, L @ scene.sun.to_sun, cancel)
+    D_sun = sun_depth_lattice(rho, L @ scene.sun.to_sun, cancel)
     return Geometry(rho, i2w, o_i, d_i, d_w, t0, t1, D_sun,
                     float(np.min(np.linalg.norm(i2w[:3, :3], axis=0))))
 
@@ -578,7 +610,7 @@ def precompute(scene: Scene, config: PrecomputeConfig | None = None, backend="au
     ms_dtype = np.float16 if cfg.store_float16 else np.float32
     timings["total_s"] = time.perf_counter() - t_start
 
-    peak_bytes = _peak_bytes(rho, cfg, S, G, K, tail_beta, P, n_paths)
+    peak_bytes = _peak_bytes(rho, cfg, S, G, K, tail_beta, P, n_paths) + D_sun.nbytes
     pre = Precomputed(
         height=H, width=W, pixels=pixels,
         t_c=prim["t_c"][cloud], cos_theta=(d_w[rays] @ (-sun.direction)).astype(np.float32),
@@ -596,6 +628,7 @@ def precompute(scene: Scene, config: PrecomputeConfig | None = None, backend="au
               "step_bu": step, "ms_step_bu": ms_step, "volume_shape": list(vol.shape),
               "cropped_shape": list(rho.shape), "timings": timings,
               "peak_memory_mb_estimate": peak_bytes / 2 ** 20,
+              "sun_lattice_mb": D_sun.nbytes / 2 ** 20, "sun_lattice_shape": list(D_sun.table.shape),
               "estimator": "path-level one-sample MIS over (g, sigma) nodes"
                            + {0: "", 1: ", sun-lobe MIS at the last vertex"}.get(
                                int(cfg.sun_mis), ", sun-lobe MIS at the last two vertices")})
@@ -614,7 +647,7 @@ def _keywords(fn) -> set:
 
 def _peak_bytes(rho, cfg, S, G, K, tail_beta, P, n_paths) -> int:
     """Rough upper bound of the working memory (bytes), for meta."""
-    vox = int(np.prod(np.array(rho.shape) + 3)) * 4 * 2          # padded density + sun depth
+    vox = int(np.prod(np.array(rho.shape) + 3)) * 4              # padded density (+ the sun lattice)
     B = 0 if tail_beta is None else tail_beta.size
     out = (K + B) * G * S * P * 4 * 2                             # float32 results + filter copy
     paths = cfg.chunk_paths * (3 * 8 * 4 + G * 8 * 3 + S * 8 * 4)  # walk state and temporaries

@@ -17,8 +17,10 @@ vector, so ``t`` is a distance in Blender units and ∫ρ dt is in BU.
 
 march_primary(density, sun_depth, origins, dirs, t0, t1, step, sigma, cancel=None
               [, progress=None]) -> dict(t_c (R,), depth (R,), single (S, R), ambient (S, R)) float32
-    density, sun_depth: (nx, ny, nz) float32; sun_depth[i,j,k] = ∫ρ ds (BU) from that
-    voxel centre towards the sun; origins/dirs (R, 3) float64; t0/t1 (R,) the segment
+    density: (nx, ny, nz) float32; sun_depth: ∫ρ ds (BU) towards the sun, a
+    ``sun_lattice.SunLattice`` (precompute.sun_depth_lattice: look-ups on the sun's own
+    lattice) or an (nx, ny, nz) float32 volume of it at the voxel centres (trilinear
+    look-ups, less exact under the lit surface); origins/dirs (R, 3) float64; t0/t1 (R,) the segment
     inside the volume box; step in BU; sigma (S,) the σ_t grid.
     single[s]  = ∫ σ_s ρ exp(-σ_s (D_view(t) + D_sun(x(t)))) dt
     ambient[s] = ∫ ρ exp(-σ_s D_view(t)) dt,  D_view(t) = ∫_t0^t ρ dt'

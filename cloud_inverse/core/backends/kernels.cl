@@ -65,6 +65,54 @@ inline float trilinear(__global const float *v, grid_t G, float3 p) {
     return mad(a.x, c1 - c0, c0);
 }
 
+// ---- sun optical depth on the sun's lattice (backends/sun_lattice.py) ---------------
+// lat: the padded table (nq + 3, wy + 3, wz + 3) flat; loff: window origin per padded
+// plane; LD = (nq, wy, wz, 0); par: A (row-major 9), b (3), to_sun (3, index per BU),
+// step_bu. Bilinear value of padded plane pq at lattice column (u, v) (u, v already +1).
+inline float sun_plane(__global const float *lat, __global const float2 *loff, int4 LD,
+                       int pq, float u, float v) {
+    float2 o = loff[pq];
+    u = clamp(u - o.x, 0.0f, (float)(LD.y + 1));
+    v = clamp(v - o.y, 0.0f, (float)(LD.z + 1));
+    int iu = (int)u, iv = (int)v;
+    float au = u - iu, av = v - iv;
+    size_t su = (size_t)(LD.z + 3);
+    size_t b = ((size_t)pq * (LD.y + 3) + iu) * su + iv;
+    float c0 = mad(av, lat[b + 1] - lat[b], lat[b]);
+    float c1 = mad(av, lat[b + su + 1] - lat[b + su], lat[b + su]);
+    return mad(au, c1 - c0, c0);
+}
+
+// D_sun at p (crop index space): D on the next sweep plane towards the sun plus the
+// piece to it by Simpson (rho_p: the density at p); step_bu == 0 (a voxel-centred
+// volume): linear between the two planes around p, i.e. trilinear. As SunLattice.sample.
+inline float sun_depth_at(__global const float *lat, __global const float2 *loff, int4 LD,
+                          __constant float *par, __global const float *density, grid_t G,
+                          float3 p, float rho_p) {
+    float c = par[0] * p.x + par[1] * p.y + par[2] * p.z + par[9];
+    float u = par[3] * p.x + par[4] * p.y + par[5] * p.z + (par[10] + 1.0f);
+    float v = par[6] * p.x + par[7] * p.y + par[8] * p.z + (par[11] + 1.0f);
+    float sbu = par[15];
+    if (sbu == 0.0f) {
+        float cp = clamp(c + 2.0f, 0.0f, (float)(LD.x + 1));
+        int q = (int)cp;
+        float f = cp - q;
+        float p0 = sun_plane(lat, loff, LD, q, u, v);
+        return mad(f, sun_plane(lat, loff, LD, q + 1, u, v) - p0, p0);
+    }
+    float cq = ceil(c);
+    int q = (int)clamp(cq + 2.0f, 0.0f, (float)(LD.x + 2));
+    float D = sun_plane(lat, loff, LD, q, u, v);
+    float t = fmax(cq - c, 0.0f) * sbu;
+    if (t > 0.0f) {
+        float3 ts = (float3)(par[12], par[13], par[14]);
+        float rm = trilinear(density, G, p + ts * (0.5f * t));
+        float r1 = trilinear(density, G, p + ts * t);
+        D += t * (1.0f / 6.0f) * (rho_p + 4.0f * rm + r1);
+    }
+    return D;
+}
+
 // ---- empty-space skipping -------------------------------------------------------
 // Macro cell c covers index positions [MB*c - 1, MB*c + MB - 1) per axis; macro[c] is 0
 // only when every trilinear value inside it is 0. Returns the BU distance along the
@@ -101,7 +149,8 @@ inline float3 safe_inv(float3 d) {
 // constant over a step (its midpoint value) and the eq. 5 integrals exact over it:
 //   single  += e^{-σ(Dv + Ds)} (1 - e^{-σρh}),  ambient += e^{-σDv} (1 - e^{-σρh}) / σ.
 // t_c is the start of the first step with ρ > 0 (as the NumPy reference).
-__kernel void march_primary(__global const float *density, __global const float *sun_depth,
+__kernel void march_primary(__global const float *density, __global const float *sun_lat,
+                            __global const float2 *sun_off, int4 sun_dims, __constant float *sun_par,
                             __global const uchar *macro, grid_t G,
                             __global const float *ray,  // (R, 8): o.xyz, d.xyz, t0, t1
                             float step, __constant float *sigma,
@@ -135,7 +184,7 @@ __kernel void march_primary(__global const float *density, __global const float 
             float rho = trilinear(density, G, x);
             if (rho > 0.0f) {
                 if (first) { tc = t; first = 0; }
-                float ds = trilinear(sun_depth, G, x);
+                float ds = sun_depth_at(sun_lat, sun_off, sun_dims, sun_par, density, G, x, rho);
                 float rh = rho * h;
 #if REG_SIGMA
                 // regular grid σ_s = σ_0 + s Δ: e^{-σ_s D} = e^{-σ_0 D} (e^{-Δ D})^s, so two
@@ -296,9 +345,12 @@ inline void sigma_weights(__constant float *sigma, const float *lsig, const floa
         sv[s] = sigma[s] > 0.0f ? exp(k * lsig[s] - sigma[s] * (U + ds) - lden) : 0.0f;
 }
 
+// D_sun at a walk vertex x (inside random_walk)
+#define SUN_D(x) sun_depth_at(sun_lat, sun_off, sun_dims, sun_par, density, G, (x), trilinear(density, G, (x)))
 #define NO (KMAX - 1)
 #define WANTED(k) ((k) >= 2 && (slot[k] >= 0 || (k) > TAIL_AFTER))
-__kernel void random_walk(__global const float *density, __global const float *sun_depth,
+__kernel void random_walk(__global const float *density, __global const float *sun_lat,
+                          __global const float2 *sun_off, int4 sun_dims, __constant float *sun_par,
                           __global const uchar *macro, grid_t G,
                           __global const float *ray,     // (R, 8): o, d (index), t0, t1
                           __constant float *w2i,         // (9,) world -> index, row-major
@@ -393,7 +445,7 @@ __kernel void random_walk(__global const float *density, __global const float *s
                                               step, ub);
                     if (tb >= 0.0f && wanted) {  // B's own sample of order k
                         float3 xb = p + db * tb;
-                        sigma_weights(sigma, lsig, lq, M, k, U + ub, trilinear(sun_depth, G, xb), sv);
+                        sigma_weights(sigma, lsig, lq, M, k, U + ub, SUN_D(xb), sv);
                         float ct = dot(dwp, wb), cs = dot(wb, ts), den = 0.0f;
 #if SUN_MIS >= 2
                         float cps = dot(dwp, ts);
@@ -427,7 +479,7 @@ __kernel void random_walk(__global const float *density, __global const float *s
                                                   step, u2);
                         if (t2 >= 0.0f) {
                             float3 y2 = y1 + d2 * t2;
-                            sigma_weights(sigma, lsig, lq, M, k + 1, U + ub + u2, trilinear(sun_depth, G, y2), sv);
+                            sigma_weights(sigma, lsig, lq, M, k + 1, U + ub + u2, SUN_D(y2), sv);
                             float c1 = dot(dwp, wb), c12 = dot(wb, v2), cs2 = dot(v2, ts), cs1 = dot(wb, ts);
                             float den = 0.0f;
                             for (int j = 0; j < NG; ++j) {
@@ -458,7 +510,7 @@ __kernel void random_walk(__global const float *density, __global const float *s
                 U += u;
                 if (wanted) {
                     // strategy A: sun connection at the walk's own vertex x_k
-                    sigma_weights(sigma, lsig, lq, M, k, U, trilinear(sun_depth, G, p), sv);
+                    sigma_weights(sigma, lsig, lq, M, k, U, SUN_D(p), sv);
                     float cs = dot(dw, ts), den = 0.0f;
 #if SUN_MIS >= 2
                     float cps = dot(dwp, ts);

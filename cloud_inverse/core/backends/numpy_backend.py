@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import Cancelled
+from .sun_lattice import SunLattice
 
 INV_4PI = 1.0 / (4.0 * np.pi)
 
@@ -228,10 +229,22 @@ class NumpyBackend:
             g = self._grids[key] = PaddedGrid(a)
         return g
 
+    def _sun(self, sun_depth) -> SunLattice:
+        """The sun depth as a SunLattice (a voxel-centred volume converted once)."""
+        if isinstance(sun_depth, SunLattice):
+            return sun_depth
+        key = ("sun", id(sun_depth), sun_depth.shape, sun_depth.__array_interface__["data"][0])
+        lat = self._grids.get(key)
+        if lat is None:
+            if len(self._grids) > 4:
+                self._grids.clear()
+            lat = self._grids[key] = SunLattice.from_voxels(sun_depth)
+        return lat
+
     # ------------------------------------------------------------------ kernel 1
     def march_primary(self, density, sun_depth, origins, dirs, t0, t1, step, sigma, cancel=None):
         rho_g = self._grid(density)
-        sun_g = self._grid(sun_depth)
+        sun_l = self._sun(sun_depth)
         R = origins.shape[0]
         sig = np.asarray(sigma, np.float32)[:, None]          # (S, 1)
         S = sig.shape[0]
@@ -268,7 +281,7 @@ class NumpyBackend:
                 sel = np.nonzero(pos)[0]
                 r = rho[sel]
                 rh = r * hs[sel]
-                Ds = sun_g.sample(x[sel], y[sel], z[sel])
+                Ds = sun_l.sample(x[sel], y[sel], z[sel], rho_g, r)
                 ev = np.exp(-sig * Dv[sel])                      # (S, n)
                 absorb = -np.expm1(-sig * rh)                    # 1 - e^{-σρh}
                 ii = idx[sel]
@@ -311,7 +324,7 @@ class NumpyBackend:
         tail_beta is given.
         """
         rho_g = self._grid(density)
-        sun_g = self._grid(sun_depth)
+        sun_l = self._sun(sun_depth)
         orders = [int(k) for k in np.atleast_1d(orders)]
         n_m = max(orders) if orders else 1
         k_top = int(k_max) if k_max is not None else n_m
@@ -426,7 +439,7 @@ class NumpyBackend:
 
             def sun_ds(x):
                 x = x.astype(np.float32)
-                return sun_g.sample(x[:, 0], x[:, 1], x[:, 2]).astype(np.float64)
+                return sun_l.sample(x[:, 0], x[:, 1], x[:, 2], rho_g).astype(np.float64)
 
             def want(k):
                 return k >= 2 and (k in order_slot or (tb is not None and k > n_m))

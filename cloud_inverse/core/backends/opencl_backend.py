@@ -23,6 +23,7 @@ import numpy as np
 
 from ..errors import Cancelled, CloudInverseError
 from .numpy_backend import component_bases
+from .sun_lattice import SunLattice
 
 KERNEL_FILE = Path(__file__).with_name("kernels.cl")
 MACRO = 4             # macro-cell size (voxels) for empty-space skipping
@@ -154,22 +155,38 @@ class OpenCLBackend:
         return self._programs[key]
 
     def _volumes(self, density, sun_depth):
+        """Device buffers [density, sun lattice table, its plane offsets, sun params,
+        macro cells], the int4 lattice dims and the grid_t (uploaded once per volume)."""
         cl = self.cl
         density = np.ascontiguousarray(density, dtype=np.float32)
-        sun_depth = np.ascontiguousarray(sun_depth, dtype=np.float32)
-        if density.ndim != 3 or sun_depth.shape != density.shape:
-            raise CloudInverseError("density and sun_depth must be 3-D arrays of the same shape")
+        if density.ndim != 3:
+            raise CloudInverseError("density must be a 3-D array")
+        if isinstance(sun_depth, SunLattice):
+            lat = sun_depth
+            if tuple(lat.shape) != density.shape:
+                raise CloudInverseError("the sun lattice was built for another density grid")
+        else:
+            sun_depth = np.ascontiguousarray(sun_depth, dtype=np.float32)
+            if sun_depth.shape != density.shape:
+                raise CloudInverseError("density and sun_depth must be 3-D arrays of the same shape")
+            lat = None
         # the precompute calls once per chunk of rays with the same volumes: upload once
-        key = tuple((a.shape, hash(a.tobytes())) for a in (density, sun_depth))  # ~5 ms / 6 MB
+        sun_key = (id(lat), lat.table.shape) if lat is not None else (sun_depth.shape, hash(sun_depth.tobytes()))
+        key = ((density.shape, hash(density.tobytes())), sun_key)  # ~5 ms / 6 MB
         if self._vol_cache is not None and self._vol_cache[0] == key:
             return self._vol_cache[1]
+        if lat is None:
+            lat = SunLattice.from_voxels(sun_depth)
+        table, off = lat.padded()
         macro = _macro_cells(density)
         mf = cl.mem_flags
         bufs = [cl.Buffer(self.ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=a)
-                for a in (density, sun_depth, macro)]
+                for a in (density, table, np.ascontiguousarray(off, np.float32), lat.params(), macro)]
+        dims = np.array(list(lat.table.shape) + [0], np.int32).view(cl.cltypes.int4)[0]
         grid = np.array([tuple(density.shape) + tuple(macro.shape)], dtype=self._grid_t)[0]
-        self._vol_cache = (key, (bufs, grid))
-        return bufs, grid
+        # keep the lattice alive while cached (its id is part of the key)
+        self._vol_cache = (key, (bufs, dims, grid), lat)
+        return bufs, dims, grid
 
     def _rays(self, origins, dirs, t0, t1):
         o = np.asarray(origins, np.float64).reshape(-1, 3)
@@ -222,7 +239,7 @@ class OpenCLBackend:
                "single": np.zeros((S, R), np.float32), "ambient": np.zeros((S, R), np.float32)}
         if R == 0:
             return out
-        (bd, bs, bm), grid = self._volumes(density, sun_depth)
+        (bd, bs, bo_, bp, bm), dims, grid = self._volumes(density, sun_depth)
         R, bray = self._rays(origins, dirs, t0, t1)
         mf = cl.mem_flags
         bo = {k: cl.Buffer(self.ctx, mf.WRITE_ONLY, size=v.nbytes) for k, v in out.items()}
@@ -233,7 +250,7 @@ class OpenCLBackend:
 
         def launch(r0, n, local):
             gs = ((n + local - 1) // local) * local
-            knl(self.queue, (gs,), (local,), bd, bs, bm, grid, bray, np.float32(step), bsig,
+            knl(self.queue, (gs,), (local,), bd, bs, bo_, dims, bp, bm, grid, bray, np.float32(step), bsig,
                 np.int32(R), np.int32(r0), bo["t_c"], bo["depth"], bo["single"], bo["ambient"])
 
         self._chunks(R, 4096, launch, cancel, progress)
@@ -294,7 +311,7 @@ class OpenCLBackend:
         to_sun = np.asarray(to_sun, np.float64).reshape(3)
         to_sun = to_sun / np.linalg.norm(to_sun)
 
-        (bd, bs, bm), grid = self._volumes(density, sun_depth)
+        (bd, bs, bo_, bp, bm), dims, grid = self._volumes(density, sun_depth)
         _, bray = self._rays(origins, dirs, t0, t1)
         slot = -np.ones(k_max + 1, np.int32)
         for j, k in enumerate(orders):
@@ -322,7 +339,7 @@ class OpenCLBackend:
 
         def launch(r0, n, local):
             gs = ((n + local - 1) // local) * local
-            knl(self.queue, (gs,), (local,), bd, bs, bm, grid, bray, *args,
+            knl(self.queue, (gs,), (local,), bd, bs, bo_, dims, bp, bm, grid, bray, *args,
                 np.int32(N), key, np.int32(r0 + n), np.int32(r0), bscr, bacc, np.int32(cap))
             if self.interleave:
                 tmp = np.empty((nacc, cap), np.float32)

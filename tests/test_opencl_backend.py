@@ -133,8 +133,12 @@ def _walk_batches(backend, n_batches, n_paths, rho, sd, to_sun, o, d, t0, t1, st
 @needs_cl
 @pytest.mark.xfail(__import__("sys").version_info < (3, 12), strict=False,
                    reason="intermittent NumPy/OpenCL mismatch (worst z 27-50) seen twice, only in the "
-                          "Python 3.11 (bpy 4.2) venv of a fresh CI clone and never in isolated reruns; "
-                          "under investigation, see the closing note of session 1")
+                          "Python 3.11 (bpy 4.2) venv of a fresh CI clone and never in isolated reruns. "
+                          "Likely cause found and fixed 2026-12-15: NumpyBackend cached its padded grids "
+                          "by (id, data address) without holding the array, so a new array reusing a "
+                          "freed one's id and buffer got the stale grid (shown in a loop: 4 of 400); "
+                          "not reproduced in this test, so kept non-strict until a fresh-clone 3.11 "
+                          "run passes")
 @pytest.mark.parametrize("stratified,sun_mis", [(False, 0), (True, 0), (True, 1), (True, 2),
                                                 ("windows", 2)])
 def test_random_walk_matches_numpy_within_noise(be, nb, stratified, sun_mis):
@@ -257,3 +261,17 @@ def test_precompute_end_to_end_agrees_with_numpy(be):
         y = getattr(b, name)[:, :, 1:].astype(np.float64).mean((1, 2, 3))
         assert np.all(x > 0)
         np.testing.assert_allclose(y, x, rtol=0.25, err_msg=name)
+
+
+def test_numpy_grid_cache_is_never_stale(nb):
+    """NumpyBackend caches padded grids per array; a new array that reuses a freed one's
+    id and buffer must not get the old grid (keyed by id and address alone, 4 of these
+    400 look-ups were stale on Python 3.13)."""
+    from cloud_inverse.core.backends.numpy_backend import PaddedGrid
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        rho = rng.random((16, 16, 16)).astype(np.float32)
+        sd = rng.random((16, 16, 16)).astype(np.float32)
+        for a in (rho, sd):
+            assert np.array_equal(nb._grid(a).flat, PaddedGrid(a).flat)
+        del rho, sd

@@ -220,26 +220,32 @@ class NumpyBackend:
         self.chunk_paths = int(chunk_paths)
         self._grids: dict = {}
 
+    def _cached(self, a: np.ndarray, make):
+        """make(a), cached per array OBJECT: the cache holds the array itself, so its id
+        cannot be reused by another array while cached. (Keying by id and data
+        address alone, as before, returned a stale grid when a freed array's id and
+        buffer were reused by a new one of the same shape — e.g. the next call's density
+        landing where the last call's sun-depth volume was: the intermittent
+        NumPy/OpenCL mismatch of tests/test_opencl_backend.py.) Arrays are not
+        expected to change in place between calls."""
+        key = (id(a), make)
+        hit = self._grids.get(key)
+        if hit is not None and hit[0] is a:
+            return hit[1]
+        if len(self._grids) > 4:
+            self._grids.clear()
+        out = make(a)
+        self._grids[key] = (a, out)
+        return out
+
     def _grid(self, a: np.ndarray) -> PaddedGrid:
-        key = (id(a), a.shape, a.__array_interface__["data"][0])
-        g = self._grids.get(key)
-        if g is None:
-            if len(self._grids) > 4:
-                self._grids.clear()
-            g = self._grids[key] = PaddedGrid(a)
-        return g
+        return self._cached(a, PaddedGrid)
 
     def _sun(self, sun_depth) -> SunLattice:
         """The sun depth as a SunLattice (a voxel-centred volume converted once)."""
         if isinstance(sun_depth, SunLattice):
             return sun_depth
-        key = ("sun", id(sun_depth), sun_depth.shape, sun_depth.__array_interface__["data"][0])
-        lat = self._grids.get(key)
-        if lat is None:
-            if len(self._grids) > 4:
-                self._grids.clear()
-            lat = self._grids[key] = SunLattice.from_voxels(sun_depth)
-        return lat
+        return self._cached(sun_depth, SunLattice.from_voxels)
 
     # ------------------------------------------------------------------ kernel 1
     def march_primary(self, density, sun_depth, origins, dirs, t0, t1, step, sigma, cancel=None):

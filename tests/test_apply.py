@@ -135,33 +135,31 @@ emit({{"O_raw": O_raw, "rmse_raw": rmse_raw, "O_blur": O_blur, "rmse_blur": rmse
 
 #: CI size: 96×72 (1380 cloud pixels), Cycles 128 spp, orders 1..4. O here is set by Monte
 #: Carlo noise and by the finite pixel count, not by the mapping. Measured on this case
-#: (06:15 UTC, ms_scale=1, σ on a node):
-#:   Cycles 128 spp vs Cycles 1024 spp         O 0.135 raw / 0.079 blurred, RMSE 5.5 % / 2.1 %
-#:   Cycles 1024 vs 1024 (two seeds)           O 0.049-0.063 / 0.050,        RMSE 2.5 % / 0.8 %
-#:   Cycles 2048 vs 2048 (four seeds)          O 0.067 / 0.044,              RMSE 1.8 % / 0.6 %
-#:   model 1024 spp vs model 8192 spp          O 0.034 / 0.034,              RMSE 1.0 % / 0.3 %
-#:   model 8192 vs Cycles 2×1024 (converged)   O 0.097 / 0.095, RMSE 2.1 % / 1.4 %, mean 1.004
-#:   same, finer sun-depth sweep, vs 4×1024    O 0.094 / 0.080, RMSE 1.9 % / 1.3 %, mean 1.002
-#: (the reference's own floor at 1380 pixels does not fall below ~0.05 raw by 2048 spp:
-#: O ≤ 0.05 cannot be certified at a CI size on 2 cores; blurred figures are the signal)
-#:   model 1024 vs Cycles 128 (this test)      O 0.173 / 0.118, RMSE 5.6 % / 2.3 %
-#: so even converged on both sides O ≈ 0.095 > 0.05: a real ±1.3 % pattern (thick interior,
-#: τ_b < 0.005: Cycles 1.3 % brighter, the known ~2-3 % low single scattering from the
-#: sun optical-depth volume at high optical depth; pixels 1.5-3 px inside the silhouette
-#: 1.2 % darker). Emission + transmittance alone (L_in = 0) agree to 0.1 % everywhere, so
-#: the pattern is the sun's: single scattering alone (volume bounces 0) shows it too, and
-#: brute-force exact shadow rays put our interior single scattering 2.8 % low — the sun
-#: optical-depth volume, whose sweep read D back across sun rays (D +3 % at voxel centres);
-#: with the 2× finer sweep lattice (precompute.sun_depth_volume) interior +1.3 % → +0.9 %,
-#: SS-only O 0.084 → 0.073; the rest is the kernels' trilinear look-up of D between voxel
-#: centres (exp(−σD) of an interpolated D), not fixed yet. Both MS filters bias (model 8192 filtered vs unfiltered, w = 3 / 5):
-#: box O 0.175 / 0.294, ratio (ambient-guided, total-preserving, now the default) O 0.084 /
-#: 0.148. This test measured O 0.134 raw / 0.105 blurred, RMSE 5.6 % / 2.0 %, mean 1.001
-#: (06:20 UTC). The CI limit on O is therefore a gross check; what it catches (model
-#: against itself, both blurred): order 4 dropped O 0.42, c_in white instead of
-#: (1, .9, .8) O 0.33, L_in +5 % O 0.18 (+2 %: 0.08, below the noise here).
+#: (ms_scale=1, σ on a node; raw / 3×3-blurred O at 64 bins, RMSE raw / blurred):
+#:   Cycles 1024 vs 1024 (two seeds)            O 0.061 / 0.058, RMSE 2.6 % / 0.9 %
+#:   Cycles 2×1024 vs 2×1024 (four seeds)       O 0.060 / 0.037, RMSE 1.8 % / 0.6 %
+#:   Cycles 128 (8 seeds) vs Cycles 4×1024      O 0.129 / 0.075 [0.060-0.094], RMSE 5.5 % / 1.8 %
+#: The model converged (8192 spp) against converged Cycles (4×1024), 2026-12-15 00:30 UTC:
+#:   sun depth on voxel centres (CODE_VERSION 6) O 0.082 / 0.083, RMSE 1.8 % / 1.2 %, mean 1.002;
+#:       thick interior (τ < 0.005) Cycles 1.0 % brighter, 1.5-3 px inside the silhouette
+#:       1.3 % darker: both the sun optical depth interpolated across sun rays
+#:   on the sun's lattice (version 7, now)      O 0.056 / 0.054, RMSE 1.1 % / 0.55 %, mean 1.004;
+#:       edge 1.002, interior 1.008; single scattering alone (volume bounces 0) O 0.033 /
+#:       0.023 (below Cycles' own floor), interior 1.003, edge 1.001.
+#: What is left is multiple scattering ~1 % low in the interior (order 2 +1.0 %, orders 3-4
+#: +1.3 % Cycles over model), about half of it the MS march's 1-voxel step: ms_step 0.5
+#: voxel gives O 0.049 / 0.048, interior 1.006 (0.25 voxel: 0.046 / 0.047, 1.005), for
+#: ~1.4× the walk time (the default stays 1 voxel). Emission + transmittance alone
+#: (L_in = 0) agree to 0.1 %.
+#: This test (model 1024 spp, Cycles 128 spp) over 3 model × 8 Cycles seeds: O 0.142 /
+#: 0.073 [0.052-0.095], RMSE 5.5 % / 1.8 % [1.6-2.0 %], mean 1.0016 [0.9992-1.0034] —
+#: as close as Cycles 128 is to converged Cycles (version 6: O_blur 0.099 [0.071-0.125],
+#: RMSE 2.1 %); the fixed seeds here gave O 0.133 / 0.080, RMSE 5.4 % / 1.8 %, mean 1.002.
+#: The limits below leave ~15 % over the worst of those 24; what they catch (model against
+#: itself, both blurred, measured with version 6): order 4 dropped O 0.42, c_in white instead
+#: of (1, .9, .8) O 0.33, L_in +5 % O 0.18; L_in +2 % fails the mean-ratio bound.
 CI_CASE = dict(W=96, H=72, spp=128, k_max=4, pspp=1024, ms=1)
-CI_O_LIMIT = 0.15
+CI_O_LIMIT = 0.11
 
 
 @pytest.mark.blender
@@ -170,8 +168,8 @@ def test_cycles_reproduces_model():
     r = run_bpy(RENDER_VS_MODEL.format(**CI_CASE))
     print(r)
     assert r["bounces"] == r["k_max"] - 1
-    assert 0.97 <= r["ratio"] <= 1.03, r
-    assert r["rmse_blur"] <= 0.05, r
+    assert 0.985 <= r["ratio"] <= 1.015, r
+    assert r["rmse_blur"] <= 0.025, r
     assert r["O_blur"] <= CI_O_LIMIT, r
 
 

@@ -43,6 +43,8 @@ def add_arguments(p):
     p.add_argument("--cycles-floor", action="store_true",
                    help="render Cycles twice (two seeds) and report their own O: the reference's noise floor")
     p.add_argument("--no-cycles", action="store_true", help="skip the Cycles render")
+    p.add_argument("--no-noise", action="store_true",
+                   help="skip the second precompute (another seed) that measures the noise of f_m")
     p.add_argument("--seed", type=int, default=0)
 
 
@@ -95,6 +97,32 @@ def compare_images(pred: np.ndarray, ref: np.ndarray, mask: np.ndarray, n_levels
     return O, rmse
 
 
+def ms_noise(pre_a, pre_b, params: Params, sky: np.ndarray) -> dict:
+    """Monte Carlo noise of the multiple-scattering terms, from two seeds.
+
+    Per-pixel relative noise of one run, sqrt(mean((a − b)²) / 2) / mean(a), over
+    cloud pixels at the (g, σ) node nearest ``params``: per stored order, the tail
+    (albedo node nearest β), and the whole composed image (linear, all channels).
+    """
+    gi = int(np.argmin(np.abs(pre_a.g - params.g)))
+    si = int(np.argmin(np.abs(pre_a.sigma - params.sigma_t)))
+
+    def rel(a, b):
+        a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+        return float(np.sqrt(np.mean((a - b) ** 2) / 2.0) / max(abs(a.mean()), 1e-30))
+
+    out = {"g": float(pre_a.g[gi]), "sigma_t": float(pre_a.sigma[si])}
+    for j, k in enumerate(pre_a.orders):
+        out[f"order_{int(k)}"] = rel(pre_a.multiple[j, gi, si], pre_b.multiple[j, gi, si])
+    if pre_a.tail is not None:
+        bi = int(np.argmin(np.abs(pre_a.tail_beta - params.beta)))
+        out["tail"] = rel(pre_a.tail[bi, gi, si], pre_b.tail[bi, gi, si])
+    ia, ib = model.compose_image(pre_a, params, sky), model.compose_image(pre_b, params, sky)
+    m = pre_a.mask()
+    out["image"] = rel(ia[m], ib[m])
+    return out
+
+
 def _cycles(core_scene, pre, cand, sky, samples, seeds, denoise=False):
     """Render the applied candidate in Cycles once per seed.
 
@@ -143,9 +171,15 @@ def run(args) -> int:
     out["precomputed_mb"] = pre.nbytes() / 1e6
     out["cloud_pixels"] = pre.n_pixels
     out["k_max"] = pre.k_max
-    out["ms_noise"] = pre.meta.get("ms_noise")
 
     hist, c_in, sky, true = _source(args, pre, ranges)
+    if not args.no_noise:
+        import dataclasses
+        _log("second precompute (seed + 1) for the noise of f_m …")
+        pre_b = pc.precompute(scene, dataclasses.replace(cfg, seed=cfg.seed + 1), backend=names[0])
+        probe = true if true is not None else Params(sigma_t=0.35 * ranges.sigma_t[1], **TRUE_PARAMS)
+        out["ms_noise"] = ms_noise(pre, pre_b, probe, sky)
+        del pre_b
     settings = pipeline.EstimateSettings(ranges=ranges, seed=args.seed)
     _log("estimate (GA) …")
     t0 = time.perf_counter()

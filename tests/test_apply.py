@@ -173,11 +173,12 @@ def test_cycles_reproduces_model():
     assert r["O_blur"] <= CI_O_LIMIT, r
 
 
-#: The SPEC target at a larger size (not re-run after 06:00: the CI-size figures above show
-#: converged-vs-converged O ≈ 0.095, so it would still fail). Measured (05:50 UTC, 336 s render):
-#: 8590 cloud pixels, orders 1..8, mean ratio 1.003, RMSE 4.8 % raw / 2.6 % blurred, but
-#: O 0.154 raw / 0.117 blurred — the O ≤ 0.05 target is NOT met yet (this test fails;
-#: that run used ms_scale=2; Cycles against itself, two seeds at 120×90: O 0.077 / 0.053).
+#: The SPEC target at a larger size: 8590 cloud pixels, orders 1..8, Cycles 256 spp, model
+#: 2048 spp, ms_scale 1. Measured 2026-12-15 00:44 UTC (CODE_VERSION 7, 107 s render, 245 s
+#: in all, loaded machine): O 0.104 raw / 0.053 blurred, RMSE 4.4 % / 1.6 %, mean 1.005 —
+#: fails O_blur ≤ 0.05 by a hair, at about Cycles' own floor at 256 spp (two seeds at
+#: 120×90: O 0.077 / 0.053). Before (05:50 UTC, version 6, ms_scale 2): O 0.154 / 0.117,
+#: RMSE 4.8 % / 2.6 %, mean 1.003.
 @pytest.mark.blender
 @needs_openvdb
 @pytest.mark.skipif(not os.environ.get("CLOUD_INVERSE_FULL_CHECK"),

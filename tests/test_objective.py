@@ -118,6 +118,19 @@ def test_term_table_matches_model_cloud_terms():
     assert np.allclose(tr, trans, rtol=1e-5)
 
 
+def test_mean_terms_are_the_pixel_means_of_the_two_linear_parts():
+    """mean_p(sun + amb) = L_in·A + L_amb·B: the brightness coordinates of the memetic
+    search rest on it."""
+    pre = synthetic_precomputed(16, 20)
+    p5 = np.random.default_rng(8).random((9, 5)) * [10, 0.9, 1, 1, 1]
+    table = objective.TermTable(pre)
+    A, B = table.mean_terms(p5)
+    sun, amb, _ = model.cloud_terms(pre, p5)
+    assert A.shape == B.shape == (9,) and (A >= 0).all() and (B > 0).all()
+    assert np.allclose(p5[:, 0] * A, sun.mean(-1), rtol=1e-4, atol=1e-7)
+    assert np.allclose(p5[:, 4] * B, amb.mean(-1), rtol=1e-4, atol=1e-7)
+
+
 def test_pixel_objective_is_zero_at_truth_and_grows_away(case):
     pre, _, sky, px = case
     obj = objective.KappaObjective(pre, px, TRUE.c_in, sky, kappa_grid(synthetic_ranges()), metric="pixel")

@@ -156,16 +156,32 @@ class TermTable:
         p5 are ignored). L_in·A and L_amb·B are what a histogram pins down hardest (the
         cloud's brightness), so the polish searches in them (search.memetic)."""
         p5 = np.array(np.atleast_2d(p5), np.float64)
-        p5[:, 0], p5[:, 4] = 1.0, 0.0
+        return p5[:, 3] * self.single_mean(p5) + self.multiple_mean(p5), self.ambient_mean(p5)
+
+    def single_mean(self, p5: np.ndarray) -> np.ndarray:
+        """(N,) pixel mean of single scattering per unit L_in·β: mean_p single·phase(g)."""
+        p5 = np.atleast_2d(np.asarray(p5, np.float64))
+        s0, ws = model._grid_weights(self.pre.sigma, p5[:, 2])
+        s1 = np.minimum(s0 + 1, self.S - 1)
+        phase = model.hg_phase(self.cos[None, :], p5[:, 1:2])
+        w = ws[:, None]
+        return (((1 - w) * self.single[s0] + w * self.single[s1]) * phase).mean(1)
+
+    def multiple_mean(self, p5: np.ndarray) -> np.ndarray:
+        """(N,) pixel mean of the multiple orders and tail per unit L_in (β^k included)."""
+        p5 = np.array(np.atleast_2d(p5), np.float64)
+        if not self.K:
+            return np.zeros(p5.shape[0])
+        p5[:, 0] = 1.0
         c = self.coefficients(p5)
-        s0, s1, ws = c["s0"], c["s1"], c["ws"][:, None]
-        phase = model.hg_phase(self.cos[None, :], c["g"][:, None])
-        single = ((1 - ws) * self.single[s0] + ws * self.single[s1]) * phase
-        A = single.mean(1) * c["Lb"]
-        if c["rows"].shape[1]:
-            A = A + (c["wts"].astype(np.float64) * self._row_mean[c["rows"]]).sum(1)
-        B = (1 - ws[:, 0]) * self._amb_mean[s0] + ws[:, 0] * self._amb_mean[s1]
-        return A, B
+        return (c["wts"].astype(np.float64) * self._row_mean[c["rows"]]).sum(1)
+
+    def ambient_mean(self, p5: np.ndarray) -> np.ndarray:
+        """(N,) pixel mean of the ambient term per unit L_amb."""
+        p5 = np.atleast_2d(np.asarray(p5, np.float64))
+        s0, ws = model._grid_weights(self.pre.sigma, p5[:, 2])
+        s1 = np.minimum(s0 + 1, self.S - 1)
+        return (1 - ws) * self._amb_mean[s0] + ws * self._amb_mean[s1]
 
     def coefficients(self, p5: np.ndarray) -> dict:
         """Per-individual look-up indices and weights (shared by NumPy and OpenCL paths):
@@ -268,6 +284,15 @@ class KappaObjective:
         """TermTable.mean_terms: pixel means of the sun-lit and ambient parts per unit
         L_in and L_amb, (N,) each; not an evaluation (no histogram, not counted)."""
         return self.terms.mean_terms(p5)
+
+    def multiple_mean(self, p5: np.ndarray) -> np.ndarray:
+        """TermTable.multiple_mean (N,): no pixel work, cheap for many rows."""
+        return self.terms.multiple_mean(p5)
+
+    def mean_parts(self, p5: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(single_mean, multiple_mean, ambient_mean) of TermTable, (N,) each."""
+        t = self.terms
+        return t.single_mean(p5), t.multiple_mean(p5), t.ambient_mean(p5)
 
     def close(self):
         if self._pool is not None:

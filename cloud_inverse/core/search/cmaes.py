@@ -18,11 +18,13 @@ from .problem import BudgetExhausted, Problem, SearchResult
 
 
 def _one_run(problem, rng, lam, sigma0, history, m0=None, max_stall=15, tol_sigma=1e-7, tol_o=1e-4,
-             box=True):
-    """One CMA-ES run until the step collapses or the best stalls (``max_stall``
-    generations without a ``tol_o`` improvement). box: candidates clipped into [0, 1]^5
-    with a quadratic penalty outside; False: ``problem`` takes any point (its own
-    coordinates and constraint handling, memetic._BrightnessSpace)."""
+             box=True, C0=None, sigma_stop=0.0):
+    """One CMA-ES run until the step collapses (below ``tol_sigma``, or ``sigma_stop``)
+    or the best stalls (``max_stall`` generations without a ``tol_o`` improvement).
+    box: candidates clipped into [0, 1]^5 with a quadratic penalty outside; False:
+    ``problem`` takes any point (its own coordinates and constraint handling,
+    memetic._BrightnessSpace). C0: the initial covariance (identity). Returns the final
+    (step σ, covariance C) so a caller can go on from them."""
     n = 5
     mu = lam // 2
     w = np.log(mu + 0.5) - np.log(np.arange(1, mu + 1))
@@ -36,9 +38,10 @@ def _one_run(problem, rng, lam, sigma0, history, m0=None, max_stall=15, tol_sigm
     chin = np.sqrt(n) * (1 - 1 / (4 * n) + 1 / (21 * n * n))
     m = rng.random(n) if m0 is None else np.array(m0, np.float64)
     sigma = sigma0
-    C = np.eye(n)
+    C = np.eye(n) if C0 is None else np.array(C0, np.float64)
     pc, ps = np.zeros(n), np.zeros(n)
-    B, D = np.eye(n), np.ones(n)
+    ev0, B = np.linalg.eigh(C)
+    D = np.sqrt(np.maximum(ev0, 1e-20))
     best_run, stall, gen = np.inf, 0, 0
     while True:
         z = rng.standard_normal((lam, n))
@@ -69,8 +72,10 @@ def _one_run(problem, rng, lam, sigma0, history, m0=None, max_stall=15, tol_sigm
         C = np.triu(C) + np.triu(C, 1).T
         evals, B = np.linalg.eigh(C)
         D = np.sqrt(np.maximum(evals, 1e-20))
-        if sigma * D.max() < tol_sigma or stall >= max_stall or not np.all(np.isfinite(C)):
-            return
+        if not np.all(np.isfinite(C)):
+            return sigma0, None
+        if sigma * D.max() < max(tol_sigma, sigma_stop) or stall >= max_stall:
+            return sigma, C
 
 
 def run(problem: Problem, seed: int = 0, lam: int = 20, sigma0: float = 0.3, local_sigma: float = 0.05,

@@ -1,21 +1,29 @@
-"""Memetic search: the paper's GA, then a local CMA-ES polish of its best candidate.
+"""Memetic search: the paper's GA, then local CMA-ES polishes of its best candidates.
 
-The histogram objective is steep near the optimum (0.5 % in one parameter moves O by
-≈ 0.03 on the synthetic source), piecewise constant at fine scales and, because a
-histogram ignores where pixels are, it has long curved near-degenerate valleys
-(L_in, g and β trade off) and separate basins. A GA finds a basin but rarely its
-bottom; a local CMA-ES finds the bottom of the basin it starts in, crawling along
-the valley, which takes most of the budget. So: the GA (``ga.run``: same genome,
-operators, κ_a search) for ``ga_fraction`` of the budget, then local CMA-ES runs
-(``cmaes._one_run``, λ = ``lam``, step ``sigma`` in the normalised box, restarted
-from the best with the step shrunk by ``shrink`` down to ``sigma_min``) until the
-budget is spent or O ≤ ``o_stop``. ``n_starts`` > 1 splits the budget into
-independent (GA + polish) segments against wrong basins; measured on the synthetic
-recovery it loses (1 of 20 seeds at 48×64 with 2 starts against 13–16 with one):
-the crawl needs the whole budget, so the default is 1. Also measured and dropped:
-a longer GA phase (30–50 %: 2–5 of 20) and short probes from the GA's top-3
-candidates (6 of 20). Same Problem (top-k, progress, cancel, budget) as every other
-optimiser; reproducible per seed.
+The histogram objective is steep near the optimum, piecewise constant at fine scales
+and, because a histogram ignores where pixels are, it has long curved near-degenerate
+valleys and separate basins. Measured on the synthetic source (known parameters):
+along the valley the cloud's mean sun-lit brightness L_in·A(g, σ, β) and mean ambient
+brightness L_amb·B(σ) (objective.TermTable.mean_terms) stay within 1 % while L_in
+runs from 2.4 to 10, g from 0.57 to 0.79 and β from 0.95 to 0.58. So both phases
+search in brightness coordinates (:class:`_BrightnessSpace`: L_in and L_amb replaced
+by those two brightnesses), where that thin sheet becomes two axes:
+
+1. the GA (``ga.run``: same genome, operators, κ_a search; its genes read as
+   brightness coordinates about the box centre) for ``ga_fraction`` of the budget;
+2. ``n_probe`` short polishes (``probe`` evaluations each) from the distinct best
+   candidates so far (top-k): against the GA's pick landing in a wrong basin;
+3. local CMA-ES (``cmaes._one_run``, λ = ``lam``, step ``sigma``, initial axes
+   ``y_scale``: the brightness axes are about 5× sharper) from the best probe,
+   restarted from the best with the step shrunk by ``shrink`` down to ``sigma_min``,
+   until the budget is spent or O ≤ ``o_stop``.
+
+``space="box"`` polishes in the normalised box instead and ``ga_brightness=False``
+runs the GA on the box genome; ``n_starts`` > 1 splits the budget into independent
+(GA + polish) segments. Measured (experiment optimizers, procedural cloud 160×120,
+1920 evaluations; and the recovery test's analytic case, 72×96): see the report of
+issue 5 and tests/test_search.py. Same Problem (top-k, progress, cancel, budget) as
+every other optimiser; reproducible per seed.
 """
 from __future__ import annotations
 
@@ -33,6 +41,7 @@ class _Segment:
 
     def __init__(self, problem: Problem, allowance: int):
         self.p = problem
+        self.root = getattr(problem, "root", problem)      # the Problem under nested segments
         self.budget = min(allowance, problem.remaining())
         self.n_evals = 0
         self.best_o, self.best_u = np.inf, None
@@ -58,8 +67,8 @@ class _Segment:
 
     def report(self, fraction, stage):
         # progress of the whole search by evaluations spent, whichever phase asks
-        b = self.p.budget or 1
-        self.p.report(1.0 - self.p.remaining() / b, "memetic")
+        b = self.root.budget or 1
+        self.root.report(1.0 - self.root.remaining() / b, "memetic")
 
     def result(self, *a, **k):
         return None
@@ -76,14 +85,14 @@ class _BrightnessSpace:
     Points whose u leaves the box are evaluated clipped with a quadratic penalty, as
     cmaes._one_run does in the box."""
 
-    def __init__(self, seg: "_Segment", mean_terms, u_ref):
-        self.seg, self.mean_terms = seg, mean_terms
-        lo, hi = seg.p.lo, seg.p.hi
+    def __init__(self, seg: "_Segment", mean_terms, u_ref, penalty: bool = True):
+        self.seg, self.mean_terms, self.penalty = seg, mean_terms, penalty
+        lo, hi = seg.root.lo, seg.root.hi
         self.lo, self.span = lo[[0, 4]], np.maximum(hi[[0, 4]] - lo[[0, 4]], 1e-300)
         self.ref = np.maximum(self._ab(np.atleast_2d(u_ref)), 1e-30)[0]
 
     def _ab(self, u):
-        a, b = self.mean_terms(self.seg.p.to_params(u))
+        a, b = self.mean_terms(self.seg.root.to_params(u))
         return np.stack([a, b], 1)
 
     def to_u(self, y):
@@ -123,12 +132,118 @@ class _BrightnessSpace:
         u = self.to_u(y)
         uc = np.clip(u, 0, 1)
         o, kap = self.seg.evaluate(uc, partial=partial)
-        return o + ((u - uc) ** 2).sum(1), kap
+        return (o + ((u - uc) ** 2).sum(1) if self.penalty else o), kap
+
+    def result(self, *a, **k):
+        return None
+
+
+class _SplitSpace(_BrightnessSpace):
+    """Like _BrightnessSpace, with the sun-lit brightness split further into its single
+    and multiple scattering means, L_in·β·S(g, σ) and L_in·M(g, σ, β) (objective
+    .KappaObjective.mean_parts): y0 is the single-scattering brightness and y3 the
+    multiple-to-single ratio, read as the β that gives that ratio at the reference
+    (g, σ). Measured along the histogram's valley both means stay within ~3 %, so
+    what is left of the valley runs along g. y3 outside [0, 1] is penalised like u."""
+
+    N_BETA = 65
+
+    def __init__(self, seg, objective, u_ref, penalty: bool = True):
+        self.seg, self.penalty = seg, penalty
+        self.mean_parts, self.multiple_mean = objective.mean_parts, objective.multiple_mean
+        r = seg.root
+        self.lo, self.span = r.lo, np.maximum(r.hi - r.lo, 1e-300)
+        self.bg = np.linspace(r.lo[3], r.hi[3], self.N_BETA)
+        p = r.to_params(np.atleast_2d(u_ref))
+        S, _, B = self._parts(p)
+        self.ks = max(float(p[0, 3] * S[0]), 1e-30)          # β·S at the reference
+        self.b_ref = max(float(B[0]), 1e-30)
+        self.r_ref = self._ratio_curve(p, S)[0]
+
+    def _parts(self, p):
+        S, M, B = self.mean_parts(p)
+        return np.maximum(S, 1e-30), M, np.maximum(B, 1e-30)
+
+    def _ratio_curve(self, p, S):
+        """(N, N_BETA) multiple-to-single ratio M(β)/(β S) on the β grid for p's (g, σ)
+        and S (N,) their single means, made non-decreasing from the top (the tail term
+        is held constant below its lowest β node, which inflates the ratio at small β)."""
+        n = p.shape[0]
+        q = np.repeat(p, self.N_BETA, axis=0)
+        q[:, 3] = np.tile(self.bg, n)
+        M = self.multiple_mean(q).reshape(n, self.N_BETA)
+        r = M / (np.maximum(self.bg, 1e-6)[None] * S[:, None])
+        return np.minimum.accumulate(r[:, ::-1], axis=1)[:, ::-1]
+
+    def to_y(self, u):
+        u = np.atleast_2d(np.asarray(u, np.float64))
+        p = self.seg.root.to_params(u)
+        S, M, B = self._parts(p)
+        y = u.copy()
+        ls = p[:, 0] * p[:, 3] * S
+        y[:, 0] = (ls / self.ks - self.lo[0]) / self.span[0]
+        ratio = M / np.maximum(p[:, 3] * S, 1e-30)
+        y[:, 3] = (np.interp(ratio, self.r_ref, self.bg) - self.lo[3]) / self.span[3]
+        y[:, 4] = (p[:, 4] * B / self.b_ref - self.lo[4]) / self.span[4]
+        return y
+
+    def to_u(self, y):
+        y = np.atleast_2d(np.asarray(y, np.float64))
+        yc = np.clip(y, 0, 1)
+        p = self.seg.root.to_params(yc)            # g, σ (and placeholders) from y
+        S, _, B = self._parts(p)
+        target = np.interp(self.lo[3] + yc[:, 3] * self.span[3], self.bg, self.r_ref)
+        curves = self._ratio_curve(p, S)
+        beta = np.array([np.interp(t, c, self.bg) for t, c in zip(target, curves)])
+        beta = np.maximum(beta, 1e-6)
+        p[:, 3] = beta
+        p[:, 0] = (self.lo[0] + y[:, 0] * self.span[0]) * self.ks / (beta * S)
+        p[:, 4] = (self.lo[4] + y[:, 4] * self.span[4]) * self.b_ref / B
+        u = (p - self.lo) / self.span
+        u[:, 1:3] = y[:, 1:3]
+        self._y3_out = (y[:, 3] - yc[:, 3]) ** 2
+        return u
+
+    def evaluate(self, y, partial=True):
+        o, kap = super().evaluate(y, partial)
+        return (o + self._y3_out if self.penalty else o), kap
+
+
+def _space_factory(objective, space):
+    """(segment, u_ref, penalty=True) → search coordinates, or None for the box."""
+    if space == "brightness" and hasattr(objective, "mean_terms"):
+        return lambda seg, u, penalty=True: _BrightnessSpace(seg, objective.mean_terms, u, penalty)
+    if space == "split" and hasattr(objective, "mean_parts"):
+        return lambda seg, u, penalty=True: _SplitSpace(seg, objective, u, penalty)
+    return None
+
+
+def _polish(seg, u0, rng, mean_terms, lam, sigma, sigma_min, shrink, o_stop, max_stall, y_scale, history) -> int:
+    """Local CMA-ES runs from u0 until ``seg``'s allowance is spent (BudgetExhausted) or
+    O ≤ o_stop, each restarted from the segment's best with the step shrunk; → runs."""
+    step, n, u = sigma, 0, u0
+    C0 = None if y_scale is None else np.diag(np.asarray(y_scale, float) ** 2)
+    try:
+        while seg.remaining() > 0 and seg.root.best_o > o_stop:
+            if mean_terms is None:
+                _one_run(seg, rng, lam, step, history, m0=u, max_stall=max_stall)
+            else:
+                space = mean_terms(seg, u)
+                _one_run(space, rng, lam, step, history, m0=space.to_y(u)[0], box=False,
+                         max_stall=max_stall, C0=C0)
+            step = max(step * shrink, sigma_min)
+            u = seg.best_u
+            n += 1
+    except BudgetExhausted:
+        n += 1
+    return n
 
 
 def run(problem: Problem, seed: int = 0, settings: ga.GASettings | None = None, n_starts: int = 1,
-        ga_fraction: float = 0.1, lam: int = 20, sigma: float = 0.15, sigma_min: float = 0.01,
-        shrink: float = 0.5, o_stop: float = 0.0, space: str = "brightness", max_stall: int = 15, **kw) -> SearchResult:
+        ga_fraction: float = 0.2, lam: int = 20, sigma: float = 0.3, sigma_min: float = 0.01,
+        shrink: float = 0.5, o_stop: float = 0.0, space: str = "brightness", max_stall: int = 15,
+        ga_brightness: bool = True, y_scale=(0.2, 1.0, 0.5, 1.0, 0.2), n_probe: int = 3, probe: int = 250,
+        **kw) -> SearchResult:
     """settings/kw: the GA phase's GASettings (its ε_O is replaced by ``o_stop``);
     budget: the problem's, or the GA's n + (n−1)·n_max when the problem has none."""
     s = settings or ga.GASettings()
@@ -148,18 +263,23 @@ def run(problem: Problem, seed: int = 0, settings: ga.GASettings | None = None, 
         while problem.remaining() > 0 and problem.best_o > o_stop:
             seg = _Segment(problem, share if start < n_starts - 1 else problem.remaining())
             try:
-                ga.run(seg, seed=int(rng.integers(2 ** 31)), settings=gs)
+                mean_terms = _space_factory(problem.objective, space)
+                gseg = seg if mean_terms is None or not ga_brightness else \
+                    mean_terms(seg, np.full(5, 0.5), penalty=False)
+                ga.run(gseg, seed=int(rng.integers(2 ** 31)), settings=gs)
                 history.append(problem.best_o)
-                step = sigma
-                mean_terms = getattr(problem.objective, "mean_terms", None) if space == "brightness" else None
-                while seg.remaining() > 0 and problem.best_o > o_stop:
-                    if mean_terms is None:
-                        _one_run(seg, rng, lam, step, history, m0=seg.best_u, max_stall=max_stall)
-                    else:
-                        bs = _BrightnessSpace(seg, mean_terms, seg.best_u)
-                        _one_run(bs, rng, lam, step, history, m0=seg.best_u, box=False, max_stall=max_stall)
-                    step = max(step * shrink, sigma_min)
-                    n_iter += 1
+                polish = dict(lam=lam, sigma=sigma, sigma_min=sigma_min, shrink=shrink, o_stop=o_stop,
+                              max_stall=max_stall, y_scale=y_scale, history=history)
+                m0 = seg.best_u
+                if n_probe > 1:
+                    # short polishes of the GA's distinct best candidates; the best goes on
+                    probes = []
+                    for u0 in problem.top.u[:n_probe].copy():
+                        sub = _Segment(seg, probe)
+                        n_iter += _polish(sub, u0, rng, mean_terms, **polish)
+                        probes.append((sub.best_o, sub.best_u))
+                    m0 = min(probes, key=lambda t: t[0])[1]
+                n_iter += _polish(seg, m0, rng, mean_terms, **polish)
             except BudgetExhausted:
                 pass
             start += 1

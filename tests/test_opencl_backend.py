@@ -115,7 +115,7 @@ def test_march_primary_matches_numpy(be, nb, irregular, voxels):
 
 # --------------------------------------------------------------------- random walk
 WALK = dict(sigma=np.array([0.0, 0.5, 1.0, 2.0]), g=np.array([0.0, 0.4, 0.8]), orders=[2, 3])
-WALK_KW = dict(k_max=6, tail_beta=[0.5, 0.9], step=0.5, linear=np.eye(3))
+WALK_KW = dict(k_max=6, tail_beta=[0.5, 0.9], step=0.5, linear=np.eye(3), view_step=0.25)
 
 
 def _walk_batches(backend, n_batches, n_paths, rho, sd, to_sun, o, d, t0, t1, strata=None,

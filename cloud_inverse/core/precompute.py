@@ -40,7 +40,11 @@ outer(g-vector, σ-vector); per pixel f^(k) = mean over paths (one small matmul)
 The first vertex is forced onto the view segment (u_1 drawn from Exp(σ_m)
 truncated to the segment's optical depth D_v, a factor 1/(1 − e^{−σ_m D_v}) in the
 mixture density), so no path is wasted on thin pixels; later segments end the path
-when the sampled u exceeds the optical depth left to the box edge.
+when the sampled u exceeds the optical depth left to the box edge. The first segment
+is marched with the primary step (0.5 voxel), the others with ms_step (1 voxel): the
+view segment's step lattice starts at the box face for every path of a ray, so its
+midpoint-rule error does not average out (1 voxel there: interior MS ~0.5 % lower,
+CI cloud against Cycles), while later segments start at random points.
 
 Peaked phase functions (g ≳ 0.6) make the sun connection p(cos_sun, g) spiky: a
 walk rarely turns towards the sun. With ``sun_mis`` the last direction of every
@@ -90,7 +94,7 @@ from .backends.sun_lattice import SunLattice
 from .terms import Precomputed
 
 #: bump when the algorithm or its defaults change meaning (invalidates caches)
-CODE_VERSION = 7
+CODE_VERSION = 8
 
 #: effective multiple-scattering paths per pixel when ``spp`` is None ('auto'), by
 #: backend: what keeps the paper-sized case (194×122×194 procedural cloud, 320×240,
@@ -113,7 +117,8 @@ class PrecomputeConfig:
 
     sigma_max None → params.default_ranges(volume).sigma_t[1]; sigma_spacing: the
     σ nodes' power law (``sigma_grid``; 1 = uniform); g_range None →
-    params.Ranges().g. step / ms_step in BU (None → 0.5 / 1 voxel). spp is the
+    params.Ranges().g. step / ms_step in BU (None → 0.5 / 1 voxel): the primary
+    march's and the walk's (whose first segment, on the view ray, takes ``step``). spp is the
     effective number of multiple-scattering paths per pixel in the order-2 filter
     window (ms_scale); higher orders and the tail average wider windows
     (ms_window_growth, tail_window; None = ms_scale); None = 'auto', the backend's
@@ -580,7 +585,8 @@ def precompute(scene: Scene, config: PrecomputeConfig | None = None, backend="au
         b = min(P, a + ms_chunk)
         r = rays[a:b]
         # optional refinements, passed to backends that implement them
-        extra = {k: v for k, v in (("strata", strata[a:b]), ("sun_mis", cfg.sun_mis)) if k in accepts}
+        extra = {k: v for k, v in (("strata", strata[a:b]), ("sun_mis", cfg.sun_mis), ("view_step", step))
+                 if k in accepts}
 
         def sub(f, a=a, b=b):
             report(0.2 + 0.75 * (a + f * (b - a)) / P, "multiple scattering")
@@ -625,7 +631,7 @@ def precompute(scene: Scene, config: PrecomputeConfig | None = None, backend="au
               "paths_per_pixel": n_paths, "effective_spp": n_paths * win ** 2,
               "ms_window": win, "order_windows": order_windows(cfg, orders),
               "tail_window": tail_window(cfg),
-              "step_bu": step, "ms_step_bu": ms_step, "volume_shape": list(vol.shape),
+              "step_bu": step, "ms_step_bu": ms_step, "view_step_bu": step, "volume_shape": list(vol.shape),
               "cropped_shape": list(rho.shape), "timings": timings,
               "peak_memory_mb_estimate": peak_bytes / 2 ** 20,
               "sun_lattice_mb": D_sun.nbytes / 2 ** 20, "sun_lattice_shape": list(D_sun.table.shape),

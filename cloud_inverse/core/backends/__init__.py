@@ -48,6 +48,11 @@ random_walk(density, sun_depth, origins, dirs, t0, t1, to_sun, sigma, g, orders,
       windows    (R,) int: window id of each ray; rays of one window share the
                  offset, windows draw independent ones from (seed, id) (None: one
                  window per ray; numpy_backend.component_bases, both backends)
+      view_step  BU step of the first segment, on the view ray, and of its optical
+                 depth Dv (default: step). That segment's step lattice starts at the box
+                 face for every path of a ray, so a coarse step there biases x_1
+                 systematically (CI cloud, 1 voxel: thick interior's MS ~1 % low against
+                 Cycles; half a voxel, the primary step the precompute passes: half that)
       sun_mis    0/False: plain walk; 1/True: also draw the last direction of
                  every order from the path's HG lobe about the sun; 2: also the
                  last two; the strategies are combined by the balance heuristic

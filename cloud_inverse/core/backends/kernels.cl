@@ -356,7 +356,7 @@ __kernel void random_walk(__global const float *density, __global const float *s
                           __constant float *w2i,         // (9,) world -> index, row-major
                           __constant float *i2w,         // (9,) index -> world, row-major
                           float4 to_sun,                 // world unit vector (xyz)
-                          float step,
+                          float step, float view_step,  // BU; view_step: the first segment's
                           __constant float *sigma, __constant float *gnode,
                           __constant float *beta,        // (max(NB,1),) tail albedo nodes
                           __constant int *slot,          // (KMAX+1,) order -> slot or -1
@@ -388,7 +388,7 @@ __kernel void random_walk(__global const float *density, __global const float *s
     int M = 0;
     float lsig[NS], lq[NS];
     float3 p0 = o + d0 * t0;
-    float Dv = march_depth(density, macro, G, p0, d0, t1 - t0, step);
+    float Dv = march_depth(density, macro, G, p0, d0, t1 - t0, view_step);
     for (int s = 0; s < NS; ++s) {
         lsig[s] = sigma[s] > 0.0f ? log(sigma[s]) : -INFINITY;
         lq[s] = sigma[s] > 0.0f ? log(-expm1(-sigma[s] * Dv)) : 0.0f;  // log q_s
@@ -504,7 +504,7 @@ __kernel void random_walk(__global const float *density, __global const float *s
                 } else {
                     u = -log(u01(rnd.x)) / sig_m;
                 }
-                float t = march_to_depth(density, macro, G, p, di, tmax, step, u);
+                float t = march_to_depth(density, macro, G, p, di, tmax, k == 1 ? view_step : step, u);
                 if (t < 0.0f) break;  // escaped
                 p = p + di * t;
                 U += u;

@@ -307,7 +307,7 @@ class NumpyBackend:
     # ------------------------------------------------------------------ kernel 2
     def random_walk(self, density, sun_depth, origins, dirs, t0, t1, to_sun, sigma, g, orders,
                     n_paths, seed, cancel=None, progress=None, *, k_max=None, tail_beta=None,
-                    step=None, linear=None, strata=None, sun_mis=False, windows=None):
+                    step=None, linear=None, strata=None, sun_mis=False, windows=None, view_step=None):
         """See backends/__init__.py; estimator in precompute.py.
 
         Extra keywords: k_max (highest order walked, default max(orders)); tail_beta
@@ -320,6 +320,10 @@ class NumpyBackend:
         per ray); windows (R,) int: the MS filter window (tile) of each ray: rays of
         one window share the offset, different windows draw independent ones
         (None: one window per ray; ``component_bases``);
+        view_step (BU): step of the first segment, on the view ray (and of its optical
+        depth Dv; default: step): its step lattice starts at the box face for every path
+        of a ray, so a coarse step biases x_1 systematically (later segments start at
+        random points); the precompute passes its primary step;
         sun_mis: 1/True also samples the last direction of every order from an HG
         lobe about the sun and combines both strategies by the balance heuristic
         (cuts the variance of peaked phase functions, g ≳ 0.6, at the cost of one
@@ -364,6 +368,7 @@ class NumpyBackend:
         log_sig[sigma > 0] = np.log(sigma[sigma > 0])
         log_mix = np.log(sig_mix)
         h = float(step) if step is not None else 1.0 / float(np.mean(np.linalg.norm(dirs, axis=1)))
+        hv = float(view_step) if view_step is not None else h
         sun_w = np.asarray(to_sun, np.float64)
         sun_w = sun_w / np.linalg.norm(sun_w)
         sun_travel = -sun_w                            # light travels along this
@@ -395,7 +400,7 @@ class NumpyBackend:
             # x_1 is forced onto the view segment: u_1 ~ Exp(σ_m) truncated to the
             # segment's optical depth Dv, so the path pdf gains 1/(1 - e^{-σ_m Dv})
             Dv_ray = march_depth(rho_g, origins[c0:c1] + t0[c0:c1, None] * dirs[c0:c1], dirs[c0:c1],
-                                 t1[c0:c1] - t0[c0:c1], h, cancel)
+                                 t1[c0:c1] - t0[c0:c1], hv, cancel)
             Dv = Dv_ray[ray]
             U = np.zeros(P)                            # Σ optical depth per unit σ
             log_vg = np.zeros((P, G))                  # log Π HG(cos_i, g_j), max-normalised
@@ -519,7 +524,7 @@ class NumpyBackend:
                     u = rng.exponential(1.0, st["ray"].size) / st["rate"]
                     st["d_idx"] = st["w"] @ Ainv.T
                     st["seg_end"] = box_exit(st["pos"], st["d_idx"], shape)
-                th, hit = march_to_depth(rho_g, st["pos"], st["d_idx"], st["seg_end"], u, h, cancel)
+                th, hit = march_to_depth(rho_g, st["pos"], st["d_idx"], st["seg_end"], u, hv if k == 1 else h, cancel)
                 if not hit.all():                      # escaped paths leave for good
                     keep(hit)
                     th, u = th[hit], u[hit]

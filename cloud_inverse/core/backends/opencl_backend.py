@@ -261,7 +261,7 @@ class OpenCLBackend:
 
     def random_walk(self, density, sun_depth, origins, dirs, t0, t1, to_sun, sigma, g, orders,
                     n_paths, seed, cancel=None, progress=None, *, k_max=None, tail_beta=None,
-                    step=None, linear=None, strata=None, sun_mis=False, windows=None):
+                    step=None, linear=None, strata=None, sun_mis=False, windows=None, view_step=None):
         """f_m^(k) for k in ``orders`` and, with ``tail_beta``, the tail table.
 
         Same keywords and estimator as the NumPy reference: k_max (highest order
@@ -272,7 +272,8 @@ class OpenCLBackend:
         components strata[r]·N + 0..N-1 (mod G·M, plus a random offset per window;
         None: a random start per ray); windows (R,) int: each ray's MS filter window,
         rays of one window share the offset (None: one window per ray; the same
-        ``numpy_backend.component_bases`` as the reference); sun_mis: 1/True also draws the last direction of
+        ``numpy_backend.component_bases`` as the reference); view_step (BU): the first
+        segment's step, on the view ray (default: step; as the reference); sun_mis: 1/True also draws the last direction of
         every order from the path's HG lobe about the sun, 2 the last two (the
         NumPy reference's strategies B and C under the balance heuristic; far less
         noise at high g). to_sun: (3,) WORLD vector. seed: int or int sequence.
@@ -306,8 +307,9 @@ class OpenCLBackend:
             w2i = np.linalg.inv(i2w)
         if step is None:
             step = 1.0 / float(np.mean(np.linalg.norm(dirs, axis=1)))
-        if not step > 0:
-            raise CloudInverseError(f"march step must be > 0 BU, got {step}")
+        view_step = step if view_step is None else view_step
+        if not (step > 0 and view_step > 0):
+            raise CloudInverseError(f"march steps must be > 0 BU, got {step}, {view_step}")
         to_sun = np.asarray(to_sun, np.float64).reshape(3)
         to_sun = to_sun / np.linalg.norm(to_sun)
 
@@ -318,7 +320,7 @@ class OpenCLBackend:
             slot[k] = j
         args = [self._const(w2i.reshape(-1)), self._const(i2w.reshape(-1)),
                 np.array(list(to_sun) + [0.0], np.float32).view(cl.cltypes.float4)[0],
-                np.float32(step), self._const(sigma), self._const(g),
+                np.float32(step), np.float32(view_step), self._const(sigma), self._const(g),
                 self._const(tail_beta if B else [0.0]), self._const(slot, np.int32)]
         ss = np.random.SeedSequence(np.atleast_1d(np.asarray(seed, dtype=np.int64)).tolist()
                                     if np.ndim(seed) else int(seed))

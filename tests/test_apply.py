@@ -143,18 +143,21 @@ emit({{"O_raw": O_raw, "rmse_raw": rmse_raw, "O_blur": O_blur, "rmse_blur": rmse
 #:   sun depth on voxel centres (CODE_VERSION 6) O 0.082 / 0.083, RMSE 1.8 % / 1.2 %, mean 1.002;
 #:       thick interior (τ < 0.005) Cycles 1.0 % brighter, 1.5-3 px inside the silhouette
 #:       1.3 % darker: both the sun optical depth interpolated across sun rays
-#:   on the sun's lattice (version 7, now)      O 0.056 / 0.054, RMSE 1.1 % / 0.55 %, mean 1.004;
+#:   on the sun's lattice (version 7)           O 0.056 / 0.054, RMSE 1.1 % / 0.55 %, mean 1.004;
 #:       edge 1.002, interior 1.008; single scattering alone (volume bounces 0) O 0.033 /
 #:       0.023 (below Cycles' own floor), interior 1.003, edge 1.001.
-#: What is left is multiple scattering ~1 % low in the interior (order 2 +1.0 %, orders 3-4
-#: +1.3 % Cycles over model), about half of it the MS march's 1-voxel step: ms_step 0.5
-#: voxel gives O 0.049 / 0.048, interior 1.006 (0.25 voxel: 0.046 / 0.047, 1.005), for
-#: ~1.4× the walk time (the default stays 1 voxel). Emission + transmittance alone
+#:   + the walk's first segment at the primary step (version 8, now, 01:00 UTC)
+#:                                              O 0.050 / 0.046, RMSE 1.0 % / 0.44 %, mean 1.003;
+#:       interior 1.005, edge 1.002.
+#: (Version 7's interior residual was multiple scattering ~1 % low, order 2 +1.0 %, orders
+#: 3-4 +1.3 % Cycles over model; half of it was the view segment's 1-voxel step, whose
+#: lattice starts at the box face for every path of a ray: halving every MS step gave
+#: the same as halving that one, 0.25 voxel no more.) Emission + transmittance alone
 #: (L_in = 0) agree to 0.1 %.
-#: This test (model 1024 spp, Cycles 128 spp) over 3 model × 8 Cycles seeds: O 0.142 /
-#: 0.073 [0.052-0.095], RMSE 5.5 % / 1.8 % [1.6-2.0 %], mean 1.0016 [0.9992-1.0034] —
-#: as close as Cycles 128 is to converged Cycles (version 6: O_blur 0.099 [0.071-0.125],
-#: RMSE 2.1 %); the fixed seeds here gave O 0.133 / 0.080, RMSE 5.4 % / 1.8 %, mean 1.002.
+#: This test (model 1024 spp, Cycles 128 spp) over 3 model × 8 Cycles seeds, version 8:
+#: O 0.140 / 0.075 [0.054-0.096], RMSE 5.5 % / 1.8 % [1.6-2.0 %], mean 1.0005 [0.998-1.002]
+#: — as close as Cycles 128 is to converged Cycles (version 6: O_blur 0.099 [0.071-0.125],
+#: RMSE 2.1 %); the fixed seeds here gave O 0.128 / 0.082, RMSE 5.4 % / 1.8 %, mean 1.001.
 #: The limits below leave ~15 % over the worst of those 24; what they catch (model against
 #: itself, both blurred, measured with version 6): order 4 dropped O 0.42, c_in white instead
 #: of (1, .9, .8) O 0.33, L_in +5 % O 0.18; L_in +2 % fails the mean-ratio bound.

@@ -128,19 +128,44 @@ def test_memetic_reproducible_and_spends_the_budget(obj):
     assert optimizers()["memetic"](p, seed=0, n_max=4).n_evals == 20 + 4 * 19
 
 
+def test_brightness_space_round_trip_and_fixed_brightness(obj):
+    """memetic._BrightnessSpace: y = u at the reference, to_u inverts to_y, and moving
+    g or β at fixed y keeps the cloud's mean sun-lit and ambient brightness."""
+    from cloud_inverse.core.search import memetic
+    p = Problem(obj, synthetic_ranges(), TRUE.c_in, budget=100)
+    seg = memetic._Segment(p, 100)
+    u = np.random.default_rng(3).random((6, 5)) * 0.6 + 0.2
+    bs = memetic._BrightnessSpace(seg, obj.mean_terms, u[0])
+    y = bs.to_y(u)
+    assert np.allclose(y[0], u[0]) and np.allclose(bs.to_u(y), u, atol=1e-9)
+    y2 = np.repeat(y[:1], 3, 0)
+    y2[:, 1] += [0.0, 0.1, -0.1]
+    y2[:, 3] += [0.1, 0.0, -0.1]
+    v = p.to_params(bs.to_u(y2))
+    A, B = obj.mean_terms(v)
+    v0 = p.to_params(u[:1])
+    A0, B0 = obj.mean_terms(v0)
+    assert np.allclose(v[:, 0] * A, v0[0, 0] * A0[0]) and np.allclose(v[:, 4] * B, v0[0, 4] * B0[0])
+
+
+@pytest.mark.parametrize("kw", [{"space": "box", "ga_brightness": False, "n_probe": 1}, {"n_starts": 2}])
+def test_memetic_variants_spend_the_budget(obj, kw):
+    r = optimizers()["memetic"](Problem(obj, synthetic_ranges(), TRUE.c_in, budget=400), seed=1, **kw)
+    assert r.n_evals == 400 and np.isfinite(r.O)
+
+
 # -- synthetic recovery (paper Fig. 5): a source composed by the model from known
-# parameters, recovered by the product's default search (memetic: the paper's GA,
-# then a local CMA-ES polish) on the GA's budget of 1920 evaluations.
+# parameters, recovered by the product's default search (memetic: the GA and CMA-ES
+# polishes in brightness coordinates, 3 probes) on the GA's budget of 1920 evaluations.
 # The case matters: a histogram ignores where pixels are, so the objective has a long
-# curved near-degenerate valley (L_in, g, beta trade off) whose floor away from the
-# truth sits higher the fewer the cloud pixels. Measured (memetic, 1920 evals,
-# n_L = 32, CPU): 48x64 (967 px) 13-16 of 20 seeds; 72x96 (~2.2k px, this case)
-# 22 of 25 (seeds 16, 22, 23 miss: 0.0227, 0.0224, 0.091; most successes sit on the
-# valley floor at 0.01-0.02); over 100 seeds 72 of 100 (251 s CPU); with twice the
-# budget (3840) 34 of 40 (seeds 25-64; misses at 0.020-0.024, still crawling). The >= 95 %
-# target is NOT met and this test fails until it is. The GA alone: 0 of 8 at 48x64; CMA-ES with restarts ~60 %.
-# CI runs RECOVERY_SEEDS seeds (~55 s CPU here; 100 seeds ~4 min:
-# CLOUD_INVERSE_FULL_RECOVERY=1) and asserts the >= 95 % rate itself.
+# curved near-degenerate valley (L_in, g, beta trade off at fixed mean brightness) whose
+# floor away from the truth sits at O = 0.01-0.03 here (72x96, ~2.2k px, n_L = 32).
+# Measured (CPU, 2 shared cores, 1920 evals; CLOUD_INVERSE_FULL_RECOVERY=1 runs 100):
+#   before (box-coordinate polish): 22 of 25 seeds 0-24, 72 of 100;
+#   now: 25 of 25 seeds 0-24, 97 of 100 (misses: seeds 43, 45, 62 at 0.024, 0.027,
+#   0.022, on the valley floor; mean O 0.010; ~270 s for 100 seeds).
+# The GA alone: 0 of 8 at 48x64. CI runs RECOVERY_SEEDS seeds (~60-90 s here) and
+# asserts the >= 95 % rate on them.
 import os  # noqa: E402
 
 RECOVERY_BUDGET = 20 + 100 * 19
@@ -158,8 +183,6 @@ def recovery_obj():
     return make_objective(72, 96, 32, threads=1, backend="numpy")
 
 
-@pytest.mark.xfail(strict=False, reason="issue 5 target (>= 95 % of seeds at O <= 0.02) not reached yet: "
-                   "measured 22 of 25 (seeds 0-24) and 72 of 100 with the memetic search at this size")
 def test_synthetic_recovery_ci(recovery_obj):
     finals = np.array([_recover(recovery_obj, "memetic", s) for s in range(RECOVERY_SEEDS)])
     assert np.sum(finals <= 0.02) >= int(np.ceil(0.95 * RECOVERY_SEEDS)), np.round(finals, 4)

@@ -133,6 +133,8 @@ class TermTable:
     model.cloud_terms to float32 rounding (tested).
     """
 
+    MEAN_PIXELS = 4096
+
     def __init__(self, pre: Precomputed):
         self.pre = pre
         K = pre.orders.size
@@ -149,6 +151,10 @@ class TermTable:
         self.depth = pre.depth.astype(np.float32)
         self._row_mean = self.table.mean(1, dtype=np.float64) if self.table.size else np.zeros(0)
         self._amb_mean = self.ambient.mean(1, dtype=np.float64)
+        # single_mean's pixel subsample: a fixed stride, at most MEAN_PIXELS pixels
+        stride = -(-pre.n_pixels // self.MEAN_PIXELS)
+        self._single_sub = np.ascontiguousarray(self.single[:, ::stride])
+        self._cos_sub = np.ascontiguousarray(self.cos[::stride].astype(np.float32))
 
     def mean_terms(self, p5: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Pixel means of the two linear parts of the cloud's radiance: (A (N,), B (N,))
@@ -159,13 +165,20 @@ class TermTable:
         return p5[:, 3] * self.single_mean(p5) + self.multiple_mean(p5), self.ambient_mean(p5)
 
     def single_mean(self, p5: np.ndarray) -> np.ndarray:
-        """(N,) pixel mean of single scattering per unit L_in·β: mean_p single·phase(g)."""
+        """(N,) pixel mean of single scattering per unit L_in·β: mean_p single·phase(g)
+        (over every ⌈P / MEAN_PIXELS⌉-th pixel)."""
         p5 = np.atleast_2d(np.asarray(p5, np.float64))
         s0, ws = model._grid_weights(self.pre.sigma, p5[:, 2])
         s1 = np.minimum(s0 + 1, self.S - 1)
-        phase = model.hg_phase(self.cos[None, :], p5[:, 1:2])
-        w = ws[:, None]
-        return (((1 - w) * self.single[s0] + w * self.single[s1]) * phase).mean(1)
+        # this runs once per generation of the memetic search, next to the histogram
+        # kernel, so it has to be cheap: a fixed pixel subsample (exact up to
+        # MEAN_PIXELS pixels), hg_phase in float32 with d·√d for d^1.5
+        g = p5[:, 1:2].astype(np.float32)
+        d = np.maximum(1.0 + g * g - 2.0 * g * self._cos_sub[None, :], 1e-12)
+        phase = (1.0 - g * g) * np.float32(model.INV_4PI) / (d * np.sqrt(d))
+        a0 = np.einsum("np,np->n", self._single_sub[s0], phase, dtype=np.float64)
+        a1 = np.einsum("np,np->n", self._single_sub[s1], phase, dtype=np.float64)
+        return ((1 - ws) * a0 + ws * a1) / max(self._cos_sub.size, 1)
 
     def multiple_mean(self, p5: np.ndarray) -> np.ndarray:
         """(N,) pixel mean of the multiple orders and tail per unit L_in (β^k included)."""
@@ -284,15 +297,6 @@ class KappaObjective:
         """TermTable.mean_terms: pixel means of the sun-lit and ambient parts per unit
         L_in and L_amb, (N,) each; not an evaluation (no histogram, not counted)."""
         return self.terms.mean_terms(p5)
-
-    def multiple_mean(self, p5: np.ndarray) -> np.ndarray:
-        """TermTable.multiple_mean (N,): no pixel work, cheap for many rows."""
-        return self.terms.multiple_mean(p5)
-
-    def mean_parts(self, p5: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(single_mean, multiple_mean, ambient_mean) of TermTable, (N,) each."""
-        t = self.terms
-        return t.single_mean(p5), t.multiple_mean(p5), t.ambient_mean(p5)
 
     def close(self):
         if self._pool is not None:

@@ -23,7 +23,8 @@ from .terms import Precomputed
 @dataclass
 class EstimateSettings:
     ranges: Ranges = field(default_factory=Ranges)
-    # memetic (default: the paper's GA, then a local CMA-ES polish, on the GA's budget) |
+    # memetic (default: the paper's GA operators, then local CMA-ES polishes, both in
+    # brightness coordinates, on the GA's budget; search.memetic) |
     # ga (the paper's, stopping on ε_O / n_suc / n_max) | ga_sga | cmaes | gd | gd1 | random
     optimizer: str = "memetic"
     ga: GASettings = field(default_factory=GASettings)

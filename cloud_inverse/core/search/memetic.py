@@ -20,10 +20,14 @@ by those two brightnesses), where that thin sheet becomes two axes:
 
 ``space="box"`` polishes in the normalised box instead and ``ga_brightness=False``
 runs the GA on the box genome; ``n_starts`` > 1 splits the budget into independent
-(GA + polish) segments. Measured (experiment optimizers, procedural cloud 160×120,
-1920 evaluations; and the recovery test's analytic case, 72×96): see the report of
-issue 5 and tests/test_search.py. Same Problem (top-k, progress, cancel, budget) as
-every other optimiser; reproducible per seed.
+(GA + polish) segments. Measured on 1920 evaluations, final O (mean ± std over seeds):
+`experiment optimizers --width 160 --height 120` (procedural cloud, synthetic source),
+20 runs: 0.021 ± 0.025 with the box-coordinate GA and polish, 0.0058 ± 0.0059 now
+(GD 0.16); the recovery test's analytic case (72×96): O ≤ 0.02 in 72 → 97 of 100
+seeds. Dropped after measuring: a further split of the sun-lit brightness into single
+and multiple scattering means (4 of 25 seeds there), a smaller λ after the first run
+(worse on both), a longer GA phase (30–50 %). Same Problem (top-k, progress, cancel,
+budget) as every other optimiser; reproducible per seed.
 """
 from __future__ import annotations
 
@@ -138,83 +142,10 @@ class _BrightnessSpace:
         return None
 
 
-class _SplitSpace(_BrightnessSpace):
-    """Like _BrightnessSpace, with the sun-lit brightness split further into its single
-    and multiple scattering means, L_in·β·S(g, σ) and L_in·M(g, σ, β) (objective
-    .KappaObjective.mean_parts): y0 is the single-scattering brightness and y3 the
-    multiple-to-single ratio, read as the β that gives that ratio at the reference
-    (g, σ). Measured along the histogram's valley both means stay within ~3 %, so
-    what is left of the valley runs along g. y3 outside [0, 1] is penalised like u."""
-
-    N_BETA = 65
-
-    def __init__(self, seg, objective, u_ref, penalty: bool = True):
-        self.seg, self.penalty = seg, penalty
-        self.mean_parts, self.multiple_mean = objective.mean_parts, objective.multiple_mean
-        r = seg.root
-        self.lo, self.span = r.lo, np.maximum(r.hi - r.lo, 1e-300)
-        self.bg = np.linspace(r.lo[3], r.hi[3], self.N_BETA)
-        p = r.to_params(np.atleast_2d(u_ref))
-        S, _, B = self._parts(p)
-        self.ks = max(float(p[0, 3] * S[0]), 1e-30)          # β·S at the reference
-        self.b_ref = max(float(B[0]), 1e-30)
-        self.r_ref = self._ratio_curve(p, S)[0]
-
-    def _parts(self, p):
-        S, M, B = self.mean_parts(p)
-        return np.maximum(S, 1e-30), M, np.maximum(B, 1e-30)
-
-    def _ratio_curve(self, p, S):
-        """(N, N_BETA) multiple-to-single ratio M(β)/(β S) on the β grid for p's (g, σ)
-        and S (N,) their single means, made non-decreasing from the top (the tail term
-        is held constant below its lowest β node, which inflates the ratio at small β)."""
-        n = p.shape[0]
-        q = np.repeat(p, self.N_BETA, axis=0)
-        q[:, 3] = np.tile(self.bg, n)
-        M = self.multiple_mean(q).reshape(n, self.N_BETA)
-        r = M / (np.maximum(self.bg, 1e-6)[None] * S[:, None])
-        return np.minimum.accumulate(r[:, ::-1], axis=1)[:, ::-1]
-
-    def to_y(self, u):
-        u = np.atleast_2d(np.asarray(u, np.float64))
-        p = self.seg.root.to_params(u)
-        S, M, B = self._parts(p)
-        y = u.copy()
-        ls = p[:, 0] * p[:, 3] * S
-        y[:, 0] = (ls / self.ks - self.lo[0]) / self.span[0]
-        ratio = M / np.maximum(p[:, 3] * S, 1e-30)
-        y[:, 3] = (np.interp(ratio, self.r_ref, self.bg) - self.lo[3]) / self.span[3]
-        y[:, 4] = (p[:, 4] * B / self.b_ref - self.lo[4]) / self.span[4]
-        return y
-
-    def to_u(self, y):
-        y = np.atleast_2d(np.asarray(y, np.float64))
-        yc = np.clip(y, 0, 1)
-        p = self.seg.root.to_params(yc)            # g, σ (and placeholders) from y
-        S, _, B = self._parts(p)
-        target = np.interp(self.lo[3] + yc[:, 3] * self.span[3], self.bg, self.r_ref)
-        curves = self._ratio_curve(p, S)
-        beta = np.array([np.interp(t, c, self.bg) for t, c in zip(target, curves)])
-        beta = np.maximum(beta, 1e-6)
-        p[:, 3] = beta
-        p[:, 0] = (self.lo[0] + y[:, 0] * self.span[0]) * self.ks / (beta * S)
-        p[:, 4] = (self.lo[4] + y[:, 4] * self.span[4]) * self.b_ref / B
-        u = (p - self.lo) / self.span
-        u[:, 1:3] = y[:, 1:3]
-        self._y3_out = (y[:, 3] - yc[:, 3]) ** 2
-        return u
-
-    def evaluate(self, y, partial=True):
-        o, kap = super().evaluate(y, partial)
-        return (o + self._y3_out if self.penalty else o), kap
-
-
 def _space_factory(objective, space):
     """(segment, u_ref, penalty=True) → search coordinates, or None for the box."""
     if space == "brightness" and hasattr(objective, "mean_terms"):
         return lambda seg, u, penalty=True: _BrightnessSpace(seg, objective.mean_terms, u, penalty)
-    if space == "split" and hasattr(objective, "mean_parts"):
-        return lambda seg, u, penalty=True: _SplitSpace(seg, objective, u, penalty)
     return None
 
 
@@ -242,8 +173,8 @@ def _polish(seg, u0, rng, mean_terms, lam, sigma, sigma_min, shrink, o_stop, max
 def run(problem: Problem, seed: int = 0, settings: ga.GASettings | None = None, n_starts: int = 1,
         ga_fraction: float = 0.2, lam: int = 20, sigma: float = 0.3, sigma_min: float = 0.01,
         shrink: float = 0.5, o_stop: float = 0.0, space: str = "brightness", max_stall: int = 15,
-        ga_brightness: bool = True, y_scale=(0.2, 1.0, 0.5, 1.0, 0.2), n_probe: int = 3, probe: int = 250,
-        **kw) -> SearchResult:
+        ga_brightness: bool = True, y_scale=(0.2, 1.0, 0.5, 1.0, 0.2), n_probe: int = 3, probe: int = 240,
+        n_ga: int = 2, **kw) -> SearchResult:
     """settings/kw: the GA phase's GASettings (its ε_O is replaced by ``o_stop``);
     budget: the problem's, or the GA's n + (n−1)·n_max when the problem has none."""
     s = settings or ga.GASettings()
@@ -254,7 +185,8 @@ def run(problem: Problem, seed: int = 0, settings: ga.GASettings | None = None, 
         problem.budget = s.n_individuals + (s.n_individuals - 1) * s.n_max
     total = problem.remaining()
     share = max(total // max(int(n_starts), 1), s.n_individuals + lam)
-    n_gen = max(1, int((ga_fraction * share - s.n_individuals) // max(s.n_individuals - 1, 1)))
+    n_ga = max(1, int(n_ga))
+    n_gen = max(1, int((ga_fraction * share / n_ga - s.n_individuals) // max(s.n_individuals - 1, 1)))
     gs = ga.GASettings(**{**asdict(s), "n_max": min(s.n_max, n_gen), "eps_O": o_stop,
                           "force_n_max": False})
     rng = np.random.default_rng([seed, 1])
@@ -264,20 +196,34 @@ def run(problem: Problem, seed: int = 0, settings: ga.GASettings | None = None, 
             seg = _Segment(problem, share if start < n_starts - 1 else problem.remaining())
             try:
                 mean_terms = _space_factory(problem.objective, space)
-                gseg = seg if mean_terms is None or not ga_brightness else \
-                    mean_terms(seg, np.full(5, 0.5), penalty=False)
-                ga.run(gseg, seed=int(rng.integers(2 ** 31)), settings=gs)
+                # n_ga independent GA runs: each one's best is a probe start below
+                starts = []
+                for _ in range(n_ga):
+                    sub = _Segment(seg, s.n_individuals + (s.n_individuals - 1) * gs.n_max)
+                    gseg = sub if mean_terms is None or not ga_brightness else \
+                        mean_terms(sub, np.full(5, 0.5), penalty=False)
+                    ga.run(gseg, seed=int(rng.integers(2 ** 31)), settings=gs)
+                    if sub.best_u is not None:
+                        starts.append(sub.best_u)
                 history.append(problem.best_o)
                 polish = dict(lam=lam, sigma=sigma, sigma_min=sigma_min, shrink=shrink, o_stop=o_stop,
                               max_stall=max_stall, y_scale=y_scale, history=history)
                 m0 = seg.best_u
                 if n_probe > 1:
                     # short polishes of the GA's distinct best candidates; the best goes on
-                    probes = []
-                    for u0 in problem.top.u[:n_probe].copy():
-                        sub = _Segment(seg, probe)
+                    # (each at most an equal share with the final polish on small budgets)
+                    allowance = min(int(probe), seg.remaining() // (n_probe + 1))
+                    probes = [(seg.best_o, seg.best_u)]
+                    for u0 in problem.top.u.copy():       # then the distinct best of all
+                        if len(starts) >= n_probe:
+                            break
+                        if all(np.abs(u0 - x).max() > problem.top.tol for x in starts):
+                            starts.append(u0)
+                    for u0 in starts[:max(n_probe, 1)]:
+                        sub = _Segment(seg, allowance)
                         n_iter += _polish(sub, u0, rng, mean_terms, **polish)
-                        probes.append((sub.best_o, sub.best_u))
+                        if sub.best_u is not None:
+                            probes.append((sub.best_o, sub.best_u))
                     m0 = min(probes, key=lambda t: t[0])[1]
                 n_iter += _polish(seg, m0, rng, mean_terms, **polish)
             except BudgetExhausted:

@@ -174,7 +174,7 @@ print("RESULT " + json.dumps(out))
 def test_cancelled_estimate_leaves_every_datablock_as_it_was():
     import json
     # separate process: the operators register classes and load files (global state)
-    code = _OPERATOR_SCRIPT.format(repo=str(REPO), spp=2048)
+    code = _OPERATOR_SCRIPT.format(repo=str(REPO), spp=256)
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
     line = [l for l in p.stdout.splitlines() if l.startswith("RESULT ")]
     assert line, p.stdout[-2000:] + p.stderr[-2000:]

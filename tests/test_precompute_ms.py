@@ -139,12 +139,26 @@ def test_auto_sample_count_follows_the_backend():
         pre = precompute(sc, cfg, backend=be)
         want = AUTO_SPP["opencl-gpu" if getattr(be, "is_gpu", False) else name]
         assert auto_spp(be) == want and pre.meta["spp"] == want and pre.meta["spp_auto"]
-        assert pre.meta["paths_per_pixel"] == round(want / 25)          # ms_scale 5: 5×5 window
+        assert pre.meta["paths_per_pixel"] == round(want / pre.meta["ms_window"] ** 2)
         assert cfg.resolved(be).spp == want and cfg.resolved(be).to_dict() != cfg.to_dict()
         assert np.all(np.isfinite(pre.multiple.astype(float))) and pre.multiple.max() > 0
     assert AUTO_SPP["opencl"] > AUTO_SPP["numpy"]
     fixed = PrecomputeConfig(spp=64)
     assert fixed.resolved("numpy") is fixed
+
+
+def test_auto_ms_window_follows_the_cloud_size():
+    """ms_scale None: the MS filter window scales with the cloud's linear size in
+    pixels (its bias is set by the window relative to the cloud), odd, MS_WINDOW_REF
+    at the bench case's pixel count; and precompute records the window it used."""
+    from cloud_inverse.core.precompute import MS_REF_PIXELS, MS_WINDOW_REF, auto_ms_scale
+    assert auto_ms_scale(MS_REF_PIXELS) == MS_WINDOW_REF
+    ws = [auto_ms_scale(n) for n in (0, 50, 1380, 3460, MS_REF_PIXELS, 4 * MS_REF_PIXELS)]
+    assert all(w % 2 == 1 for w in ws) and ws == sorted(ws) and ws[0] == 1 and ws[-1] > MS_WINDOW_REF
+    sc = sphere_scene(width=6, height=6)
+    pre = precompute(sc, PrecomputeConfig(sigma_max=2.0, n_sigma=2, n_g=2, n_m=2, k_max=None, spp=9, seed=1))
+    assert pre.meta["ms_scale_auto"] and pre.meta["ms_window"] == auto_ms_scale(pre.n_pixels) == 1
+    assert pre.meta["config"]["ms_scale"] == 1 and pre.meta["order_windows"] == [1]
 
 
 # ---- sampling components: stratified per window, independent across windows ----------

@@ -215,11 +215,11 @@ def test_term_mean_vs_mitsuba_at_defaults(shipped, ref_key, our_key, tol):
     _check_mean(_stats(shipped, ref_key, our_key), tol)
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "MS filter blur at low resolution: the default windows (5, 7, 9 px for orders 2-4, 11 px "
-    "for the tail) are large against a ~50 px cloud at 96×72, so MS light spreads from the "
-    "interior to the silhouette (measured, spp 1600: pixels 4-8 px from the edge +16% total sun "
-    "light, +62% tail; interior -7%; z_rms 2.0) while the means stay within 1-2%"))
+# Shipped defaults per pixel. With the old fixed windows (5, 7, 9 px for orders 2-4, 11 px
+# for the tail) MS light spread from the interior to the silhouette of this ~50 px cloud
+# (spp 1600: pixels 4-8 px from the edge +16 % sun light, interior -7 %, z_rms 2.0). The
+# window now follows the cloud's size (precompute.auto_ms_scale: 3 px here): measured
+# 2026-12-15 01:15 UTC, mean -0.24 % ± 0.35 %, z_rms 0.96 against the stored 1024-spp reference.
 def test_composed_sun_light_per_pixel_at_defaults(shipped):
     _check_pixels(_stats(shipped, (1, 32), "sun"))
 

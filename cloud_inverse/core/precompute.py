@@ -66,23 +66,30 @@ albedo node, tail[b] = Σ_{n_m<k≤k_max} tail_beta[b]^k f^(k) (meta["k_max"]; A
 writes Cycles volume bounces = k_max − 1). Paper mode (``PrecomputeConfig.paper()``)
 stops at n_m with no tail.
 
-Multiple scattering is smooth across the image: with ``ms_scale`` = s > 1 (rounded
-up to an odd window w, so the filter is centred) each cloud pixel gets spp/w²
-paths and the MS arrays are filtered over w×w cloud pixels (normalised over the
-cloud mask) — the cost of a 1/w-resolution pass, the noise of spp paths, and no
+Multiple scattering is smooth across the image: with a filter window of w > 1 pixels
+(``ms_scale`` rounded up to odd, so the filter is centred) each cloud pixel gets
+spp/w² paths and the MS arrays are filtered over w×w cloud pixels (normalised over
+the cloud mask) — the cost of a 1/w-resolution pass, the noise of spp paths, and no
 holes at the silhouette. ``ms_filter='ratio'`` (default) filters MS relative to the
 ambient term ∫ρτ (``_filter_ms``): a plain box filter ('box') blurs the cloud's
 structure into MS and so into the histogram (CI cloud at 96×72, 8192 spp, filtered
 against unfiltered: O 0.17 / 0.29 at w = 3 / 5; ratio 0.08 / 0.15). Any filter still
-biases structure at low resolution: ms_scale = 1 (none) is the exact choice. The paths of the w×w pixels of any window take distinct
-(g, σ) sampling components (stratified by pixel position modulo w). Higher orders
-are smoother and noisier, so order k is filtered over w + ms_window_growth·(k−2)
-pixels and the tail over ``tail_window`` (defaults 5, 7, 9 and 11 at 320×240).
+moves light from the thick interior to the thin parts, by an amount set by the
+window's size RELATIVE TO THE CLOUD, so ``ms_scale`` None (default) picks the window
+from the cloud's pixel count: MS_WINDOW_REF pixels for a cloud of MS_REF_PIXELS
+pixels (the bench case), scaled with the cloud's linear size (``auto_ms_scale``):
+the bias and the cost (P·spp/w² paths) then stay about the same at any resolution.
+Measured against Cycles (2×1024 spp, bench cloud at 160×120, 3460 pixels, Cycles
+against itself O 0.057): windows 5/7/9 px for orders 2/3/4 and 11 for the tail
+(the old default) O 0.217; 3/5/5/5 0.096; 3 everywhere 0.069; none (1500 spp) 0.068.
+So every order and the tail share one window (``ms_window_growth`` 0, ``tail_window``
+None); both stay settable. The paths of the w×w pixels of any window take distinct
+(g, σ) sampling components (stratified by pixel position modulo w).
 """
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
@@ -94,7 +101,7 @@ from .backends.sun_lattice import SunLattice
 from .terms import Precomputed
 
 #: bump when the algorithm or its defaults change meaning (invalidates caches)
-CODE_VERSION = 8
+CODE_VERSION = 9
 
 #: effective multiple-scattering paths per pixel when ``spp`` is None ('auto'), by
 #: backend: what keeps the paper-sized case (194×122×194 procedural cloud, 320×240,
@@ -108,6 +115,11 @@ AUTO_SPP = {"numpy": 800, "opencl": 3000, "opencl-gpu": 12000}
 #: pixel's own guide (see ``_filter_ms``)
 MS_FILTERS = ("box", "ratio")
 
+#: the automatic MS filter window: MS_WINDOW_REF pixels for a cloud of MS_REF_PIXELS
+#: cloud pixels (the bench case, 194×122×194 at 320×240), scaled with sqrt(pixels)
+MS_WINDOW_REF = 5
+MS_REF_PIXELS = 13_800
+
 DEFAULT_TAIL_BETA = (0.0, 0.3, 0.45, 0.55, 0.65, 0.73, 0.8, 0.86, 0.91, 0.95, 0.98, 1.0)
 
 
@@ -120,8 +132,9 @@ class PrecomputeConfig:
     params.Ranges().g. step / ms_step in BU (None → 0.5 / 1 voxel): the primary
     march's and the walk's (whose first segment, on the view ray, takes ``step``). spp is the
     effective number of multiple-scattering paths per pixel in the order-2 filter
-    window (ms_scale); higher orders and the tail average wider windows
-    (ms_window_growth, tail_window; None = ms_scale); None = 'auto', the backend's
+    window (ms_scale; None: ``auto_ms_scale`` of the cloud's pixel count); higher
+    orders and the tail may average wider windows (ms_window_growth, tail_window;
+    None = the same window); spp None = 'auto', the backend's
     count (``AUTO_SPP``: more paths where the walk is faster), recorded in
     meta["spp"]. sun_mis: 0 plain walk, 1 sun-lobe MIS at the last vertex, 2 at
     the last two (module docstring). k_max None or == n_m → paper mode (no tail).
@@ -136,11 +149,11 @@ class PrecomputeConfig:
     k_max: int | None = 32
     tail_beta: tuple = DEFAULT_TAIL_BETA
     spp: int | None = None
-    ms_scale: int = 5
+    ms_scale: int | None = None
     ms_filter: str = "ratio"
     sun_mis: int = 2
-    ms_window_growth: int = 2
-    tail_window: int | None = 11
+    ms_window_growth: int = 0
+    tail_window: int | None = None
     step: float | None = None
     ms_step: float | None = None
     seed: int = 0
@@ -172,7 +185,8 @@ class PrecomputeConfig:
             raise CloudInverseError(f"n_m must be ≥ 1, got {self.n_m}")
         if self.k_max is not None and self.k_max < self.n_m:
             raise CloudInverseError(f"k_max ({self.k_max}) must be ≥ n_m ({self.n_m})")
-        if (self.spp is not None and self.spp < 1) or self.ms_scale < 1 or self.ms_window_growth < 0:
+        if (self.spp is not None and self.spp < 1) or (self.ms_scale is not None and self.ms_scale < 1) \
+                or self.ms_window_growth < 0:
             raise CloudInverseError("spp and ms_scale must be ≥ 1, ms_window_growth ≥ 0")
         if not (self.sigma_spacing >= 1.0):
             raise CloudInverseError(f"sigma_spacing must be ≥ 1 (1 = uniform), got {self.sigma_spacing}")
@@ -391,6 +405,12 @@ def tail_window(cfg: PrecomputeConfig) -> int:
     return max(base, ms_window(cfg.tail_window))
 
 
+def auto_ms_scale(n_pixels: int) -> int:
+    """MS filter window (pixels, odd) for a cloud of ``n_pixels`` cloud pixels:
+    MS_WINDOW_REF at MS_REF_PIXELS, proportional to the cloud's linear size."""
+    return ms_window(max(1, int(round(MS_WINDOW_REF * np.sqrt(max(int(n_pixels), 0) / MS_REF_PIXELS)))))
+
+
 def ms_window(ms_scale: int) -> int:
     """Width (pixels) of the centred MS filter window: ms_scale rounded up to odd."""
     return int(ms_scale) | 1
@@ -570,6 +590,9 @@ def precompute(scene: Scene, config: PrecomputeConfig | None = None, backend="au
     # ---- multiple scattering
     t = time.perf_counter()
     K, G = orders.size, g.size
+    config_ms_auto = cfg.ms_scale is None
+    if config_ms_auto:                          # the window follows the cloud's size
+        cfg = replace(cfg, ms_scale=auto_ms_scale(P))
     win = ms_window(cfg.ms_scale)
     spp = int(cfg.spp) if cfg.spp is not None else auto_spp(be)
     n_paths = max(1, int(round(spp / win ** 2)))
@@ -628,6 +651,7 @@ def precompute(scene: Scene, config: PrecomputeConfig | None = None, backend="au
         tail_beta=tail_beta,
         meta={"backend": getattr(be, "name", str(be)), "k_max": k_max, "code_version": CODE_VERSION,
               "config": cfg.to_dict(), "spp": spp, "spp_auto": cfg.spp is None,
+              "ms_scale_auto": config_ms_auto,
               "paths_per_pixel": n_paths, "effective_spp": n_paths * win ** 2,
               "ms_window": win, "order_windows": order_windows(cfg, orders),
               "tail_window": tail_window(cfg),

@@ -155,16 +155,16 @@ def test_memetic_variants_spend_the_budget(obj, kw):
 
 
 # -- synthetic recovery (paper Fig. 5): a source composed by the model from known
-# parameters, recovered by the product's default search (memetic: the GA and CMA-ES
-# polishes in brightness coordinates, 3 probes) on the GA's budget of 1920 evaluations.
+# parameters, recovered by the product's default search (memetic: two GA runs and
+# CMA-ES polishes in brightness coordinates) on the GA's budget of 1920 evaluations.
 # The case matters: a histogram ignores where pixels are, so the objective has a long
 # curved near-degenerate valley (L_in, g, beta trade off at fixed mean brightness) whose
 # floor away from the truth sits at O = 0.01-0.03 here (72x96, ~2.2k px, n_L = 32).
 # Measured (CPU, 2 shared cores, 1920 evals; CLOUD_INVERSE_FULL_RECOVERY=1 runs 100):
 #   before (box-coordinate polish): 22 of 25 seeds 0-24, 72 of 100;
-#   now: 25 of 25 seeds 0-24, 97 of 100 (misses: seeds 43, 45, 62 at 0.024, 0.027,
-#   0.022, on the valley floor; mean O 0.010; ~270 s for 100 seeds).
-# The GA alone: 0 of 8 at 48x64. CI runs RECOVERY_SEEDS seeds (~60-90 s here) and
+#   now: 25 of 25 seeds 0-24, 99 of 100 (the miss: seed 78 at 0.0209, on the valley
+#   floor); mean O 0.006; ~150 s for 100 seeds.
+# The GA alone: 0 of 8 at 48x64. CI runs RECOVERY_SEEDS seeds (~40-60 s here) and
 # asserts the >= 95 % rate on them.
 import os  # noqa: E402
 

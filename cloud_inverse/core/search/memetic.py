@@ -9,10 +9,12 @@ runs from 2.4 to 10, g from 0.57 to 0.79 and β from 0.95 to 0.58. So both phase
 search in brightness coordinates (:class:`_BrightnessSpace`: L_in and L_amb replaced
 by those two brightnesses), where that thin sheet becomes two axes:
 
-1. the GA (``ga.run``: same genome, operators, κ_a search; its genes read as
-   brightness coordinates about the box centre) for ``ga_fraction`` of the budget;
-2. ``n_probe`` short polishes (``probe`` evaluations each) from the distinct best
-   candidates so far (top-k): against the GA's pick landing in a wrong basin;
+1. ``n_ga`` independent runs of the GA (``ga.run``: same genome, operators, κ_a
+   search; its genes read as brightness coordinates about the box centre), together
+   ``ga_fraction`` of the budget;
+2. ``n_probe`` short polishes (``probe`` evaluations each) from the GA runs' bests
+   (then the distinct best so far): one GA's top candidates can all sit in one wrong
+   basin or clipped corner (measured: 1 run in 100 ended at O = 0.30 with one GA);
 3. local CMA-ES (``cmaes._one_run``, λ = ``lam``, step ``sigma``, initial axes
    ``y_scale``: the brightness axes are about 5× sharper) from the best probe,
    restarted from the best with the step shrunk by ``shrink`` down to ``sigma_min``,
@@ -21,12 +23,13 @@ by those two brightnesses), where that thin sheet becomes two axes:
 ``space="box"`` polishes in the normalised box instead and ``ga_brightness=False``
 runs the GA on the box genome; ``n_starts`` > 1 splits the budget into independent
 (GA + polish) segments. Measured on 1920 evaluations, final O (mean ± std over seeds):
-`experiment optimizers --width 160 --height 120` (procedural cloud, synthetic source),
-20 runs: 0.021 ± 0.025 with the box-coordinate GA and polish, 0.0058 ± 0.0059 now
-(GD 0.16); the recovery test's analytic case (72×96): O ≤ 0.02 in 72 → 97 of 100
-seeds. Dropped after measuring: a further split of the sun-lit brightness into single
-and multiple scattering means (4 of 25 seeds there), a smaller λ after the first run
-(worse on both), a longer GA phase (30–50 %). Same Problem (top-k, progress, cancel,
+`experiment optimizers --width 160 --height 120` (procedural cloud, synthetic source):
+box-coordinate GA + polish 0.021 ± 0.025 (20 runs), now 0.0015 ± 0.0007 (20 runs),
+0.0019 ± 0.0016 (100 runs); GD 0.11–0.16 on the same source; the recovery test's
+analytic case (72×96): O ≤ 0.02 in 72 → 99 of 100 seeds. Dropped after measuring: a
+further split of the sun-lit brightness into single and multiple scattering means (4
+of 25 seeds there), a smaller λ after the first run, a longer GA phase (30–50 %), 3
+probes (94 of 100 on the analytic case). Same Problem (top-k, progress, cancel,
 budget) as every other optimiser; reproducible per seed.
 """
 from __future__ import annotations
@@ -173,7 +176,7 @@ def _polish(seg, u0, rng, mean_terms, lam, sigma, sigma_min, shrink, o_stop, max
 def run(problem: Problem, seed: int = 0, settings: ga.GASettings | None = None, n_starts: int = 1,
         ga_fraction: float = 0.2, lam: int = 20, sigma: float = 0.3, sigma_min: float = 0.01,
         shrink: float = 0.5, o_stop: float = 0.0, space: str = "brightness", max_stall: int = 15,
-        ga_brightness: bool = True, y_scale=(0.2, 1.0, 0.5, 1.0, 0.2), n_probe: int = 3, probe: int = 240,
+        ga_brightness: bool = True, y_scale=(0.2, 1.0, 0.5, 1.0, 0.2), n_probe: int = 2, probe: int = 240,
         n_ga: int = 2, **kw) -> SearchResult:
     """settings/kw: the GA phase's GASettings (its ε_O is replaced by ``o_stop``);
     budget: the problem's, or the GA's n + (n−1)·n_max when the problem has none."""

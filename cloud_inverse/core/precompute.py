@@ -82,6 +82,9 @@ the bias and the cost (P·spp/w² paths) then stay about the same at any resolut
 Measured against Cycles (2×1024 spp, bench cloud at 160×120, 3460 pixels, Cycles
 against itself O 0.057): windows 5/7/9 px for orders 2/3/4 and 11 for the tail
 (the old default) O 0.217; 3/5/5/5 0.096; 3 everywhere 0.069; none (1500 spp) 0.068.
+On the bench case itself (320×240, 13,797 pixels, Cycles against itself O 0.022):
+old windows O 0.125, 5 px everywhere 0.088, 3 px everywhere 0.052 (3000 spp), hence
+MS_WINDOW_REF = 3 — 2.8× the paths of a 5 px window for the same spp.
 So every order and the tail share one window (``ms_window_growth`` 0, ``tail_window``
 None); both stay settable. The paths of the w×w pixels of any window take distinct
 (g, σ) sampling components (stratified by pixel position modulo w).
@@ -101,15 +104,14 @@ from .backends.sun_lattice import SunLattice
 from .terms import Precomputed
 
 #: bump when the algorithm or its defaults change meaning (invalidates caches)
-CODE_VERSION = 9
+CODE_VERSION = 10
 
 #: effective multiple-scattering paths per pixel when ``spp`` is None ('auto'), by
 #: backend: what keeps the paper-sized case (194×122×194 procedural cloud, 320×240,
-#: 11×11 nodes, k_max 32, sun_mis 2) within 60 s of CPU time, so within 60 s on a
-#: 2-core machine even when the OpenCL pool gets only one core (measured: numpy
-#: single-threaded, OpenCL on pocl ~20 CPU-s per 1000 spp); the GPU count is a
-#: guess scaled from the CPU one, not measured here.
-AUTO_SPP = {"numpy": 800, "opencl": 3000, "opencl-gpu": 12000}
+#: 11×11 nodes, k_max 32, sun_mis 2, the 3 px MS window) within 60 s on a 2-core
+#: machine (numpy single-threaded); the GPU count is a guess scaled from the CPU
+#: one, not measured here.
+AUTO_SPP = {"numpy": 500, "opencl": 3000, "opencl-gpu": 12000}
 
 #: 'box': mean of MS over the window; 'ratio': the window's MS/guide ratio times the
 #: pixel's own guide (see ``_filter_ms``)
@@ -117,7 +119,7 @@ MS_FILTERS = ("box", "ratio")
 
 #: the automatic MS filter window: MS_WINDOW_REF pixels for a cloud of MS_REF_PIXELS
 #: cloud pixels (the bench case, 194×122×194 at 320×240), scaled with sqrt(pixels)
-MS_WINDOW_REF = 5
+MS_WINDOW_REF = 3
 MS_REF_PIXELS = 13_800
 
 DEFAULT_TAIL_BETA = (0.0, 0.3, 0.45, 0.55, 0.65, 0.73, 0.8, 0.86, 0.91, 0.95, 0.98, 1.0)

@@ -39,9 +39,32 @@ except Exception as e:
 untouched = sc.world is None and len(nt.nodes) == 3 - (bpy.app.version < (5, 0, 0) and 0)
 w = apply.apply_candidate(sc, vol_ob, sun_ob, p, 8, np.full((6, 8, 3), 0.3, np.float32))
 n_nodes = len(nt.nodes)
-w2 = apply.apply_candidate(sc, vol_ob, sun_ob, Params(L_in=1.0, kappa_a=(0.1, 0.2, 0.3)), 4, None)
-p2 = apply.read_applied(vol_ob, sun_ob)
+wt = sc.world.node_tree
+wout = next(n for n in wt.nodes if n.bl_idname == "ShaderNodeOutputWorld")
+vol0 = wout.inputs["Volume"].is_linked
+# a user volume node in the World: kept
+uv = wt.nodes.new("ShaderNodeVolumePrincipled"); uv.name = "My Fog"
+w2 = apply.apply_candidate(sc, vol_ob, sun_ob, Params(L_in=1.0, kappa_a=(0.1, 0.2, 0.3)), 4,
+                           np.full((6, 8, 3), 0.3, np.float32))
+p2 = apply.read_applied(vol_ob, sun_ob, sc)
+W = {n.get("cloud_inverse"): n for n in wt.nodes if n.get("cloud_inverse")}
+cam = wout.inputs["Volume"].links[0].from_node if wout.inputs["Volume"].is_linked else None
+atmo = {"linked": cam is not None and cam.get("cloud_inverse") == "Atmosphere Camera Only",
+        "fac": cam.inputs["Fac"].links[0].from_socket.name if cam else None,
+        "slot1_empty": cam is not None and not cam.inputs[1].is_linked,
+        "kappa": [W["Kappa"].inputs[i].default_value for i in "XYZ"],
+        "absorb_from": W["Atmosphere Absorption"].inputs["Color"].links[0].from_node.get("cloud_inverse"),
+        "absorb_density": W["Atmosphere Absorption"].inputs["Density"].default_value,
+        "emit_sky": W["Atmosphere Emission Color"].inputs[0].links[0].from_node.get("cloud_inverse"),
+        "emit_kappa": W["Atmosphere Emission Color"].inputs[1].links[0].from_node.get("cloud_inverse"),
+        "one": list(W["Atmosphere Absorption Color"].inputs[0].default_value)}
+n_world = len(wt.nodes)
+apply.apply_candidate(sc, vol_ob, sun_ob, Params(L_in=1.0, kappa_a=(0.1, 0.2, 0.3)), 4, None)
+atmo["no_sky_pure_absorption"] = not W["Atmosphere Emission Color"].inputs[0].is_linked
+atmo["same_world_nodes"] = len(wt.nodes) == n_world
 apply.apply_candidate(sc, vol_ob, sun_ob, p, 8, np.full((6, 8, 3), 0.3, np.float32))
+atmo["unlinked_at_zero"] = not wout.inputs["Volume"].is_linked
+atmo["user_fog_kept"] = "My Fog" in wt.nodes
 pv = next(n for n in nt.nodes if n.get("cloud_inverse") == "Principled Volume")
 inp = {s.identifier: s for s in pv.inputs}
 out_node = next(n for n in nt.nodes if n.bl_idname == "ShaderNodeOutputMaterial")
@@ -68,7 +91,7 @@ emit({
     "world_output": wt.nodes[[n.bl_idname for n in wt.nodes].index("ShaderNodeOutputWorld")].inputs["Surface"].links[0].from_node == bg,
     "bounces": [sc.cycles.volume_bounces, sc.cycles.max_bounces], "engine": sc.render.engine,
     "view": [sc.view_settings.view_transform, sc.view_settings.look, sc.view_settings.exposure, sc.view_settings.gamma],
-    "warnings": [w, w2], "reapplied": p2,
+    "warnings": [w, w2], "reapplied": p2, "vol0": vol0, "atmo": atmo,
 })
 """
 
@@ -92,8 +115,18 @@ def test_principled_volume_mapping():
     assert r["world_is_camera_only"] and r["world_output"]
     assert r["bounces"][0] == 7 and r["bounces"][1] >= 7 and r["engine"] == "CYCLES"
     assert r["view"] == ["Standard", "None", 0.0, 1.0]
-    assert r["warnings"][0] == [] and "not rendered" in r["warnings"][1][0]
+    assert r["warnings"][0] == [] and "World Volume" in r["warnings"][1][0]
     assert r["reapplied"]["L_in"] == pytest.approx(1.0) and r["reapplied"]["sigma_t"] == pytest.approx(1.0)
+    # κ_a: no world volume for κ_a = 0; a camera-ray-only one otherwise, absorption 1 − κ
+    # and emission κ·sky from one κ node; unlinked again by a κ_a = 0 Apply
+    a = r["atmo"]
+    assert not r["vol0"] and a["unlinked_at_zero"] and a["user_fog_kept"]
+    assert a["linked"] and a["fac"] == "Is Camera Ray" and a["slot1_empty"]
+    assert a["kappa"] == pytest.approx([0.1, 0.2, 0.3]) and r["reapplied"]["kappa_a"] == pytest.approx([0.1, 0.2, 0.3])
+    assert a["absorb_from"] == "Atmosphere Absorption Color" and a["one"] == [1.0, 1.0, 1.0]
+    assert a["absorb_density"] == 1.0
+    assert a["emit_sky"] == "Sky" and a["emit_kappa"] == "Kappa"
+    assert a["no_sky_pure_absorption"] and a["same_world_nodes"]
 
 
 RENDER_VS_MODEL = """
@@ -112,7 +145,7 @@ cfg = pc.PrecomputeConfig(n_sigma=3, sigma_max=3.0, sigma_spacing=1.0, n_g=3, g_
 pre = pc.precompute(sc_core, cfg, backend="auto")
 yy, xx = np.mgrid[0:H, 0:W]
 sky = np.stack([0.15 + 0.1 * xx / W, 0.25 + 0.05 * yy / H, 0.6 + 0 * xx], -1).astype(np.float32)
-p = Params(L_in=4.0, g=0.4, sigma_t=1.5, beta=0.9, L_amb=0.05, c_in=(1.0, 0.9, 0.8))
+p = Params(L_in=4.0, g=0.4, sigma_t=1.5, beta=0.9, L_amb=0.05, c_in=(1.0, 0.9, 0.8), kappa_a={kappa})
 pred = model.compose_image(pre, p, sky)
 obs = scene_io.build_scene(sc_core, TMP, density=None)
 apply.apply_candidate(bpy.context.scene, obs["volume"], obs["sun"], p, pre.k_max, sky)
@@ -128,8 +161,15 @@ O_raw, rmse_raw = stats(cyc, pred)
 # a 3×3 box blur of BOTH images takes out most Monte Carlo noise (Cycles' and the
 # precompute's); a wrong mapping (a missing order, a factor, a colour) survives it
 O_blur, rmse_blur = stats(cv2.blur(cyc, (3, 3)), cv2.blur(pred, (3, 3)))
+# clear sky 3 px away from the silhouette (the pixel filter): L_sky, κ_a or not
+far = cv2.erode((~m).astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+att = np.exp(-np.asarray(p.kappa_a)[None] * pre.t_c[:, None])
 emit({{"O_raw": O_raw, "rmse_raw": rmse_raw, "O_blur": O_blur, "rmse_blur": rmse_blur,
       "ratio": float(cyc[m].mean() / pred[m].mean()), "pixels": int(m.sum()), "render_s": wall,
+      "ratio_rgb": (cyc[m].mean(0) / pred[m].mean(0)).tolist(),
+      "sky_err": float(np.abs(cyc[far] - sky[far]).max()), "atten": [float(att.min()), float(att.max())],
+      "world_volume": next(n for n in bpy.context.scene.world.node_tree.nodes
+                           if n.bl_idname == "ShaderNodeOutputWorld").inputs["Volume"].is_linked,
       "bounces": bpy.context.scene.cycles.volume_bounces, "k_max": pre.k_max}})
 """
 
@@ -161,7 +201,7 @@ emit({{"O_raw": O_raw, "rmse_raw": rmse_raw, "O_blur": O_blur, "rmse_blur": rmse
 #: The limits below leave ~15 % over the worst of those 24; what they catch (model against
 #: itself, both blurred, measured with version 6): order 4 dropped O 0.42, c_in white instead
 #: of (1, .9, .8) O 0.33, L_in +5 % O 0.18; L_in +2 % fails the mean-ratio bound.
-CI_CASE = dict(W=96, H=72, spp=128, k_max=4, pspp=1024, ms=1)
+CI_CASE = dict(W=96, H=72, spp=128, k_max=4, pspp=1024, ms=1, kappa=(0.0, 0.0, 0.0))
 CI_O_LIMIT = 0.11
 
 
@@ -171,9 +211,97 @@ def test_cycles_reproduces_model():
     r = run_bpy(RENDER_VS_MODEL.format(**CI_CASE))
     print(r)
     assert r["bounces"] == r["k_max"] - 1
+    assert not r["world_volume"], "κ_a = 0 must leave no world volume (it slows Cycles down)"
+    assert r["sky_err"] <= 1e-4, r
     assert 0.985 <= r["ratio"] <= 1.015, r
     assert r["rmse_blur"] <= 0.025, r
     assert r["O_blur"] <= CI_O_LIMIT, r
+
+
+ATMOSPHERE = """
+SPP = 16
+from cloud_inverse.blender import apply, render
+sc = bpy.context.scene
+cam = bpy.data.objects.new("Cam", bpy.data.cameras.new("Cam")); sc.collection.objects.link(cam); sc.camera = cam
+cam.data.type = "ORTHO"; cam.data.ortho_scale = 4.0; cam.data.clip_start = 1e-3; cam.data.clip_end = 100.0
+# an emissive quad 20 BU in front of the camera (which looks down −Z), over the left half
+me = bpy.data.meshes.new("Q"); me.from_pydata([(-3, -3, -20), (0, -3, -20), (0, 3, -20), (-3, 3, -20)], [], [(0, 1, 2, 3)])
+q = bpy.data.objects.new("Q", me); sc.collection.objects.link(q)
+m = bpy.data.materials.new("E")
+if bpy.app.version < (5, 0, 0):
+    m.use_nodes = True
+nt = m.node_tree
+for n in list(nt.nodes):
+    if n.bl_idname != "ShaderNodeOutputMaterial": nt.nodes.remove(n)
+e = nt.nodes.new("ShaderNodeEmission"); e.inputs["Color"].default_value = (0.9, 0.5, 0.2, 1); e.inputs["Strength"].default_value = 1.0
+nt.links.new(e.outputs[0], next(n for n in nt.nodes if n.bl_idname == "ShaderNodeOutputMaterial").inputs["Surface"])
+me.materials.append(m)
+W, H = 32, 24
+yy, xx = np.mgrid[0:H, 0:W]
+sky = np.stack([0.1 + 0.3 * xx / W, 0.2 + 0.2 * yy / H, 0.6 + 0 * xx], -1).astype(np.float32)
+kappa = (0.015, 0.025, 0.035)
+apply.write_world(sc, apply.sky_image_from_array(sky), kappa)
+sc.render.resolution_x, sc.render.resolution_y = W, H
+img, wall = render.render(samples=SPP, filter_size=0.01, seed=1)
+a = np.exp(-np.asarray(kappa) * (20.0 - 1e-3))
+want_q = np.array([0.9, 0.5, 0.2]) * a + (1 - a) * sky
+got = img[..., :3]
+left, right = slice(2, W // 2 - 2), slice(W // 2 + 2, W - 2)
+emit({"quad_err": float(np.abs(got[2:-2, left] - want_q[2:-2, left]).max()),
+      "quad_rel_mean": (got[2:-2, left].mean((0, 1)) / want_q[2:-2, left].mean((0, 1))).tolist(),
+      "sky_err": float(np.abs(got[2:-2, right] - sky[2:-2, right]).max()), "render_s": wall,
+      "a": a.tolist(), "version": list(bpy.app.version)})
+"""
+
+
+@pytest.mark.blender
+def test_world_volume_is_eq3():
+    """The κ_a World Volume alone, no cloud, no OpenVDB (so 4.2 runs it too): an emissive
+    quad 20 BU in front of an orthographic camera must render E e^{-κ t} + (1 − e^{-κ t}) L_sky
+    and the open sky L_sky. Measured 2026-12-15 01:41 UTC, 16 spp: Cycles 5.3 (null
+    scattering: noisy, unbiased) per-channel mean 0.9985 / 0.9998 / 1.0002, max pixel error
+    0.056; Cycles 4.2 (ray marching, analytic per step) mean 1.000000, max error 1e-4; the sky
+    2.5e-4 on both (texture filtering)."""
+    r = run_bpy(ATMOSPHERE)
+    print(r)
+    assert r["a"][2] < 0.55 < 0.7 < r["a"][0], r
+    assert r["quad_rel_mean"] == pytest.approx([1.0, 1.0, 1.0], abs=0.01), r
+    assert r["sky_err"] <= 1e-3, r
+
+
+#: κ_a rendered (eq. 3) by the camera-ray World Volume Apply writes. κ_a = (0.015, 0.025,
+#: 0.035) /BU gives e^{-κ t_c} 0.45-0.79 on the cloud (t_c 16-23 BU). Cycles 5.3, 96×72,
+#: orders 1..4, model 1024 spp, measured 2026-12-15 01:20-01:30 UTC (loaded 2 cores):
+#:   Cycles 128 spp  O 0.202 / 0.149, RMSE 4.6 % / 2.5 %, mean 1.011 (R 0.998, G 1.006,
+#:   B 1.021), clear sky = L_sky to 5e-6; render 215-292 s against 10.7 s for κ = 0.
+#:   Single scattering alone (orders 1..1, 128 spp): mean 1.023 (R 1.012, G 1.020, B 1.028),
+#:   O_blur 0.283, RMSE_blur 2.9 %.
+#: The residual is the wiring, not noise: the world volume also acts INSIDE the cloud on the
+#: camera ray (extra absorption κ·s of light scattered at depth s, extra sky emission κ·L_sky
+#: while the cloud is still thin), where the model (eq. 3) stops at the cloud front t_c. It
+#: grows with κ, so with the channel: blue (largest κ) is brightest. The render is slow
+#: because a texture-driven world volume is heterogeneous: Cycles then estimates its
+#: majorant by shader evaluations on every volume segment of every ray (a constant-emission
+#: world volume, homogeneous, costs nothing: 7.0 s against 6.9 s at 16 spp).
+#: CI: 32 spp, measured 01:42 UTC: O 0.332 / 0.189, RMSE 8.7 % / 3.5 %, mean 1.015 (R 1.003,
+#: G 1.010, B 1.023), sky 1.7e-5, render 61 s (the ~60 s budget is the render itself).
+#: Bounds: mean ratio within [0.99, 1.03] (κ_a itself moves it by 21 %: the κ = 0 model gives
+#: 1.214, so a κ off by ~15 % or a missing term fails), channel spread ≤ 0.035, blurred RMSE
+#: ≤ 4.5 % (noise at 32 spp is most of the 3.5 %). No O bound: at 32 spp it is noise.
+KAPPA_CASE = dict(W=96, H=72, spp=32, k_max=4, pspp=1024, ms=1, kappa=(0.015, 0.025, 0.035))
+
+
+@pytest.mark.blender
+@needs_openvdb
+def test_cycles_renders_kappa_a():
+    r = run_bpy(RENDER_VS_MODEL.format(**KAPPA_CASE))
+    print(r)
+    assert r["world_volume"]
+    assert 0.45 <= r["atten"][0] and r["atten"][1] <= 0.8, r   # κ_a matters on this cloud
+    assert r["sky_err"] <= 1e-4, r                              # clear sky stays L_sky
+    assert 0.99 <= r["ratio"] <= 1.03, r
+    assert max(r["ratio_rgb"]) - min(r["ratio_rgb"]) <= 0.035, r
+    assert r["rmse_blur"] <= 0.045, r
 
 
 #: The SPEC target at a larger size: 8590 cloud pixels, orders 1..8, Cycles 256 spp, model
@@ -187,7 +315,7 @@ def test_cycles_reproduces_model():
 @pytest.mark.skipif(not os.environ.get("CLOUD_INVERSE_FULL_CHECK"),
                     reason="several minutes on 2 cores: set CLOUD_INVERSE_FULL_CHECK=1")
 def test_cycles_reproduces_model_full():
-    r = run_bpy(RENDER_VS_MODEL.format(W=240, H=180, spp=256, k_max=8, pspp=2048, ms=1), timeout=3000)
+    r = run_bpy(RENDER_VS_MODEL.format(W=240, H=180, spp=256, k_max=8, pspp=2048, ms=1, kappa=(0.0, 0.0, 0.0)), timeout=3000)
     print(r)
     assert r["rmse_raw"] <= 0.05, r
     assert r["O_blur"] <= 0.05, r

@@ -16,7 +16,7 @@ vol_ob = bpy.data.objects.new("Cloud", bpy.data.volumes.new("Cloud")); sc.collec
 sun_ob = bpy.data.objects.new("Sun", bpy.data.lights.new("Sun", "SUN")); sc.collection.objects.link(sun_ob)
 obs = {"volume": vol_ob, "sun": sun_ob}
 s = bpy.context.scene.cloud_inverse
-day = dict(L_in=6.0, g=0.7, sigma_t=2.0, beta=0.95, L_amb=0.05, c_in=(1.0, 0.98, 0.95), kappa_a=(0, 0, 0))
+day = dict(L_in=6.0, g=0.7, sigma_t=2.0, beta=0.95, L_amb=0.05, c_in=(1.0, 0.98, 0.95), kappa_a=(0.02, 0.03, 0.04))
 sunset = dict(L_in=2.5, g=0.4, sigma_t=3.0, beta=0.8, L_amb=0.2, c_in=(1.0, 0.55, 0.3), kappa_a=(0, 0, 0))
 for i, p in enumerate((day, sunset)):
     c = s.candidates.add(); c.rank = i + 1; c.k_max = 4
@@ -26,11 +26,17 @@ r1 = bpy.ops.cloud_inverse.keyframe_candidate(index=0, frame=1)
 r2 = bpy.ops.cloud_inverse.keyframe_candidate(index=1, frame=250)
 vol, sun = obs["volume"], obs["sun"]
 out = {"ops": [sorted(r1), sorted(r2)],
-       "at": {f: keyframes.evaluate_params(vol, sun, f) for f in (1, 60, 125.5, 200, 250)}}
+       "at": {f: keyframes.evaluate_params(vol, sun, f, sc) for f in (1, 60, 125.5, 200, 250)}}
+wo = next(n for n in sc.world.node_tree.nodes if n.bl_idname == "ShaderNodeOutputWorld")
+# the sunset set has κ_a = 0, keyed after a κ_a > 0 set: the atmosphere stays linked
+out["volume_linked"] = wo.inputs["Volume"].is_linked
+# and a later κ_a = 0 Apply keeps it (κ is animated)
+bpy.ops.cloud_inverse.apply_candidate(index=1)
+out["volume_linked_after_apply"] = wo.inputs["Volume"].is_linked
 # what the scene holds at a frame (not only the F-curves): frame_set drives the sockets
 bpy.context.scene.frame_set(125)
 from cloud_inverse.blender import apply
-out["scene_125"] = apply.read_applied(vol, sun)
+out["scene_125"] = apply.read_applied(vol, sun, bpy.context.scene)
 emit(out)
 """
 
@@ -61,3 +67,9 @@ def test_two_keyframed_sets_interpolate():
     # green of c_in (Emission Color and sun colour) fades 0.98 → 0.55
     assert 0.55 < at["125.5"]["c_in"][1] < 0.98
     assert out["scene_125"]["sigma_t"] == pytest.approx(at["125.5"]["sigma_t"], abs=0.05)
+    # κ_a (World "Kappa" node, one value for absorption and sky emission) interpolates too
+    assert at["1"]["kappa_a"] == pytest.approx([0.02, 0.03, 0.04], abs=1e-6)
+    assert at["250"]["kappa_a"] == pytest.approx([0.0, 0.0, 0.0], abs=1e-6)
+    assert at["125.5"]["kappa_a"] == pytest.approx([0.01, 0.015, 0.02], rel=1e-3)
+    assert out["scene_125"]["kappa_a"][2] == pytest.approx(at["125.5"]["kappa_a"][2], abs=0.002)
+    assert out["volume_linked"] and out["volume_linked_after_apply"]

@@ -15,10 +15,17 @@ Mapping (checked against Cycles' ``kernel/svm/closure.h``; see tests/test_apply.
   always present, since Cycles renders a heterogeneous volume black without a World.
 * Cycles: volume bounces = k_max − 1 (orders 1..k_max), total bounces ≥ that,
   Standard view transform, exposure 0, gamma 1, look None.
-* κ_a (eq. 3) is NOT written into the render: t_c (eye → first density) is not
-  available to Cycles' compositor (volumes write no depth) and a world volume would
-  attenuate inside and behind the cloud too. Apply stores κ_a on the scene
-  (``scene["cloud_inverse_kappa_a"]``) and returns a warning when it is not zero.
+* κ_a (eq. 3): a World Volume for camera rays only (:func:`write_atmosphere`):
+  absorption κ_a and emission κ_a·L_sky(q) (the same sky texture, Window coordinates),
+  both from one ``CI Kappa`` node (R, G, B per BU, what keyframes key). Along a camera
+  ray this is exactly L_c e^{-κ t_c} + (1 − e^{-κ t_c}) L_sky in front of the cloud, and
+  L_sky on clear sky (tests: an emissive quad matches eq. 3 to 0.15 % on 5.3, 1e-4 on
+  4.2). Unlike the model, the volume keeps acting inside the cloud on the camera ray:
+  measured +1.1 % cloud brightness (blue, the largest κ, +2 %) for e^{-κ t_c} 0.45–0.79.
+  With κ_a = 0 (and κ not keyframed) no volume is linked: renders stay as fast. With
+  κ_a > 0 Cycles 5.x renders ~20× slower (a texture makes the world volume heterogeneous,
+  and Cycles then estimates its majorant on every volume segment of every ray); Apply
+  says so in a warning. ``scene["cloud_inverse_kappa_a"]`` keeps the values too.
 
 Nodes the add-on creates are named ``CI <role>`` and carry ``node["cloud_inverse"] =
 role``; re-applying updates them in place, and user nodes are never deleted.
@@ -187,8 +194,9 @@ def ensure_world(scene):
     return scene.world
 
 
-def write_world(scene, sky_image=None) -> None:
-    """World = sky image for camera rays, black for every other ray."""
+def write_world(scene, sky_image=None, kappa=(0.0, 0.0, 0.0)) -> None:
+    """World = sky image for camera rays, black for every other ray; κ_a as a camera-ray
+    world volume (:func:`write_atmosphere`)."""
     world = ensure_world(scene)
     nt = _ensure_node_tree(world)
     out = _active_output(nt, "ShaderNodeOutputWorld")
@@ -207,10 +215,90 @@ def write_world(scene, sky_image=None) -> None:
         _link(nt, tc.outputs["Window"], tex.inputs["Vector"])
         _link(nt, tex.outputs["Color"], _input(mix, "B_Color"))
     else:
+        for l in list(_input(mix, "B_Color").links):  # a sky from an earlier Apply
+            nt.links.remove(l)
         _input(mix, "B_Color").default_value = (0.0, 0.0, 0.0, 1.0)
     _link(nt, _output(mix, "Result_Color"), bg.inputs["Color"])
     bg.inputs["Strength"].default_value = 1.0
     _link(nt, bg.outputs["Background"], out.inputs["Surface"])
+    write_atmosphere(scene, kappa)
+
+
+def _kappa_node(nt):
+    return next((n for n in nt.nodes if n.get(TAG) == "Kappa" and n.bl_idname == "ShaderNodeCombineXYZ"), None)
+
+
+def _animated(nt, node) -> bool:
+    """True when an F-curve of ``nt`` drives one of ``node``'s inputs (keyframed κ_a)."""
+    ad = nt.animation_data
+    if node is None or ad is None or ad.action is None:
+        return False
+    from .keyframes import fcurves  # late: keyframes imports this module
+    prefix = 'nodes["%s"]' % node.name
+    return any(f.data_path.startswith(prefix) for f in fcurves(nt))
+
+
+def write_atmosphere(scene, kappa, force: bool = False) -> bool:
+    """κ_a (eq. 3) as a World Volume seen by camera rays only; returns whether it is linked.
+
+    absorption κ (Volume Absorption, Color = 1 − κ, Density 1: Cycles' absorption is
+    (1 − Color)·Density) plus emission κ·L_sky(q) (the World's sky texture, Window
+    coordinates: a point on a camera ray projects to its own pixel), both × Is Camera
+    Ray. Along a camera ray that meets the cloud front at t_c this is exactly
+    L_c e^{-κ t_c} + (1 − e^{-κ t_c}) L_sky, and a clear-sky ray (infinite path) sees
+    L_sky. Scattered and shadow rays see nothing. One Combine XYZ node holds κ
+    (R, G, B per BU) for both, so keyframes interpolate one value.
+    With κ = 0 (and κ not keyframed, and not ``force``) the Volume is unlinked: no
+    world volume, no slower render. Nodes are kept, user nodes untouched.
+    """
+    world = ensure_world(scene)
+    nt = _ensure_node_tree(world)
+    out = _active_output(nt, "ShaderNodeOutputWorld")
+    kappa = [max(float(k), 0.0) for k in kappa]
+    kn = _kappa_node(nt)
+    use = force or any(k > 0 for k in kappa) or _animated(nt, kn)
+    if not use:
+        for l in list(out.inputs["Volume"].links):
+            if l.from_node.get(TAG) == "Atmosphere Camera Only":
+                nt.links.remove(l)
+        if kn is not None:
+            kn.inputs["X"].default_value, kn.inputs["Y"].default_value, kn.inputs["Z"].default_value = kappa
+        return False
+    x, y = out.location.x, out.location.y - 400
+    kn = _tagged(nt, "Kappa", "ShaderNodeCombineXYZ", (x - 1000, y - 300))
+    kn.inputs["X"].default_value, kn.inputs["Y"].default_value, kn.inputs["Z"].default_value = kappa
+    one_minus = _tagged(nt, "Atmosphere Absorption Color", "ShaderNodeVectorMath", (x - 800, y - 300))
+    one_minus.operation = "SUBTRACT"
+    one_minus.inputs[0].default_value = (1.0, 1.0, 1.0)
+    _link(nt, kn.outputs["Vector"], one_minus.inputs[1])
+    absorb = _tagged(nt, "Atmosphere Absorption", "ShaderNodeVolumeAbsorption", (x - 600, y - 300))
+    _link(nt, _output(one_minus, "Vector"), absorb.inputs["Color"])
+    absorb.inputs["Density"].default_value = 1.0
+    source = _tagged(nt, "Atmosphere Emission Color", "ShaderNodeVectorMath", (x - 800, y - 100))
+    source.operation = "MULTIPLY"
+    _link(nt, kn.outputs["Vector"], source.inputs[1])
+    tex = next((n for n in nt.nodes if n.get(TAG) == "Sky" and n.bl_idname == "ShaderNodeTexImage"), None)
+    sky_linked = tex is not None and any(l.to_node.get(TAG) == "Camera Only" for l in tex.outputs["Color"].links)
+    if sky_linked:
+        _link(nt, tex.outputs["Color"], source.inputs[0])
+    else:  # black sky: pure absorption
+        for l in list(source.inputs[0].links):
+            nt.links.remove(l)
+        source.inputs[0].default_value = (0.0, 0.0, 0.0)
+    emit = _tagged(nt, "Atmosphere Emission", "ShaderNodeEmission", (x - 600, y - 100))
+    _link(nt, _output(source, "Vector"), emit.inputs["Color"])
+    emit.inputs["Strength"].default_value = 1.0
+    add = _tagged(nt, "Atmosphere", "ShaderNodeAddShader", (x - 400, y - 200))
+    _link(nt, absorb.outputs[0], add.inputs[0])
+    _link(nt, emit.outputs[0], add.inputs[1])
+    lp = _tagged(nt, "Light Path", "ShaderNodeLightPath", (x - 600, y + 600))
+    cam = _tagged(nt, "Atmosphere Camera Only", "ShaderNodeMixShader", (x - 200, y - 200))
+    _link(nt, lp.outputs["Is Camera Ray"], cam.inputs["Fac"])
+    for l in list(cam.inputs[1].links):  # slot 1 (not camera) stays empty: no volume
+        nt.links.remove(l)
+    _link(nt, add.outputs[0], cam.inputs[2])
+    _link(nt, cam.outputs[0], out.inputs["Volume"])
+    return True
 
 
 def write_sun(sun_obj, params: Params) -> None:
@@ -259,20 +347,22 @@ def apply_candidate(scene, volume_obj, sun_obj, params: Params, k_max: int, sky_
         sky_image = sky_image_from_array(sky_image)
     write_material(volume_material(volume_obj), params)
     write_sun(sun_obj, params)
-    write_world(scene, sky_image)
-    write_render_settings(scene, k_max)
     kappa = [float(x) for x in params.kappa_a]
+    write_world(scene, sky_image, kappa)
+    write_render_settings(scene, k_max)
     scene[TAG + "_kappa_a"] = kappa
     scene[TAG + "_params"] = str(params.to_dict())
     warnings = []
     if any(k > 0 for k in kappa):
-        warnings.append("atmospheric extinction κ_a = (%.3g, %.3g, %.3g) /BU is not rendered by Cycles "
-                        "(stored on the scene only)" % tuple(kappa))
+        warnings.append("atmospheric extinction κ_a = (%.3g, %.3g, %.3g) /BU is rendered by a camera-ray World "
+                        "Volume: Cycles renders much slower (about 20× on the test cloud), and the volume also "
+                        "acts inside the cloud (about +1 %% brightness there)" % tuple(kappa))
     return warnings
 
 
-def read_applied(volume_obj, sun_obj) -> dict:
-    """The parameters currently in the scene, read back from the nodes Apply wrote."""
+def read_applied(volume_obj, sun_obj, scene=None) -> dict:
+    """The parameters currently in the scene, read back from the nodes Apply wrote
+    (with ``scene``: κ_a from its World's Kappa node, zeros when there is none)."""
     mat = volume_material(volume_obj)
     nt = mat.node_tree
     pv = next(n for n in nt.nodes if n.get(TAG) == "Principled Volume")
@@ -282,4 +372,14 @@ def read_applied(volume_obj, sun_obj) -> dict:
             "g": _input(pv, "Anisotropy").default_value,
             "c_in": tuple(_input(pv, "Emission Color").default_value[:3]),
             "L_amb": amb.inputs[1].default_value,
-            "L_in": sun_obj.data.energy}
+            "L_in": sun_obj.data.energy,
+            **_read_kappa(scene)}
+
+
+def _read_kappa(scene) -> dict:
+    if scene is None:
+        return {}
+    kn = None if scene.world is None or scene.world.node_tree is None else _kappa_node(scene.world.node_tree)
+    if kn is None:
+        return {"kappa_a": (0.0, 0.0, 0.0)}
+    return {"kappa_a": tuple(kn.inputs[i].default_value for i in ("X", "Y", "Z"))}

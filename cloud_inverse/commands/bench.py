@@ -61,7 +61,14 @@ def _scene(args):
     return sc, list(sc.volume.shape)
 
 
-def _synthetic_sky(h, w):
+def true_params(ranges) -> Params:
+    """The synthetic source's parameters: TRUE_PARAMS, σ_t at 0.35 of the volume's
+    range (default_ranges), no haze, a warm sun colour."""
+    return Params(sigma_t=0.35 * ranges.sigma_t[1], kappa_a=(0.0, 0.0, 0.0), c_in=(1.0, 0.95, 0.85),
+                  **TRUE_PARAMS)
+
+
+def synthetic_sky(h, w):
     """A plain daylight gradient (linear RGB), brighter towards the horizon."""
     t = np.linspace(0.0, 1.0, h, dtype=np.float32)[:, None, None]
     top, bottom = np.array([0.05, 0.12, 0.35], np.float32), np.array([0.35, 0.45, 0.6], np.float32)
@@ -75,9 +82,8 @@ def _source(args, pre, ranges):
         from ..core import photo as ph
         an = ph.analyze_photo(ph.load_photo(args.photo), n_levels=n_levels)
         return an.histogram, np.asarray(an.c_in), an.sky_for_frame(pre.height, pre.width), None
-    sky = _synthetic_sky(pre.height, pre.width)
-    sig = 0.35 * ranges.sigma_t[1]
-    true = Params(sigma_t=sig, kappa_a=(0.0, 0.0, 0.0), c_in=(1.0, 0.95, 0.85), **TRUE_PARAMS)
+    sky = synthetic_sky(pre.height, pre.width)
+    true = true_params(ranges)
     img = model.compose_image(pre, true, sky)
     hist = objective.rgb_histograms(img.reshape(-1, 3)[pre.pixels], n_levels)
     return hist, np.asarray(true.c_in), sky, true
@@ -127,18 +133,34 @@ def _cycles(core_scene, pre, cand, sky, samples, seeds, denoise=False):
     """Render the applied candidate in Cycles once per seed.
 
     Returns a list of (image (H, W, 3) linear, seconds), one per seed."""
+    return cycles_renders(core_scene, cand.params, pre.k_max, sky, samples, seeds,
+                          (pre.width, pre.height), denoise=denoise)
+
+
+def cycles_renders(core_scene, params: Params, k_max: int, sky, samples: int, seeds,
+                   resolution: tuple[int, int], denoise: bool = False, filter_size: float | None = None,
+                   log=None):
+    """Apply ``params`` to a fresh empty Blender scene built from ``core_scene`` and
+    render it in Cycles once per seed (also ``experiment cycles``).
+
+    sky: (H, W, 3) linear or None; resolution (width, height) px; filter_size: Cycles'
+    pixel filter width in px (None: the scene's, 1.5). Returns a list of
+    (image (H, W, 3) linear, seconds), one per seed."""
     import bpy
     from ..blender import apply, render, scene_io
+    # an empty file: the startup file's cube and point light would be in the render
     bpy.ops.wm.read_homefile(use_empty=True)
     out = []
     with tempfile.TemporaryDirectory() as tmp:
         obs = scene_io.build_scene(core_scene, tmp)
-        apply.apply_candidate(bpy.context.scene, obs["volume"], obs["sun"], cand.params,
-                              k_max=pre.k_max, sky_image=sky)
+        apply.apply_candidate(bpy.context.scene, obs["volume"], obs["sun"], params,
+                              k_max=k_max, sky_image=sky)
         for seed in seeds:
             img, secs = render.render(bpy.context.scene, samples=samples, seed=seed,
-                                      resolution=(pre.width, pre.height), denoise=denoise)
+                                      resolution=resolution, denoise=denoise, filter_size=filter_size)
             out.append((img[..., :3], secs))
+            if log is not None:
+                log(f"Cycles seed {seed}: {secs:.1f} s")
     return out
 
 
@@ -177,7 +199,7 @@ def run(args) -> int:
         import dataclasses
         _log("second precompute (seed + 1) for the noise of f_m …")
         pre_b = pc.precompute(scene, dataclasses.replace(cfg, seed=cfg.seed + 1), backend=names[0])
-        probe = true if true is not None else Params(sigma_t=0.35 * ranges.sigma_t[1], **TRUE_PARAMS)
+        probe = true if true is not None else true_params(ranges)
         out["ms_noise"] = ms_noise(pre, pre_b, probe, sky)
         del pre_b
     settings = pipeline.EstimateSettings(ranges=ranges, seed=args.seed)

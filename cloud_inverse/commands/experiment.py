@@ -7,6 +7,13 @@ budgets (the GA's n + (n−1)·n_max, its 100 generations forced as in the paper
 pixel-wise squared difference on the aligned synthetic source (both scored by the
 histogram O and by the display RMSE against the source).
 
+``experiment cycles [--samples 1024 --cycles-seeds 2 --model-seeds 3] [--json]``: the
+converged model-vs-Cycles check (SPEC §9, O ≤ 0.05): Cycles renders of the applied
+parameters (their mean is the reference; the first two seeds against each other give
+Cycles' own floor) against the model composed from one precompute per model seed (see
+``cycles_experiment``). Default: the bench case (194×122×194 at 320×240, bench.TRUE_PARAMS),
+~20 min on 2 cores.
+
 Source: by default a synthetic image composed by the model from known parameters
 (Fig. 5(a)) on the procedural default cloud; ``--photo P`` uses a photograph.
 Volume: the procedural default (or ``--volume V.vdb``), precomputed through the cache.
@@ -26,7 +33,10 @@ DEFAULT_OPTIMIZERS = "memetic,ga,ga_sga,gd,gd1,cmaes,random"
 
 
 def add_arguments(p):
-    p.add_argument("which", choices=("optimizers", "objectives"), help="which experiment")
+    p.add_argument("which", choices=("optimizers", "objectives", "cycles"),
+                   help="which experiment: optimizers (§5.1), objectives (Fig. 7), or cycles: the model "
+                        "against converged Cycles renders of the same parameters (SPEC §9); its default, "
+                        "the bench case at 2×1024 spp, takes ~20 min on 2 cores")
     p.add_argument("--runs", type=int, default=100, help="runs per optimiser (seeds 0..N-1)")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     p.add_argument("--photo", help="a real photograph as the source (default: synthetic source)")
@@ -35,10 +45,24 @@ def add_arguments(p):
     p.add_argument("--width", type=int, default=320)
     p.add_argument("--height", type=int, default=240)
     p.add_argument("--grid", type=int, default=None, help="shape of the procedural cloud's longest axis (default 194)")
-    p.add_argument("--spp", type=int, default=64, help="multiple-scattering paths per pixel in the precompute")
+    p.add_argument("--spp", type=int, default=None,
+                   help="multiple-scattering paths per pixel in the precompute (default 64; cycles: the "
+                        "backend's auto count, as the default PrecomputeConfig)")
     p.add_argument("--generations", type=int, default=100, help="GA generations (forced), sets the budget")
     p.add_argument("--objective", default="l1", help="histogram metric for 'optimizers'")
     p.add_argument("--cache", help="precompute cache folder (default: the user cache)")
+    c = p.add_argument_group("cycles")
+    c.add_argument("--shape", type=int, nargs=3, default=None, metavar=("NX", "NY", "NZ"),
+                   help="procedural volume size (default 194 122 194; or --grid)")
+    c.add_argument("--samples", type=int, default=1024, help="Cycles samples per pixel per seed (default 1024)")
+    c.add_argument("--cycles-seeds", type=int, default=2,
+                   help="Cycles renders (seeds 1..N); their mean is the reference (default 2)")
+    c.add_argument("--model-seeds", type=int, default=3,
+                   help="precomputes, one per seed 1..M, each scored against the reference (default 3)")
+    c.add_argument("--params", default=None,
+                   help="JSON object (or a .json file) of Params fields over the bench's synthetic "
+                        "parameters, e.g. '{\"g\": 0.4, \"sigma_t\": 1.5}'")
+    c.add_argument("--out", default=None, help="save the images here (.npy linear, .png display) and result.json")
 
 
 # -- shared set-up: the volume, its precompute and a source ------------------------
@@ -49,6 +73,8 @@ def scene_for(args):
         vol = vdb.read_vdb(args.volume)
         return frame_volume(vol, args.width, args.height)
     shape = procedural.DEFAULT_SHAPE
+    if getattr(args, "shape", None):
+        return procedural.default_scene(tuple(args.shape), width=args.width, height=args.height)
     if args.grid:
         shape = tuple(max(8, int(round(s * args.grid / max(shape)))) for s in shape)
     return procedural.default_scene(shape, width=args.width, height=args.height)
@@ -74,7 +100,7 @@ def frame_volume(vol, width, height):
 
 def precomputed_for(scene, args, log):
     from ..core import cache, precompute
-    cfg = precompute.PrecomputeConfig(spp=args.spp)
+    cfg = precompute.PrecomputeConfig(spp=64 if args.spp is None else args.spp)
     t = time.perf_counter()
     pre = cache.cached_precompute(scene, cfg, folder=args.cache)
     log(f"precompute: {pre.n_pixels} cloud pixels, {time.perf_counter() - t:.1f} s"
@@ -118,6 +144,8 @@ def _ranges(scene):
 
 # -- the experiments -------------------------------------------------------------
 def run(args) -> int:
+    if args.which == "cycles":
+        return run_cycles(args)
     if args.runs < 1:
         raise CloudInverseError("--runs must be at least 1")
     from ..core.search import optimizers
@@ -213,3 +241,248 @@ def objectives_experiment(pre, ranges, hist, c_in, sky, px, args, log) -> dict:
         log(f"objective {metric:5s}: histogram O {r['O_mean']:.4f} ± {r['O_std']:.4f}, display RMSE "
             f"{r['rmse_mean']:.4f} (best {r['rmse_best']:.4f}, worst {r['rmse_worst']:.4f})")
     return {"experiment": "objectives", "runs": args.runs, "results": results}
+
+
+# -- the model against Cycles (SPEC §9) -------------------------------------------
+#: bands of distance to the silhouette (px, cv2.distanceTransform of the cloud mask) for
+#: the ratio Cycles / model: the edge is where the pixel footprint and the MS filter
+#: window act, the interior where multiple scattering carries the light
+BANDS = ((0.0, 1.5), (1.5, 3.0), (3.0, 6.0), (6.0, np.inf))
+#: Cycles' pixel filter width (px): the model samples each pixel at its centre, so Cycles'
+#: 1.5 px default would blur the reference (as tests/test_apply.py)
+CYCLES_FILTER_PX = 0.01
+N_LEVELS = 64
+
+
+def _band_name(lo: float, hi: float) -> str:
+    return f"{lo:g}+" if not np.isfinite(hi) else f"{lo:g}-{hi:g}"
+
+
+def _check_cycles_args(args) -> None:
+    import os
+    for name in ("samples", "cycles_seeds", "model_seeds", "width", "height"):
+        v = getattr(args, name)
+        if v < 1:
+            raise CloudInverseError(f"--{name.replace('_', '-')} must be at least 1, got {v}")
+    if args.spp is not None and args.spp < 1:
+        raise CloudInverseError(f"--spp must be at least 1, got {args.spp}")
+    if args.photo:
+        raise CloudInverseError("the cycles experiment renders its own reference: --photo does not apply")
+    if args.shape is not None:
+        if args.volume:
+            raise CloudInverseError("give --shape or --volume, not both")
+        if min(args.shape) < 4:
+            raise CloudInverseError(f"--shape needs at least 4 voxels per axis, got {list(args.shape)}")
+    if args.volume and not os.path.isfile(args.volume):
+        raise CloudInverseError(f".vdb file not found: {args.volume}")
+
+
+def cycles_params(text: str | None, ranges: Ranges) -> Params:
+    """The bench's synthetic parameters (bench.true_params) with the fields of ``text``
+    (a JSON object, or the path of a .json file holding one) over them."""
+    import math
+    import os
+    from .bench import true_params
+    base = true_params(ranges).to_dict()
+    if text is None:
+        return Params.from_dict(base)
+    raw = open(text, encoding="utf-8").read() if os.path.isfile(text) else text
+    try:
+        d = json.loads(raw)
+    except json.JSONDecodeError as e:
+        raise CloudInverseError(f"--params is neither JSON nor a file: {e.msg} at character {e.pos}") from None
+    if not isinstance(d, dict):
+        raise CloudInverseError("--params must be a JSON object of Params fields")
+    fields = list(Params.__dataclass_fields__)
+    unknown = sorted(set(d) - set(fields))
+    if unknown:
+        raise CloudInverseError(f"--params: unknown field(s) {unknown} (Params has {', '.join(fields)})")
+
+    def num(v):
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+    for k, v in d.items():
+        ok = (isinstance(v, list) and len(v) == 3 and all(num(x) and x >= 0 for x in v)) \
+            if k in ("kappa_a", "c_in") else num(v)
+        if not ok:
+            raise CloudInverseError(f"--params: bad value for {k}: {v!r}")
+    base.update(d)
+    p = Params.from_dict(base)
+    if not (p.L_in >= 0 and -1 < p.g < 1 and p.sigma_t > 0 and 0 <= p.beta <= 1 and p.L_amb >= 0):
+        raise CloudInverseError(f"--params out of range (L_in ≥ 0, −1 < g < 1, σ_t > 0, 0 ≤ β ≤ 1, "
+                                f"L_amb ≥ 0): {p.to_dict()}")
+    return p
+
+
+def model_vs_reference(pred: np.ndarray, ref: np.ndarray, mask: np.ndarray, dist: np.ndarray) -> dict:
+    """Scores of a model image against a Cycles reference over the cloud pixels.
+
+    pred, ref: (H, W, 3) linear; mask (H, W) bool; dist (H, W) px to the silhouette.
+    O (eq. 2 at 64 levels) and RMSE relative to the reference (bench.compare_images),
+    raw and with the same 3×3 box on both (takes out most Monte Carlo noise); the mean
+    ratio Cycles / model over all cloud pixels and per band of ``dist`` (luminance =
+    channel mean; None for an empty band).
+    """
+    import cv2
+    from .bench import compare_images
+    O, rmse = compare_images(pred, ref, mask, N_LEVELS)
+    O_b, rmse_b = compare_images(cv2.blur(pred, (3, 3)), cv2.blur(ref, (3, 3)), mask, N_LEVELS)
+    lp, lr = pred.mean(-1), ref.mean(-1)
+    bands = {}
+    for lo, hi in BANDS:
+        sel = mask & (dist > lo) & (dist <= hi)
+        bands[_band_name(lo, hi)] = float(lr[sel].mean() / max(lp[sel].mean(), 1e-12)) if sel.any() else None
+    return {"O": O, "O_blur": O_b, "rmse": rmse, "rmse_blur": rmse_b,
+            "mean_ratio": float(ref[mask].mean() / max(pred[mask].mean(), 1e-12)), "band_ratios": bands}
+
+
+def _mean_std(rows: list[dict]) -> dict:
+    """{metric: {mean, std}} over the per-seed rows (std over seeds, ddof 0); band ratios
+    per band (None where a band is empty)."""
+    out = {}
+    for k in ("O", "O_blur", "rmse", "rmse_blur", "mean_ratio"):
+        v = np.array([r[k] for r in rows])
+        out[k] = {"mean": float(v.mean()), "std": float(v.std())}
+    out["band_ratios"] = {}
+    for b in rows[0]["band_ratios"]:
+        v = [r["band_ratios"][b] for r in rows]
+        out["band_ratios"][b] = None if None in v else {"mean": float(np.mean(v)), "std": float(np.std(v))}
+    return out
+
+
+def _jsonable(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        return float(o)
+    return str(o)
+
+
+def run_cycles(args) -> int:
+    _check_cycles_args(args)
+    log = (lambda m: print(m, file=sys.stderr, flush=True)) if args.json else (lambda m: print(m, flush=True))
+    try:
+        import bpy  # noqa: F401  (Cycles renders the reference)
+    except ImportError as e:
+        raise CloudInverseError(f"the cycles experiment needs bpy (Blender as a Python module): {e}") from None
+    out = cycles_experiment(args, log)
+    if args.json:
+        print(json.dumps(out, default=_jsonable))
+    return 0
+
+
+def cycles_experiment(args, log) -> dict:
+    """Model (one precompute per seed 1..M) against Cycles (the mean of seeds 1..N).
+
+    Cycles renders the parameters written by Apply (blender.apply) into an empty file,
+    pixel filter 0.01 px; the floor is Cycles seed 1 against seed 2, each at --samples spp
+    (the reference, their mean, is less noisy than either). Returns the JSON object.
+    """
+    import cv2
+    from ..core import model
+    from ..core import precompute as pc
+    from .bench import compare_images, cycles_renders, synthetic_sky
+    t_all = time.perf_counter()
+    scene = scene_for(args)
+    ranges = _ranges(scene)
+    params = cycles_params(args.params, ranges)
+    W, H = int(scene.camera.width), int(scene.camera.height)
+    sky = synthetic_sky(H, W)
+    log(f"cycles experiment: volume {list(scene.volume.shape)}, {W}×{H}, params {params.to_dict()}")
+    model_seeds = list(range(1, args.model_seeds + 1))
+    cycles_seeds = list(range(1, args.cycles_seeds + 1))
+    preds, pre_s, meta, mask, k_max, cfg = [], [], None, None, None, None
+    for s in model_seeds:
+        cfg = pc.PrecomputeConfig(seed=s, **({} if args.spp is None else {"spp": args.spp}))
+        t = time.perf_counter()
+        pre = pc.precompute(scene, cfg, backend="auto")
+        pre_s.append(time.perf_counter() - t)
+        if pre.n_pixels == 0:
+            raise CloudInverseError("the cloud covers no pixel of the frame")
+        preds.append(model.compose_image(pre, params, sky))
+        if meta is None:
+            meta, mask, k_max = pre.meta, pre.mask(), pre.k_max
+        log(f"precompute seed {s}: {pre_s[-1]:.1f} s, {pre.n_pixels} cloud pixels, {pre.meta.get('backend')}")
+        del pre
+    log(f"Cycles: {len(cycles_seeds)} × {args.samples} spp, k_max {k_max} …")
+    renders = cycles_renders(scene, params, k_max, sky, args.samples, cycles_seeds, (W, H),
+                             filter_size=CYCLES_FILTER_PX, log=log)
+    cyc = [img for img, _ in renders]
+    ref = np.mean(cyc, axis=0)
+    dist = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, 3)
+    rows = []
+    for s, pred in zip(model_seeds, preds):
+        r = {"seed": s, **model_vs_reference(pred, ref, mask, dist), "precompute_s": pre_s[len(rows)]}
+        rows.append(r)
+        log(f"model seed {s}: O {r['O']:.4f} (3×3 blur {r['O_blur']:.4f}), RMSE {100 * r['rmse']:.2f} % "
+            f"({100 * r['rmse_blur']:.2f} %), mean ratio Cycles/model {r['mean_ratio']:.4f}, bands "
+            + ", ".join(f"{b}: {'-' if v is None else f'{v:.4f}'}" for b, v in r["band_ratios"].items()))
+    summary = _mean_std(rows)
+    out = {"experiment": "cycles", "volume": list(scene.volume.shape), "image": [W, H],
+           "cloud_pixels": int(mask.sum()), "params": params.to_dict(),
+           "per_seed": rows, "summary": summary,
+           "band_pixels": {_band_name(lo, hi): int((mask & (dist > lo) & (dist <= hi)).sum()) for lo, hi in BANDS},
+           "floor_O": None, "floor_O_blur": None, "floor_rmse": None}
+    if len(cyc) >= 2:
+        # Cycles against itself: model O below this is within the reference's own noise
+        out["floor_O"], out["floor_rmse"] = compare_images(cyc[0], cyc[1], mask, N_LEVELS)
+        out["floor_O_blur"] = compare_images(cv2.blur(cyc[0], (3, 3)), cv2.blur(cyc[1], (3, 3)), mask, N_LEVELS)[0]
+    out["config"] = {"cycles_samples": args.samples, "cycles_seeds": cycles_seeds,
+                     "cycles_filter_px": CYCLES_FILTER_PX, "model_seeds": model_seeds, "n_levels": N_LEVELS,
+                     "k_max": k_max, "backend": meta.get("backend"), "spp": meta.get("spp"),
+                     "effective_spp": meta.get("effective_spp"), "paths_per_pixel": meta.get("paths_per_pixel"),
+                     "ms_window": meta.get("ms_window"), "order_windows": meta.get("order_windows"),
+                     "tail_window": meta.get("tail_window"), "code_version": meta.get("code_version"),
+                     "precompute": cfg.to_dict()}
+    out["timings"] = {"precompute_s": pre_s, "cycles_render_s": [s for _, s in renders],
+                      "total_s": time.perf_counter() - t_all}
+    sm = summary
+    log(f"over {len(rows)} model seeds: O {sm['O']['mean']:.4f} ± {sm['O']['std']:.4f}, blurred "
+        f"{sm['O_blur']['mean']:.4f} ± {sm['O_blur']['std']:.4f}, RMSE {100 * sm['rmse']['mean']:.2f} %, "
+        f"mean ratio {sm['mean_ratio']['mean']:.4f}; Cycles floor O "
+        f"{'-' if out['floor_O'] is None else format(out['floor_O'], '.4f')} "
+        f"(seed 1 vs 2 at {args.samples} spp); {out['cloud_pixels']} cloud pixels, "
+        f"{out['timings']['total_s']:.0f} s in all")
+    if args.out:
+        save_cycles_images(args.out, cyc, cycles_seeds, ref, preds, model_seeds, mask, sky, out)
+        log(f"images and result.json in {args.out}")
+    return out
+
+
+def save_cycles_images(folder, cyc, cycles_seeds, ref, preds, model_seeds, mask, sky, result) -> None:
+    """Write the experiment's images: linear .npy (H, W, 3) float32 and display .png
+    (sRGB of the linear values, clipped) for each Cycles seed, the reference, each model
+    seed; ratio_model<s>.png maps Cycles / model luminance after a 3×3 box on both over
+    the cloud (white 1, red → 1.1 Cycles brighter, blue → 0.9; black off the cloud);
+    mask.npy, sky.npy and result.json."""
+    import os
+    import cv2
+    from ..core.colour import linear_to_srgb
+    os.makedirs(folder, exist_ok=True)
+
+    def save(name, img):
+        np.save(os.path.join(folder, f"{name}.npy"), np.asarray(img, np.float32))
+        disp = np.clip(linear_to_srgb(np.clip(img, 0.0, 1.0)), 0.0, 1.0)
+        cv2.imwrite(os.path.join(folder, f"{name}.png"), (255 * disp[..., ::-1] + 0.5).astype(np.uint8))
+
+    for s, img in zip(cycles_seeds, cyc):
+        save(f"cycles_seed{s}", img)
+    save("cycles_reference", ref)
+    rb = cv2.blur(ref, (3, 3)).mean(-1)
+    for s, img in zip(model_seeds, preds):
+        save(f"model_seed{s}", img)
+        ratio = rb / np.maximum(cv2.blur(img, (3, 3)).mean(-1), 1e-12)
+        t = np.clip(np.abs(ratio - 1.0) / 0.1, 0.0, 1.0)
+        rgb = np.ones(ratio.shape + (3,), np.float32)
+        hi = ratio > 1.0
+        rgb[..., 1] -= t
+        rgb[..., 2] -= np.where(hi, t, 0.0)
+        rgb[..., 0] -= np.where(hi, 0.0, t)
+        rgb[~mask] = 0.0
+        cv2.imwrite(os.path.join(folder, f"ratio_model{s}.png"), (255 * rgb[..., ::-1] + 0.5).astype(np.uint8))
+    np.save(os.path.join(folder, "mask.npy"), mask)
+    np.save(os.path.join(folder, "sky.npy"), sky)
+    with open(os.path.join(folder, "result.json"), "w", encoding="utf-8") as f:
+        json.dump(result, f, indent=1, default=_jsonable)

@@ -283,12 +283,14 @@ def test_world_volume_is_eq3():
 #: because a texture-driven world volume is heterogeneous: Cycles then estimates its
 #: majorant by shader evaluations on every volume segment of every ray (a constant-emission
 #: world volume, homogeneous, costs nothing: 7.0 s against 6.9 s at 16 spp).
-#: CI: 32 spp, measured 01:42 UTC: O 0.332 / 0.189, RMSE 8.7 % / 3.5 %, mean 1.015 (R 1.003,
-#: G 1.010, B 1.023), sky 1.7e-5, render 61 s (the ~60 s budget is the render itself).
+#: CI: 80×60 (961 cloud pixels), 32 spp, measured 01:45-01:48 UTC, two seed pairs (model /
+#: Cycles seeds 1 / 3 and 5 / 11): O 0.325 / 0.184 and 0.316 / 0.194, RMSE 8.1 % / 3.3 % and
+#: 8.5 % / 3.5 %, mean 1.012 (R 0.998, G 1.007, B 1.022) and 1.009 (0.994, 1.003, 1.019),
+#: sky 2e-5; render 65-69 s on the loaded 2 cores (96×72 at 32 spp: 61 s, mean 1.015).
 #: Bounds: mean ratio within [0.99, 1.03] (κ_a itself moves it by 21 %: the κ = 0 model gives
 #: 1.214, so a κ off by ~15 % or a missing term fails), channel spread ≤ 0.035, blurred RMSE
 #: ≤ 4.5 % (noise at 32 spp is most of the 3.5 %). No O bound: at 32 spp it is noise.
-KAPPA_CASE = dict(W=96, H=72, spp=32, k_max=4, pspp=1024, ms=1, kappa=(0.015, 0.025, 0.035))
+KAPPA_CASE = dict(W=80, H=60, spp=32, k_max=4, pspp=1024, ms=1, kappa=(0.015, 0.025, 0.035))
 
 
 @pytest.mark.blender

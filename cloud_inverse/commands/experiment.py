@@ -277,15 +277,13 @@ def _check_cycles_args(args) -> None:
         raise CloudInverseError(f".vdb file not found: {args.volume}")
 
 
-def cycles_params(text: str | None, ranges: Ranges) -> Params:
-    """The bench's synthetic parameters (bench.true_params) with the fields of ``text``
-    (a JSON object, or the path of a .json file holding one) over them."""
+def param_overrides(text: str | None) -> dict:
+    """The Params fields given by ``--params``: a JSON object, or the path of a .json file
+    holding one; checked for names and types ({} for None)."""
     import math
     import os
-    from .bench import true_params
-    base = true_params(ranges).to_dict()
     if text is None:
-        return Params.from_dict(base)
+        return {}
     raw = open(text, encoding="utf-8").read() if os.path.isfile(text) else text
     try:
         d = json.loads(raw)
@@ -306,8 +304,16 @@ def cycles_params(text: str | None, ranges: Ranges) -> Params:
             if k in ("kappa_a", "c_in") else num(v)
         if not ok:
             raise CloudInverseError(f"--params: bad value for {k}: {v!r}")
-    base.update(d)
-    p = Params.from_dict(base)
+    return d
+
+
+def cycles_params(overrides: dict, ranges: Ranges) -> Params:
+    """The bench's synthetic parameters (bench.true_params, σ_t from ``ranges``) with
+    ``overrides`` (param_overrides) over them; range-checked."""
+    from .bench import true_params
+    d = true_params(ranges).to_dict()
+    d.update(overrides)
+    p = Params.from_dict(d)
     if not (p.L_in >= 0 and -1 < p.g < 1 and p.sigma_t > 0 and 0 <= p.beta <= 1 and p.L_amb >= 0):
         raise CloudInverseError(f"--params out of range (L_in ≥ 0, −1 < g < 1, σ_t > 0, 0 ≤ β ≤ 1, "
                                 f"L_amb ≥ 0): {p.to_dict()}")
@@ -362,23 +368,26 @@ def _jsonable(o):
 
 def run_cycles(args) -> int:
     _check_cycles_args(args)
+    overrides = param_overrides(args.params)
     log = (lambda m: print(m, file=sys.stderr, flush=True)) if args.json else (lambda m: print(m, flush=True))
-    try:
-        import bpy  # noqa: F401  (Cycles renders the reference)
-    except ImportError as e:
-        raise CloudInverseError(f"the cycles experiment needs bpy (Blender as a Python module): {e}") from None
-    out = cycles_experiment(args, log)
+    out = cycles_experiment(args, overrides, log)
     if args.json:
         print(json.dumps(out, default=_jsonable))
     return 0
 
 
-def cycles_experiment(args, log) -> dict:
+def cycles_experiment(args, overrides: dict, log) -> dict:
     """Model (one precompute per seed 1..M) against Cycles (the mean of seeds 1..N).
 
     Cycles renders the parameters written by Apply (blender.apply) into an empty file,
     pixel filter 0.01 px; the floor is Cycles seed 1 against seed 2, each at --samples spp
     (the reference, their mean, is less noisy than either). Returns the JSON object.
+
+    Measured 2026-12-15 01:47 UTC, ``experiment cycles --width 160 --height 120 --samples 256``
+    (bench cloud, 3460 cloud pixels, opencl, 3 px MS window, 154 s on 2 loaded cores): O 0.123 ±
+    0.007 raw, 0.100 ± 0.010 blurred, RMSE 5.9 % / 2.6 %, mean ratio 1.004; floor O 0.082 —
+    Cycles' noise at 256 spp, not the model, sets O there. The lead's 320×240, 2×1024 spp
+    figures (throwaway scripts, another sky): O 0.044 mean, floor 0.022, mean ratio 1.0045.
     """
     import cv2
     from ..core import model
@@ -387,7 +396,11 @@ def cycles_experiment(args, log) -> dict:
     t_all = time.perf_counter()
     scene = scene_for(args)
     ranges = _ranges(scene)
-    params = cycles_params(args.params, ranges)
+    params = cycles_params(overrides, ranges)
+    try:
+        import bpy  # noqa: F401  (Cycles renders the reference; checked before the precomputes)
+    except ImportError as e:
+        raise CloudInverseError(f"the cycles experiment needs bpy (Blender as a Python module): {e}") from None
     W, H = int(scene.camera.width), int(scene.camera.height)
     sky = synthetic_sky(H, W)
     log(f"cycles experiment: volume {list(scene.volume.shape)}, {W}×{H}, params {params.to_dict()}")

@@ -132,9 +132,12 @@ def ms_noise(pre_a, pre_b, params: Params, sky: np.ndarray) -> dict:
 def _cycles(core_scene, pre, cand, sky, samples, seeds, denoise=False):
     """Render the applied candidate in Cycles once per seed.
 
-    Returns a list of (image (H, W, 3) linear, seconds), one per seed."""
+    Returns a list of (image (H, W, 3) linear, seconds), one per seed. The pixel
+    filter is ~0 (0.01 px) as in tests/test_apply.py and ``experiment cycles``: the
+    model samples each pixel at its centre, and Cycles' default 1.5 px filter would
+    blur the reference against it."""
     return cycles_renders(core_scene, cand.params, pre.k_max, sky, samples, seeds,
-                          (pre.width, pre.height), denoise=denoise)
+                          (pre.width, pre.height), denoise=denoise, filter_size=0.01)
 
 
 def cycles_renders(core_scene, params: Params, k_max: int, sky, samples: int, seeds,

@@ -34,9 +34,9 @@ def snapshot():
     d["candidates"] = len(sc.cloud_inverse.candidates)
     return d
 
-def run_op(op, **kw):
+def run_op(op, *args, **kw):
     try:
-        return sorted(op(**kw)), None
+        return sorted(op(*args, **kw)), None
     except RuntimeError as e:      # headless, an ERROR report raises with its message
         return ["CANCELLED"], str(e).strip().splitlines()[-1]
 """
@@ -51,14 +51,17 @@ s.ga_size, s.ga_iterations, s.top_k, s.seed = 20, 15, 3, 1
 blend = os.path.join(TMP, "scene.blend")
 bpy.ops.wm.save_as_mainfile(filepath=blend)
 bpy.ops.wm.open_mainfile(filepath=blend)            # what a user (or CI) starts from
+bpy.ops.ed.undo_push(message="open")                # background mode starts with undo off
 s = bpy.context.scene.cloud_inverse
-r_est = run_op(bpy.ops.cloud_inverse.estimate)
+# ('EXEC_DEFAULT', True): push undo steps as the panel's buttons do (bpy.ops from a
+# script pushes none); two steps make bpy.ops.ed.undo() work in the bpy module
+r_est = run_op(bpy.ops.cloud_inverse.estimate, "EXEC_DEFAULT", True)
 cands = [(c.rank, c.O, c.sigma_t, c.beta, c.g, c.L_in, c.L_amb) for c in s.candidates]
 from cloud_inverse.blender import previews
 thumb = previews.get(bpy.context.scene, 1)
 thumb_px = np.array(thumb.image_pixels_float[:]) if thumb is not None else np.zeros(0)
 before = snapshot()
-r_apply = run_op(bpy.ops.cloud_inverse.apply_candidate, index=0)
+r_apply = run_op(bpy.ops.cloud_inverse.apply_candidate, "EXEC_DEFAULT", True, index=0)
 after = snapshot()
 img, wall = render.render(samples=128, filter_size=0.01, seed=2)
 pred = operators.session(bpy.context.scene)["images"][1]
@@ -68,12 +71,20 @@ cyc = img[..., :3]
 def O(a, b):
     return objective.objective(objective.histograms(np.moveaxis(a[m], -1, 0), 64),
                                objective.histograms(np.moveaxis(b[m], -1, 0), 64))
-emit({"estimate": r_est, "apply": r_apply, "candidates": cands, "thumb": [len(thumb_px), float(thumb_px.std()) if len(thumb_px) else 0],
+res = ({"estimate": r_est, "apply": r_apply, "candidates": cands, "thumb": [len(thumb_px), float(thumb_px.std()) if len(thumb_px) else 0],
       "changed": before != after, "O_raw": O(cyc, pred), "O_blur": O(cv2.blur(cyc, (3, 3)), cv2.blur(pred, (3, 3))),
       "ratio": float(cyc[m].mean() / pred[m].mean()), "render_s": wall,
       "undo_flags": [sorted(bpy.types.CLOUD_INVERSE_OT_apply_candidate.bl_options),
                      sorted(bpy.types.CLOUD_INVERSE_OT_keyframe_candidate.bl_options)],
       "undo_headless": bpy.ops.ed.undo.poll()})
+# Ctrl+Z after Apply: back to the scene right after Estimate (its candidates kept, since
+# Estimate is an undo step of its own); redo gives the applied scene again
+undo = sorted(bpy.ops.ed.undo())
+undone = snapshot()
+redo = sorted(bpy.ops.ed.redo())
+res.update({"undo": undo, "undone_is_before": undone == before, "undone_candidates": undone["candidates"],
+            "redo": redo, "redone_is_after": snapshot() == after})
+emit(res)
 """
 
 
@@ -93,9 +104,11 @@ def test_estimate_apply_render_on_a_saved_blend():
     # 0.951): the mean within 8 %; O at 64×48 is a gross check (noise, see test_apply.py)
     assert 0.92 <= r["ratio"] <= 1.08, r
     assert r["O_blur"] <= 0.9, r   # measured 0.38 (σ on a node-near value) and 0.77 (β 0.07, σ 0.73)
-    # one undo step each: Blender's memfile undo (the UI) needs the UNDO flag; the bpy
-    # module has no undo stack in background mode, so undo itself cannot run here
+    # one undo step each (the UNDO flag), and undo after Apply restores the scene as it
+    # was after Estimate, candidates included; redo re-applies
     assert r["undo_flags"] == [["REGISTER", "UNDO"], ["REGISTER", "UNDO"]]
+    assert r["undo"] == ["FINISHED"] and r["undone_is_before"] and r["undone_candidates"] == 3, r
+    assert r["redo"] == ["FINISHED"] and r["redone_is_after"], r
 
 
 

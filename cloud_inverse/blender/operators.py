@@ -204,6 +204,9 @@ def store_result(context, res: dict) -> None:
 class _JobOperator:
     """Mixin: subclasses define make_job(context) -> (fn, name) and may override finish."""
 
+    # a finished job is an undo step of its own, so Ctrl+Z after Apply goes back to the
+    # estimated scene (candidates, masks) rather than to before the estimate
+    bl_options = {"REGISTER", "UNDO"}
     _timer = None
     _job = None
 

@@ -41,7 +41,8 @@ def add_arguments(p):
     p.add_argument("--cycles-denoise", action="store_true",
                    help="OpenImageDenoise on the Cycles render (as an artist's final render)")
     p.add_argument("--cycles-floor", action="store_true",
-                   help="render Cycles twice (two seeds) and report their own O: the reference's noise floor")
+                   help="render Cycles twice (two seeds) and report their O against each other "
+                        "(equally noisy, so not the floor for the noise-free model: see experiment cycles)")
     p.add_argument("--no-cycles", action="store_true", help="skip the Cycles render")
     p.add_argument("--no-noise", action="store_true",
                    help="skip the second precompute (another seed) that measures the noise of f_m")
@@ -237,8 +238,10 @@ def run(args) -> int:
             out["model_vs_cycles_mean_ratio"] = float(ref[mask].mean() / max(pred[mask].mean(), 1e-12))
             out["cycles_samples"] = args.cycles_samples
             if args.cycles_floor:
-                # what Cycles scores against itself at this sample count: O below it
-                # cannot be told apart from the reference's own noise
+                # Cycles against itself at this sample count: both equally noisy, so their
+                # histograms agree far better than either agrees with the noise-free model
+                # (64 spp: 0.034 against model 0.29); the model's floor needs converged
+                # references (experiment cycles)
                 out["cycles_vs_cycles_O"], out["cycles_vs_cycles_rmse"] = compare_images(renders[1][0], ref, mask)
             _log(f"  {secs:.1f} s; model vs Cycles O {O:.4f}, relative RMSE {rmse:.4f}")
         except ImportError as e:

@@ -386,8 +386,10 @@ def cycles_experiment(args, overrides: dict, log) -> dict:
     Measured 2026-12-15 01:47 UTC, ``experiment cycles --width 160 --height 120 --samples 256``
     (bench cloud, 3460 cloud pixels, opencl, 3 px MS window, 154 s on 2 loaded cores): O 0.123 ±
     0.007 raw, 0.100 ± 0.010 blurred, RMSE 5.9 % / 2.6 %, mean ratio 1.004; floor O 0.082 —
-    Cycles' noise at 256 spp, not the model, sets O there. The lead's 320×240, 2×1024 spp
-    figures (throwaway scripts, another sky): O 0.044 mean, floor 0.022, mean ratio 1.0045.
+    Cycles' noise at 256 spp, not the model, sets O there. The default (320×240, 2×1024 spp,
+    3 model seeds, 13 min idle, 02:14 UTC): O 0.039 ± 0.003, blurred 0.043 ± 0.010, RMSE
+    3.5 %, mean ratio 1.005, floor 0.026; ``--params '{"sigma_t": 1.02}'`` (midway between
+    two σ nodes, 2 model seeds): O 0.052 ± 0.004.
     """
     import cv2
     from ..core import model
@@ -439,7 +441,8 @@ def cycles_experiment(args, overrides: dict, log) -> dict:
            "band_pixels": {_band_name(lo, hi): int((mask & (dist > lo) & (dist <= hi)).sum()) for lo, hi in BANDS},
            "floor_O": None, "floor_O_blur": None, "floor_rmse": None}
     if len(cyc) >= 2:
-        # Cycles against itself: model O below this is within the reference's own noise
+        # Cycles seed 1 against seed 2: the noise of ONE reference render; the mean of the
+        # seeds that the model is scored against is less noisy than either
         out["floor_O"], out["floor_rmse"] = compare_images(cyc[0], cyc[1], mask, N_LEVELS)
         out["floor_O_blur"] = compare_images(cv2.blur(cyc[0], (3, 3)), cv2.blur(cyc[1], (3, 3)), mask, N_LEVELS)[0]
     out["config"] = {"cycles_samples": args.samples, "cycles_seeds": cycles_seeds,

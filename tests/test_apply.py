@@ -371,3 +371,89 @@ def test_sigma_grid_interpolation_error_off_nodes():
     q, u = worst(quad), worst(uni)
     assert q[0] <= 0.04 and q[1] <= 0.035, q
     assert u[0] >= 3 * q[0], (u, q)
+
+
+USER_WORLD_VOLUME = """
+from cloud_inverse.blender import apply
+from cloud_inverse.core.params import Params
+
+def setup():   # in a function: no Python references to data across the undo steps
+    sc = bpy.context.scene
+    vol_ob = bpy.data.objects.new("Cloud", bpy.data.volumes.new("Cloud")); sc.collection.objects.link(vol_ob)
+    sun_ob = bpy.data.objects.new("Sun", bpy.data.lights.new("Sun", "SUN")); sc.collection.objects.link(sun_ob)
+    sc.world = bpy.data.worlds.new("UserWorld")
+    if bpy.app.version < (5, 0, 0):
+        sc.world.use_nodes = True
+    wt = sc.world.node_tree
+    wout = next(n for n in wt.nodes if n.bl_idname == "ShaderNodeOutputWorld")
+    fog = wt.nodes.new("ShaderNodeVolumePrincipled"); fog.name = "My Fog"
+    wt.links.new(fog.outputs["Volume"], wout.inputs["Volume"])
+    # candidates as Estimate leaves them (κ > 0, κ = 0), so the real Apply operator runs
+    s = sc.cloud_inverse
+    for i, k in enumerate([(0.1, 0.2, 0.3), (0.0, 0.0, 0.0)]):
+        c = s.candidates.add(); c.set_params(Params(L_in=2.0, kappa_a=k)); c.rank = i + 1; c.k_max = 4
+
+def reapply():  # straight through apply.apply_candidate, as `estimate --apply` does
+    sc = bpy.context.scene
+    return apply.apply_candidate(sc, sc.objects["Cloud"], sc.objects["Sun"], Params(L_in=2.0, kappa_a=(0.1, 0.2, 0.3)), 4)
+
+setup()
+def state():
+    wt = bpy.context.scene.world.node_tree
+    out = next(n for n in wt.nodes if n.bl_idname == "ShaderNodeOutputWorld")
+    links = out.inputs["Volume"].links
+    rec = bpy.context.scene.world.get(apply.USER_VOLUME)
+    return {"from": links[0].from_node.name if links else None, "fog_kept": "My Fog" in wt.nodes,
+            "record": rec.get("node") if rec is not None else None}
+
+def apply_op(i):   # ('EXEC_DEFAULT', True): one undo step, as the panel's button pushes it
+    return sorted(bpy.ops.cloud_inverse.apply_candidate("EXEC_DEFAULT", True, index=i))
+
+res = {"start": state()}
+bpy.ops.ed.undo_push(message="open")       # background mode starts with undo off
+res["apply_kappa"] = [apply_op(0), state()]
+res["warnings"] = reapply()
+res["reapply_kappa"] = state()            # a second κ > 0 Apply keeps the record
+res["undo"] = [sorted(bpy.ops.ed.undo()), state()]
+res["redo"] = [sorted(bpy.ops.ed.redo()), state()]
+res["apply_zero"] = [apply_op(1), state()]
+res["undo_zero"] = [sorted(bpy.ops.ed.undo()), state()]
+res["redo_zero"] = [sorted(bpy.ops.ed.redo()), state()]
+# the user relinks a volume of their own while ours is linked: κ = 0 leaves theirs
+apply_op(0)
+wt = bpy.context.scene.world.node_tree
+wout = next(n for n in wt.nodes if n.bl_idname == "ShaderNodeOutputWorld")
+haze = wt.nodes.new("ShaderNodeVolumeScatter"); haze.name = "My Haze"
+wt.links.new(haze.outputs["Volume"], wout.inputs["Volume"])
+apply_op(1)
+res["user_relinked"] = state()
+# the user deletes their node while ours is linked: κ = 0 links nothing, forgets it
+apply_op(0)
+wt = bpy.context.scene.world.node_tree
+wt.nodes.remove(wt.nodes["My Haze"])
+apply_op(1)
+res["user_deleted"] = state()
+emit(res)
+"""
+
+
+@pytest.mark.blender
+def test_user_world_volume_is_restored():
+    """A user's own World Volume link: our κ_a > 0 volume replaces it (their node stays),
+    a κ_a = 0 Apply links theirs again; undo/redo of each Apply (one step) swap the two."""
+    r = run_bpy(USER_WORLD_VOLUME)
+    print(r)
+    ours = "CI Atmosphere Camera Only"
+    assert r["start"] == {"from": "My Fog", "fog_kept": True, "record": None}
+    assert r["apply_kappa"] == [["FINISHED"], {"from": ours, "fog_kept": True, "record": "My Fog"}], r
+    assert any("'My Fog' is unlinked" in w for w in r["warnings"]), r["warnings"]
+    assert r["reapply_kappa"] == {"from": ours, "fog_kept": True, "record": "My Fog"}, r
+    # undo: the step before the operator's Apply (the direct apply_candidate call above
+    # pushed no step of its own, so it is folded into it); redo gives ours back
+    assert r["undo"] == [["FINISHED"], r["start"]], r
+    assert r["redo"] == [["FINISHED"], r["apply_kappa"][1]], r
+    assert r["apply_zero"] == [["FINISHED"], {"from": "My Fog", "fog_kept": True, "record": None}], r
+    assert r["undo_zero"] == [["FINISHED"], r["apply_kappa"][1]], r
+    assert r["redo_zero"] == [["FINISHED"], r["apply_zero"][1]], r
+    assert r["user_relinked"] == {"from": "My Haze", "fog_kept": True, "record": None}, r
+    assert r["user_deleted"] == {"from": None, "fog_kept": True, "record": None}, r

@@ -69,3 +69,35 @@ def test_estimate_bad_input_is_one_line_error(blend, tmp_path):
     r = _run("-m", "cloud_inverse", "estimate", "--blend", str(tmp_path / "none.blend"), "--photo", "x",
              "--out", str(tmp_path / "o"))
     assert r.returncode == 2 and "scene not found" in r.stderr
+
+
+@pytest.mark.blender
+def test_estimate_bad_input_leaves_no_out_dir(blend, tmp_path):
+    """Every input is checked before --out is made, and a run that fails before writing
+    anything takes the folders it made back out: bad input leaves nothing behind."""
+    photo = shared_file(PHOTO)
+    junk = tmp_path / "junk.jpg"
+    junk.write_bytes(b"\xff\xd8\xff\xe0" + bytes(range(256)) * 2)   # a JPEG header, then noise
+    empty = tmp_path / "empty.blend"
+    r = _run("-c", "import bpy, sys; bpy.ops.wm.read_factory_settings(use_empty=True); "
+                   "bpy.ops.wm.save_as_mainfile(filepath=sys.argv[1])", str(empty))
+    assert r.returncode == 0, r.stderr[-2000:]
+    a_file = tmp_path / "a_file"
+    a_file.write_text("")
+    cases = {  # name: (blend, photo, --out, what the error says)
+        "photo missing": (blend, tmp_path / "nope.jpg", tmp_path / "o1", "photo not found"),
+        "photo unreadable": (blend, junk, tmp_path / "o2" / "deep", "photo"),
+        "scene without a camera": (empty, photo, tmp_path / "o3", "no active camera"),
+        "out under a file": (blend, photo, a_file / "o4", "not a folder"),
+        # fails in the search (after DIR was made, before anything is written in it)
+        "unknown optimizer": (blend, photo, tmp_path / "o5" / "deep", "unknown optimizer"),
+    }
+    for name, (b, p, out, needle) in cases.items():
+        r = _run("-m", "cloud_inverse", "estimate", "--blend", str(b), "--photo", str(p), "--out", str(out),
+                 "--cache", str(tmp_path / "cache"), *FAST, *(["--optimizer", "nope"] if name == "unknown optimizer" else []))
+        err = r.stderr.strip()
+        assert r.returncode == 2, (name, r.returncode, err[-2000:])
+        assert err.count("\n") == 0 and needle in err, (name, err[-2000:])
+        assert not out.exists(), f"{name}: {out} was left behind"
+    left = {p.name for p in tmp_path.iterdir()} - {"cache"}
+    assert left == {"a_file", "empty.blend", "junk.jpg"}, left

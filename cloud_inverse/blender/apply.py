@@ -25,7 +25,9 @@ Mapping (checked against Cycles' ``kernel/svm/closure.h``; see tests/test_apply.
   With κ_a = 0 (and κ not keyframed) no volume is linked: renders stay as fast. With
   κ_a > 0 Cycles 5.x renders ~20× slower (a texture makes the world volume heterogeneous,
   and Cycles then estimates its majorant on every volume segment of every ray); Apply
-  says so in a warning. ``scene["cloud_inverse_kappa_a"]`` keeps the values too.
+  says so in a warning. ``scene["cloud_inverse_kappa_a"]`` keeps the values too. A user's
+  own World Volume link is recorded on the World when ours replaces it, and relinked by
+  the next κ_a = 0 Apply.
 
 Nodes the add-on creates are named ``CI <role>`` and carry ``node["cloud_inverse"] =
 role``; re-applying updates them in place, and user nodes are never deleted.
@@ -249,7 +251,9 @@ def write_atmosphere(scene, kappa, force: bool = False) -> bool:
     L_sky. Scattered and shadow rays see nothing. One Combine XYZ node holds κ
     (R, G, B per BU) for both, so keyframes interpolate one value.
     With κ = 0 (and κ not keyframed, and not ``force``) the Volume is unlinked: no
-    world volume, no slower render. Nodes are kept, user nodes untouched.
+    world volume, no slower render. Nodes are kept, user nodes untouched: a user's own
+    World Volume link that ours replaces is recorded (:data:`USER_VOLUME`) and relinked
+    by the κ = 0 Apply that unlinks ours.
     """
     world = ensure_world(scene)
     nt = _ensure_node_tree(world)
@@ -261,6 +265,7 @@ def write_atmosphere(scene, kappa, force: bool = False) -> bool:
         for l in list(out.inputs["Volume"].links):
             if l.from_node.get(TAG) == "Atmosphere Camera Only":
                 nt.links.remove(l)
+        _restore_user_volume(world, nt, out)
         if kn is not None:
             kn.inputs["X"].default_value, kn.inputs["Y"].default_value, kn.inputs["Z"].default_value = kappa
         return False
@@ -297,8 +302,50 @@ def write_atmosphere(scene, kappa, force: bool = False) -> bool:
     for l in list(cam.inputs[1].links):  # slot 1 (not camera) stays empty: no volume
         nt.links.remove(l)
     _link(nt, add.outputs[0], cam.inputs[2])
+    _remember_user_volume(world, out)
     _link(nt, cam.outputs[0], out.inputs["Volume"])
     return True
+
+
+#: World custom property: the user's node and output socket that fed the World Output's
+#: Volume before our κ_a volume took the socket over, {"node": name, "socket": identifier}.
+#: On the World (an ID), so undo and save keep it with the links it describes.
+USER_VOLUME = TAG + "_user_volume"
+
+
+def _remember_user_volume(world, out) -> None:
+    """Record the user's link into ``out``'s Volume (if any) before we replace it.
+
+    A link from one of our nodes (a re-apply) keeps the earlier record: it still names
+    what the user had. A user's link made since then replaces the record."""
+    for l in out.inputs["Volume"].links:
+        if l.from_node.get(TAG) is None:
+            world[USER_VOLUME] = {"node": l.from_node.name, "socket": l.from_socket.identifier}
+
+
+def _restore_user_volume(world, nt, out) -> None:
+    """Relink the recorded user volume into ``out``'s Volume, if the socket is free and
+    the node (by name) and its output are still there; then forget the record. A socket
+    the user has linked again meanwhile is left as it is."""
+    rec = world.get(USER_VOLUME)
+    if rec is None:
+        return
+    # plain strings first: the group is freed by the del (reading it after crashes bpy)
+    name, ident = str(rec.get("node", "")), str(rec.get("socket", ""))
+    del world[USER_VOLUME]
+    if out.inputs["Volume"].is_linked:
+        return
+    node = nt.nodes.get(name)
+    sock = None if node is None else next((s for s in node.outputs if s.identifier == ident), None)
+    if sock is not None:
+        nt.links.new(sock, out.inputs["Volume"])
+
+
+def user_volume(scene):
+    """The name of the user's World volume node our κ_a volume displaces, or None."""
+    w = scene.world
+    rec = None if w is None else w.get(USER_VOLUME)
+    return None if rec is None else str(rec.get("node", ""))
 
 
 def write_sun(sun_obj, params: Params) -> None:
@@ -357,6 +404,10 @@ def apply_candidate(scene, volume_obj, sun_obj, params: Params, k_max: int, sky_
         warnings.append("atmospheric extinction κ_a = (%.3g, %.3g, %.3g) /BU is rendered by a camera-ray World "
                         "Volume: Cycles renders much slower (about 20× on the test cloud), and the volume also "
                         "acts inside the cloud (about +1 %% brightness there)" % tuple(kappa))
+        mine = user_volume(scene)
+        if mine:
+            warnings.append(f"your World volume '{mine}' is unlinked while κ_a > 0 (kept in the World's nodes); "
+                            "an Apply with κ_a = 0 links it again")
     return warnings
 
 

@@ -6,6 +6,7 @@ photo analysis → the search → DIR/result.json and one PNG per candidate;
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 
@@ -43,14 +44,8 @@ def model_size(w: int, h: int, width: int | None) -> tuple[int, int]:
 
 
 def run(args) -> int:
-    import numpy as np
-
-    from ..core import cache
-    from ..core.params import default_ranges
+    """Validate every input (files, scene, photo, --out) before DIR exists, then search."""
     from ..core.photo import analyze_photo
-    from ..core.pipeline import EstimateSettings, estimate
-    from ..core.precompute import PrecomputeConfig
-    from ..core.search.ga import GASettings
 
     try:
         import bpy  # noqa: F401
@@ -66,14 +61,11 @@ def run(args) -> int:
         raise CloudInverseError(f"photo not found: {args.photo}")
     if args.apply:
         try:
-            from ..blender import apply as bl_apply
+            from ..blender import apply as bl_apply  # noqa: F401
         except ImportError:
             raise CloudInverseError("--apply is not built yet (blender/apply.py is missing)") from None
     out = Path(args.out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise CloudInverseError(f"cannot create output folder {out}: {e.strerror or e}") from None
+    check_out_dir(out)  # a bad --out fails now, not after the search; nothing created yet
     try:
         bpy.ops.wm.open_mainfile(filepath=str(blend.resolve()))
     except RuntimeError as e:
@@ -91,6 +83,28 @@ def run(args) -> int:
     t = time.perf_counter()
     analysis = analyze_photo(args.photo, n_levels=args.levels)
     timings["analyze_s"] = time.perf_counter() - t
+
+    # the inputs are valid (scene read, photo decoded): only now make DIR, and take the
+    # folders made back out if the run fails before writing into them
+    created = make_out_dir(out)
+    try:
+        return _search_and_write(args, bpy, scene_io, core_scene, scene, analysis, out, blend, W, H, timings, t0)
+    except BaseException:
+        remove_empty(created)
+        raise
+
+
+def _search_and_write(args, bpy, scene_io, core_scene, scene, analysis, out, blend, W, H, timings, t0) -> int:
+    """Precompute, search, then write DIR's images, result.json (and applied.blend)."""
+    import numpy as np
+
+    from ..core import cache
+    from ..core.params import default_ranges
+    from ..core.pipeline import EstimateSettings, estimate
+    from ..core.precompute import PrecomputeConfig
+    from ..core.search.ga import GASettings
+    if args.apply:
+        from ..blender import apply as bl_apply
 
     t = time.perf_counter()
     cfg = PrecomputeConfig(spp=args.spp)
@@ -142,6 +156,40 @@ def run(args) -> int:
     print(f"best O = {best.O:.4f}  {json.dumps(cands[0]['params'])}")
     print(f"wrote {out / 'result.json'} and {len(cands)} candidate image(s)")
     return 0
+
+
+def check_out_dir(out: Path) -> None:
+    """Raise CloudInverseError when ``out`` cannot become the output folder; creates nothing."""
+    if out.exists():
+        if not out.is_dir():
+            raise CloudInverseError(f"output folder {out} is a file, not a folder")
+        base = out
+    else:
+        base = next((p for p in out.absolute().parents if p.exists()), None)
+        if base is None or not base.is_dir():
+            raise CloudInverseError(f"cannot create output folder {out}: {base} is not a folder")
+    if not os.access(base, os.W_OK | os.X_OK):
+        raise CloudInverseError(f"cannot write into {base} (for output folder {out}): permission denied")
+
+
+def make_out_dir(out: Path) -> list[Path]:
+    """mkdir -p ``out``; returns the folders it created, deepest first (for :func:`remove_empty`)."""
+    missing = [p for p in [out.absolute(), *out.absolute().parents] if not p.exists()]
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise CloudInverseError(f"cannot create output folder {out}: {e.strerror or e}") from None
+    return missing
+
+
+def remove_empty(folders: list[Path]) -> None:
+    """rmdir each folder (deepest first) while it is empty: a failed run that wrote
+    nothing leaves no folder behind, and one that wrote something keeps it."""
+    for d in folders:
+        try:
+            d.rmdir()
+        except OSError:
+            return
 
 
 def _jsonable(o):

@@ -338,13 +338,12 @@ def _primary_terms(sigma):
 
 
 def test_sigma_grid_interpolation_error_off_nodes():
-    """Off-node σ_t: the model interpolates every term linearly between σ nodes (through
-    model._grid_weights, as the search's TermTable does). On a uniform 11-node grid over
-    [0, 5] the eq. 5 terms are far off at low σ (measured: image proxy 0.36·single +
-    0.05·ambient, mean up to 18 % off, ambient 20 %); the default quadratic grid keeps
-    the image within 3.3 % (per-pixel rms ≤ 2.6 %). Multiple scattering (measured
-    separately, 512 spp against a 41-node grid): sun term at σ 0.05 / 0.3 / 0.73 off by
-    −32 / −16 / −4.3 % uniform, −0.3 / −4.1 / −1.8 % quadratic."""
+    """Off-node σ_t: the model interpolates every term cubically over 4 σ nodes
+    (model.sigma_stencil, as the search's TermTable does). Measured, image proxy
+    0.36·single + 0.05·ambient on the CI cloud over σ 0.02–5: the default quadratic
+    11-node grid within 1.35 % in mean (per-pixel rms 1.24 %; linear interpolation:
+    3.3 % / 2.6 %), a uniform grid 12.7 % (linear: 18 %). Multiple scattering and the
+    composed image: model.sigma_stencil's docstring."""
     import numpy as np
     from cloud_inverse.core import model, precompute as pc
     dense = np.linspace(0.02, 5.0, 120)
@@ -352,12 +351,11 @@ def test_sigma_grid_interpolation_error_off_nodes():
 
     def worst(nodes):
         sn, an = _primary_terms(nodes)
-        i0, w = model._grid_weights(nodes, dense)
+        idx, w = model.sigma_stencil(nodes, dense)
+        img_all = 0.36 * model.stencil_rows(sn, idx, w) + 0.05 * model.stencil_rows(an, idx, w)
         errs = []
         for j in range(dense.size):
-            img = 0.36 * ((1 - w[j]) * sn[i0[j]] + w[j] * sn[i0[j] + 1]) \
-                + 0.05 * ((1 - w[j]) * an[i0[j]] + w[j] * an[i0[j] + 1])
-            ref = 0.36 * sd[j] + 0.05 * ad[j]
+            img, ref = img_all[j], 0.36 * sd[j] + 0.05 * ad[j]
             errs.append((abs(img.mean() / ref.mean() - 1), np.sqrt(np.mean((img / ref - 1) ** 2))))
         return np.max(errs, axis=0)
 
@@ -369,7 +367,7 @@ def test_sigma_grid_interpolation_error_off_nodes():
     a, b = model._grid_weights(uni, dense), model._grid_weights_irregular(uni, dense)
     assert np.array_equal(a[0], b[0]) and np.allclose(a[1], b[1])
     q, u = worst(quad), worst(uni)
-    assert q[0] <= 0.04 and q[1] <= 0.035, q
+    assert q[0] <= 0.02 and q[1] <= 0.018, q
     assert u[0] >= 3 * q[0], (u, q)
 
 

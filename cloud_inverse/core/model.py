@@ -27,8 +27,8 @@ def hg_phase(cos_theta: np.ndarray, g: np.ndarray) -> np.ndarray:
 
 def _grid_weights(grid: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Linear interpolation on an increasing 1-D grid: (lower index, weight of upper),
-    x clamped to the grid. Regular grids take a closed-form index; irregular ones (the
-    σ grid is denser at low σ, precompute.sigma_grid) a binary search."""
+    x clamped to the grid (the g and tail-β look-ups; σ takes ``sigma_stencil``).
+    Regular grids take a closed-form index; irregular ones a binary search."""
     grid = np.asarray(grid, dtype=np.float64)
     n = grid.size
     if n == 1:
@@ -51,17 +51,59 @@ def _grid_weights_irregular(grid, x):
     return i0, (x - grid[i0]) / (grid[i0 + 1] - grid[i0])
 
 
-def _bilinear(t, g0, wg, s0, ws):
-    """Bilinear (g, σ) look-up per individual.
+def sigma_stencil(grid: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Cubic Lagrange look-up on an increasing, possibly irregular 1-D grid (the σ nodes).
 
-    t: (G, S, P) table; g0, s0: (N,) lower indices; wg, ws: (N, 1) upper weights.
-    Returns (N, P) float64. Edge nodes repeat when a grid has one node.
+    Returns (idx (N, 4) intp, w (N, 4) float64) with f(x) ≈ Σ_a w[:, a]·f(grid[idx[:, a]]):
+    the 4 nodes around x (shifted inward in the end intervals), x clamped to the grid.
+    Grids of fewer than 4 nodes use all of them (Lagrange of lower degree: 2 nodes is
+    linear), padded with weight 0. Weights sum to 1 and are exact on a node.
+
+    Why cubic and not linear: every term is ∫ σ^k e^{−σT} over the ray or path
+    (k = 0 ambient, 1 single, k order k), convex or bending at the low σ where the
+    nodes are sparse in absolute terms. Measured on the CI cloud (41 quadratic nodes
+    on [0, 5] against their every-4th subsample, the default 11; all terms from the
+    same paths, so the difference is the interpolation alone): the composed image
+    (β 0.95, g 0.54) is up to +3.4 % off in mean and 5.4 % per-pixel rms linearly,
+    −0.9 % and 1.5 % cubically; single −11 → +2 %, ambient +4 → −1 %, order 2
+    −7 → −2 % (σ 0.1–1). Log-space (exact for one exponential) overshoots: +1–5 %.
+    """
+    grid = np.asarray(grid, dtype=np.float64)
+    x = np.clip(np.atleast_1d(np.asarray(x, dtype=np.float64)), grid[0], grid[-1])
+    n, m = grid.size, min(grid.size, 4)
+    idx = np.zeros((x.size, 4), np.intp)
+    w = np.zeros((x.size, 4))
+    if n == 1:
+        w[:, 0] = 1.0
+        return idx, w
+    i0 = np.clip(np.searchsorted(grid, x, side="right") - 1, 0, n - 2)
+    lo = np.clip(i0 - 1, 0, n - m)
+    idx[:, :m] = lo[:, None] + np.arange(m)
+    idx[:, m:] = idx[:, m - 1:m]
+    nodes = grid[idx[:, :m]]
+    w[:, :m] = 1.0
+    for a in range(m):
+        for b in range(m):
+            if a != b:
+                w[:, a] *= (x - nodes[:, b]) / (nodes[:, a] - nodes[:, b])
+    return idx, w
+
+
+def stencil_rows(t: np.ndarray, idx: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Σ_a w[:, a]·t[idx[:, a]] per individual: t (S, P), idx/w (N, 4) → (N, P) float64."""
+    return np.einsum("na,nap->np", w, t[idx].astype(np.float64))
+
+
+def gs_lookup(t, g0, wg, idx, w):
+    """(g, σ) look-up per individual: linear in g, ``sigma_stencil`` in σ.
+
+    t: (G, S, P) table; g0 (N,) lower g index; wg (N, 1) upper g weight; idx, w (N, 4)
+    the σ stencil. Returns (N, P) float64. The g edge node repeats when G = 1.
     """
     g1 = np.minimum(g0 + 1, t.shape[0] - 1)
-    s1 = np.minimum(s0 + 1, t.shape[1] - 1)
-    a, b = t[g0, s0].astype(np.float64), t[g0, s1].astype(np.float64)
-    c, d = t[g1, s0].astype(np.float64), t[g1, s1].astype(np.float64)
-    return (1 - wg) * ((1 - ws) * a + ws * b) + wg * ((1 - ws) * c + ws * d)
+    lo = np.einsum("na,nap->np", w, t[g0[:, None], idx].astype(np.float64))
+    hi = np.einsum("na,nap->np", w, t[g1[:, None], idx].astype(np.float64))
+    return (1 - wg) * lo + wg * hi
 
 
 def cloud_terms(pre: Precomputed, p5: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -73,18 +115,16 @@ def cloud_terms(pre: Precomputed, p5: np.ndarray) -> tuple[np.ndarray, np.ndarra
     """
     p5 = np.atleast_2d(np.asarray(p5, dtype=np.float64))
     L_in, g, sig, beta, L_amb = (p5[:, i:i + 1] for i in range(5))
-    s0, ws = _grid_weights(pre.sigma, sig[:, 0])
-    s1 = np.minimum(s0 + 1, pre.sigma.size - 1)
-    ws = ws[:, None]
-    single = (1 - ws) * pre.single[s0] + ws * pre.single[s1]
-    ambient = (1 - ws) * pre.ambient[s0] + ws * pre.ambient[s1]
+    si, sw = sigma_stencil(pre.sigma, sig[:, 0])
+    single = stencil_rows(pre.single, si, sw)
+    ambient = stencil_rows(pre.ambient, si, sw)
     phase = hg_phase(pre.cos_theta[None, :].astype(np.float64), g)
     ms = np.zeros_like(single)
     if pre.orders.size:
         g0, wg = _grid_weights(pre.g, g[:, 0])
         wg = wg[:, None]
         for j, k in enumerate(pre.orders):
-            ms += beta ** int(k) * _bilinear(pre.multiple[j], g0, wg, s0, ws)
+            ms += beta ** int(k) * gs_lookup(pre.multiple[j], g0, wg, si, sw)
         if pre.tail is not None:
             # orders above n_m were summed exactly at a few albedos: interpolate in β
             b0, wb = _grid_weights_irregular(pre.tail_beta, beta[:, 0])
@@ -92,7 +132,7 @@ def cloud_terms(pre: Precomputed, p5: np.ndarray) -> tuple[np.ndarray, np.ndarra
             for bi, w in ((b0, 1 - wb), (b1, wb)):
                 for b in np.unique(bi):
                     sel = bi == b
-                    ms[sel] += w[sel, None] * _bilinear(pre.tail[b], g0[sel], wg[sel], s0[sel], ws[sel])
+                    ms[sel] += w[sel, None] * gs_lookup(pre.tail[b], g0[sel], wg[sel], si[sel], sw[sel])
     sun = L_in * (beta * phase * single + ms)
     amb = L_amb * ambient
     trans = np.exp(-sig * pre.depth[None, :].astype(np.float64))

@@ -125,10 +125,11 @@ class TermTable:
     """model.cloud_terms for N individuals, in float32, from one flat table.
 
     Every multiple-scattering order and tail node is a (g, σ) table of images; for
-    one individual the model is a weighted sum of at most 4 corners × (K + 2) of
-    them (bilinear in (g, σ), β^k per order, linear in β between two tail nodes).
-    Stacking them as rows of one (J, P) float32 table (converted from float16 once)
-    makes that 4(K + 2) row gathers with per-individual weights instead of
+    one individual the model is a weighted sum of at most 8 corners × (K + 2) of
+    them (linear in g, cubic in σ over 4 nodes (model.sigma_stencil), β^k per order,
+    linear in β between two tail nodes). Stacking them as rows of one (J, P) float32
+    table (converted from float16 once) makes that 8(K + 2) row gathers with
+    per-individual weights instead of
     per-order fancy indexing and float16 conversions. Same answers as
     model.cloud_terms to float32 rounding (tested).
     """
@@ -168,17 +169,15 @@ class TermTable:
         """(N,) pixel mean of single scattering per unit L_in·β: mean_p single·phase(g)
         (over every ⌈P / MEAN_PIXELS⌉-th pixel)."""
         p5 = np.atleast_2d(np.asarray(p5, np.float64))
-        s0, ws = model._grid_weights(self.pre.sigma, p5[:, 2])
-        s1 = np.minimum(s0 + 1, self.S - 1)
+        si, sw = model.sigma_stencil(self.pre.sigma, p5[:, 2])
         # this runs once per generation of the memetic search, next to the histogram
         # kernel, so it has to be cheap: a fixed pixel subsample (exact up to
         # MEAN_PIXELS pixels), hg_phase in float32 with d·√d for d^1.5
         g = p5[:, 1:2].astype(np.float32)
         d = np.maximum(1.0 + g * g - 2.0 * g * self._cos_sub[None, :], 1e-12)
         phase = (1.0 - g * g) * np.float32(model.INV_4PI) / (d * np.sqrt(d))
-        a0 = np.einsum("np,np->n", self._single_sub[s0], phase, dtype=np.float64)
-        a1 = np.einsum("np,np->n", self._single_sub[s1], phase, dtype=np.float64)
-        return ((1 - ws) * a0 + ws * a1) / max(self._cos_sub.size, 1)
+        a = np.einsum("nap,np->na", self._single_sub[si], phase, dtype=np.float64)
+        return (sw * a).sum(1) / max(self._cos_sub.size, 1)
 
     def multiple_mean(self, p5: np.ndarray) -> np.ndarray:
         """(N,) pixel mean of the multiple orders and tail per unit L_in (β^k included)."""
@@ -192,26 +191,24 @@ class TermTable:
     def ambient_mean(self, p5: np.ndarray) -> np.ndarray:
         """(N,) pixel mean of the ambient term per unit L_amb."""
         p5 = np.atleast_2d(np.asarray(p5, np.float64))
-        s0, ws = model._grid_weights(self.pre.sigma, p5[:, 2])
-        s1 = np.minimum(s0 + 1, self.S - 1)
-        return (1 - ws) * self._amb_mean[s0] + ws * self._amb_mean[s1]
+        si, sw = model.sigma_stencil(self.pre.sigma, p5[:, 2])
+        return (sw * self._amb_mean[si]).sum(1)
 
     def coefficients(self, p5: np.ndarray) -> dict:
         """Per-individual look-up indices and weights (shared by NumPy and OpenCL paths):
-        s0, s1 (N,) σ rows, ws (N,) upper σ weight, rows (N, R) table rows and wts (N, R)
-        their weights (L_in included), L_in·β, g, σ, L_amb (N,)."""
+        si, sw (N, 4) the σ stencil's rows and weights (model.sigma_stencil), rows
+        (N, R) table rows and wts (N, R) their weights (L_in included), L_in·β, g, σ,
+        L_amb (N,)."""
         pre = self.pre
         p5 = np.atleast_2d(np.asarray(p5, np.float64))
         L_in, g, sig, beta, L_amb = (p5[:, i] for i in range(5))
-        s0, ws = model._grid_weights(pre.sigma, sig)
-        s1 = np.minimum(s0 + 1, self.S - 1)
+        si, sw = model.sigma_stencil(pre.sigma, sig)
         N = p5.shape[0]
         rows, wts = np.zeros((N, 0), np.intp), np.zeros((N, 0), np.float32)
         if self.K:
             g0, wg = model._grid_weights(pre.g, g)
             g1 = np.minimum(g0 + 1, self.G - 1)
-            corners = ((g0, s0, (1 - wg) * (1 - ws)), (g0, s1, (1 - wg) * ws),
-                       (g1, s0, wg * (1 - ws)), (g1, s1, wg * ws))
+            corners = [(gi, si[:, a], wgi * sw[:, a]) for gi, wgi in ((g0, 1 - wg), (g1, wg)) for a in range(4)]
             slots = [(np.full(g.shape, j, np.intp), beta ** int(k)) for j, k in enumerate(pre.orders)]
             if self.B:
                 b0, wb = model._grid_weights_irregular(pre.tail_beta, beta)
@@ -219,20 +216,19 @@ class TermTable:
                 slots += [(self.K + b0, 1 - wb), (self.K + b1, wb)]
             rows = np.stack([(j * self.G + gi) * self.S + si for j, _ in slots for gi, si, _ in corners], 1)
             wts = np.stack([L_in * coef * w for _, coef in slots for _, _, w in corners], 1).astype(np.float32)
-        return dict(s0=s0, s1=s1, ws=ws, rows=rows, wts=wts, Lb=L_in * beta, g=g, sig=sig, L_amb=L_amb)
+        return dict(si=si, sw=sw, rows=rows, wts=wts, Lb=L_in * beta, g=g, sig=sig, L_amb=L_amb)
 
     def __call__(self, p5: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """p5 (N, 5) → (lit = sun + amb (N, P), trans (N, P)) float32."""
         c = self.coefficients(p5)
-        s0, s1 = c["s0"], c["s1"]
-        wsf = c["ws"][:, None].astype(np.float32)
-        single = (1 - wsf) * self.single[s0] + wsf * self.single[s1]
+        si, swf = c["si"], c["sw"][:, None, :].astype(np.float32)
+        single = np.matmul(swf, self.single[si])[:, 0]
         phase = model.hg_phase(self.cos[None, :], c["g"][:, None]).astype(np.float32)
         lit = single * phase * c["Lb"][:, None].astype(np.float32)
         if c["rows"].shape[1]:
             # one gather (N, R, P) and a batched weighted sum: (N, 1, R) @ (N, R, P)
             lit += np.matmul(c["wts"][:, None, :], self.table[c["rows"]])[:, 0]
-        amb = (1 - wsf) * self.ambient[s0] + wsf * self.ambient[s1]
+        amb = np.matmul(swf, self.ambient[si])[:, 0]
         lit += amb * c["L_amb"][:, None].astype(np.float32)
         trans = np.exp(-c["sig"][:, None].astype(np.float32) * self.depth[None, :])
         return lit, trans

@@ -58,7 +58,8 @@ __kernel void fused_hist(__global const float *table,  /* (J, P) orders + tail  
                          __global const ushort *lut,
                          __global const int *rows,     /* (N, R)                   */
                          __global const float *wts,    /* (N, R)                   */
-                         __global const float *ind,    /* (N, 6): s0, s1, ws, Lb, g, sig; */
+                         __global const int *sidx,     /* (N, 4) σ stencil rows    */
+                         __global const float *ind,    /* (N, 7): 4 σ weights, Lb, g, sig */
                          __global const float *lamb,   /* (N,)                     */
                          __global uint *out,           /* (N, C, 3, K, L)          */
                          const int P, const int C, const int R,
@@ -69,9 +70,10 @@ __kernel void fused_hist(__global const float *table,  /* (J, P) orders + tail  
     const int p0 = chunk * per, p1 = min(P, p0 + per);
     uint h[3 * K * L];
     for (int j = 0; j < 3 * K * L; ++j) h[j] = 0;
-    __global const float *iv = ind + i * 6;
-    const int s0 = (int)iv[0], s1 = (int)iv[1];
-    const float ws = iv[2], Lb = iv[3], g = iv[4], sig = iv[5], La = lamb[i];
+    __global const float *iv = ind + i * 7;
+    __global const int *si = sidx + i * 4;
+    const float w0 = iv[0], w1 = iv[1], w2 = iv[2], w3 = iv[3];
+    const float Lb = iv[4], g = iv[5], sig = iv[6], La = lamb[i];
     const float a1 = (1.0f - g * g) * 0.07957747154594767f, g2 = 1.0f + g * g;
     __global const int *ri = rows + i * R;
     __global const float *wi = wts + i * R;
@@ -81,11 +83,13 @@ __kernel void fused_hist(__global const float *table,  /* (J, P) orders + tail  
     float litb[BP], trb[BP];
     for (int pb = p0; pb < p1; pb += BP) {
         const int n = min(BP, p1 - pb);
-        __global const float *sg0 = single + (size_t)s0 * P + pb, *sg1 = single + (size_t)s1 * P + pb;
-        __global const float *am0 = ambient + (size_t)s0 * P + pb, *am1 = ambient + (size_t)s1 * P + pb;
+        __global const float *sg0 = single + (size_t)si[0] * P + pb, *sg1 = single + (size_t)si[1] * P + pb,
+                             *sg2 = single + (size_t)si[2] * P + pb, *sg3 = single + (size_t)si[3] * P + pb;
+        __global const float *am0 = ambient + (size_t)si[0] * P + pb, *am1 = ambient + (size_t)si[1] * P + pb,
+                             *am2 = ambient + (size_t)si[2] * P + pb, *am3 = ambient + (size_t)si[3] * P + pb;
         for (int q = 0; q < n; ++q) {
-            const float sg = (1.0f - ws) * sg0[q] + ws * sg1[q];
-            const float am = (1.0f - ws) * am0[q] + ws * am1[q];
+            const float sg = w0 * sg0[q] + w1 * sg1[q] + w2 * sg2[q] + w3 * sg3[q];
+            const float am = w0 * am0[q] + w1 * am1[q] + w2 * am2[q] + w3 * am3[q];
             const float den = fmax(g2 - 2.0f * g * cosq[pb + q], 1e-12f);
             const float phase = a1 / (den * sqrt(den));
             litb[q] = Lb * phase * sg + La * am;
@@ -142,7 +146,8 @@ __kernel void fused_hist_ref(__global const float *table,  /* (J, P) orders + ta
                          __global const ushort *lut,
                          __global const int *rows,     /* (N, R)                   */
                          __global const float *wts,    /* (N, R)                   */
-                         __global const float *ind,    /* (N, 6): s0, s1, ws, Lb, g, sig; */
+                         __global const int *sidx,     /* (N, 4) σ stencil rows    */
+                         __global const float *ind,    /* (N, 7): 4 σ weights, Lb, g, sig */
                          __global const float *lamb,   /* (N,)                     */
                          __global uint *out,           /* (N, C, 3, K, L)          */
                          const int P, const int C, const int R,
@@ -153,15 +158,18 @@ __kernel void fused_hist_ref(__global const float *table,  /* (J, P) orders + ta
     const int p0 = chunk * per, p1 = min(P, p0 + per);
     uint h[3 * K * L];
     for (int j = 0; j < 3 * K * L; ++j) h[j] = 0;
-    __global const float *iv = ind + i * 6;
-    const int s0 = (int)iv[0], s1 = (int)iv[1];
-    const float ws = iv[2], Lb = iv[3], g = iv[4], sig = iv[5], La = lamb[i];
+    __global const float *iv = ind + i * 7;
+    __global const int *si = sidx + i * 4;
+    const float w0 = iv[0], w1 = iv[1], w2 = iv[2], w3 = iv[3];
+    const float Lb = iv[4], g = iv[5], sig = iv[6], La = lamb[i];
     const float a1 = (1.0f - g * g) * 0.07957747154594767f, g2 = 1.0f + g * g;
     __global const int *ri = rows + i * R;
     __global const float *wi = wts + i * R;
     for (int p = p0; p < p1; ++p) {
-        const float sg = (1.0f - ws) * single[(size_t)s0 * P + p] + ws * single[(size_t)s1 * P + p];
-        const float am = (1.0f - ws) * ambient[(size_t)s0 * P + p] + ws * ambient[(size_t)s1 * P + p];
+        const float sg = w0 * single[(size_t)si[0] * P + p] + w1 * single[(size_t)si[1] * P + p]
+                       + w2 * single[(size_t)si[2] * P + p] + w3 * single[(size_t)si[3] * P + p];
+        const float am = w0 * ambient[(size_t)si[0] * P + p] + w1 * ambient[(size_t)si[1] * P + p]
+                       + w2 * ambient[(size_t)si[2] * P + p] + w3 * ambient[(size_t)si[3] * P + p];
         const float den = fmax(g2 - 2.0f * g * cosq[p], 1e-12f);
         const float phase = a1 / (den * sqrt(den));
         float lit = Lb * phase * sg + La * am;
@@ -241,18 +249,20 @@ class KappaHistCL:
         """TermTable.coefficients(p5) → (N, K, 3, L) uint32 counts, terms computed on the device;
         reference: the per-pixel scalar kernel instead (for the tests)."""
         cl = self.cl
-        n = co["s0"].shape[0]
+        n = co["si"].shape[0]
         R = max(co["rows"].shape[1], 1)
         rows = np.zeros((n, R), np.int32)
         wts = np.zeros((n, R), np.float32)
         rows[:, :co["rows"].shape[1]] = co["rows"]
         wts[:, :co["wts"].shape[1]] = co["wts"]
-        ind = np.stack([co["s0"], co["s1"], co["ws"], co["Lb"], co["g"], co["sig"]], 1).astype(np.float32)
+        ind = np.concatenate([co["sw"], np.stack([co["Lb"], co["g"], co["sig"]], 1)], 1).astype(np.float32)
+        sidx = np.ascontiguousarray(co["si"], np.int32)
         mf = cl.mem_flags
         ro = mf.READ_ONLY | mf.COPY_HOST_PTR
         b_rows = cl.Buffer(self.ctx, ro, hostbuf=rows)
         b_wts = cl.Buffer(self.ctx, ro, hostbuf=wts)
-        b_ind = cl.Buffer(self.ctx, ro, hostbuf=ind)
+        b_ind = cl.Buffer(self.ctx, ro, hostbuf=np.ascontiguousarray(ind))
+        b_sidx = cl.Buffer(self.ctx, ro, hostbuf=sidx)
         b_lamb = cl.Buffer(self.ctx, ro, hostbuf=np.ascontiguousarray(co["L_amb"], np.float32))
         m = n * self.C * 3 * self.K * self.L
         if getattr(self, "_fn", 0) < n:
@@ -264,7 +274,7 @@ class KappaHistCL:
         # (the default local size) is twice slower on these private histograms
         k, att = (self.kfused_ref, self.att) if reference else (self.kfused, self.t_att)
         k(self.queue, (self.C, n), (1, 1), self.t_table, self.t_single, self.t_amb, self.t_cos,
-                    self.t_depth, self.sky, att, self.lut, b_rows, b_wts, b_ind, b_lamb, self.f_out,
+                    self.t_depth, self.sky, att, self.lut, b_rows, b_wts, b_sidx, b_ind, b_lamb, self.f_out,
                     np.int32(self.P), np.int32(self.C), np.int32(R), c[0], c[1], c[2], self.M)
         cl.enqueue_copy(self.queue, self.f_host[:m], self.f_out)
         h = self.f_host[:m].reshape(n, self.C, 3, self.K, self.L).sum(axis=1, dtype=np.uint32)

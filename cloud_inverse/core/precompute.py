@@ -225,9 +225,10 @@ def sigma_grid(config: PrecomputeConfig, volume) -> np.ndarray:
     """σ_t nodes on [0, sigma_max]: σ_i = sigma_max·(i/(n−1))^sigma_spacing.
 
     The terms bend most at low σ (ambient ∫ρτ is convex in σ, single scattering
-    concave), so a uniform grid interpolated linearly is far off there (11 nodes on
-    [0, 5], CI cloud: image mean up to 18 % off between nodes, ambient 20 %); the
-    quadratic default keeps it ≤ 3.3 % (per-pixel rms ≤ 2.6 %) for the same 11 nodes.
+    concave), so a uniform grid is far off there (11 nodes on [0, 5], CI cloud: image
+    mean up to 18 % off between nodes interpolated linearly, 12.7 % cubically); the
+    quadratic default keeps it ≤ 3.3 % linearly, ≤ 1.35 % with the model's cubic
+    look-up (model.sigma_stencil) for the same 11 nodes.
     Cost: the walks' (g, σ) mixture is uniform over the nodes, so fewer paths are drawn
     near the top of the range: MS noise at σ = sigma_max rises ~1.25× (CI cloud, 256 spp:
     order 2 9.4 → 11.6 % per pixel, tail 17 → 22 %).

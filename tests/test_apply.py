@@ -342,8 +342,9 @@ def test_sigma_grid_interpolation_error_off_nodes():
     (model.sigma_stencil, as the search's TermTable does). Measured, image proxy
     0.36·single + 0.05·ambient on the CI cloud over σ 0.02–5: the default quadratic
     11-node grid within 1.35 % in mean (per-pixel rms 1.24 %; linear interpolation:
-    3.3 % / 2.6 %), a uniform grid 12.7 % (linear: 18 %). Multiple scattering and the
-    composed image: model.sigma_stencil's docstring."""
+    3.3 % / 2.6 %), a uniform grid 12.7 % (linear: 18 %); the default 16 quadratic
+    nodes 0.31 % (rms 0.28 %). Multiple scattering and the composed image:
+    model.sigma_stencil's and precompute.sigma_grid's docstrings."""
     import numpy as np
     from cloud_inverse.core import model, precompute as pc
     dense = np.linspace(0.02, 5.0, 120)
@@ -359,16 +360,18 @@ def test_sigma_grid_interpolation_error_off_nodes():
             errs.append((abs(img.mean() / ref.mean() - 1), np.sqrt(np.mean((img / ref - 1) ** 2))))
         return np.max(errs, axis=0)
 
-    quad = pc.sigma_grid(pc.PrecomputeConfig(sigma_max=5.0), None)
+    quad = pc.sigma_grid(pc.PrecomputeConfig(sigma_max=5.0, n_sigma=11), None)
     assert quad[0] == 0 and np.all(np.diff(quad) > 0) and quad[1] < 0.1
-    uni = pc.sigma_grid(pc.PrecomputeConfig(sigma_max=5.0, sigma_spacing=1.0), None)
+    uni = pc.sigma_grid(pc.PrecomputeConfig(sigma_max=5.0, n_sigma=11, sigma_spacing=1.0), None)
     np.testing.assert_allclose(uni, np.linspace(0, 5, 11))
     # the irregular-grid path of _grid_weights is the same interpolation as the regular one
     a, b = model._grid_weights(uni, dense), model._grid_weights_irregular(uni, dense)
     assert np.array_equal(a[0], b[0]) and np.allclose(a[1], b[1])
     q, u = worst(quad), worst(uni)
+    d = worst(pc.sigma_grid(pc.PrecomputeConfig(sigma_max=5.0), None))      # the default, 16 nodes
     assert q[0] <= 0.02 and q[1] <= 0.018, q
     assert u[0] >= 3 * q[0], (u, q)
+    assert d[0] <= 0.005 and d[1] <= 0.005, d
 
 
 USER_WORLD_VOLUME = """

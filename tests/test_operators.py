@@ -42,11 +42,25 @@ def run_op(op, *args, **kw):
 """
 
 END_TO_END = COMMON + """
-sc_core = procedural.default_scene(shape=(48, 30, 48), width=64, height=48)
+from cloud_inverse.core import backends
+def write_shaded_photo(path, w, h):
+    # a cumulus-like blob over a blue sky (BGR): sun-lit top, grey base
+    yy, xx = np.mgrid[0:h, 0:w]
+    photo = np.zeros((h, w, 3), np.uint8); photo[...] = (200, 140, 60)
+    cloud = ((xx - w / 2) ** 2 / (w * w / 10) + (yy - h / 2) ** 2 / (h * h / 12)) < 1
+    shade = np.clip(1.0 - (yy - h * 0.25) / (h * 0.6), 0.45, 1.0)
+    photo[cloud] = (np.array([232, 228, 225])[None] * shade[cloud][:, None]).astype(np.uint8)
+    cv2.imwrite(path, photo)
+    return path
+
+sc_core = procedural.default_scene(shape=(64, 40, 64), width=160, height=120)
 scene_io.build_scene(sc_core, TMP, density=1.0)
 s = bpy.context.scene.cloud_inverse
-s.photo = bpy.data.images.load(write_photo(os.path.join(TMP, "photo.png")))
-s.backend, s.n_m, s.k_max, s.samples = "numpy", 4, 4, 256
+s.photo = bpy.data.images.load(write_shaded_photo(os.path.join(TMP, "photo.png"), 160, 120))
+# a cloud's albedo and a forward phase function: multiple scattering carries the image
+s.range_beta, s.range_g = (0.9, 1.0), (0.5, 0.9)
+s.backend = "opencl" if "opencl" in backends.available() else "numpy"
+s.n_m, s.k_max, s.samples = 4, 4, 3000
 s.ga_size, s.ga_iterations, s.top_k, s.seed = 20, 15, 3, 1
 blend = os.path.join(TMP, "scene.blend")
 bpy.ops.wm.save_as_mainfile(filepath=blend)
@@ -63,7 +77,7 @@ thumb_px = np.array(thumb.image_pixels_float[:]) if thumb is not None else np.ze
 before = snapshot()
 r_apply = run_op(bpy.ops.cloud_inverse.apply_candidate, "EXEC_DEFAULT", True, index=0)
 after = snapshot()
-img, wall = render.render(samples=128, filter_size=0.01, seed=2)
+img, wall = render.render(samples=2048, filter_size=0.01, seed=2)
 pred = operators.session(bpy.context.scene)["images"][1]
 pre = operators.session(bpy.context.scene)["pre"]
 m = pre.mask()
@@ -97,13 +111,15 @@ def test_estimate_apply_render_on_a_saved_blend():
     assert [c[1] for c in r["candidates"]] == sorted(c[1] for c in r["candidates"])
     assert r["thumb"][0] > 0 and r["thumb"][1] > 0.01, "the thumbnail has pixels (icon_id is 0 headless)"
     assert r["apply"] == [["FINISHED"], None] and r["changed"]
-    # the render of the applied best candidate against the model's image of it. The best
-    # candidate's σ_t lies between the precompute's 11 σ nodes, and linear interpolation
-    # of the eq. 5 integrals in σ makes the model up to ~5 % too bright at low σ (measured:
-    # σ_t 0.73 on a [0, 5] grid, model with 101 nodes / 11 nodes = 0.949, Cycles / model
-    # 0.951): the mean within 8 %; O at 64×48 is a gross check (noise, see test_apply.py)
-    assert 0.92 <= r["ratio"] <= 1.08, r
-    assert r["O_blur"] <= 0.9, r   # measured 0.38 (σ on a node-near value) and 0.77 (β 0.07, σ 0.73)
+    # the Cycles render of the applied best candidate against the model's image of it,
+    # over the cloud's pixels (3760 at 160×120). Measured (opencl, 2026-12-15): best
+    # candidate β 0.956, g 0.55, σ_t 1.11 (off the σ nodes): O 0.036 raw (Cycles at 1024
+    # spp: 0.051, so 2048 here), 0.012 after a 3×3 box on both, mean ratio 1.0001.
+    # O is that sensitive: a 0.25 % brightness offset alone is O ≈ 0.02 at this size
+    # (with the former linear σ look-up between 11 nodes, 5 % off at low σ: O ≈ 0.3)
+    assert 0.99 <= r["ratio"] <= 1.01, r
+    assert r["O_raw"] <= 0.05, r
+    assert r["O_blur"] <= 0.03, r
     # one undo step each (the UNDO flag), and undo after Apply restores the scene as it
     # was after Estimate, candidates included; redo re-applies
     assert r["undo_flags"] == [["REGISTER", "UNDO"], ["REGISTER", "UNDO"]]

@@ -135,11 +135,11 @@ LIVE_SPP = 96         # Mitsuba samples when the stored reference is missing or 
 #: per-pixel differences are noise, not blur; 64 paths per pixel; the test albedos
 #: (0.9 here, 0.95 for the Disney cloud) made tail nodes so that the tail is not
 #: judged on its linear interpolation in β (convex in β: it overestimates between nodes)
-PHYSICS = dict(sigma_max=16.0, sigma_spacing=1.0, spp=576, ms_scale=3, ms_window_growth=0, tail_window=3,
+PHYSICS = dict(sigma_max=16.0, sigma_spacing=1.0, n_sigma=11, spp=576, ms_scale=3, ms_window_growth=0, tail_window=3,
                tail_beta=(0.0, 0.5, 0.8, 0.9, 0.95, 1.0))
-#: the product's defaults (only sigma_max set, so σ = 6.4 and g = 0.63 are nodes: σ node 5
-#: of the default quadratic grid 25.6·(i/10)²)
-DEFAULTS = dict(sigma_max=25.6)
+#: the product's defaults (only sigma_max set, so σ = 6.4 and g = 0.63 are nodes: σ node 6
+#: of the default quadratic grid 40·(i/15)²)
+DEFAULTS = dict(sigma_max=40.0)
 
 
 def _comparison(config):
@@ -307,7 +307,7 @@ def test_single_scattering_vs_exact_shadow_rays(sigma_t):
     agrees with Mitsuba at σ_t = 36 (+0.1% ± 0.8%, 300 px)."""
     pc = pytest.importorskip("cloud_inverse.core.precompute")
     scene = golden.scene_for(CASE)
-    pre = pc.precompute(scene, pc.PrecomputeConfig(sigma_max=40.0, sigma_spacing=1.0, spp=25, n_g=2, k_max=None),
+    pre = pc.precompute(scene, pc.PrecomputeConfig(sigma_max=40.0, sigma_spacing=1.0, n_sigma=11, spp=25, n_g=2, k_max=None),
                         backend="numpy")
     ours = compare.model_order_images(pre, sigma_t, 0.63, 1.0)[1].reshape(-1)
     # the brightest half of the cloud pixels: where single scattering matters

@@ -108,7 +108,7 @@ CODE_VERSION = 10
 
 #: effective multiple-scattering paths per pixel when ``spp`` is None ('auto'), by
 #: backend: what keeps the paper-sized case (194×122×194 procedural cloud, 320×240,
-#: 11×11 nodes, k_max 32, sun_mis 2, the 3 px MS window) within 60 s on a 2-core
+#: 16×11 (σ, g) nodes, k_max 32, sun_mis 2, the 3 px MS window) within 60 s on a 2-core
 #: machine (numpy single-threaded); the GPU count is a guess scaled from the CPU
 #: one, not measured here.
 AUTO_SPP = {"numpy": 500, "opencl": 3000, "opencl-gpu": 12000}
@@ -142,7 +142,7 @@ class PrecomputeConfig:
     the last two (module docstring). k_max None or == n_m → paper mode (no tail).
     """
 
-    n_sigma: int = 11
+    n_sigma: int = 16
     sigma_max: float | None = None
     sigma_spacing: float = 2.0
     n_g: int = 11
@@ -165,8 +165,9 @@ class PrecomputeConfig:
 
     @classmethod
     def paper(cls, **kw) -> "PrecomputeConfig":
-        """The paper's setting: orders 2..4 only, no tail, a regular σ grid."""
+        """The paper's setting: orders 2..4 only, no tail, a regular σ grid of 11 nodes."""
         kw.setdefault("k_max", None)
+        kw.setdefault("n_sigma", 11)
         kw.setdefault("sigma_spacing", 1.0)
         return cls(**kw)
 
@@ -227,11 +228,15 @@ def sigma_grid(config: PrecomputeConfig, volume) -> np.ndarray:
     The terms bend most at low σ (ambient ∫ρτ is convex in σ, single scattering
     concave), so a uniform grid is far off there (11 nodes on [0, 5], CI cloud: image
     mean up to 18 % off between nodes interpolated linearly, 12.7 % cubically); the
-    quadratic default keeps it ≤ 3.3 % linearly, ≤ 1.35 % with the model's cubic
-    look-up (model.sigma_stencil) for the same 11 nodes.
-    Cost: the walks' (g, σ) mixture is uniform over the nodes, so fewer paths are drawn
-    near the top of the range: MS noise at σ = sigma_max rises ~1.25× (CI cloud, 256 spp:
-    order 2 9.4 → 11.6 % per pixel, tail 17 → 22 %).
+    quadratic spacing keeps it ≤ 3.3 % linearly, ≤ 1.35 % with the model's cubic
+    look-up (model.sigma_stencil) for the same 11 nodes. The composed image with
+    multiple scattering, against 41 / 46 nodes from the same paths: 11 nodes cubic
+    −0.9 % worst mean, 1.5 % rms; 16 nodes (the default) −0.16 %, 0.3 % rms, which
+    is below what the histogram resolves (a 0.25 % brightness offset alone is O ≈ 0.02
+    at 160×120). Cost of 16 over 11: +45 % memory, +6 % precompute time (bench case).
+    The walks' (g, σ) mixture is uniform over the nodes, so fewer paths are drawn
+    near the top of the range: MS noise at σ = sigma_max rises ~1.25× against a
+    uniform grid (CI cloud, 256 spp: order 2 9.4 → 11.6 % per pixel, tail 17 → 22 %).
     """
     hi = config.sigma_max if config.sigma_max is not None else default_ranges(volume).sigma_t[1]
     if config.n_sigma == 1:

@@ -33,7 +33,7 @@ def test_terms_on_grid_nodes_match_the_equations():
 
 def test_sigma_stencil_is_cubic_lagrange_on_any_grid():
     rng = np.random.default_rng(1)
-    grid = 5.0 * np.linspace(0, 1, 11) ** 2                    # the default quadratic σ nodes
+    grid = 5.0 * np.linspace(0, 1, 11) ** 2                    # quadratic σ nodes
     x = np.concatenate([rng.uniform(0, 5, 200), grid, [-1.0, 7.0]])
     idx, w = model.sigma_stencil(grid, x)
     assert idx.shape == w.shape == (x.size, 4) and np.allclose(w.sum(1), 1.0)

@@ -260,7 +260,7 @@ def _assert_all(stats, mean_tol=0.03):
 @full_only
 @pytest.mark.parametrize("backend", ["numpy", "opencl"])
 def test_full_blob_orders_vs_mitsuba(backend):
-    """The issue's size: blob 96³ at 160×120, Mitsuba 256 spp, default 11×11 grid,
+    """The issue's size: blob 96³ at 160×120, Mitsuba 256 spp, 11×11 (σ, g) grid,
     narrow MS filter (PHYSICS)."""
     if backend == "opencl":
         from cloud_inverse.core import backends

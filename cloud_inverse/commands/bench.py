@@ -1,7 +1,7 @@
 """``bench``: measure the precompute, the search and Cycles on one case (SPEC §7, §9).
 
 Default case: the paper's Fig. 1 size, a procedural cloud of 194×122×194 voxels
-seen at 320×240, 11×11 (g, σ_t) grid, n_m = 4 plus the higher-order tail, the best
+seen at 320×240, 16×11 (σ_t, g) grid, n_m = 4 plus the higher-order tail, the best
 available backend. The source image is synthetic (composed by the model from known
 parameters, paper Fig. 5) so the bench needs no photograph; ``--photo`` uses one.
 

@@ -129,9 +129,8 @@ class TermTable:
     them (linear in g, cubic in σ over 4 nodes (model.sigma_stencil), β^k per order,
     linear in β between two tail nodes). Stacking them as rows of one (J, P) float32
     table (converted from float16 once) makes that 8(K + 2) row gathers with
-    per-individual weights instead of
-    per-order fancy indexing and float16 conversions. Same answers as
-    model.cloud_terms to float32 rounding (tested).
+    per-individual weights instead of per-order fancy indexing and float16
+    conversions. Same answers as model.cloud_terms to float32 rounding (tested).
     """
 
     MEAN_PIXELS = 4096
@@ -214,7 +213,7 @@ class TermTable:
                 b0, wb = model._grid_weights_irregular(pre.tail_beta, beta)
                 b1 = np.minimum(b0 + 1, self.B - 1)
                 slots += [(self.K + b0, 1 - wb), (self.K + b1, wb)]
-            rows = np.stack([(j * self.G + gi) * self.S + si for j, _ in slots for gi, si, _ in corners], 1)
+            rows = np.stack([(j * self.G + gi) * self.S + s for j, _ in slots for gi, s, _ in corners], 1)
             wts = np.stack([L_in * coef * w for _, coef in slots for _, _, w in corners], 1).astype(np.float32)
         return dict(si=si, sw=sw, rows=rows, wts=wts, Lb=L_in * beta, g=g, sig=sig, L_amb=L_amb)
 

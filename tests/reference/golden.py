@@ -25,7 +25,7 @@ from . import blob, mitsuba_ref as mr
 DATA = Path(__file__).resolve().parent / "data"
 HARNESS_VERSION = 1
 
-#: the CI case: blob n=48 at 96×72; σ_t and g sit on nodes of the default 11×11
+#: the CI case: blob n=48 at 96×72; σ_t and g sit on nodes of an 11×11 (σ, g)
 #: grid with sigma_max = 16 (σ = 6.4 is node 4, g = 0.63 node 7); k_max = 32 as
 #: the precompute's default
 CI_CASE = dict(name="blob48_96x72", n=48, width=96, height=72, seed=0,

@@ -12,6 +12,9 @@ precomputes the model for that view and compares it with a Cycles render:
 * (c) hand edits on the datablocks, as an artist makes them (Fig. 11): the Principled
   Volume's Density × 0.6 and the Sun lamp's Color orange. Same view as (a), so the
   precompute of (a) (geometry only) serves it; the script checks the view is unchanged.
+  c_in is read back from the Sun's Color, and the Emission Color follows it by driver;
+* (d) as (c) with the sun's Strength 0: the ambient emission alone, whose colour in
+  Cycles must be the recoloured sun's (the render's depsgraph evaluates the driver).
 """
 from __future__ import annotations
 
@@ -45,7 +48,7 @@ def O(a, b, m):
     return float(objective.objective(objective.histograms(np.moveaxis(a[m], -1, 0), 64),
                                      objective.histograms(np.moveaxis(b[m], -1, 0), 64)))
 
-def situation(name, seed, pre=None):
+def situation(name, seed, pre=None, spp=SPP, c_in_alt=None):
     bpy.context.view_layer.update()
     core = scene_io.read_scene(scene)
     params = Params.from_dict(apply.read_applied(vol_ob, sun_ob, scene))
@@ -55,21 +58,20 @@ def situation(name, seed, pre=None):
     pre_s = time.perf_counter() - t0
     sky = pipeline.resize_sky(sky_full, pre.height, pre.width)
     pred = model.compose_image(pre, params, sky)
-    img, wall = render.render(samples=SPP, filter_size=0.01, seed=seed)
+    img, wall = render.render(samples=spp, filter_size=0.01, seed=seed)
     cyc = img[..., :3]
     m = pre.mask()
     # clear sky 2 px beyond the silhouette: the World's Window-mapped sky after the move
     far = cv2.erode((~m).astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
-    # what the model would say with c_in taken from the Sun lamp's colour instead
-    # (diagnostic only: the model has one c_in for sun and ambient light)
-    p_sun = Params.from_dict({**params.to_dict(), "c_in": list(sun_ob.data.color)})
-    pred_sun = model.compose_image(pre, p_sun, sky)
+    # what the model says with another c_in (diagnostic: the colour Cycles would show if
+    # the emission had kept it)
+    pred_alt = pred if c_in_alt is None else model.compose_image(
+        pre, Params.from_dict({**params.to_dict(), "c_in": list(c_in_alt)}), sky)
     res = {"params": params.to_dict(), "sun_color": list(sun_ob.data.color), "pixels": int(m.sum()),
            "ratio": float(cyc[m].mean() / pred[m].mean()),
            "ratio_rgb": (cyc[m].mean(0) / pred[m].mean(0)).tolist(),
            "O_raw": O(cyc, pred, m), "O_blur": O(cv2.blur(cyc, (3, 3)), cv2.blur(pred, (3, 3)), m),
-           "ratio_rgb_sun_c_in": (cyc[m].mean(0) / pred_sun[m].mean(0)).tolist(),
-           "O_blur_sun_c_in": O(cv2.blur(cyc, (3, 3)), cv2.blur(pred_sun, (3, 3)), m),
+           "ratio_rgb_alt_c_in": (cyc[m].mean(0) / pred_alt[m].mean(0)).tolist(),
            "sky_err": float(np.abs(cyc[far] - sky[far]).max()),
            "cyc_mean_rgb": cyc[m].mean(0).tolist(), "render_s": wall, "pre_s": pre_s,
            "cam": core.camera.camera_to_world.tolist(), "sun_dir": core.sun.direction.tolist()}
@@ -112,6 +114,21 @@ core_c = scene_io.read_scene(scene)
 out["c_same_view"] = bool(np.allclose(core_c.camera.camera_to_world, out["a"]["cam"], atol=1e-5)
                           and np.allclose(core_c.sun.direction, out["a"]["sun_dir"], atol=1e-5))
 out["c"], _, cyc_c, m_c = situation("c", 3, pre=pre_a)
+# (d) the ambient glow alone (sun Strength 0, its orange Color kept): the cloud shows its
+# emission only, which Cycles colours through the Emission Color's driver; against the
+# model with the applied c_in too, to show the colour did change
+pv_es = next(s for s in pv.inputs if s.identifier == "Emission Color")
+out["d_emission_color"] = list(pv_es.default_value)[:3]
+sun_ob.data.energy = 0.0
+out["d"], _, cyc_d, m_d = situation("d", 4, pre=pre_a, spp=64, c_in_alt=p_true.c_in)
+# the emission itself: the image minus the sky seen through the cloud (the model with no
+# light at all), in Cycles and in the model; its colour is c_in (× the same ρ-integral)
+p_d = Params.from_dict(out["d"]["params"])
+sky_d = pipeline.resize_sky(sky_full, pre_a.height, pre_a.width)
+through = model.compose_image(pre_a, Params.from_dict({**p_d.to_dict(), "L_amb": 0.0}), sky_d)
+e_cyc = (cyc_d - through)[m_d].mean(0)
+e_model = (model.compose_image(pre_a, p_d, sky_d) - through)[m_d].mean(0)
+out["d"]["emission_rgb_cycles"], out["d"]["emission_rgb_model"] = e_cyc.tolist(), e_model.tolist()
 
 def differs(cyc, m):
     union = m | m_a
@@ -128,10 +145,18 @@ emit(out)
 #:   (a) as applied:        ratio 1.0025, O raw 0.176, O 3×3-blurred 0.079 (1380 cloud px)
 #:   (b) camera + sun moved: ratio 1.0006, O raw 0.234, O blurred 0.095 (1381 px; mask IoU
 #:       with (a) 0.85, cloud mean −9 %)
-#:   (c) hand edits:        σ_t read back 1.05 (= 0.6 × 1.75); red ratio 1.0014; the whole
-#:       image ratio 0.873, G/B 0.84 / 0.81, O blurred 0.64 (see test_hand_edit_sun_colour)
+#:   (c) hand edits:        σ_t read back 1.05 (= 0.6 × 1.75); c_in read back (1, .55, .25);
+#:       ratio 1.0010, RGB 1.0015 / 1.0010 / 1.0006, O raw 0.157, O blurred 0.059 (03:47 UTC,
+#:       with the Emission Color driven by the sun's Color). Before the drivers (c_in read
+#:       from the Emission Color): ratio 0.873, G/B 0.84 / 0.81, O blurred 0.64; with c_in
+#:       from the lamp but the emission left at the applied colour: G/B 1.073 / 1.092, O 0.47.
+#:   (d) ambient alone (Strength 0, 64 spp): RGB ratio 1.0015 / 1.0009 / 1.0003; emission
+#:       (image − sky through the cloud) G/R 0.551, B/R 0.250 (the sun's .55, .25), Cycles /
+#:       model 1.005 / 1.006 / 1.007; against the model with the applied c_in G/B 0.910 /
+#:       0.907. Drivers removed (the emission keeps (1, .95, .85)): G/B 1.10 / 1.10, G/R 0.95.
 #:   at 512 spp (03:35 UTC): (a) ratio 1.0041, O 0.124 / 0.065; (b) 1.0023, O 0.140 / 0.081.
-#: Whole script 90 s (precompute 12-13 s per view, Cycles 16-20 s per render).
+#: Whole script 97 s (precompute 11-13 s per view, Cycles 18-21 s per 256-spp render,
+#: 10 s for (d)); timings noisy, 2 cores shared with other runs.
 #: The bound leaves ~25 % over the worst blurred O (0.095).
 SPP = 256
 O_BLUR_LIMIT = 0.12
@@ -173,8 +198,9 @@ def test_camera_and_sun_moved(result):
 @needs_openvdb
 def test_hand_edit_density(result):
     """Fig. 11: Density × 0.6 on the linked Principled Volume is read back and rendered as
-    the model says. Checked on the red channel: the orange sun (1, .55, .25) and the
-    applied c_in (1, .95, .85) agree there, so the sun-colour miss below cannot touch it."""
+    the model says. Checked on the red channel, where the orange sun (1, .55, .25) and the
+    applied c_in (1, .95, .85) agree, so this holds apart from the colour handling (which
+    test_hand_edit_sun_colour checks on all three)."""
     c = result["c"]
     assert result["c_same_view"]
     assert c["params"]["sigma_t"] == pytest.approx(0.6 * result["sigma_t_applied"], rel=1e-6)
@@ -185,13 +211,30 @@ def test_hand_edit_density(result):
 
 
 @needs_openvdb
-@pytest.mark.xfail(strict=True, reason=(
-    "a hand-edited Sun colour is not read back: apply.read_applied takes c_in from the "
-    "Principled Volume's Emission Color (still the applied (1, .95, .85)), so the model "
-    "misses the orange sun: measured 2026-12-15 ratio 0.873, G/B 0.84/0.81, O blurred 0.64. "
-    "Taking c_in from the lamp instead is not enough either: the ambient emission keeps "
-    "the applied colour and the model has one c_in for both (G/B then 1.07/1.09, O 0.47)"))
 def test_hand_edit_sun_colour(result):
+    """Fig. 11a: the artist recolours the Sun lamp only. c_in is read back from it (its one
+    source) and the cloud's ambient glow follows it through the Emission Color's drivers,
+    so Cycles matches the model of the scene per channel."""
     c = result["c"]
     assert c["params"]["c_in"] == pytest.approx(c["sun_color"], abs=1e-6), c
     _check(c)
+
+
+@needs_openvdb
+def test_sun_colour_drives_emission(result):
+    """Changing only the Sun's Color recolours the emission in Cycles (the render's
+    depsgraph evaluates the driver): with the sun's Strength at 0 the cloud shows its
+    ambient emission alone, and it matches the model with the orange c_in per channel,
+    not the applied one."""
+    d = result["d"]
+    assert result["d_emission_color"] == pytest.approx(result["c"]["sun_color"], abs=1e-6)
+    assert d["params"]["L_in"] == 0.0 and d["sky_err"] <= 1e-4, d
+    for x in d["ratio_rgb"]:
+        assert 0.98 <= x <= 1.02, d
+    # had the emission kept the applied (1, .95, .85), green and blue would be ~9 % off
+    assert max(d["ratio_rgb_alt_c_in"][1:]) < 0.95, d
+    # the emission alone (image − sky through the cloud) has the sun's colour: G/R, B/R
+    e, em = d["emission_rgb_cycles"], d["emission_rgb_model"]
+    assert [e[1] / e[0], e[2] / e[0]] == pytest.approx([0.55, 0.25], abs=0.02), d
+    for x, y in zip(e, em):
+        assert x == pytest.approx(y, rel=0.03), d

@@ -75,7 +75,27 @@ wt = sc.world.node_tree
 bg = next(n for n in wt.nodes if n.get("cloud_inverse") == "Background")
 mix = bg.inputs["Color"].links[0].from_node
 fac = [s for s in mix.inputs if s.identifier == "Factor_Float"][0]
+# the Emission Color is driven by the sun's Color (c_in's one source): 3 drivers after
+# 4 Applies (reused, not stacked), and a hand-recoloured sun recolours the emission
+es = inp["Emission Color"]
+ep = es.path_from_id("default_value")
+def drivers():
+    return [(f.array_index, f.driver.type, [(v.name, v.type, v.targets[0].id_type, v.targets[0].id.name,
+             v.targets[0].data_path) for v in f.driver.variables], len(f.keyframe_points), len(f.modifiers))
+            for f in nt.animation_data.drivers if f.data_path == ep]
+drv = {"after_4_applies": drivers()}
+sun_ob.data.color = (0.9, 0.5, 0.2)
+bpy.context.view_layer.update()
+drv["follows_sun"] = list(es.default_value)[:3]
+drv["read_back_c_in"] = list(apply.read_applied(vol_ob, sun_ob, sc)["c_in"])
+# a user's own driver on blue: kept, with a warning; red and green stay ours
+nt.animation_data.drivers.remove(next(f for f in nt.animation_data.drivers if f.data_path == ep and f.array_index == 2))
+uf = es.driver_add("default_value", 2); uf.driver.type = "SCRIPTED"; uf.driver.expression = "0.125"
+drv["user_warn"] = apply.apply_candidate(sc, vol_ob, sun_ob, p, 8, np.full((6, 8, 3), 0.3, np.float32))
+drv["with_user"] = drivers()
+drv["user_expr"] = next(f.driver.expression for f in nt.animation_data.drivers if f.data_path == ep and f.array_index == 2)
 emit({
+    "drv": drv,
     "bad": bad, "untouched": untouched,
     "density": inp["Density"].default_value, "color": list(inp["Color"].default_value),
     "absorption": list(inp["Absorption Color"].default_value), "anisotropy": inp["Anisotropy"].default_value,
@@ -127,6 +147,16 @@ def test_principled_volume_mapping():
     assert a["absorb_density"] == 1.0
     assert a["emit_sky"] == "Sky" and a["emit_kappa"] == "Kappa"
     assert a["no_sky_pure_absorption"] and a["same_world_nodes"]
+    # Emission Color = the sun's Color through 3 plain-copy drivers (AVERAGE of one
+    # SINGLE_PROP variable, no keys or modifiers to map the value), reused on re-apply
+    d = r["drv"]
+    want = [(i, "AVERAGE", [["cloud_inverse_sun", "SINGLE_PROP", "LIGHT", "Sun", f"color[{i}]"]], 0, 0) for i in range(3)]
+    assert [tuple(x) for x in d["after_4_applies"]] == want, d
+    assert d["follows_sun"] == pytest.approx([0.9, 0.5, 0.2], abs=1e-6)
+    assert d["read_back_c_in"] == pytest.approx([0.9, 0.5, 0.2], abs=1e-6)
+    # a user's driver on a channel is left alone, and Apply says so
+    assert d["user_expr"] == "0.125" and [tuple(x) for x in d["with_user"]][:2] == want[:2], d
+    assert len(d["with_user"]) == 3 and any("your own driver on B" in w for w in d["user_warn"]), d
 
 
 RENDER_VS_MODEL = """

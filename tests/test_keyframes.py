@@ -37,6 +37,15 @@ out["volume_linked_after_apply"] = wo.inputs["Volume"].is_linked
 bpy.context.scene.frame_set(125)
 from cloud_inverse.blender import apply
 out["scene_125"] = apply.read_applied(vol, sun, bpy.context.scene)
+# c_in is keyed on the sun only; the Emission Color follows it through its driver
+nt = vol.data.materials[0].node_tree
+pv = next(n for n in nt.nodes if n.get("cloud_inverse") == "Principled Volume")
+es = next(s for s in pv.inputs if s.identifier == "Emission Color")
+ep = es.path_from_id("default_value")
+out["emission_125"] = list(es.default_value)[:3]
+out["sun_125"] = list(sun.data.color)
+out["emission_fcurves"] = [f.array_index for f in keyframes.fcurves(nt) if f.data_path == ep]
+out["emission_drivers"] = sorted(f.array_index for f in nt.animation_data.drivers if f.data_path == ep)
 emit(out)
 """
 
@@ -64,7 +73,7 @@ def test_two_keyframed_sets_interpolate():
         d = [y - x for x, y in zip(vals, vals[1:])]
         assert all(x * (b - a) >= -1e-9 for x in d), (k, vals)
         assert vals[2] == pytest.approx(0.5 * (a + b), rel=1e-3), (k, vals)
-    # green of c_in (Emission Color and sun colour) fades 0.98 → 0.55
+    # green of c_in (the sun's colour) fades 0.98 → 0.55
     assert 0.55 < at["125.5"]["c_in"][1] < 0.98
     assert out["scene_125"]["sigma_t"] == pytest.approx(at["125.5"]["sigma_t"], abs=0.05)
     # κ_a (World "Kappa" node, one value for absorption and sky emission) interpolates too
@@ -73,3 +82,8 @@ def test_two_keyframed_sets_interpolate():
     assert at["125.5"]["kappa_a"] == pytest.approx([0.01, 0.015, 0.02], rel=1e-3)
     assert out["scene_125"]["kappa_a"][2] == pytest.approx(at["125.5"]["kappa_a"][2], abs=0.002)
     assert out["volume_linked"] and out["volume_linked_after_apply"]
+    # one source for c_in: the sun's keyed Color; the Emission Color is driven, not keyed
+    assert out["emission_fcurves"] == [] and out["emission_drivers"] == [0, 1, 2], out
+    assert out["scene_125"]["c_in"] == pytest.approx(at["125.5"]["c_in"], abs=0.01)
+    assert out["emission_125"] == pytest.approx(out["sun_125"], abs=1e-6), out
+    assert 0.55 < out["emission_125"][1] < 0.98

@@ -4,12 +4,16 @@ Mapping (checked against Cycles' ``kernel/svm/closure.h``; see tests/test_apply.
 
 * Principled Volume: Density = σ_t (× the grid's ``density`` attribute, Cycles' own
   Density Attribute), Color = (β, β, β), Absorption Color = black (so extinction =
-  σ_t ρ and scattering = β σ_t ρ), Anisotropy = g, Emission Color = c_in,
-  Emission Strength = L_amb × ρ × (Is Camera Ray). Cycles does not multiply volume
-  emission by density, hence the Attribute → Multiply. The camera-ray factor keeps
-  the emission out of scattered paths: the model's ambient term (eq. 5, second
+  σ_t ρ and scattering = β σ_t ρ), Anisotropy = g, Emission Color = c_in (driven
+  by the sun lamp's Color, :func:`drive_emission_colour`), Emission Strength =
+  L_amb × ρ × (Is Camera Ray). Cycles does not multiply volume emission by density,
+  hence the Attribute → Multiply. The camera-ray factor keeps the emission out of
+  scattered paths: the model's ambient term (eq. 5, second
   integral) is emission seen directly, never re-scattered.
-* Sun lamp: Strength = L_in, Color = c_in, angle 0 (a parallel light).
+* Sun lamp: Strength = L_in, Color = c_in, angle 0 (a parallel light). The model has one
+  c_in for the sun and the ambient term, so the lamp's Color is its single source: three
+  drivers (no Python expression, so no auto-run needed) copy it into the Emission Color,
+  and an artist who recolours the sun by hand (Fig. 11a) recolours the ambient glow too.
 * World: the sky image behind the clouds, stretched over the frame by Window
   coordinates, shown to camera rays only (the clouds are lit by the sun alone);
   always present, since Cycles renders a heterogeneous volume black without a World.
@@ -355,6 +359,58 @@ def write_sun(sun_obj, params: Params) -> None:
     lamp.angle = 0.0
 
 
+#: name of the one variable of the drivers Apply puts on the Emission Color: it marks
+#: them as ours (an F-curve has no custom properties), so a re-apply reuses them and a
+#: user's own driver on the socket is left alone
+SUN_VAR = TAG + "_sun"
+
+
+def _is_our_driver(fc) -> bool:
+    vs = fc.driver.variables
+    return len(vs) == 1 and vs[0].name == SUN_VAR
+
+
+def drive_emission_colour(mat, sun_obj) -> list[str]:
+    """Drive the Principled Volume's Emission Color channels 0..2 by the sun lamp's
+    ``color[i]`` (AVERAGE of one SINGLE_PROP variable: a copy, evaluated by the depsgraph
+    and so by Cycles at every frame). Returns warnings.
+
+    Our drivers (variable :data:`SUN_VAR`) are reused and retargeted to this sun, never
+    stacked; a channel the user drives themselves keeps their driver (with a warning:
+    the ambient colour then need not follow the sun)."""
+    nt = mat.node_tree
+    pv = next(n for n in nt.nodes if n.get(TAG) == "Principled Volume")
+    sock = _input(pv, "Emission Color")
+    path = sock.path_from_id("default_value")
+    ad = nt.animation_data or nt.animation_data_create()
+    existing = {fc.array_index: fc for fc in ad.drivers if fc.data_path == path}
+    user = []
+    for i in range(3):
+        fc = existing.get(i)
+        if fc is not None and not _is_our_driver(fc):
+            user.append("RGB"[i])
+            continue
+        if fc is None:
+            fc = sock.driver_add("default_value", i)
+            for v in list(fc.driver.variables):
+                fc.driver.variables.remove(v)
+        for m in list(fc.modifiers):  # a plain copy: no mapping curve, no generator
+            fc.modifiers.remove(m)
+        fc.keyframe_points.clear()    # driver_add gives (0,0),(1,1) Bezier keys: not exact
+        d = fc.driver
+        d.type = "AVERAGE"
+        v = d.variables[0] if len(d.variables) else d.variables.new()
+        v.name, v.type = SUN_VAR, "SINGLE_PROP"
+        t = v.targets[0]
+        t.id_type = "LIGHT"
+        t.id = sun_obj.data
+        t.data_path = "color[%d]" % i
+    if user:
+        return [f"the Emission Color of '{mat.name}' has your own driver on {'/'.join(user)}: left as it is, "
+                "so the cloud's ambient colour there need not follow the sun's Color (the model assumes it does)"]
+    return []
+
+
 def write_render_settings(scene, k_max: int) -> None:
     """Cycles with orders 1..k_max of volume scattering, display as the model compares it."""
     scene.render.engine = "CYCLES"
@@ -392,14 +448,15 @@ def apply_candidate(scene, volume_obj, sun_obj, params: Params, k_max: int, sky_
     check_targets(scene, volume_obj, sun_obj)
     if isinstance(sky_image, np.ndarray):
         sky_image = sky_image_from_array(sky_image)
-    write_material(volume_material(volume_obj), params)
+    mat = volume_material(volume_obj)
+    write_material(mat, params)
     write_sun(sun_obj, params)
+    warnings = drive_emission_colour(mat, sun_obj)
     kappa = [float(x) for x in params.kappa_a]
     write_world(scene, sky_image, kappa)
     write_render_settings(scene, k_max)
     scene[TAG + "_kappa_a"] = kappa
     scene[TAG + "_params"] = str(params.to_dict())
-    warnings = []
     if any(k > 0 for k in kappa):
         warnings.append("atmospheric extinction κ_a = (%.3g, %.3g, %.3g) /BU is rendered by a camera-ray World "
                         "Volume: Cycles renders much slower (about 20× on the test cloud), and the volume also "
@@ -413,7 +470,8 @@ def apply_candidate(scene, volume_obj, sun_obj, params: Params, k_max: int, sky_
 
 def read_applied(volume_obj, sun_obj, scene=None) -> dict:
     """The parameters currently in the scene, read back from the nodes Apply wrote
-    (with ``scene``: κ_a from its World's Kappa node, zeros when there is none)."""
+    (with ``scene``: κ_a from its World's Kappa node, zeros when there is none).
+    c_in is the sun lamp's Color, its one source (the Emission Color follows it)."""
     mat = volume_material(volume_obj)
     nt = mat.node_tree
     pv = next(n for n in nt.nodes if n.get(TAG) == "Principled Volume")
@@ -421,7 +479,7 @@ def read_applied(volume_obj, sun_obj, scene=None) -> dict:
     return {"sigma_t": _input(pv, "Density").default_value,
             "beta": _input(pv, "Color").default_value[0],
             "g": _input(pv, "Anisotropy").default_value,
-            "c_in": tuple(_input(pv, "Emission Color").default_value[:3]),
+            "c_in": tuple(sun_obj.data.color),
             "L_amb": amb.inputs[1].default_value,
             "L_in": sun_obj.data.energy,
             **_read_kappa(scene)}

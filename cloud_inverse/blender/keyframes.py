@@ -2,8 +2,10 @@
 (paper Fig. 13: a daytime set at frame 1, a sunset set at frame 250).
 
 Every value Apply writes that can animate gets a key: the Principled Volume's Density,
-Color, Anisotropy and Emission Color, the ambient factor, the sun's Strength and Color,
-and κ_a (the World's ``CI Kappa`` node, which drives both the absorption and the sky
+Color and Anisotropy, the ambient factor, the sun's Strength and Color (c_in: the
+Emission Color is driven by the lamp's Color, see apply.drive_emission_colour, so it
+follows the keyed colour at every frame and has no F-curve of its own to conflict), and
+κ_a (the World's ``CI Kappa`` node, which drives both the absorption and the sky
 emission of the atmosphere volume, so they interpolate together). Keyframing links the
 atmosphere volume even for κ_a = 0, so a κ_a = 0 set keyed beside a κ_a > 0 one renders
 its own κ (the volume is then animated and a later κ_a = 0 Apply keeps it).
@@ -21,7 +23,7 @@ from .apply import TAG, volume_material
 
 #: (node role, socket identifier) keyed in the material's node tree
 MATERIAL_SOCKETS = (("Principled Volume", "Density"), ("Principled Volume", "Color"),
-                    ("Principled Volume", "Anisotropy"), ("Principled Volume", "Emission Color"))
+                    ("Principled Volume", "Anisotropy"))
 LAMP_PROPS = ("energy", "color")
 KAPPA_SOCKETS = ("X", "Y", "Z")  # κ_a R, G, B per BU on the World's "Kappa" node
 
@@ -108,7 +110,7 @@ def evaluate_params(volume_obj, sun_obj, frame: float, scene=None) -> dict:
     out = {"sigma_t": evaluate(nt, path(pv, "Density"), frame)[0],
            "beta": evaluate(nt, path(pv, "Color"), frame)[0],
            "g": evaluate(nt, path(pv, "Anisotropy"), frame)[0],
-           "c_in": evaluate(nt, path(pv, "Emission Color"), frame)[:3],
+           "c_in": evaluate(lamp, "color", frame),
            "L_amb": evaluate(nt, amb.inputs[1].path_from_id("default_value"), frame)[0],
            "L_in": evaluate(lamp, "energy", frame)[0],
            "sun_color": evaluate(lamp, "color", frame)}

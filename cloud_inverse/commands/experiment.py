@@ -389,7 +389,8 @@ def cycles_experiment(args, overrides: dict, log) -> dict:
     Cycles' noise at 256 spp, not the model, sets O there. The default (320×240, 2×1024 spp,
     3 model seeds, 13 min idle, 02:14 UTC): O 0.039 ± 0.003, blurred 0.043 ± 0.010, RMSE
     3.5 %, mean ratio 1.005, floor 0.026; ``--params '{"sigma_t": 1.02}'`` (midway between
-    two σ nodes, 2 model seeds): O 0.052 ± 0.004.
+    two σ nodes, 2 model seeds): O 0.052 ± 0.004 — and 0.041 ± 0.004 (mean ratio 1.002,
+    floor 0.028, 03:54 UTC) once the model looked σ up cubically on 16 nodes.
     """
     import cv2
     from ..core import model

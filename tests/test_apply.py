@@ -369,12 +369,12 @@ def _primary_terms(sigma):
 
 def test_sigma_grid_interpolation_error_off_nodes():
     """Off-node σ_t: the model interpolates every term cubically over 4 σ nodes
-    (model.cubic_stencil, as the search's TermTable does). Measured, image proxy
+    (model.sigma_stencil, as the search's TermTable does). Measured, image proxy
     0.36·single + 0.05·ambient on the CI cloud over σ 0.02–5: the default quadratic
     11-node grid within 1.35 % in mean (per-pixel rms 1.24 %; linear interpolation:
     3.3 % / 2.6 %), a uniform grid 12.7 % (linear: 18 %); the default 16 quadratic
     nodes 0.31 % (rms 0.28 %). Multiple scattering and the composed image:
-    model.cubic_stencil's and precompute.sigma_grid's docstrings."""
+    model.sigma_stencil's and precompute.sigma_grid's docstrings."""
     import numpy as np
     from cloud_inverse.core import model, precompute as pc
     dense = np.linspace(0.02, 5.0, 120)
@@ -382,7 +382,7 @@ def test_sigma_grid_interpolation_error_off_nodes():
 
     def worst(nodes):
         sn, an = _primary_terms(nodes)
-        idx, w = model.cubic_stencil(nodes, dense)
+        idx, w = model.sigma_stencil(nodes, dense)
         img_all = 0.36 * model.stencil_rows(sn, idx, w) + 0.05 * model.stencil_rows(an, idx, w)
         errs = []
         for j in range(dense.size):

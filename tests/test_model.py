@@ -31,11 +31,11 @@ def test_terms_on_grid_nodes_match_the_equations():
     assert np.allclose(trans[0], np.exp(-1.0 * pre.depth), rtol=1e-6)
 
 
-def test_cubic_stencil_is_cubic_lagrange_on_any_grid():
+def test_sigma_stencil_is_cubic_lagrange_on_any_grid():
     rng = np.random.default_rng(1)
     grid = 5.0 * np.linspace(0, 1, 11) ** 2                    # quadratic σ nodes
     x = np.concatenate([rng.uniform(0, 5, 200), grid, [-1.0, 7.0]])
-    idx, w = model.cubic_stencil(grid, x)
+    idx, w = model.sigma_stencil(grid, x)
     assert idx.shape == w.shape == (x.size, 4) and np.allclose(w.sum(1), 1.0)
     cubic = lambda s: 0.3 - 1.2 * s + 0.7 * s ** 2 - 0.09 * s ** 3
     want = cubic(np.clip(x, 0, 5))
@@ -44,37 +44,38 @@ def test_cubic_stencil_is_cubic_lagrange_on_any_grid():
     assert np.allclose(w[on].max(1), 1.0) and np.array_equal(grid[idx[on, np.argmax(w[on], 1)]], grid)
     for n in (1, 2, 3):                                        # fewer nodes: lower degree, padded
         g = np.linspace(0, 2, n)
-        i, ww = model.cubic_stencil(g, np.array([0.5, 1.7]))
+        i, ww = model.sigma_stencil(g, np.array([0.5, 1.7]))
         assert np.allclose(ww.sum(1), 1.0) and np.all(i < n)
         if n == 2:
             assert np.allclose(ww[:, :2], [[0.75, 0.25], [0.15, 0.85]])
 
 
-def test_interpolation_is_cubic_in_sigma_and_g_and_batched():
+def test_interpolation_is_cubic_in_sigma_linear_in_g_and_batched():
     pre = _pre(tail=True)
-    # terms that are cubic polynomials of σ (and, for multiple scattering, of g) per
-    # pixel: the model reproduces them off the nodes
-    s, gg = pre.sigma[:, None], pre.g[:, None, None]
+    # terms that are cubic polynomials of σ per pixel: the model reproduces them off-node
+    s = pre.sigma[:, None]
     coef = np.random.default_rng(2).random((4, pre.n_pixels))
-    poly = coef[0] + coef[1] * s + coef[2] * s ** 2 + coef[3] * s ** 3          # (S, P)
-    qg = 1.0 + 0.5 * gg - 0.8 * gg ** 2 + 0.3 * gg ** 3                           # (G, 1, 1)
+    poly = (coef[0] + coef[1] * s + coef[2] * s ** 2 + coef[3] * s ** 3).astype(np.float32)
     pre.single[:], pre.ambient[:] = poly, 2 * poly
-    pre.multiple[:] = (qg * poly[None]).astype(np.float32)
-    pre.tail[:] = (qg * poly[None]).astype(np.float32)
-    x, g = 0.83, 0.37
+    pre.multiple[:] = poly
+    pre.tail[:] = poly
+    x = 0.83
     exact = coef[0] + coef[1] * x + coef[2] * x ** 2 + coef[3] * x ** 3
-    q = 1.0 + 0.5 * g - 0.8 * g ** 2 + 0.3 * g ** 3
-    sun, amb, _ = model.cloud_terms(pre, np.array([[1.0, g, x, 0.5, 1.0]]))
+    sun, amb, _ = model.cloud_terms(pre, np.array([[1.0, 0.3, x, 0.5, 1.0]]))
     assert np.allclose(amb[0], 2 * exact, rtol=1e-5)
-    ph = model.hg_phase(pre.cos_theta.astype(float), g)
-    tail = q * exact                                           # every tail node holds the same
-    assert np.allclose(sun[0], 0.5 * ph * exact + (0.25 + 0.125) * q * exact + tail, rtol=1e-5)
-    # one call per individual = one batched call
+    ph = model.hg_phase(pre.cos_theta.astype(float), 0.3)
+    tail = exact                                               # every tail node holds the same
+    assert np.allclose(sun[0], 0.5 * ph * exact + 0.25 * exact + 0.125 * exact + tail, rtol=1e-5)
+    # linear in g between g nodes, and one call per individual = one batched call
     pre = _pre(tail=True)
-    p5 = np.array([[1.0, 0.0, 0.75, 0.5, 0.1], [2.0, 0.3, 1.3, 0.9, 0.2], [0.5, 0.15, 0.2, 0.7, 0.0]])
-    batch = model.cloud_terms(pre, p5)[0]
-    for i in range(3):
-        assert np.allclose(model.cloud_terms(pre, p5[i:i + 1])[0][0], batch[i])
+    pre.single[:] = 0.0                                        # (its phase is exact in g)
+    lo = np.array([1.0, 0.0, 0.75, 0.5, 0.1])
+    hi = lo.copy(); hi[1] = 0.3
+    mid = lo.copy(); mid[1] = 0.15
+    batch = model.cloud_terms(pre, np.stack([lo, hi, mid]))[0]
+    assert np.allclose(batch[2], 0.5 * (batch[0] + batch[1]), rtol=1e-6)
+    one = model.cloud_terms(pre, mid[None])[0]
+    assert np.allclose(one[0], batch[2])
 
 
 def test_hg_phase_normalised():

@@ -299,7 +299,7 @@ def test_full_disney_cloud_orders_vs_mitsuba():
 #: look-up adds its own error on so coarse a grid (optical depth ~6 per node step,
 #: single scattering alone): −1.09 % linear, +4.4 % with the model's cubic stencil,
 #: which is 2–3× closer than linear on the composed image of the default grids
-#: (model.cubic_stencil). Measured 00:15 and 03:00 UTC 2026-12-15.
+#: (model.sigma_stencil). Measured 00:15 and 03:00 UTC 2026-12-15.
 @pytest.mark.parametrize("sigma_t", [8.0, 36.0])
 def test_single_scattering_vs_exact_shadow_rays(sigma_t):
     """Single scattering on 40 cloud pixels against brute-force exact shadow rays

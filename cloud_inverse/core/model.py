@@ -27,7 +27,7 @@ def hg_phase(cos_theta: np.ndarray, g: np.ndarray) -> np.ndarray:
 
 def _grid_weights(grid: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Linear interpolation on an increasing 1-D grid: (lower index, weight of upper),
-    x clamped to the grid (the tail-β look-up; σ and g take ``cubic_stencil``).
+    x clamped to the grid (the g and tail-β look-ups; σ takes ``sigma_stencil``).
     Regular grids take a closed-form index; irregular ones a binary search."""
     grid = np.asarray(grid, dtype=np.float64)
     n = grid.size
@@ -51,8 +51,8 @@ def _grid_weights_irregular(grid, x):
     return i0, (x - grid[i0]) / (grid[i0 + 1] - grid[i0])
 
 
-def cubic_stencil(grid: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Cubic Lagrange look-up on an increasing, possibly irregular 1-D grid (σ and g nodes).
+def sigma_stencil(grid: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Cubic Lagrange look-up on an increasing, possibly irregular 1-D grid (the σ nodes).
 
     Returns (idx (N, 4) intp, w (N, 4) float64) with f(x) ≈ Σ_a w[:, a]·f(grid[idx[:, a]]):
     the 4 nodes around x (shifted inward in the end intervals), x clamped to the grid.
@@ -67,8 +67,6 @@ def cubic_stencil(grid: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarr
     (β 0.95, g 0.54) is up to +3.4 % off in mean and 5.4 % per-pixel rms linearly,
     −0.9 % and 1.5 % cubically; single −11 → +2 %, ambient +4 → −1 %, order 2
     −7 → −2 % (σ 0.1–1). Log-space (exact for one exponential) overshoots: +1–5 %.
-    In g (21 nodes against every 2nd, σ on a node): linear is up to −0.5 % off in mean
-    at the g ≈ 0.8 of real clouds (σ 2.2, β 1), cubic +0.1 %.
     """
     grid = np.asarray(grid, dtype=np.float64)
     x = np.clip(np.atleast_1d(np.asarray(x, dtype=np.float64)), grid[0], grid[-1])
@@ -96,16 +94,16 @@ def stencil_rows(t: np.ndarray, idx: np.ndarray, w: np.ndarray) -> np.ndarray:
     return np.einsum("na,nap->np", w, t[idx].astype(np.float64))
 
 
-def gs_lookup(t, gi, gw, si, sw):
-    """(g, σ) look-up per individual, ``cubic_stencil`` in both.
+def gs_lookup(t, g0, wg, idx, w):
+    """(g, σ) look-up per individual: linear in g, ``sigma_stencil`` in σ.
 
-    t: (G, S, P) table; gi, gw (N, 4) the g stencil; si, sw (N, 4) the σ stencil.
-    Returns (N, P) float64.
+    t: (G, S, P) table; g0 (N,) lower g index; wg (N, 1) upper g weight; idx, w (N, 4)
+    the σ stencil. Returns (N, P) float64. The g edge node repeats when G = 1.
     """
-    out = 0.0
-    for a in range(gi.shape[1]):    # one g node at a time: (N, 4, P) gathers, not (N, 4, 4, P)
-        out = out + gw[:, a, None] * np.einsum("nb,nbp->np", sw, t[gi[:, a, None], si].astype(np.float64))
-    return out
+    g1 = np.minimum(g0 + 1, t.shape[0] - 1)
+    lo = np.einsum("na,nap->np", w, t[g0[:, None], idx].astype(np.float64))
+    hi = np.einsum("na,nap->np", w, t[g1[:, None], idx].astype(np.float64))
+    return (1 - wg) * lo + wg * hi
 
 
 def cloud_terms(pre: Precomputed, p5: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -117,15 +115,16 @@ def cloud_terms(pre: Precomputed, p5: np.ndarray) -> tuple[np.ndarray, np.ndarra
     """
     p5 = np.atleast_2d(np.asarray(p5, dtype=np.float64))
     L_in, g, sig, beta, L_amb = (p5[:, i:i + 1] for i in range(5))
-    si, sw = cubic_stencil(pre.sigma, sig[:, 0])
+    si, sw = sigma_stencil(pre.sigma, sig[:, 0])
     single = stencil_rows(pre.single, si, sw)
     ambient = stencil_rows(pre.ambient, si, sw)
     phase = hg_phase(pre.cos_theta[None, :].astype(np.float64), g)
     ms = np.zeros_like(single)
     if pre.orders.size:
-        gi, gw = cubic_stencil(pre.g, g[:, 0])
+        g0, wg = _grid_weights(pre.g, g[:, 0])
+        wg = wg[:, None]
         for j, k in enumerate(pre.orders):
-            ms += beta ** int(k) * gs_lookup(pre.multiple[j], gi, gw, si, sw)
+            ms += beta ** int(k) * gs_lookup(pre.multiple[j], g0, wg, si, sw)
         if pre.tail is not None:
             # orders above n_m were summed exactly at a few albedos: interpolate in β
             b0, wb = _grid_weights_irregular(pre.tail_beta, beta[:, 0])
@@ -133,7 +132,7 @@ def cloud_terms(pre: Precomputed, p5: np.ndarray) -> tuple[np.ndarray, np.ndarra
             for bi, w in ((b0, 1 - wb), (b1, wb)):
                 for b in np.unique(bi):
                     sel = bi == b
-                    ms[sel] += w[sel, None] * gs_lookup(pre.tail[b], gi[sel], gw[sel], si[sel], sw[sel])
+                    ms[sel] += w[sel, None] * gs_lookup(pre.tail[b], g0[sel], wg[sel], si[sel], sw[sel])
     sun = L_in * (beta * phase * single + ms)
     amb = L_amb * ambient
     trans = np.exp(-sig * pre.depth[None, :].astype(np.float64))

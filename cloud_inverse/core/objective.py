@@ -125,17 +125,15 @@ class TermTable:
     """model.cloud_terms for N individuals, in float32, from one flat table.
 
     Every multiple-scattering order and tail node is a (g, σ) table of images; for
-    one individual the model is a weighted sum of at most 16 corners × (K + 2) of
-    them (cubic in g and σ over 4 × 4 nodes (model.cubic_stencil), β^k per order,
+    one individual the model is a weighted sum of at most 8 corners × (K + 2) of
+    them (linear in g, cubic in σ over 4 nodes (model.sigma_stencil), β^k per order,
     linear in β between two tail nodes). Stacking them as rows of one (J, P) float32
-    table (converted from float16 once) makes that 16(K + 2) row gathers with
+    table (converted from float16 once) makes that 8(K + 2) row gathers with
     per-individual weights instead of per-order fancy indexing and float16
     conversions. Same answers as model.cloud_terms to float32 rounding (tested).
     """
 
     MEAN_PIXELS = 4096
-    #: individuals per gather in the NumPy evaluation (bounds its (n, R, P) temporary)
-    CHUNK = 8
 
     def __init__(self, pre: Precomputed):
         self.pre = pre
@@ -170,7 +168,7 @@ class TermTable:
         """(N,) pixel mean of single scattering per unit L_in·β: mean_p single·phase(g)
         (over every ⌈P / MEAN_PIXELS⌉-th pixel)."""
         p5 = np.atleast_2d(np.asarray(p5, np.float64))
-        si, sw = model.cubic_stencil(self.pre.sigma, p5[:, 2])
+        si, sw = model.sigma_stencil(self.pre.sigma, p5[:, 2])
         # this runs once per generation of the memetic search, next to the histogram
         # kernel, so it has to be cheap: a fixed pixel subsample (exact up to
         # MEAN_PIXELS pixels), hg_phase in float32 with d·√d for d^1.5
@@ -192,29 +190,30 @@ class TermTable:
     def ambient_mean(self, p5: np.ndarray) -> np.ndarray:
         """(N,) pixel mean of the ambient term per unit L_amb."""
         p5 = np.atleast_2d(np.asarray(p5, np.float64))
-        si, sw = model.cubic_stencil(self.pre.sigma, p5[:, 2])
+        si, sw = model.sigma_stencil(self.pre.sigma, p5[:, 2])
         return (sw * self._amb_mean[si]).sum(1)
 
     def coefficients(self, p5: np.ndarray) -> dict:
         """Per-individual look-up indices and weights (shared by NumPy and OpenCL paths):
-        si, sw (N, 4) the σ stencil's rows and weights (model.cubic_stencil), rows
+        si, sw (N, 4) the σ stencil's rows and weights (model.sigma_stencil), rows
         (N, R) table rows and wts (N, R) their weights (L_in included), L_in·β, g, σ,
         L_amb (N,)."""
         pre = self.pre
         p5 = np.atleast_2d(np.asarray(p5, np.float64))
         L_in, g, sig, beta, L_amb = (p5[:, i] for i in range(5))
-        si, sw = model.cubic_stencil(pre.sigma, sig)
+        si, sw = model.sigma_stencil(pre.sigma, sig)
         N = p5.shape[0]
         rows, wts = np.zeros((N, 0), np.intp), np.zeros((N, 0), np.float32)
         if self.K:
-            gi, gw = model.cubic_stencil(pre.g, g)
-            corners = [(gi[:, a], si[:, b], gw[:, a] * sw[:, b]) for a in range(4) for b in range(4)]
+            g0, wg = model._grid_weights(pre.g, g)
+            g1 = np.minimum(g0 + 1, self.G - 1)
+            corners = [(gi, si[:, a], wgi * sw[:, a]) for gi, wgi in ((g0, 1 - wg), (g1, wg)) for a in range(4)]
             slots = [(np.full(g.shape, j, np.intp), beta ** int(k)) for j, k in enumerate(pre.orders)]
             if self.B:
                 b0, wb = model._grid_weights_irregular(pre.tail_beta, beta)
                 b1 = np.minimum(b0 + 1, self.B - 1)
                 slots += [(self.K + b0, 1 - wb), (self.K + b1, wb)]
-            rows = np.stack([(j * self.G + gn) * self.S + s for j, _ in slots for gn, s, _ in corners], 1)
+            rows = np.stack([(j * self.G + gi) * self.S + s for j, _ in slots for gi, s, _ in corners], 1)
             wts = np.stack([L_in * coef * w for _, coef in slots for _, _, w in corners], 1).astype(np.float32)
         return dict(si=si, sw=sw, rows=rows, wts=wts, Lb=L_in * beta, g=g, sig=sig, L_amb=L_amb)
 
@@ -225,12 +224,9 @@ class TermTable:
         single = np.matmul(swf, self.single[si])[:, 0]
         phase = model.hg_phase(self.cos[None, :], c["g"][:, None]).astype(np.float32)
         lit = single * phase * c["Lb"][:, None].astype(np.float32)
-        rows, wts = c["rows"], c["wts"]
-        for i in range(0, rows.shape[0] if rows.shape[1] else 0, self.CHUNK):
-            # a gather (n, R, P) and a batched weighted sum (n, 1, R) @ (n, R, P), a few
-            # individuals at a time: R = 16 (K + 2) rows each
-            j = slice(i, i + self.CHUNK)
-            lit[j] += np.matmul(wts[j, None, :], self.table[rows[j]])[:, 0]
+        if c["rows"].shape[1]:
+            # one gather (N, R, P) and a batched weighted sum: (N, 1, R) @ (N, R, P)
+            lit += np.matmul(c["wts"][:, None, :], self.table[c["rows"]])[:, 0]
         amb = np.matmul(swf, self.ambient[si])[:, 0]
         lit += amb * c["L_amb"][:, None].astype(np.float32)
         trans = np.exp(-c["sig"][:, None].astype(np.float32) * self.depth[None, :])

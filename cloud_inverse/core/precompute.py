@@ -229,7 +229,7 @@ def sigma_grid(config: PrecomputeConfig, volume) -> np.ndarray:
     concave), so a uniform grid is far off there (11 nodes on [0, 5], CI cloud: image
     mean up to 18 % off between nodes interpolated linearly, 12.7 % cubically); the
     quadratic spacing keeps it ≤ 3.3 % linearly, ≤ 1.35 % with the model's cubic
-    look-up (model.cubic_stencil) for the same 11 nodes. The composed image with
+    look-up (model.sigma_stencil) for the same 11 nodes. The composed image with
     multiple scattering, against 41 / 46 nodes from the same paths: 11 nodes cubic
     −0.9 % worst mean, 1.5 % rms; 16 nodes (the default) −0.16 %, 0.3 % rms, which
     is below what the histogram resolves (a 0.25 % brightness offset alone is O ≈ 0.02

@@ -62,11 +62,13 @@ def sigma_stencil(grid: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarr
     Why cubic and not linear: every term is ∫ σ^k e^{−σT} over the ray or path
     (k = 0 ambient, 1 single, k order k), convex or bending at the low σ where the
     nodes are sparse in absolute terms. Measured on the CI cloud (41 quadratic nodes
-    on [0, 5] against their every-4th subsample, the default 11; all terms from the
-    same paths, so the difference is the interpolation alone): the composed image
-    (β 0.95, g 0.54) is up to +3.4 % off in mean and 5.4 % per-pixel rms linearly,
-    −0.9 % and 1.5 % cubically; single −11 → +2 %, ambient +4 → −1 %, order 2
-    −7 → −2 % (σ 0.1–1). Log-space (exact for one exponential) overshoots: +1–5 %.
+    on [0, 5] against their every-4th subsample, 11 nodes; all terms from the same
+    paths, so the difference is the interpolation alone): the composed image (β 0.95,
+    g 0.54) is up to +3.4 % off in mean and 5.4 % per-pixel rms linearly, −0.9 % and
+    1.5 % cubically; single −11 → +2 %, ambient +4 → −1 %, order 2 −7 → −2 %
+    (σ 0.1–1); on the default 16 nodes cubically −0.16 % and 0.3 %. Log-space (exact
+    for one exponential) overshoots: +1–5 %. g stays linear (11 nodes: up to −0.5 %
+    at g ≈ 0.8): a cubic g stencil doubles the search's rows for +0.1 %.
     """
     grid = np.asarray(grid, dtype=np.float64)
     x = np.clip(np.atleast_1d(np.asarray(x, dtype=np.float64)), grid[0], grid[-1])

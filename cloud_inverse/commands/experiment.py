@@ -207,7 +207,10 @@ def optimizers_experiment(pre, ranges, hist, c_in, sky, args, log) -> dict:
         finals = np.array(finals)
         results[name] = {"mean": float(finals.mean()), "std": float(finals.std()),
                          "min": float(finals.min()), "max": float(finals.max()),
-                         "mean_evals": float(np.mean(evals)), "seconds": time.perf_counter() - t}
+                         "mean_evals": float(np.mean(evals)), "seconds": time.perf_counter() - t,
+                         # recovery of a synthetic source: how many runs reach O ≤ 0.02
+                         "runs_O_le_0.02": int((finals <= 0.02).sum()),
+                         "finals": [round(float(x), 5) for x in finals]}
         r = results[name]
         log(f"{name:8s} O = {r['mean']:.4f} ± {r['std']:.4f}  (min {r['min']:.4f}, max {r['max']:.4f}, "
             f"{r['mean_evals']:.0f} evals/run, {r['seconds']:.1f} s)")

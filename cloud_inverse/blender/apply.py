@@ -51,11 +51,16 @@ IS_5X = bpy.app.version >= (5, 0, 0)
 
 # -- small node helpers ---------------------------------------------------------------
 
+def _find(nt, role, idname):
+    """The node of ``role`` (and type ``idname``) we created earlier in ``nt``, or None."""
+    return next((n for n in nt.nodes if n.get(TAG) == role and n.bl_idname == idname), None)
+
+
 def _tagged(nt, role, idname, location=(0, 0)):
     """The node of ``role`` we created earlier in ``nt``, or a new one (tagged)."""
-    for n in nt.nodes:
-        if n.get(TAG) == role and n.bl_idname == idname:
-            return n
+    n = _find(nt, role, idname)
+    if n is not None:
+        return n
     n = nt.nodes.new(idname)
     n.name = n.label = PREFIX + role
     n[TAG] = role
@@ -231,7 +236,18 @@ def write_world(scene, sky_image=None, kappa=(0.0, 0.0, 0.0)) -> None:
 
 
 def _kappa_node(nt):
-    return next((n for n in nt.nodes if n.get(TAG) == "Kappa" and n.bl_idname == "ShaderNodeCombineXYZ"), None)
+    return _find(nt, "Kappa", "ShaderNodeCombineXYZ")
+
+
+def world_kappa_node(scene):
+    """The κ_a node of ``scene``'s World (None without a scene, a World or an Apply)."""
+    if scene is None or scene.world is None or scene.world.node_tree is None:
+        return None
+    return _kappa_node(scene.world.node_tree)
+
+
+def _set_kappa(kn, kappa) -> None:
+    kn.inputs["X"].default_value, kn.inputs["Y"].default_value, kn.inputs["Z"].default_value = kappa
 
 
 def _animated(nt, node) -> bool:
@@ -271,11 +287,11 @@ def write_atmosphere(scene, kappa, force: bool = False) -> bool:
                 nt.links.remove(l)
         _restore_user_volume(world, nt, out)
         if kn is not None:
-            kn.inputs["X"].default_value, kn.inputs["Y"].default_value, kn.inputs["Z"].default_value = kappa
+            _set_kappa(kn, kappa)
         return False
     x, y = out.location.x, out.location.y - 400
     kn = _tagged(nt, "Kappa", "ShaderNodeCombineXYZ", (x - 1000, y - 300))
-    kn.inputs["X"].default_value, kn.inputs["Y"].default_value, kn.inputs["Z"].default_value = kappa
+    _set_kappa(kn, kappa)
     one_minus = _tagged(nt, "Atmosphere Absorption Color", "ShaderNodeVectorMath", (x - 800, y - 300))
     one_minus.operation = "SUBTRACT"
     one_minus.inputs[0].default_value = (1.0, 1.0, 1.0)
@@ -286,7 +302,7 @@ def write_atmosphere(scene, kappa, force: bool = False) -> bool:
     source = _tagged(nt, "Atmosphere Emission Color", "ShaderNodeVectorMath", (x - 800, y - 100))
     source.operation = "MULTIPLY"
     _link(nt, kn.outputs["Vector"], source.inputs[1])
-    tex = next((n for n in nt.nodes if n.get(TAG) == "Sky" and n.bl_idname == "ShaderNodeTexImage"), None)
+    tex = _find(nt, "Sky", "ShaderNodeTexImage")
     sky_linked = tex is not None and any(l.to_node.get(TAG) == "Camera Only" for l in tex.outputs["Color"].links)
     if sky_linked:
         _link(nt, tex.outputs["Color"], source.inputs[0])
@@ -488,7 +504,7 @@ def read_applied(volume_obj, sun_obj, scene=None) -> dict:
 def _read_kappa(scene) -> dict:
     if scene is None:
         return {}
-    kn = None if scene.world is None or scene.world.node_tree is None else _kappa_node(scene.world.node_tree)
+    kn = world_kappa_node(scene)
     if kn is None:
         return {"kappa_a": (0.0, 0.0, 0.0)}
     return {"kappa_a": tuple(kn.inputs[i].default_value for i in ("X", "Y", "Z"))}

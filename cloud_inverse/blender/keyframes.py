@@ -51,20 +51,13 @@ def keyed_targets(volume_obj, sun_obj, scene=None):
     out.append((amb, "default_value", nt, amb.path_from_id("default_value")))
     for p in LAMP_PROPS:
         out.append((sun_obj.data, p, sun_obj.data, p))
-    kn = _kappa(scene)
+    kn = _apply.world_kappa_node(scene)
     if kn is not None:
         wnt = scene.world.node_tree
         for ident in KAPPA_SOCKETS:
             s = _socket(kn, ident)
             out.append((s, "default_value", wnt, s.path_from_id("default_value")))
     return out
-
-
-def _kappa(scene):
-    """The World's κ_a node (None without a scene, a World or an Apply)."""
-    if scene is None or scene.world is None or scene.world.node_tree is None:
-        return None
-    return next((n for n in scene.world.node_tree.nodes if n.get(TAG) == "Kappa"), None)
 
 
 def keyframe_applied(scene, volume_obj, sun_obj, frame: int) -> int:
@@ -107,14 +100,15 @@ def evaluate_params(volume_obj, sun_obj, frame: float, scene=None) -> dict:
     pv, amb = _node(nt, "Principled Volume"), _node(nt, "Ambient")
     path = lambda node, ident: _socket(node, ident).path_from_id("default_value")
     lamp = sun_obj.data
+    colour = evaluate(lamp, "color", frame)   # c_in: the Emission Color follows the lamp
     out = {"sigma_t": evaluate(nt, path(pv, "Density"), frame)[0],
            "beta": evaluate(nt, path(pv, "Color"), frame)[0],
            "g": evaluate(nt, path(pv, "Anisotropy"), frame)[0],
-           "c_in": evaluate(lamp, "color", frame),
+           "c_in": colour,
            "L_amb": evaluate(nt, amb.inputs[1].path_from_id("default_value"), frame)[0],
            "L_in": evaluate(lamp, "energy", frame)[0],
-           "sun_color": evaluate(lamp, "color", frame)}
-    kn = _kappa(scene)
+           "sun_color": list(colour)}
+    kn = _apply.world_kappa_node(scene)
     if kn is not None:
         wnt = scene.world.node_tree
         out["kappa_a"] = [evaluate(wnt, path(kn, i), frame)[0] for i in KAPPA_SOCKETS]

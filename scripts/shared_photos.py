@@ -22,8 +22,10 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-from cloud_inverse.core import colour, pipeline, precompute as pc, procedural, vdb  # noqa: E402
-from cloud_inverse.core import photo as ph  # noqa: E402
+from cloud_inverse.core import colour, pipeline  # noqa: E402
+from cloud_inverse.core.precompute import engine as pc
+from cloud_inverse.core.io import procedural, vdb
+from cloud_inverse.core.photo import analysis as ph  # noqa: E402
 from cloud_inverse.core.errors import CloudInverseError  # noqa: E402
 from cloud_inverse.core.params import default_ranges  # noqa: E402
 

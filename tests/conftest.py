@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import sys
 from pathlib import Path
 
 import pytest
@@ -12,6 +13,10 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = Path(os.environ.get("CLOUD_INVERSE_DATA", REPO.parent / "shared" / "data"))
 
 HAVE_BPY = importlib.util.find_spec("bpy") is not None
+
+# Test helpers shared by tests/core, tests/blender and tests/reference (bpy_helpers,
+# blender_subprocess, helpers_volumes) are imported by their plain module names.
+sys.path.insert(0, str(Path(__file__).resolve().parent / "support"))
 
 
 def shared_file(rel: str) -> Path:

@@ -4,7 +4,7 @@ Everything that imports bpy lives here; cloud_inverse.core never does. Each modu
 ``_modules`` has a ``classes`` tuple and register()/unregister(); they register in
 order and unregister in reverse.
 """
-from . import props, prefs, previews, operators, panel  # noqa: E402
+from .ui import props, prefs, previews, operators, panel  # noqa: E402
 
 _modules = [props, prefs, previews, operators, panel]
 

@@ -70,7 +70,7 @@ def image_to_linear(img) -> tuple[np.ndarray, np.ndarray | None, str]:
 
 def image_to_photo(img, max_side: int | None = None):
     """A bpy Image → core.photo.Photo (any format Blender reads, EXR included)."""
-    from ..core.photo import WORK_MAX_SIDE, photo_from_array
+    from ..core.photo.analysis import WORK_MAX_SIDE, photo_from_array
 
     rgb, alpha, note = image_to_linear(img)
     arr = rgb if alpha is None else np.dstack([rgb, alpha])

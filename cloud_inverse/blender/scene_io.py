@@ -17,7 +17,7 @@ import numpy as np
 
 from ..core.errors import CloudInverseError
 from ..core.scene import Camera, Scene, Sun, Volume
-from ..core import vdb as core_vdb
+from ..core.io import vdb as core_vdb
 
 
 def _m(matrix) -> np.ndarray:

@@ -31,7 +31,7 @@ def add_arguments(p) -> None:
 
 
 def _read_grey(path: str, what: str):
-    from ..core.photo import decode_image
+    from ..core.photo.analysis import decode_image
 
     p = Path(path)
     if not p.is_file():
@@ -44,8 +44,8 @@ def run(args) -> int:
     import cv2
     import numpy as np
 
-    from ..core.photo import analyze_photo
-    from ..core.sky_region import RegionSpec
+    from ..core.photo.analysis import analyze_photo
+    from ..core.photo.sky_region import RegionSpec
 
     t0, c0 = time.perf_counter(), time.process_time()
     if args.horizon is not None and len(args.horizon) not in (1, 4):

@@ -18,7 +18,8 @@ import time
 
 import numpy as np
 
-from ..core import model, objective, procedural
+from ..core.model import compose as model, objective
+from ..core.io import procedural
 from ..core.errors import CloudInverseError
 from ..core.params import Params, default_ranges
 
@@ -55,7 +56,7 @@ def _log(msg):
 
 def _scene(args):
     if args.volume:
-        from ..core import vdb
+        from ..core.io import vdb
         vol = vdb.read_vdb(args.volume)
         return procedural.scene_for_volume(vol, args.width, args.height), list(vol.shape)
     sc = procedural.default_scene(tuple(args.shape), args.width, args.height, seed=args.seed)
@@ -80,7 +81,7 @@ def _source(args, pre, ranges):
     """(target histogram (3, n_L), c_in (3,), sky (H, W, 3), true Params or None)."""
     n_levels = 64
     if args.photo:
-        from ..core import photo as ph
+        from ..core.photo import analysis as ph
         an = ph.analyze_photo(ph.load_photo(args.photo), n_levels=n_levels)
         return an.histogram, np.asarray(an.c_in), an.sky_for_frame(pre.height, pre.width), None
     sky = synthetic_sky(pre.height, pre.width)
@@ -169,8 +170,9 @@ def cycles_renders(core_scene, params: Params, k_max: int, sky, samples: int, se
 
 
 def run(args) -> int:
-    from ..core import precompute as pc
-    from ..core import backends, pipeline
+    from ..core.precompute import engine as pc
+    from ..core.precompute import backends
+    from ..core import pipeline
 
     notes = {}
     out = dict(precompute_s=None, precompute_backend=None, precomputed_mb=None, ga_iteration_ms=None,

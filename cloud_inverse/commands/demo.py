@@ -97,11 +97,13 @@ def run(args) -> int:
     from ..blender import apply as bl_apply
     from ..blender import render as bl_render
     from ..blender import scene_io
-    from ..core import cache, model, objective, procedural
+    from ..core.precompute import cache
+    from ..core.model import compose as model, objective
+    from ..core.io import procedural
     from ..core.params import Params, default_ranges
-    from ..core.photo import analyze_photo
+    from ..core.photo.analysis import analyze_photo
     from ..core.pipeline import EstimateSettings, estimate
-    from ..core.precompute import PrecomputeConfig
+    from ..core.precompute.engine import PrecomputeConfig
     from ..core.search.ga import GASettings
 
     t_all = time.perf_counter()

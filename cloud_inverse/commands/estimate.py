@@ -45,7 +45,7 @@ def model_size(w: int, h: int, width: int | None) -> tuple[int, int]:
 
 def run(args) -> int:
     """Validate every input (files, scene, photo, --out) before DIR exists, then search."""
-    from ..core.photo import analyze_photo
+    from ..core.photo.analysis import analyze_photo
 
     try:
         import bpy  # noqa: F401
@@ -98,10 +98,10 @@ def _search_and_write(args, bpy, scene_io, core_scene, scene, analysis, out, ble
     """Precompute, search, then write DIR's images, result.json (and applied.blend)."""
     import numpy as np
 
-    from ..core import cache
+    from ..core.precompute import cache
     from ..core.params import default_ranges
     from ..core.pipeline import EstimateSettings, estimate
-    from ..core.precompute import PrecomputeConfig
+    from ..core.precompute.engine import PrecomputeConfig
     from ..core.search.ga import GASettings
     if args.apply:
         from ..blender import apply as bl_apply

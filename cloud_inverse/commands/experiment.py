@@ -67,9 +67,9 @@ def add_arguments(p):
 
 # -- shared set-up: the volume, its precompute and a source ------------------------
 def scene_for(args):
-    from ..core import procedural
+    from ..core.io import procedural
     if args.volume:
-        from ..core import vdb
+        from ..core.io import vdb
         vol = vdb.read_vdb(args.volume)
         return frame_volume(vol, args.width, args.height)
     shape = procedural.DEFAULT_SHAPE
@@ -83,7 +83,7 @@ def scene_for(args):
 def frame_volume(vol, width, height):
     """The procedural scene's framing for any volume: camera in front of it at 1.1× its
     width, looking slightly up, sun behind the camera's left shoulder."""
-    from ..core import procedural
+    from ..core.io import procedural
     from ..core.scene import Camera, Scene, Sun
     lo, hi = vol.world_bounds()
     centre, span = 0.5 * (lo + hi), hi - lo
@@ -99,7 +99,7 @@ def frame_volume(vol, width, height):
 
 
 def precomputed_for(scene, args, log):
-    from ..core import cache, precompute
+    from ..core.precompute import cache, engine as precompute
     cfg = precompute.PrecomputeConfig(spp=64 if args.spp is None else args.spp)
     t = time.perf_counter()
     pre = cache.cached_precompute(scene, cfg, folder=args.cache)
@@ -111,7 +111,7 @@ def precomputed_for(scene, args, log):
 def synthetic_source(pre, ranges: Ranges):
     """Fig. 5(a): known parameters inside the ranges (κ on the search grid) and a
     blue-gradient sky → (true Params, sky (H, W, 3), linear image (H, W, 3))."""
-    from ..core import model
+    from ..core.model import compose as model
     from ..core.search import kappa_grid
     lo, hi = ranges.lo_hi()
     v = lo + np.array([0.35, 0.6 / 0.9, 0.3, 0.9, 0.1]) * (hi - lo)
@@ -125,9 +125,9 @@ def synthetic_source(pre, ranges: Ranges):
 
 def source_inputs(pre, args, ranges, log):
     """(target histogram (3, n_L), c_in, sky (H, W, 3), aligned pixels (P, 3) or None, info)."""
-    from ..core.objective import histograms
+    from ..core.model.objective import histograms
     if args.photo:
-        from ..core.photo import analyze_photo
+        from ..core.photo.analysis import analyze_photo
         a = analyze_photo(args.photo)
         log(f"photo: {args.photo}, cloud fraction {a.cloud_fraction:.3f}, c_in {np.round(a.c_in, 3).tolist()}")
         return a.histogram, a.c_in, a.sky_for_frame(pre.height, pre.width), None, {"photo": str(args.photo)}
@@ -219,9 +219,9 @@ def optimizers_experiment(pre, ranges, hist, c_in, sky, args, log) -> dict:
 
 
 def objectives_experiment(pre, ranges, hist, c_in, sky, px, args, log) -> dict:
-    from ..core import model
+    from ..core.model import compose as model
     from ..core.colour import linear_to_srgb
-    from ..core.objective import histograms, objective
+    from ..core.model.objective import histograms, objective
     from ..core.pipeline import make_problem
     from ..core.search import ga
     results = {}
@@ -396,8 +396,8 @@ def cycles_experiment(args, overrides: dict, log) -> dict:
     floor 0.028, 03:54 UTC) once the model looked σ up cubically on 16 nodes.
     """
     import cv2
-    from ..core import model
-    from ..core import precompute as pc
+    from ..core.model import compose as model
+    from ..core.precompute import engine as pc
     from .bench import compare_images, cycles_renders, synthetic_sky
     t_all = time.perf_counter()
     scene = scene_for(args)

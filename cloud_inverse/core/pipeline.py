@@ -11,9 +11,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import model
+from .model import compose as model
 from .errors import CloudInverseError
-from .objective import METRICS, KappaObjective
+from .model.objective import METRICS, KappaObjective
 from .params import Params, Ranges
 from .search import Problem, SearchResult, kappa_grid, optimizers
 from .search.ga import GASettings

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cloud_inverse.core import model
+from cloud_inverse.core.model import compose as model
 
 
 def _to_image(pre, values: np.ndarray, fill: float = 0.0) -> np.ndarray:
@@ -100,7 +100,7 @@ def run_comparison(scene, sigma_t: float, g: float, albedo: float, *, spp: int, 
     with the wall times. config: extra PrecomputeConfig fields (choose sigma_max and
     g_range so that sigma_t and g sit on grid nodes)."""
     import time
-    from cloud_inverse.core.precompute import PrecomputeConfig, precompute
+    from cloud_inverse.core.precompute.engine import PrecomputeConfig, precompute
     from . import mitsuba_ref as mr
     t = time.perf_counter()
     runs = [precompute(scene, PrecomputeConfig(seed=s, k_max=k_max, **(config or {})), backend=backend)
@@ -164,7 +164,7 @@ def brute_force_single(scene, pixels, sigma_t: float, g: float, albedo: float,
     volume; needs an axis-aligned volume.
     pixels: flat indices; returns (len(pixels),) radiance for a sun of irradiance 1.
     (Checked against Mitsuba on the thick blob: +0.1% ± 0.8% over 300 pixels.)"""
-    from cloud_inverse.core.model import hg_phase
+    from cloud_inverse.core.model.compose import hg_phase
     vol = scene.volume
     w2i = vol.world_to_index
 

@@ -1,0 +1,1 @@
+"""Methods the paper compares against, kept for the experiments (Reinhard colour transfer)."""

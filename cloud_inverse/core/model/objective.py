@@ -1,0 +1,361 @@
+"""The objective O of eq. 2 and the alternatives the paper tried (§3, §5.1).
+
+Display space (SPEC §2): linear radiance → sRGB transfer (Blender "Standard" view
+transform, exposure 0) → clamp to [0, 1] → level = floor(v·n_L). Histograms are
+per channel over cloud pixels, normalised by the pixel count.
+
+Histogram metrics, each a per-channel distance (0 = identical) averaged over R, G, B:
+  l1             eq. 2: Σ_n |h_cg − h_usr|                         in [0, 2]
+  correlation    1 − OpenCV HISTCMP_CORREL                          in [0, 2]
+  chi2           OpenCV HISTCMP_CHISQR, Σ (h_cg − h_usr)² / h_cg     (h_cg the synthetic one)
+  intersection   1 − OpenCV HISTCMP_INTERSECT (Σ min)               in [0, 1]
+  bhattacharyya  OpenCV HISTCMP_BHATTACHARYYA                       in [0, 1]
+  emd            1-D earth mover's distance in display units (cv2.EMD with L1 ground
+                 distance ÷ n_L): Σ_n |CDF_cg − CDF_usr| / n_L       in [0, 1]
+and the pixel metric for aligned (synthetic) sources:
+  pixel          mean over cloud pixels of the squared display-value difference.
+
+All of these separate by channel, so the κ_a search runs on R, G and B independently:
+:class:`KappaObjective` evaluates N individuals × K κ values × 3 channels at once and
+returns, per individual, the best κ for each channel and the resulting O.
+"""
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+from . import compose as model
+from ..colour import display_levels, linear_to_srgb
+from ..errors import CloudInverseError
+from ..terms import Precomputed
+
+METRICS = ("l1", "correlation", "chi2", "intersection", "bhattacharyya", "emd", "pixel")
+HIST_METRICS = METRICS[:-1]
+
+#: linear → level look-up resolution: exact except for values within 2^-16 of a
+#: level boundary (an sRGB display difference below 2e-4)
+LUT_BITS = 16
+
+
+def level_lut(n_levels: int) -> np.ndarray:
+    """(2^LUT_BITS + 1,) intp: display level of linear value i / 2^LUT_BITS (cell centre)."""
+    m = 1 << LUT_BITS
+    x = (np.arange(m + 1, dtype=np.float64) + 0.5) / m
+    return display_levels(np.minimum(x, 1.0), n_levels).astype(np.intp)
+
+
+def histograms(linear: np.ndarray, n_levels: int) -> np.ndarray:
+    """Normalised display histograms of rows of linear values.
+
+    linear: (..., P) linear radiance; returns (..., n_levels) float64, rows sum to 1.
+    Exact floor(sRGB(clamp v)·n_L) levels (no look-up table): the reference the fast
+    path is tested against, and what photo analysis should use for h_usr.
+    """
+    linear = np.asarray(linear)
+    lead, P = linear.shape[:-1], linear.shape[-1]
+    lv = display_levels(linear.reshape(-1, P), n_levels).astype(np.intp)
+    rows = lv.shape[0]
+    lv += (np.arange(rows, dtype=np.intp) * n_levels)[:, None]
+    h = np.bincount(lv.ravel(), minlength=rows * n_levels).reshape(rows, n_levels)
+    return (h / max(P, 1)).reshape(*lead, n_levels)
+
+
+def rgb_histograms(pixels: np.ndarray, n_levels: int) -> np.ndarray:
+    """(..., P, 3) linear RGB pixels → (..., 3, n_levels) normalised display histograms
+    (the layout of h_usr); ``histograms`` takes channels first: (..., P) rows."""
+    return histograms(np.moveaxis(np.asarray(pixels), -1, -2), n_levels)
+
+
+# -- per-channel distances between normalised histograms --------------------------
+def hist_distance(h: np.ndarray, target: np.ndarray, metric: str = "l1") -> np.ndarray:
+    """Distance per histogram row: h (..., n_L) against target broadcastable → (...)."""
+    h = np.asarray(h, np.float64)
+    t = np.broadcast_to(np.asarray(target, np.float64), h.shape)
+    if metric == "l1":
+        return np.abs(h - t).sum(-1)
+    if metric == "correlation":
+        hc = h - h.mean(-1, keepdims=True)
+        tc = t - t.mean(-1, keepdims=True)
+        den = np.sqrt((hc * hc).sum(-1) * (tc * tc).sum(-1))
+        corr = np.where(den > 0, (hc * tc).sum(-1) / np.where(den > 0, den, 1), 1.0)
+        return 1.0 - corr
+    if metric == "chi2":
+        with np.errstate(divide="ignore", invalid="ignore"):
+            q = np.where(h > 0, (h - t) ** 2 / np.where(h > 0, h, 1), 0.0)
+        return q.sum(-1)
+    if metric == "intersection":
+        return 1.0 - np.minimum(h, t).sum(-1)
+    if metric == "bhattacharyya":
+        n = h.shape[-1]
+        norm = np.sqrt(h.mean(-1) * t.mean(-1)) * n
+        bc = np.sqrt(h * t).sum(-1) / np.where(norm > 0, norm, 1)
+        return np.sqrt(np.maximum(1.0 - bc, 0.0))
+    if metric == "emd":
+        return np.abs(np.cumsum(h - t, axis=-1)).sum(-1) / h.shape[-1]
+    raise CloudInverseError(f"unknown histogram metric '{metric}' (choose from {', '.join(HIST_METRICS)})")
+
+
+def objective(h_cg: np.ndarray, h_usr: np.ndarray, metric: str = "l1") -> float:
+    """O for one image: (3, n_L) histograms → mean over channels of the distance."""
+    return float(hist_distance(h_cg, h_usr, metric).mean())
+
+
+def opencv_distance(h: np.ndarray, target: np.ndarray, metric: str) -> float:
+    """The same per-channel distance through OpenCV (reference for the tests; 1-D, slow)."""
+    import cv2
+    a, b = np.asarray(h, np.float32).ravel(), np.asarray(target, np.float32).ravel()
+    if metric == "emd":
+        pos = np.arange(a.size, dtype=np.float32)[:, None]
+        sa = np.hstack([a[:, None], pos]).astype(np.float32)
+        sb = np.hstack([b[:, None], pos]).astype(np.float32)
+        return float(cv2.EMD(sa, sb, cv2.DIST_L1)[0]) / a.size
+    code = {"correlation": cv2.HISTCMP_CORREL, "chi2": cv2.HISTCMP_CHISQR,
+            "intersection": cv2.HISTCMP_INTERSECT, "bhattacharyya": cv2.HISTCMP_BHATTACHARYYA,
+            "l1": None}[metric]
+    if code is None:
+        return float(np.abs(a - b).sum())
+    # OpenCV's CHISQR divides by its FIRST argument: pass the synthetic one first
+    v = float(cv2.compareHist(a, b, code))
+    return 1.0 - v if metric in ("correlation", "intersection") else v
+
+
+# -- model.cloud_terms, restructured for the search's hot loop -------------------
+class TermTable:
+    """model.cloud_terms for N individuals, in float32, from one flat table.
+
+    Every multiple-scattering order and tail node is a (g, σ) table of images; for
+    one individual the model is a weighted sum of at most 8 corners × (K + 2) of
+    them (linear in g, cubic in σ over 4 nodes (model.sigma_stencil), β^k per order,
+    linear in β between two tail nodes). Stacking them as rows of one (J, P) float32
+    table (converted from float16 once) makes that 8(K + 2) row gathers with
+    per-individual weights instead of per-order fancy indexing and float16
+    conversions. Same answers as model.cloud_terms to float32 rounding (tested).
+    """
+
+    MEAN_PIXELS = 4096
+
+    def __init__(self, pre: Precomputed):
+        self.pre = pre
+        K = pre.orders.size
+        B = 0 if (pre.tail is None or K == 0) else pre.tail.shape[0]
+        self.G, self.S, self.K, self.B = pre.g.size, pre.sigma.size, K, B
+        parts = [pre.multiple.reshape(K * self.G * self.S, -1)] if K else []
+        if B:
+            parts.append(pre.tail.reshape(B * self.G * self.S, -1))
+        self.table = (np.concatenate([np.asarray(x, np.float32) for x in parts])
+                      if parts else np.zeros((0, pre.n_pixels), np.float32))
+        self.single = np.asarray(pre.single, np.float32)
+        self.ambient = np.asarray(pre.ambient, np.float32)
+        self.cos = pre.cos_theta.astype(np.float64)
+        self.depth = pre.depth.astype(np.float32)
+        self._row_mean = self.table.mean(1, dtype=np.float64) if self.table.size else np.zeros(0)
+        self._amb_mean = self.ambient.mean(1, dtype=np.float64)
+        # single_mean's pixel subsample: a fixed stride, at most MEAN_PIXELS pixels
+        stride = -(-pre.n_pixels // self.MEAN_PIXELS)
+        self._single_sub = np.ascontiguousarray(self.single[:, ::stride])
+        self._cos_sub = np.ascontiguousarray(self.cos[::stride].astype(np.float32))
+
+    def mean_terms(self, p5: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pixel means of the two linear parts of the cloud's radiance: (A (N,), B (N,))
+        such that mean_p(sun + amb) = L_in·A + L_amb·B (per unit c_in; L_in and L_amb of
+        p5 are ignored). L_in·A and L_amb·B are what a histogram pins down hardest (the
+        cloud's brightness), so the polish searches in them (search.memetic)."""
+        p5 = np.array(np.atleast_2d(p5), np.float64)
+        return p5[:, 3] * self.single_mean(p5) + self.multiple_mean(p5), self.ambient_mean(p5)
+
+    def single_mean(self, p5: np.ndarray) -> np.ndarray:
+        """(N,) pixel mean of single scattering per unit L_in·β: mean_p single·phase(g)
+        (over every ⌈P / MEAN_PIXELS⌉-th pixel)."""
+        p5 = np.atleast_2d(np.asarray(p5, np.float64))
+        si, sw = model.sigma_stencil(self.pre.sigma, p5[:, 2])
+        # this runs once per generation of the memetic search, next to the histogram
+        # kernel, so it has to be cheap: a fixed pixel subsample (exact up to
+        # MEAN_PIXELS pixels), hg_phase in float32 with d·√d for d^1.5
+        g = p5[:, 1:2].astype(np.float32)
+        d = np.maximum(1.0 + g * g - 2.0 * g * self._cos_sub[None, :], 1e-12)
+        phase = (1.0 - g * g) * np.float32(model.INV_4PI) / (d * np.sqrt(d))
+        a = np.einsum("nap,np->na", self._single_sub[si], phase, dtype=np.float64)
+        return (sw * a).sum(1) / max(self._cos_sub.size, 1)
+
+    def multiple_mean(self, p5: np.ndarray) -> np.ndarray:
+        """(N,) pixel mean of the multiple orders and tail per unit L_in (β^k included)."""
+        p5 = np.array(np.atleast_2d(p5), np.float64)
+        if not self.K:
+            return np.zeros(p5.shape[0])
+        p5[:, 0] = 1.0
+        c = self.coefficients(p5)
+        return (c["wts"].astype(np.float64) * self._row_mean[c["rows"]]).sum(1)
+
+    def ambient_mean(self, p5: np.ndarray) -> np.ndarray:
+        """(N,) pixel mean of the ambient term per unit L_amb."""
+        p5 = np.atleast_2d(np.asarray(p5, np.float64))
+        si, sw = model.sigma_stencil(self.pre.sigma, p5[:, 2])
+        return (sw * self._amb_mean[si]).sum(1)
+
+    def coefficients(self, p5: np.ndarray) -> dict:
+        """Per-individual look-up indices and weights (shared by NumPy and OpenCL paths):
+        si, sw (N, 4) the σ stencil's rows and weights (model.sigma_stencil), rows
+        (N, R) table rows and wts (N, R) their weights (L_in included), L_in·β, g, σ,
+        L_amb (N,)."""
+        pre = self.pre
+        p5 = np.atleast_2d(np.asarray(p5, np.float64))
+        L_in, g, sig, beta, L_amb = (p5[:, i] for i in range(5))
+        si, sw = model.sigma_stencil(pre.sigma, sig)
+        N = p5.shape[0]
+        rows, wts = np.zeros((N, 0), np.intp), np.zeros((N, 0), np.float32)
+        if self.K:
+            g0, wg = model._grid_weights(pre.g, g)
+            g1 = np.minimum(g0 + 1, self.G - 1)
+            corners = [(gi, si[:, a], wgi * sw[:, a]) for gi, wgi in ((g0, 1 - wg), (g1, wg)) for a in range(4)]
+            slots = [(np.full(g.shape, j, np.intp), beta ** int(k)) for j, k in enumerate(pre.orders)]
+            if self.B:
+                b0, wb = model._grid_weights_irregular(pre.tail_beta, beta)
+                b1 = np.minimum(b0 + 1, self.B - 1)
+                slots += [(self.K + b0, 1 - wb), (self.K + b1, wb)]
+            rows = np.stack([(j * self.G + gi) * self.S + s for j, _ in slots for gi, s, _ in corners], 1)
+            wts = np.stack([L_in * coef * w for _, coef in slots for _, _, w in corners], 1).astype(np.float32)
+        return dict(si=si, sw=sw, rows=rows, wts=wts, Lb=L_in * beta, g=g, sig=sig, L_amb=L_amb)
+
+    def __call__(self, p5: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """p5 (N, 5) → (lit = sun + amb (N, P), trans (N, P)) float32."""
+        c = self.coefficients(p5)
+        si, swf = c["si"], c["sw"][:, None, :].astype(np.float32)
+        single = np.matmul(swf, self.single[si])[:, 0]
+        phase = model.hg_phase(self.cos[None, :], c["g"][:, None]).astype(np.float32)
+        lit = single * phase * c["Lb"][:, None].astype(np.float32)
+        if c["rows"].shape[1]:
+            # one gather (N, R, P) and a batched weighted sum: (N, 1, R) @ (N, R, P)
+            lit += np.matmul(c["wts"][:, None, :], self.table[c["rows"]])[:, 0]
+        amb = np.matmul(swf, self.ambient[si])[:, 0]
+        lit += amb * c["L_amb"][:, None].astype(np.float32)
+        trans = np.exp(-c["sig"][:, None].astype(np.float32) * self.depth[None, :])
+        return lit, trans
+
+
+# -- the batched evaluator the optimisers call ----------------------------------
+class KappaObjective:
+    """O for N parameter sets with the κ_a linear search per channel (paper §4.2).
+
+    pre: the precomputed terms; target: (3, n_L) normalised h_usr (histogram metrics)
+    or (P, 3) linear target radiance at ``pre.pixels`` (metric 'pixel'); c_in (3,);
+    sky: (P, 3) linear L_sky at the cloud pixels; kappas: (K,) κ values per BU tried
+    for every channel (linear search); threads: numpy work is split over individuals.
+
+    ``__call__(p5 (N, 5)) -> (O (N,), kappa (N, 3))`` and counts ``n_evals``.
+    """
+
+    def __init__(self, pre: Precomputed, target: np.ndarray, c_in, sky: np.ndarray,
+                 kappas: np.ndarray, metric: str = "l1", n_levels: int | None = None,
+                 threads: int = 2, backend: str = "auto"):
+        if metric not in METRICS:
+            raise CloudInverseError(f"unknown objective '{metric}' (choose from {', '.join(METRICS)})")
+        if pre.n_pixels == 0:
+            raise CloudInverseError("the volume covers no pixel of the camera image: nothing to compare")
+        self.pre, self.metric = pre, metric
+        self.c_in = np.asarray(c_in, np.float32).reshape(3)
+        self.sky = np.ascontiguousarray(np.asarray(sky, np.float32).reshape(pre.n_pixels, 3).T)  # (3, P)
+        self.kappas = np.atleast_1d(np.asarray(kappas, np.float64))
+        target = np.asarray(target, np.float64)
+        if metric == "pixel":
+            if target.shape != (pre.n_pixels, 3):
+                raise CloudInverseError(f"pixel objective needs a (P, 3) aligned target, got {target.shape}")
+            self.target = linear_to_srgb(target).T.astype(np.float32)  # (3, P) display
+            self.n_levels = n_levels or 256
+        else:
+            if target.ndim != 2 or target.shape[0] != 3:
+                raise CloudInverseError(f"target histogram must be (3, n_L), got {target.shape}")
+            self.target = target / np.maximum(target.sum(1, keepdims=True), 1e-300)
+            self.n_levels = target.shape[1]
+        # per-pixel atmospheric transmittance for every κ: constant over the search
+        self.att = np.exp(-self.kappas[:, None] * pre.t_c.astype(np.float64)[None]).astype(np.float32)  # (K, P)
+        self.lut = level_lut(self.n_levels)
+        self.disp_lut = (linear_to_srgb((np.arange((1 << LUT_BITS) + 1) + 0.5) / (1 << LUT_BITS))
+                         .astype(np.float32)) if metric == "pixel" else None
+        self.terms = TermTable(pre)
+        self.cl = None
+        if backend not in ("auto", "numpy", "opencl"):
+            raise CloudInverseError(f"unknown objective backend '{backend}' (auto, numpy, opencl)")
+        if backend != "numpy" and metric != "pixel" and self.n_levels <= 65535:
+            try:
+                from .objective_cl import KappaHistCL
+                self.cl = KappaHistCL(self.sky, self.att, self.lut, self.n_levels, terms=self.terms)
+            except Exception as e:  # no pyopencl / no device: the NumPy path always works
+                if backend == "opencl":
+                    raise CloudInverseError(f"OpenCL objective unavailable: {e}") from e
+        self.backend = "opencl" if self.cl is not None else "numpy"
+        self.threads = max(1, int(threads))
+        self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
+        self.n_evals = 0
+
+    def mean_terms(self, p5: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """TermTable.mean_terms: pixel means of the sun-lit and ambient parts per unit
+        L_in and L_amb, (N,) each; not an evaluation (no histogram, not counted)."""
+        return self.terms.mean_terms(p5)
+
+    def close(self):
+        if self._pool is not None:
+            self._pool.shutdown(wait=False)
+            self._pool = None
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
+
+    # radiance before the atmosphere, per channel: L_c = c_in (sun + amb) + trans L_sky
+    def _cloud(self, p5):
+        return self.terms(p5)
+
+    def channel_scores(self, p5: np.ndarray) -> np.ndarray:
+        """(N, K, 3) per-channel distance for every individual, κ value and channel."""
+        p5 = np.atleast_2d(np.asarray(p5, np.float64))
+        N = p5.shape[0]
+        if self.cl is not None:
+            if self.cl.fused:
+                h = self.cl.counts_fused(self.terms.coefficients(p5), self.c_in)
+            else:
+                lit, trans = self.terms(p5)
+                h = self.cl.counts(lit, trans, self.c_in)
+            return hist_distance(h / float(self.pre.n_pixels), self.target[None, None], self.metric)
+        if self._pool is None or N < 2:
+            return self._scores(p5)
+        parts = np.array_split(np.arange(N), self.threads)
+        futs = [self._pool.submit(self._scores, p5[idx]) for idx in parts if idx.size]
+        return np.concatenate([f.result() for f in futs], axis=0)
+
+    def _scores(self, p5):
+        lit, trans = self._cloud(p5)                       # (N, P) each
+        N, K, P = p5.shape[0], self.kappas.size, self.pre.n_pixels
+        out = np.empty((N, K, 3))
+        m = float(1 << LUT_BITS)
+        buf = np.empty((N, K, P), np.float32)
+        idx = np.empty((N, K, P), np.intp)
+        offs = (np.arange(N * K, dtype=np.intp) * self.n_levels).reshape(N, K, 1)
+        for c in range(3):
+            s = self.sky[c]
+            d = lit * self.c_in[c] + (trans - 1.0) * s     # L_c − L_sky, (N, P)
+            np.multiply(d[:, None, :], self.att[None], out=buf)
+            buf += s                                       # L_cg = L_sky + (L_c − L_sky) e^{-κ t}
+            np.minimum(buf, 1.0, out=buf)
+            np.maximum(buf, 0.0, out=buf)
+            buf *= m
+            idx[...] = buf                                 # floor (values ≥ 0)
+            if self.metric == "pixel":
+                disp = np.take(self.disp_lut, idx)
+                out[:, :, c] = ((disp - self.target[c]) ** 2).mean(-1)
+                continue
+            lv = np.take(self.lut, idx)
+            lv += offs
+            h = np.bincount(lv.ravel(), minlength=N * K * self.n_levels)
+            h = h.reshape(N, K, self.n_levels) / P
+            out[:, :, c] = hist_distance(h, self.target[c], self.metric)
+        return out
+
+    def __call__(self, p5: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        sc = self.channel_scores(p5)                       # (N, K, 3)
+        best = sc.argmin(axis=1)                           # (N, 3) κ index per channel
+        o = np.take_along_axis(sc, best[:, None, :], axis=1)[:, 0, :].mean(-1)
+        self.n_evals += sc.shape[0]
+        return o, self.kappas[best]

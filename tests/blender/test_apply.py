@@ -1,0 +1,494 @@
+"""Apply (SPEC §5): the Principled Volume mapping, and the check that makes the product
+worth anything — a Cycles render of an applied candidate reproduces the model's
+predicted image (core/model.compose_image from the precompute).
+
+Term by term this was checked on a 32³ sphere against an independent ray march
+(transmittance with β = 0, emission alone, single scattering with volume bounces 0: all
+within 1–2 %), then on the procedural cloud with orders 1..2, 1..4 and 1..8 (mean ratio
+Cycles / model 0.998–1.007). The CI case below is the 1..4 one.
+"""
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from blender_subprocess import needs_openvdb, run_bpy
+
+
+MAPPING = """
+from cloud_inverse.blender import apply
+from cloud_inverse.core.params import Params
+sc = bpy.context.scene
+vol_ob = bpy.data.objects.new("Cloud", bpy.data.volumes.new("Cloud")); sc.collection.objects.link(vol_ob)
+sun_ob = bpy.data.objects.new("Sun", bpy.data.lights.new("Sun", "SUN")); sc.collection.objects.link(sun_ob)
+# a user material with their own nodes, a Surface shader and a note: kept, not destroyed
+mat = bpy.data.materials.new("UserCloud")
+if bpy.app.version < (5, 0, 0):
+    mat.use_nodes = True
+nt = mat.node_tree
+note = nt.nodes.new("ShaderNodeValue"); note.name = "My Value"; note.outputs[0].default_value = 7.0
+vol_ob.data.materials.append(mat)
+assert sc.world is None
+p = Params(L_in=4.5, g=0.35, sigma_t=2.5, beta=0.9, L_amb=0.2, kappa_a=(0.0, 0.0, 0.0), c_in=(1.0, 0.8, 0.6))
+bad = None
+try:
+    apply.apply_candidate(sc, None, sun_ob, p, 8)
+except Exception as e:
+    bad = str(e)
+untouched = sc.world is None and len(nt.nodes) == 3 - (bpy.app.version < (5, 0, 0) and 0)
+w = apply.apply_candidate(sc, vol_ob, sun_ob, p, 8, np.full((6, 8, 3), 0.3, np.float32))
+n_nodes = len(nt.nodes)
+wt = sc.world.node_tree
+wout = next(n for n in wt.nodes if n.bl_idname == "ShaderNodeOutputWorld")
+vol0 = wout.inputs["Volume"].is_linked
+# a user volume node in the World: kept
+uv = wt.nodes.new("ShaderNodeVolumePrincipled"); uv.name = "My Fog"
+w2 = apply.apply_candidate(sc, vol_ob, sun_ob, Params(L_in=1.0, kappa_a=(0.1, 0.2, 0.3)), 4,
+                           np.full((6, 8, 3), 0.3, np.float32))
+p2 = apply.read_applied(vol_ob, sun_ob, sc)
+W = {n.get("cloud_inverse"): n for n in wt.nodes if n.get("cloud_inverse")}
+cam = wout.inputs["Volume"].links[0].from_node if wout.inputs["Volume"].is_linked else None
+atmo = {"linked": cam is not None and cam.get("cloud_inverse") == "Atmosphere Camera Only",
+        "fac": cam.inputs["Fac"].links[0].from_socket.name if cam else None,
+        "slot1_empty": cam is not None and not cam.inputs[1].is_linked,
+        "kappa": [W["Kappa"].inputs[i].default_value for i in "XYZ"],
+        "absorb_from": W["Atmosphere Absorption"].inputs["Color"].links[0].from_node.get("cloud_inverse"),
+        "absorb_density": W["Atmosphere Absorption"].inputs["Density"].default_value,
+        "emit_sky": W["Atmosphere Emission Color"].inputs[0].links[0].from_node.get("cloud_inverse"),
+        "emit_kappa": W["Atmosphere Emission Color"].inputs[1].links[0].from_node.get("cloud_inverse"),
+        "one": list(W["Atmosphere Absorption Color"].inputs[0].default_value)}
+n_world = len(wt.nodes)
+apply.apply_candidate(sc, vol_ob, sun_ob, Params(L_in=1.0, kappa_a=(0.1, 0.2, 0.3)), 4, None)
+atmo["no_sky_pure_absorption"] = not W["Atmosphere Emission Color"].inputs[0].is_linked
+atmo["same_world_nodes"] = len(wt.nodes) == n_world
+apply.apply_candidate(sc, vol_ob, sun_ob, p, 8, np.full((6, 8, 3), 0.3, np.float32))
+atmo["unlinked_at_zero"] = not wout.inputs["Volume"].is_linked
+atmo["user_fog_kept"] = "My Fog" in wt.nodes
+pv = next(n for n in nt.nodes if n.get("cloud_inverse") == "Principled Volume")
+inp = {s.identifier: s for s in pv.inputs}
+out_node = next(n for n in nt.nodes if n.bl_idname == "ShaderNodeOutputMaterial")
+es = inp["Emission Strength"].links[0].from_node
+chain = [es.operation, [l.from_node.bl_idname for s in es.inputs for l in s.links]]
+amb = next(n for n in nt.nodes if n.get("cloud_inverse") == "Ambient")
+wt = sc.world.node_tree
+bg = next(n for n in wt.nodes if n.get("cloud_inverse") == "Background")
+mix = bg.inputs["Color"].links[0].from_node
+fac = [s for s in mix.inputs if s.identifier == "Factor_Float"][0]
+# the Emission Color is driven by the sun's Color (c_in's one source): 3 drivers after
+# 4 Applies (reused, not stacked), and a hand-recoloured sun recolours the emission
+es = inp["Emission Color"]
+ep = es.path_from_id("default_value")
+def drivers():
+    return [(f.array_index, f.driver.type, [(v.name, v.type, v.targets[0].id_type, v.targets[0].id.name,
+             v.targets[0].data_path) for v in f.driver.variables], len(f.keyframe_points), len(f.modifiers))
+            for f in nt.animation_data.drivers if f.data_path == ep]
+drv = {"after_4_applies": drivers()}
+sun_ob.data.color = (0.9, 0.5, 0.2)
+bpy.context.view_layer.update()
+drv["follows_sun"] = list(es.default_value)[:3]
+drv["read_back_c_in"] = list(apply.read_applied(vol_ob, sun_ob, sc)["c_in"])
+# a user's own driver on blue: kept, with a warning; red and green stay ours
+nt.animation_data.drivers.remove(next(f for f in nt.animation_data.drivers if f.data_path == ep and f.array_index == 2))
+uf = es.driver_add("default_value", 2); uf.driver.type = "SCRIPTED"; uf.driver.expression = "0.125"
+drv["user_warn"] = apply.apply_candidate(sc, vol_ob, sun_ob, p, 8, np.full((6, 8, 3), 0.3, np.float32))
+drv["with_user"] = drivers()
+drv["user_expr"] = next(f.driver.expression for f in nt.animation_data.drivers if f.data_path == ep and f.array_index == 2)
+emit({
+    "drv": drv,
+    "bad": bad, "untouched": untouched,
+    "density": inp["Density"].default_value, "color": list(inp["Color"].default_value),
+    "absorption": list(inp["Absorption Color"].default_value), "anisotropy": inp["Anisotropy"].default_value,
+    "emission_color": list(inp["Emission Color"].default_value), "density_attr": inp["Density Attribute"].default_value,
+    "chain": chain, "ambient": amb.inputs[1].default_value,
+    "attr": [n.attribute_name for n in nt.nodes if n.bl_idname == "ShaderNodeAttribute"],
+    "volume_linked": out_node.inputs["Volume"].links[0].from_node == pv,
+    "surface_links": len(out_node.inputs["Surface"].links),
+    "user_value_kept": "My Value" in nt.nodes and nt.nodes["My Value"].outputs[0].default_value == 7.0,
+    "same_nodes_on_reapply": len(nt.nodes) == n_nodes,
+    "sun": [sun_ob.data.energy, list(sun_ob.data.color), sun_ob.data.angle],
+    "world_is_camera_only": fac.links[0].from_socket.name == "Is Camera Ray",
+    "world_output": wt.nodes[[n.bl_idname for n in wt.nodes].index("ShaderNodeOutputWorld")].inputs["Surface"].links[0].from_node == bg,
+    "bounces": [sc.cycles.volume_bounces, sc.cycles.max_bounces], "engine": sc.render.engine,
+    "view": [sc.view_settings.view_transform, sc.view_settings.look, sc.view_settings.exposure, sc.view_settings.gamma],
+    "warnings": [w, w2], "reapplied": p2, "vol0": vol0, "atmo": atmo,
+})
+"""
+
+
+@pytest.mark.blender
+def test_principled_volume_mapping():
+    r = run_bpy(MAPPING)
+    assert r["bad"] and "Volume object" in r["bad"] and r["untouched"], "a bad target must write nothing"
+    assert r["density"] == pytest.approx(2.5)
+    assert r["color"][:3] == pytest.approx([0.9] * 3)
+    assert r["absorption"][:3] == [0.0, 0.0, 0.0]
+    assert r["anisotropy"] == pytest.approx(0.35)
+    assert r["emission_color"][:3] == pytest.approx([1.0, 0.8, 0.6])
+    assert r["density_attr"] == "density" and r["attr"] == ["density"]
+    # Emission Strength = (L_amb × density attribute) × Is Camera Ray
+    assert r["chain"][0] == "MULTIPLY" and sorted(r["chain"][1]) == ["ShaderNodeLightPath", "ShaderNodeMath"]
+    assert r["ambient"] == pytest.approx(0.2)
+    assert r["volume_linked"] and r["surface_links"] == 0
+    assert r["user_value_kept"] and r["same_nodes_on_reapply"]
+    assert r["sun"][0] == pytest.approx(4.5) and r["sun"][1] == pytest.approx([1.0, 0.8, 0.6]) and r["sun"][2] == 0.0
+    assert r["world_is_camera_only"] and r["world_output"]
+    assert r["bounces"][0] == 7 and r["bounces"][1] >= 7 and r["engine"] == "CYCLES"
+    assert r["view"] == ["Standard", "None", 0.0, 1.0]
+    assert r["warnings"][0] == [] and "World Volume" in r["warnings"][1][0]
+    assert r["reapplied"]["L_in"] == pytest.approx(1.0) and r["reapplied"]["sigma_t"] == pytest.approx(1.0)
+    # κ_a: no world volume for κ_a = 0; a camera-ray-only one otherwise, absorption 1 − κ
+    # and emission κ·sky from one κ node; unlinked again by a κ_a = 0 Apply
+    a = r["atmo"]
+    assert not r["vol0"] and a["unlinked_at_zero"] and a["user_fog_kept"]
+    assert a["linked"] and a["fac"] == "Is Camera Ray" and a["slot1_empty"]
+    assert a["kappa"] == pytest.approx([0.1, 0.2, 0.3]) and r["reapplied"]["kappa_a"] == pytest.approx([0.1, 0.2, 0.3])
+    assert a["absorb_from"] == "Atmosphere Absorption Color" and a["one"] == [1.0, 1.0, 1.0]
+    assert a["absorb_density"] == 1.0
+    assert a["emit_sky"] == "Sky" and a["emit_kappa"] == "Kappa"
+    assert a["no_sky_pure_absorption"] and a["same_world_nodes"]
+    # Emission Color = the sun's Color through 3 plain-copy drivers (AVERAGE of one
+    # SINGLE_PROP variable, no keys or modifiers to map the value), reused on re-apply
+    d = r["drv"]
+    want = [(i, "AVERAGE", [["cloud_inverse_sun", "SINGLE_PROP", "LIGHT", "Sun", f"color[{i}]"]], 0, 0) for i in range(3)]
+    assert [tuple(x) for x in d["after_4_applies"]] == want, d
+    assert d["follows_sun"] == pytest.approx([0.9, 0.5, 0.2], abs=1e-6)
+    assert d["read_back_c_in"] == pytest.approx([0.9, 0.5, 0.2], abs=1e-6)
+    # a user's driver on a channel is left alone, and Apply says so
+    assert d["user_expr"] == "0.125" and [tuple(x) for x in d["with_user"]][:2] == want[:2], d
+    assert len(d["with_user"]) == 3 and any("your own driver on B" in w for w in d["user_warn"]), d
+
+
+RENDER_VS_MODEL = """
+import cv2
+from cloud_inverse.core.io import procedural
+from cloud_inverse.core.precompute import engine as pc
+from cloud_inverse.core.model import compose as model, objective
+from cloud_inverse.core.params import Params
+from cloud_inverse.blender import scene_io, apply, render
+W, H, SPP, K = {W}, {H}, {spp}, {k_max}
+sc_core = procedural.default_scene(shape=(48, 30, 48), width=W, height=H, seed=0)
+# σ_t and g on grid nodes (uniform σ grid here): the comparison is about the Blender
+# mapping, not interpolation. ms_scale=1: any MS filter (box or ratio, window ≥ 3)
+# measurably moves light between structures Cycles keeps apart (below)
+cfg = pc.PrecomputeConfig(n_sigma=3, sigma_max=3.0, sigma_spacing=1.0, n_g=3, g_range=(0.0, 0.8),
+                          n_m=min(K, 4), k_max=K if K > 4 else None, spp={pspp}, ms_scale={ms},
+                          seed=1, tail_beta=(0.0, 0.5, 0.9, 1.0))
+pre = pc.precompute(sc_core, cfg, backend="auto")
+yy, xx = np.mgrid[0:H, 0:W]
+sky = np.stack([0.15 + 0.1 * xx / W, 0.25 + 0.05 * yy / H, 0.6 + 0 * xx], -1).astype(np.float32)
+p = Params(L_in=4.0, g=0.4, sigma_t=1.5, beta=0.9, L_amb=0.05, c_in=(1.0, 0.9, 0.8), kappa_a={kappa})
+pred = model.compose_image(pre, p, sky)
+obs = scene_io.build_scene(sc_core, TMP, density=None)
+apply.apply_candidate(bpy.context.scene, obs["volume"], obs["sun"], p, pre.k_max, sky)
+img, wall = render.render(samples=SPP, filter_size=0.01, seed=3)
+cyc = img[..., :3]
+m = pre.mask()
+def stats(a, b):
+    h1 = objective.histograms(np.moveaxis(a[m], -1, 0), 64)
+    h2 = objective.histograms(np.moveaxis(b[m], -1, 0), 64)
+    rmse = np.sqrt(np.mean((a[m] - b[m]) ** 2)) / np.sqrt(np.mean(b[m] ** 2))
+    return objective.objective(h1, h2), float(rmse)
+O_raw, rmse_raw = stats(cyc, pred)
+# a 3×3 box blur of BOTH images takes out most Monte Carlo noise (Cycles' and the
+# precompute's); a wrong mapping (a missing order, a factor, a colour) survives it
+O_blur, rmse_blur = stats(cv2.blur(cyc, (3, 3)), cv2.blur(pred, (3, 3)))
+# clear sky 3 px away from the silhouette (the pixel filter): L_sky, κ_a or not
+far = cv2.erode((~m).astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+att = np.exp(-np.asarray(p.kappa_a)[None] * pre.t_c[:, None])
+emit({{"O_raw": O_raw, "rmse_raw": rmse_raw, "O_blur": O_blur, "rmse_blur": rmse_blur,
+      "ratio": float(cyc[m].mean() / pred[m].mean()), "pixels": int(m.sum()), "render_s": wall,
+      "ratio_rgb": (cyc[m].mean(0) / pred[m].mean(0)).tolist(),
+      "sky_err": float(np.abs(cyc[far] - sky[far]).max()), "atten": [float(att.min()), float(att.max())],
+      "world_volume": next(n for n in bpy.context.scene.world.node_tree.nodes
+                           if n.bl_idname == "ShaderNodeOutputWorld").inputs["Volume"].is_linked,
+      "bounces": bpy.context.scene.cycles.volume_bounces, "k_max": pre.k_max}})
+"""
+
+#: CI size: 96×72 (1380 cloud pixels), Cycles 128 spp, orders 1..4. O here is set by Monte
+#: Carlo noise and by the finite pixel count, not by the mapping. Measured on this case
+#: (ms_scale=1, σ on a node; raw / 3×3-blurred O at 64 bins, RMSE raw / blurred):
+#:   Cycles 1024 vs 1024 (two seeds)            O 0.061 / 0.058, RMSE 2.6 % / 0.9 %
+#:   Cycles 2×1024 vs 2×1024 (four seeds)       O 0.060 / 0.037, RMSE 1.8 % / 0.6 %
+#:   Cycles 128 (8 seeds) vs Cycles 4×1024      O 0.129 / 0.075 [0.060-0.094], RMSE 5.5 % / 1.8 %
+#: The model converged (8192 spp) against converged Cycles (4×1024), 2026-12-15 00:30 UTC:
+#:   sun depth on voxel centres (CODE_VERSION 6) O 0.082 / 0.083, RMSE 1.8 % / 1.2 %, mean 1.002;
+#:       thick interior (τ < 0.005) Cycles 1.0 % brighter, 1.5-3 px inside the silhouette
+#:       1.3 % darker: both the sun optical depth interpolated across sun rays
+#:   on the sun's lattice (version 7)           O 0.056 / 0.054, RMSE 1.1 % / 0.55 %, mean 1.004;
+#:       edge 1.002, interior 1.008; single scattering alone (volume bounces 0) O 0.033 /
+#:       0.023 (below Cycles' own floor), interior 1.003, edge 1.001.
+#:   + the walk's first segment at the primary step (version 8, now, 01:00 UTC)
+#:                                              O 0.050 / 0.046, RMSE 1.0 % / 0.44 %, mean 1.003;
+#:       interior 1.005, edge 1.002.
+#: (Version 7's interior residual was multiple scattering ~1 % low, order 2 +1.0 %, orders
+#: 3-4 +1.3 % Cycles over model; half of it was the view segment's 1-voxel step, whose
+#: lattice starts at the box face for every path of a ray: halving every MS step gave
+#: the same as halving that one, 0.25 voxel no more.) Emission + transmittance alone
+#: (L_in = 0) agree to 0.1 %.
+#: This test (model 1024 spp, Cycles 128 spp) over 3 model × 8 Cycles seeds, version 8:
+#: O 0.140 / 0.075 [0.054-0.096], RMSE 5.5 % / 1.8 % [1.6-2.0 %], mean 1.0005 [0.998-1.002]
+#: — as close as Cycles 128 is to converged Cycles (version 6: O_blur 0.099 [0.071-0.125],
+#: RMSE 2.1 %); the fixed seeds here gave O 0.128 / 0.082, RMSE 5.4 % / 1.8 %, mean 1.001.
+#: The limits below leave ~15 % over the worst of those 24; what they catch (model against
+#: itself, both blurred, measured with version 6): order 4 dropped O 0.42, c_in white instead
+#: of (1, .9, .8) O 0.33, L_in +5 % O 0.18; L_in +2 % fails the mean-ratio bound.
+CI_CASE = dict(W=96, H=72, spp=128, k_max=4, pspp=1024, ms=1, kappa=(0.0, 0.0, 0.0))
+CI_O_LIMIT = 0.11
+
+
+@pytest.mark.blender
+@needs_openvdb
+def test_cycles_reproduces_model():
+    r = run_bpy(RENDER_VS_MODEL.format(**CI_CASE))
+    print(r)
+    assert r["bounces"] == r["k_max"] - 1
+    assert not r["world_volume"], "κ_a = 0 must leave no world volume (it slows Cycles down)"
+    assert r["sky_err"] <= 1e-4, r
+    assert 0.985 <= r["ratio"] <= 1.015, r
+    assert r["rmse_blur"] <= 0.025, r
+    assert r["O_blur"] <= CI_O_LIMIT, r
+
+
+ATMOSPHERE = """
+SPP = 16
+from cloud_inverse.blender import apply, render
+sc = bpy.context.scene
+cam = bpy.data.objects.new("Cam", bpy.data.cameras.new("Cam")); sc.collection.objects.link(cam); sc.camera = cam
+cam.data.type = "ORTHO"; cam.data.ortho_scale = 4.0; cam.data.clip_start = 1e-3; cam.data.clip_end = 100.0
+# an emissive quad 20 BU in front of the camera (which looks down −Z), over the left half
+me = bpy.data.meshes.new("Q"); me.from_pydata([(-3, -3, -20), (0, -3, -20), (0, 3, -20), (-3, 3, -20)], [], [(0, 1, 2, 3)])
+q = bpy.data.objects.new("Q", me); sc.collection.objects.link(q)
+m = bpy.data.materials.new("E")
+if bpy.app.version < (5, 0, 0):
+    m.use_nodes = True
+nt = m.node_tree
+for n in list(nt.nodes):
+    if n.bl_idname != "ShaderNodeOutputMaterial": nt.nodes.remove(n)
+e = nt.nodes.new("ShaderNodeEmission"); e.inputs["Color"].default_value = (0.9, 0.5, 0.2, 1); e.inputs["Strength"].default_value = 1.0
+nt.links.new(e.outputs[0], next(n for n in nt.nodes if n.bl_idname == "ShaderNodeOutputMaterial").inputs["Surface"])
+me.materials.append(m)
+W, H = 32, 24
+yy, xx = np.mgrid[0:H, 0:W]
+sky = np.stack([0.1 + 0.3 * xx / W, 0.2 + 0.2 * yy / H, 0.6 + 0 * xx], -1).astype(np.float32)
+kappa = (0.015, 0.025, 0.035)
+apply.write_world(sc, apply.sky_image_from_array(sky), kappa)
+sc.render.resolution_x, sc.render.resolution_y = W, H
+img, wall = render.render(samples=SPP, filter_size=0.01, seed=1)
+a = np.exp(-np.asarray(kappa) * (20.0 - 1e-3))
+want_q = np.array([0.9, 0.5, 0.2]) * a + (1 - a) * sky
+got = img[..., :3]
+left, right = slice(2, W // 2 - 2), slice(W // 2 + 2, W - 2)
+emit({"quad_err": float(np.abs(got[2:-2, left] - want_q[2:-2, left]).max()),
+      "quad_rel_mean": (got[2:-2, left].mean((0, 1)) / want_q[2:-2, left].mean((0, 1))).tolist(),
+      "sky_err": float(np.abs(got[2:-2, right] - sky[2:-2, right]).max()), "render_s": wall,
+      "a": a.tolist(), "version": list(bpy.app.version)})
+"""
+
+
+@pytest.mark.blender
+def test_world_volume_is_eq3():
+    """The κ_a World Volume alone, no cloud, no OpenVDB (so 4.2 runs it too): an emissive
+    quad 20 BU in front of an orthographic camera must render E e^{-κ t} + (1 − e^{-κ t}) L_sky
+    and the open sky L_sky. Measured 2026-12-15 01:41 UTC, 16 spp: Cycles 5.3 (null
+    scattering: noisy, unbiased) per-channel mean 0.9985 / 0.9998 / 1.0002, max pixel error
+    0.056; Cycles 4.2 (ray marching, analytic per step) mean 1.000000, max error 1e-4; the sky
+    2.5e-4 on both (texture filtering)."""
+    r = run_bpy(ATMOSPHERE)
+    print(r)
+    assert r["a"][2] < 0.55 < 0.7 < r["a"][0], r
+    assert r["quad_rel_mean"] == pytest.approx([1.0, 1.0, 1.0], abs=0.01), r
+    assert r["sky_err"] <= 1e-3, r
+
+
+#: κ_a rendered (eq. 3) by the camera-ray World Volume Apply writes. κ_a = (0.015, 0.025,
+#: 0.035) /BU gives e^{-κ t_c} 0.45-0.79 on the cloud (t_c 16-23 BU). Cycles 5.3, 96×72,
+#: orders 1..4, model 1024 spp, measured 2026-12-15 01:20-01:30 UTC (loaded 2 cores):
+#:   Cycles 128 spp  O 0.202 / 0.149, RMSE 4.6 % / 2.5 %, mean 1.011 (R 0.998, G 1.006,
+#:   B 1.021), clear sky = L_sky to 5e-6; render 215-292 s against 10.7 s for κ = 0.
+#:   Single scattering alone (orders 1..1, 128 spp): mean 1.023 (R 1.012, G 1.020, B 1.028),
+#:   O_blur 0.283, RMSE_blur 2.9 %.
+#: The residual is the wiring, not noise: the world volume also acts INSIDE the cloud on the
+#: camera ray (extra absorption κ·s of light scattered at depth s, extra sky emission κ·L_sky
+#: while the cloud is still thin), where the model (eq. 3) stops at the cloud front t_c. It
+#: grows with κ, so with the channel: blue (largest κ) is brightest. The render is slow
+#: because a texture-driven world volume is heterogeneous: Cycles then estimates its
+#: majorant by shader evaluations on every volume segment of every ray (a constant-emission
+#: world volume, homogeneous, costs nothing: 7.0 s against 6.9 s at 16 spp).
+#: CI: 80×60 (961 cloud pixels), 32 spp, measured 01:45-01:48 UTC, two seed pairs (model /
+#: Cycles seeds 1 / 3 and 5 / 11): O 0.325 / 0.184 and 0.316 / 0.194, RMSE 8.1 % / 3.3 % and
+#: 8.5 % / 3.5 %, mean 1.012 (R 0.998, G 1.007, B 1.022) and 1.009 (0.994, 1.003, 1.019),
+#: sky 2e-5; render 65-69 s on the loaded 2 cores (96×72 at 32 spp: 61 s, mean 1.015).
+#: Bounds: mean ratio within [0.99, 1.03] (κ_a itself moves it by 21 %: the κ = 0 model gives
+#: 1.214, so a κ off by ~15 % or a missing term fails), channel spread ≤ 0.035, blurred RMSE
+#: ≤ 4.5 % (noise at 32 spp is most of the 3.5 %). No O bound: at 32 spp it is noise.
+KAPPA_CASE = dict(W=80, H=60, spp=32, k_max=4, pspp=1024, ms=1, kappa=(0.015, 0.025, 0.035))
+
+
+@pytest.mark.blender
+@needs_openvdb
+def test_cycles_renders_kappa_a():
+    r = run_bpy(RENDER_VS_MODEL.format(**KAPPA_CASE))
+    print(r)
+    assert r["world_volume"]
+    assert 0.45 <= r["atten"][0] and r["atten"][1] <= 0.8, r   # κ_a matters on this cloud
+    assert r["sky_err"] <= 1e-4, r                              # clear sky stays L_sky
+    assert 0.99 <= r["ratio"] <= 1.03, r
+    assert max(r["ratio_rgb"]) - min(r["ratio_rgb"]) <= 0.035, r
+    assert r["rmse_blur"] <= 0.045, r
+
+
+#: The SPEC target at a larger size: 8590 cloud pixels, orders 1..8, Cycles 256 spp, model
+#: 2048 spp, ms_scale 1. Measured 2026-12-15 00:44 UTC (CODE_VERSION 7, 107 s render, 245 s
+#: in all, loaded machine): O 0.104 raw / 0.053 blurred, RMSE 4.4 % / 1.6 %, mean 1.005 —
+#: fails O_blur ≤ 0.05 by a hair, at about Cycles' own floor at 256 spp (two seeds at
+#: 120×90: O 0.077 / 0.053). Before (05:50 UTC, version 6, ms_scale 2): O 0.154 / 0.117,
+#: RMSE 4.8 % / 2.6 %, mean 1.003.
+@pytest.mark.blender
+@needs_openvdb
+@pytest.mark.skipif(not os.environ.get("CLOUD_INVERSE_FULL_CHECK"),
+                    reason="several minutes on 2 cores: set CLOUD_INVERSE_FULL_CHECK=1")
+def test_cycles_reproduces_model_full():
+    r = run_bpy(RENDER_VS_MODEL.format(W=240, H=180, spp=256, k_max=8, pspp=2048, ms=1, kappa=(0.0, 0.0, 0.0)), timeout=3000)
+    print(r)
+    assert r["rmse_raw"] <= 0.05, r
+    assert r["O_blur"] <= 0.05, r
+
+
+def _primary_terms(sigma):
+    """single, ambient (S, P) float64 of the CI cloud at σ nodes ``sigma`` (no MS)."""
+    import numpy as np
+    from cloud_inverse.core.precompute import backends, engine as pc
+    from cloud_inverse.core.io import procedural
+    sc = procedural.default_scene(shape=(48, 30, 48), width=64, height=48, seed=0)
+    geo = pc.prepare_geometry(sc)
+    hit = np.flatnonzero(geo.t1 > geo.t0)
+    out = backends.get("numpy").march_primary(geo.density, geo.sun_depth, geo.origins[hit], geo.dirs[hit],
+                                              geo.t0[hit], geo.t1[hit], 0.5 * geo.voxel_bu,
+                                              np.asarray(sigma, np.float64))
+    cloud = out["depth"] > 0
+    return out["single"][:, cloud].astype(np.float64), out["ambient"][:, cloud].astype(np.float64)
+
+
+def test_sigma_grid_interpolation_error_off_nodes():
+    """Off-node σ_t: the model interpolates every term cubically over 4 σ nodes
+    (model.sigma_stencil, as the search's TermTable does). Measured, image proxy
+    0.36·single + 0.05·ambient on the CI cloud over σ 0.02–5: the default quadratic
+    11-node grid within 1.35 % in mean (per-pixel rms 1.24 %; linear interpolation:
+    3.3 % / 2.6 %), a uniform grid 12.7 % (linear: 18 %); the default 16 quadratic
+    nodes 0.31 % (rms 0.28 %). Multiple scattering and the composed image:
+    model.sigma_stencil's and precompute.sigma_grid's docstrings."""
+    import numpy as np
+    from cloud_inverse.core.model import compose as model
+    from cloud_inverse.core.precompute import engine as pc
+    dense = np.linspace(0.02, 5.0, 120)
+    sd, ad = _primary_terms(dense)
+
+    def worst(nodes):
+        sn, an = _primary_terms(nodes)
+        idx, w = model.sigma_stencil(nodes, dense)
+        img_all = 0.36 * model.stencil_rows(sn, idx, w) + 0.05 * model.stencil_rows(an, idx, w)
+        errs = []
+        for j in range(dense.size):
+            img, ref = img_all[j], 0.36 * sd[j] + 0.05 * ad[j]
+            errs.append((abs(img.mean() / ref.mean() - 1), np.sqrt(np.mean((img / ref - 1) ** 2))))
+        return np.max(errs, axis=0)
+
+    quad = pc.sigma_grid(pc.PrecomputeConfig(sigma_max=5.0, n_sigma=11), None)
+    assert quad[0] == 0 and np.all(np.diff(quad) > 0) and quad[1] < 0.1
+    uni = pc.sigma_grid(pc.PrecomputeConfig(sigma_max=5.0, n_sigma=11, sigma_spacing=1.0), None)
+    np.testing.assert_allclose(uni, np.linspace(0, 5, 11))
+    # the irregular-grid path of _grid_weights is the same interpolation as the regular one
+    a, b = model._grid_weights(uni, dense), model._grid_weights_irregular(uni, dense)
+    assert np.array_equal(a[0], b[0]) and np.allclose(a[1], b[1])
+    q, u = worst(quad), worst(uni)
+    d = worst(pc.sigma_grid(pc.PrecomputeConfig(sigma_max=5.0), None))      # the default, 16 nodes
+    assert q[0] <= 0.02 and q[1] <= 0.018, q
+    assert u[0] >= 3 * q[0], (u, q)
+    assert d[0] <= 0.005 and d[1] <= 0.005, d
+
+
+USER_WORLD_VOLUME = """
+from cloud_inverse.blender import apply
+from cloud_inverse.core.params import Params
+
+def setup():   # in a function: no Python references to data across the undo steps
+    sc = bpy.context.scene
+    vol_ob = bpy.data.objects.new("Cloud", bpy.data.volumes.new("Cloud")); sc.collection.objects.link(vol_ob)
+    sun_ob = bpy.data.objects.new("Sun", bpy.data.lights.new("Sun", "SUN")); sc.collection.objects.link(sun_ob)
+    sc.world = bpy.data.worlds.new("UserWorld")
+    if bpy.app.version < (5, 0, 0):
+        sc.world.use_nodes = True
+    wt = sc.world.node_tree
+    wout = next(n for n in wt.nodes if n.bl_idname == "ShaderNodeOutputWorld")
+    fog = wt.nodes.new("ShaderNodeVolumePrincipled"); fog.name = "My Fog"
+    wt.links.new(fog.outputs["Volume"], wout.inputs["Volume"])
+    # candidates as Estimate leaves them (κ > 0, κ = 0), so the real Apply operator runs
+    s = sc.cloud_inverse
+    for i, k in enumerate([(0.1, 0.2, 0.3), (0.0, 0.0, 0.0)]):
+        c = s.candidates.add(); c.set_params(Params(L_in=2.0, kappa_a=k)); c.rank = i + 1; c.k_max = 4
+
+def reapply():  # straight through apply.apply_candidate, as `estimate --apply` does
+    sc = bpy.context.scene
+    return apply.apply_candidate(sc, sc.objects["Cloud"], sc.objects["Sun"], Params(L_in=2.0, kappa_a=(0.1, 0.2, 0.3)), 4)
+
+setup()
+def state():
+    wt = bpy.context.scene.world.node_tree
+    out = next(n for n in wt.nodes if n.bl_idname == "ShaderNodeOutputWorld")
+    links = out.inputs["Volume"].links
+    rec = bpy.context.scene.world.get(apply.USER_VOLUME)
+    return {"from": links[0].from_node.name if links else None, "fog_kept": "My Fog" in wt.nodes,
+            "record": rec.get("node") if rec is not None else None}
+
+def apply_op(i):   # ('EXEC_DEFAULT', True): one undo step, as the panel's button pushes it
+    return sorted(bpy.ops.cloud_inverse.apply_candidate("EXEC_DEFAULT", True, index=i))
+
+res = {"start": state()}
+bpy.ops.ed.undo_push(message="open")       # background mode starts with undo off
+res["apply_kappa"] = [apply_op(0), state()]
+res["warnings"] = reapply()
+res["reapply_kappa"] = state()            # a second κ > 0 Apply keeps the record
+res["undo"] = [sorted(bpy.ops.ed.undo()), state()]
+res["redo"] = [sorted(bpy.ops.ed.redo()), state()]
+res["apply_zero"] = [apply_op(1), state()]
+res["undo_zero"] = [sorted(bpy.ops.ed.undo()), state()]
+res["redo_zero"] = [sorted(bpy.ops.ed.redo()), state()]
+# the user relinks a volume of their own while ours is linked: κ = 0 leaves theirs
+apply_op(0)
+wt = bpy.context.scene.world.node_tree
+wout = next(n for n in wt.nodes if n.bl_idname == "ShaderNodeOutputWorld")
+haze = wt.nodes.new("ShaderNodeVolumeScatter"); haze.name = "My Haze"
+wt.links.new(haze.outputs["Volume"], wout.inputs["Volume"])
+apply_op(1)
+res["user_relinked"] = state()
+# the user deletes their node while ours is linked: κ = 0 links nothing, forgets it
+apply_op(0)
+wt = bpy.context.scene.world.node_tree
+wt.nodes.remove(wt.nodes["My Haze"])
+apply_op(1)
+res["user_deleted"] = state()
+emit(res)
+"""
+
+
+@pytest.mark.blender
+def test_user_world_volume_is_restored():
+    """A user's own World Volume link: our κ_a > 0 volume replaces it (their node stays),
+    a κ_a = 0 Apply links theirs again; undo/redo of each Apply (one step) swap the two."""
+    r = run_bpy(USER_WORLD_VOLUME)
+    print(r)
+    ours = "CI Atmosphere Camera Only"
+    assert r["start"] == {"from": "My Fog", "fog_kept": True, "record": None}
+    assert r["apply_kappa"] == [["FINISHED"], {"from": ours, "fog_kept": True, "record": "My Fog"}], r
+    assert any("'My Fog' is unlinked" in w for w in r["warnings"]), r["warnings"]
+    assert r["reapply_kappa"] == {"from": ours, "fog_kept": True, "record": "My Fog"}, r
+    # undo: the step before the operator's Apply (the direct apply_candidate call above
+    # pushed no step of its own, so it is folded into it); redo gives ours back
+    assert r["undo"] == [["FINISHED"], r["start"]], r
+    assert r["redo"] == [["FINISHED"], r["apply_kappa"][1]], r
+    assert r["apply_zero"] == [["FINISHED"], {"from": "My Fog", "fog_kept": True, "record": None}], r
+    assert r["undo_zero"] == [["FINISHED"], r["apply_kappa"][1]], r
+    assert r["redo_zero"] == [["FINISHED"], r["apply_zero"][1]], r
+    assert r["user_relinked"] == {"from": "My Haze", "fog_kept": True, "record": None}, r
+    assert r["user_deleted"] == {"from": None, "fog_kept": True, "record": None}, r

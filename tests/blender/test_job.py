@@ -1,0 +1,189 @@
+"""The background job: cancel mid-precompute and mid-search within a second, and a
+cancelled operator leaves every datablock as it was."""
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from cloud_inverse.core.errors import Cancelled, CloudInverseError
+from cloud_inverse.core.job import CANCELLED, DONE, FAILED, Job
+
+from blender_subprocess import needs_openvdb
+from conftest import REPO
+
+#: what "within a second" is checked against: the requirement plus slack for a loaded
+#: 2-core CI machine (the measured figure is printed; run with -s to see it)
+CANCEL_LIMIT_S = 2.0
+
+
+def _cancel_when(job, pred, timeout=120.0):
+    """Pump ``job`` on this (main) thread; cancel when pred(job) first holds.
+    Returns seconds from the cancel request to the job's end."""
+    t_cancel = None
+    t0 = time.perf_counter()
+    while not job.poll():
+        if t_cancel is None and pred(job):
+            job.cancel()
+            t_cancel = time.perf_counter()
+        assert time.perf_counter() - t0 < timeout, f"job still running at stage {job.stage}"
+        time.sleep(0.01)
+    assert t_cancel is not None, f"job finished ({job.state}) before the cancel point"
+    return time.perf_counter() - t_cancel
+
+
+def test_job_result_progress_and_errors():
+    seen = []
+
+    def fn(progress, cancel):
+        for i in range(5):
+            progress(i / 5, "counting")
+        return 42
+
+    job = Job(fn, on_progress=lambda f, s: seen.append((f, s))).start()
+    assert job.pump(interval=0.01) == DONE and job.result == 42
+    assert [f for f, _ in seen] == [0.0, 0.2, 0.4, 0.6, 0.8] and job.fraction == 1.0
+
+    def bad(progress, cancel):
+        raise CloudInverseError("no sun lamp")
+
+    job = Job(bad).start()
+    assert job.pump(interval=0.01) == FAILED and job.error == "no sun lamp"
+    with pytest.raises(CloudInverseError, match="no sun lamp"):
+        Job(bad).start().wait_result(interval=0.01)
+
+    def bug(progress, cancel):
+        return 1 / 0
+
+    job = Job(bug, name="thing").start()
+    assert job.pump(interval=0.01) == FAILED and "ZeroDivisionError" in job.error and job.traceback
+
+
+def test_worker_runs_off_the_main_thread_and_progress_cancels():
+    main = threading.get_ident()
+    where = []
+
+    def fn(progress, cancel):
+        where.append(threading.get_ident())
+        while True:                      # never asks cancel(): progress() raises instead
+            progress(0.5, "spinning")
+            time.sleep(0.001)
+
+    job = Job(fn).start()
+    dt = _cancel_when(job, lambda j: j.stage == "spinning")
+    assert job.state == CANCELLED and where and where[0] != main
+    assert dt < CANCEL_LIMIT_S
+    with pytest.raises(Cancelled):
+        job.wait_result()
+
+
+def test_cancel_mid_precompute_within_a_second():
+    from cloud_inverse.core.precompute import engine as precompute
+    from cloud_inverse.core.io import procedural
+    sc = procedural.default_scene(shape=(40, 26, 40), width=64, height=48)
+    cfg = precompute.PrecomputeConfig(n_sigma=3, n_g=3, n_m=2, k_max=16, spp=4096, ms_scale=1)
+    job = Job(lambda p, c: precompute.precompute(sc, cfg, backend="numpy", progress=p, cancel=c),
+              name="precompute").start()
+    dt = _cancel_when(job, lambda j: j.stage == "multiple scattering" and j.fraction > 0.25)
+    print(f"precompute cancelled {dt * 1000:.0f} ms after the request")
+    assert job.state == CANCELLED and job.result is None
+    assert dt < CANCEL_LIMIT_S
+
+
+def test_cancel_mid_search_within_a_second():
+    from cloud_inverse.core.pipeline import EstimateSettings, estimate
+    from cloud_inverse.core.search.ga import GASettings
+    from cloud_inverse.core.search.synthetic import (synthetic_precomputed, synthetic_ranges, synthetic_sky)
+    pre = synthetic_precomputed()
+    sky = synthetic_sky(pre)
+    hist = np.full((3, 64), 1 / 64)
+    st = EstimateSettings(ranges=synthetic_ranges(),
+                          ga=GASettings(n_individuals=20, n_max=100000, eps_O=0.0, n_suc=100000))
+    job = Job(lambda p, c: estimate(pre, st, target_hist=hist, c_in=(1, 1, 1), sky=sky, progress=p, cancel=c),
+              name="estimate").start()
+    # once a few generations ran (set-up such as an OpenCL kernel build is not search)
+    dt = _cancel_when(job, lambda j: j.stage in ("ga", "memetic") and j.fraction > 2.5e-5)
+    print(f"search cancelled {dt * 1000:.0f} ms after the request")
+    assert job.state == CANCELLED
+    assert dt < CANCEL_LIMIT_S
+
+
+# -- the operator path: cancelling leaves the scene as it was ---------------------------------
+
+_OPERATOR_SCRIPT = r"""
+import os, sys, tempfile, threading, time, json
+sys.path.insert(0, {repo!r})
+tmp = tempfile.mkdtemp(); os.environ["CLOUD_INVERSE_CACHE"] = os.path.join(tmp, "cache")
+import numpy as np, bpy, cv2
+from cloud_inverse import blender as B
+from cloud_inverse.blender import scene_io
+from cloud_inverse.blender.ui import operators
+from cloud_inverse.core.io import procedural
+B.register()
+bpy.ops.wm.read_homefile(use_empty=True, use_factory_startup=True)
+scene = bpy.context.scene
+scene_io.build_scene(procedural.default_scene(shape=(40, 26, 40), width=64, height=48), tmp, density=1.0)
+yy, xx = np.mgrid[0:48, 0:64]
+photo = np.zeros((48, 64, 3), np.uint8); photo[...] = (200, 140, 60)        # BGR: blue sky
+photo[((xx - 32) ** 2 / 400 + (yy - 24) ** 2 / 150) < 1] = (235, 235, 235)  # a white cloud
+cv2.imwrite(os.path.join(tmp, "photo.png"), photo)
+s = scene.cloud_inverse
+s.photo = bpy.data.images.load(os.path.join(tmp, "photo.png"))
+s.backend, s.n_m, s.k_max, s.samples = "numpy", 2, 16, {spp}
+s.ga_iterations, s.ga_size = 100000, 20
+
+def snapshot():
+    d = {{}}
+    for coll in ("objects", "materials", "worlds", "images", "lights", "volumes", "cameras",
+                 "node_groups", "actions", "scenes", "textures"):
+        d[coll] = sorted(x.name for x in getattr(bpy.data, coll))
+    d["world"] = scene.world.name if scene.world else None
+    d["lights"] = [(l.name, l.energy, tuple(l.color), l.angle) for l in bpy.data.lights]
+    d["materials_nodes"] = [(m.name, sorted(n.name for n in m.node_tree.nodes)) for m in bpy.data.materials]
+    d["cycles"] = (scene.render.engine, scene.cycles.volume_bounces, scene.view_settings.view_transform)
+    d["candidates"] = len(s.candidates)
+    return d
+
+def cancel_at(pred):
+    def watch():
+        while True:
+            job = operators._RUNNING["job"]
+            if job is not None and pred(job):
+                job.cancel(); return
+            time.sleep(0.005)
+    threading.Thread(target=watch, daemon=True).start()
+
+out = {{}}
+before = snapshot()
+for name, pred in (("precompute", lambda j: j.stage == "multiple scattering"),
+                   ("search", lambda j: j.stage in ("ga", "memetic") and j.fraction > 0.7)):
+    cancel_at(pred)
+    t = time.perf_counter()
+    r = bpy.ops.cloud_inverse.estimate()
+    out[name] = {{"result": sorted(r), "stage": s.stage, "message": s.message,
+                  "wall_s": time.perf_counter() - t, "same": snapshot() == before}}
+print("RESULT " + json.dumps(out))
+"""
+
+
+@pytest.mark.blender
+@needs_openvdb
+def test_cancelled_estimate_leaves_every_datablock_as_it_was():
+    import json
+    # separate process: the operators register classes and load files (global state)
+    code = _OPERATOR_SCRIPT.format(repo=str(REPO), spp=256)
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    line = [l for l in p.stdout.splitlines() if l.startswith("RESULT ")]
+    assert line, p.stdout[-2000:] + p.stderr[-2000:]
+    out = json.loads(line[0][7:])
+    print(out)
+    for name in ("precompute", "search"):
+        r = out[name]
+        assert r["result"] == ["CANCELLED"], r
+        assert "cancelled" in r["message"], r
+        assert r["same"], f"cancel mid-{name} changed the scene"

@@ -1,0 +1,193 @@
+"""The operators headless, on a saved .blend, end to end: estimate, apply, render in
+Cycles; every bad input reported in one line with nothing written; the Apply/Keyframe
+operators are single undo steps."""
+from __future__ import annotations
+
+import pytest
+
+from blender_subprocess import needs_openvdb, run_bpy
+
+pytestmark = pytest.mark.blender
+
+COMMON = """
+import cv2
+from cloud_inverse.blender import scene_io, render, apply
+from cloud_inverse.blender.ui import operators
+from cloud_inverse.core.io import procedural
+from cloud_inverse.core.model import compose as model, objective
+
+def write_photo(path, w=64, h=48):
+    yy, xx = np.mgrid[0:h, 0:w]
+    photo = np.zeros((h, w, 3), np.uint8); photo[...] = (200, 140, 60)          # BGR: blue sky
+    cloud = ((xx - w / 2) ** 2 / (w * w / 10) + (yy - h / 2) ** 2 / (h * h / 12)) < 1
+    photo[cloud] = (225, 228, 232)
+    cv2.imwrite(path, photo)
+    return path
+
+def snapshot():
+    d = {}
+    for coll in ("objects", "materials", "worlds", "images", "lights", "volumes", "cameras", "actions"):
+        d[coll] = sorted(x.name for x in getattr(bpy.data, coll))
+    sc = bpy.context.scene
+    d["world"] = sc.world.name if sc.world else None
+    d["lights"] = [(l.name, l.energy, tuple(l.color)) for l in bpy.data.lights]
+    d["nodes"] = [(m.name, sorted(n.name for n in m.node_tree.nodes)) for m in bpy.data.materials if m.node_tree]
+    d["cycles"] = (sc.render.engine, sc.cycles.volume_bounces, sc.view_settings.view_transform)
+    d["candidates"] = len(sc.cloud_inverse.candidates)
+    return d
+
+def run_op(op, *args, **kw):
+    try:
+        return sorted(op(*args, **kw)), None
+    except RuntimeError as e:      # headless, an ERROR report raises with its message
+        return ["CANCELLED"], str(e).strip().splitlines()[-1]
+"""
+
+END_TO_END = COMMON + """
+from cloud_inverse.core.precompute import backends
+def write_shaded_photo(path, w, h):
+    # a cumulus-like blob over a blue sky (BGR): sun-lit top, grey base
+    yy, xx = np.mgrid[0:h, 0:w]
+    photo = np.zeros((h, w, 3), np.uint8); photo[...] = (200, 140, 60)
+    cloud = ((xx - w / 2) ** 2 / (w * w / 10) + (yy - h / 2) ** 2 / (h * h / 12)) < 1
+    shade = np.clip(1.0 - (yy - h * 0.25) / (h * 0.6), 0.45, 1.0)
+    photo[cloud] = (np.array([232, 228, 225])[None] * shade[cloud][:, None]).astype(np.uint8)
+    cv2.imwrite(path, photo)
+    return path
+
+sc_core = procedural.default_scene(shape=(64, 40, 64), width=160, height=120)
+scene_io.build_scene(sc_core, TMP, density=1.0)
+s = bpy.context.scene.cloud_inverse
+s.photo = bpy.data.images.load(write_shaded_photo(os.path.join(TMP, "photo.png"), 160, 120))
+# a cloud's albedo and a forward phase function: multiple scattering carries the image
+s.range_beta, s.range_g = (0.9, 1.0), (0.5, 0.9)
+s.backend = "opencl" if "opencl" in backends.available() else "numpy"
+s.n_m, s.k_max, s.samples = 4, 4, 3000
+s.ga_size, s.ga_iterations, s.top_k, s.seed = 20, 15, 3, 1
+blend = os.path.join(TMP, "scene.blend")
+bpy.ops.wm.save_as_mainfile(filepath=blend)
+bpy.ops.wm.open_mainfile(filepath=blend)            # what a user (or CI) starts from
+bpy.ops.ed.undo_push(message="open")                # background mode starts with undo off
+s = bpy.context.scene.cloud_inverse
+# ('EXEC_DEFAULT', True): push undo steps as the panel's buttons do (bpy.ops from a
+# script pushes none); two steps make bpy.ops.ed.undo() work in the bpy module
+r_est = run_op(bpy.ops.cloud_inverse.estimate, "EXEC_DEFAULT", True)
+cands = [(c.rank, c.O, c.sigma_t, c.beta, c.g, c.L_in, c.L_amb) for c in s.candidates]
+from cloud_inverse.blender.ui import previews
+thumb = previews.get(bpy.context.scene, 1)
+thumb_px = np.array(thumb.image_pixels_float[:]) if thumb is not None else np.zeros(0)
+before = snapshot()
+r_apply = run_op(bpy.ops.cloud_inverse.apply_candidate, "EXEC_DEFAULT", True, index=0)
+after = snapshot()
+img, wall = render.render(samples=2048, filter_size=0.01, seed=2)
+pred = operators.session(bpy.context.scene)["images"][1]
+pre = operators.session(bpy.context.scene)["pre"]
+m = pre.mask()
+cyc = img[..., :3]
+def O(a, b):
+    return objective.objective(objective.histograms(np.moveaxis(a[m], -1, 0), 64),
+                               objective.histograms(np.moveaxis(b[m], -1, 0), 64))
+res = ({"estimate": r_est, "apply": r_apply, "candidates": cands, "thumb": [len(thumb_px), float(thumb_px.std()) if len(thumb_px) else 0],
+      "changed": before != after, "O_raw": O(cyc, pred), "O_blur": O(cv2.blur(cyc, (3, 3)), cv2.blur(pred, (3, 3))),
+      "ratio": float(cyc[m].mean() / pred[m].mean()), "render_s": wall,
+      "undo_flags": [sorted(bpy.types.CLOUD_INVERSE_OT_apply_candidate.bl_options),
+                     sorted(bpy.types.CLOUD_INVERSE_OT_keyframe_candidate.bl_options)],
+      "undo_headless": bpy.ops.ed.undo.poll()})
+# Ctrl+Z after Apply: back to the scene right after Estimate (its candidates kept, since
+# Estimate is an undo step of its own); redo gives the applied scene again
+undo = sorted(bpy.ops.ed.undo())
+undone = snapshot()
+redo = sorted(bpy.ops.ed.redo())
+res.update({"undo": undo, "undone_is_before": undone == before, "undone_candidates": undone["candidates"],
+            "redo": redo, "redone_is_after": snapshot() == after})
+emit(res)
+"""
+
+
+@needs_openvdb
+def test_estimate_apply_render_on_a_saved_blend():
+    r = run_bpy(END_TO_END)
+    print(r)
+    assert r["estimate"] == [["FINISHED"], None], r["estimate"]
+    assert len(r["candidates"]) == 3 and r["candidates"][0][0] == 1
+    assert [c[1] for c in r["candidates"]] == sorted(c[1] for c in r["candidates"])
+    assert r["thumb"][0] > 0 and r["thumb"][1] > 0.01, "the thumbnail has pixels (icon_id is 0 headless)"
+    assert r["apply"] == [["FINISHED"], None] and r["changed"]
+    # the Cycles render of the applied best candidate against the model's image of it,
+    # over the cloud's pixels (3760 at 160×120). Measured (opencl, 2026-12-15): best
+    # candidate β 0.956, g 0.55, σ_t 1.11 (off the σ nodes): O 0.036 raw (Cycles at 1024
+    # spp: 0.051, so 2048 here), 0.012 after a 3×3 box on both, mean ratio 1.0001.
+    # O is that sensitive: a 0.25 % brightness offset alone is O ≈ 0.02 at this size
+    # (with the former linear σ look-up between 11 nodes, 5 % off at low σ: O ≈ 0.3)
+    assert 0.99 <= r["ratio"] <= 1.01, r
+    assert r["O_raw"] <= 0.05, r
+    assert r["O_blur"] <= 0.03, r
+    # one undo step each (the UNDO flag), and undo after Apply restores the scene as it
+    # was after Estimate, candidates included; redo re-applies
+    assert r["undo_flags"] == [["REGISTER", "UNDO"], ["REGISTER", "UNDO"]]
+    assert r["undo"] == ["FINISHED"] and r["undone_is_before"] and r["undone_candidates"] == 3, r
+    assert r["redo"] == ["FINISHED"] and r["redone_is_after"], r
+
+
+
+BAD = COMMON + """
+from cloud_inverse.core.io.vdb import import_openvdb
+vdb = import_openvdb()
+sc = bpy.context.scene
+sc_core = procedural.default_scene(shape=(16, 10, 16), width=32, height=24)
+photo_path = write_photo(os.path.join(TMP, "photo.png"), 32, 24)
+junk = os.path.join(TMP, "junk.png"); open(junk, "wb").write(b"\\x89PNG\\r\\n\\x1a\\n" + os.urandom(200))
+vec = vdb.Vec3SGrid(); vec.name = "velocity"; vec.copyFromArray(np.ones((4, 4, 4, 3), np.float32))
+vec_path = os.path.join(TMP, "velocity.vdb"); vdb.write(vec_path, grids=[vec])
+
+def fresh(volume=True, camera=True, sun=True, photo=photo_path):
+    bpy.ops.wm.read_homefile(use_empty=True, use_factory_startup=True)
+    sc = bpy.context.scene
+    if volume:
+        scene_io.add_volume_object(sc_core.volume, TMP, sc, density=1.0)
+    if camera:
+        scene_io.add_camera(sc_core.camera, sc)
+    if sun:
+        scene_io.add_sun(sc_core.sun, sc)
+    s = sc.cloud_inverse
+    s.backend, s.samples, s.k_max, s.ga_iterations = "numpy", 16, 4, 2
+    if photo:
+        s.photo = bpy.data.images.load(photo, check_existing=False)
+    return sc
+
+cases = {}
+def case(name, op=None, **kw):
+    before = snapshot()
+    res, msg = run_op(op or bpy.ops.cloud_inverse.estimate, **kw)
+    cases[name] = {"result": res, "message": msg, "unchanged": snapshot() == before}
+
+fresh(volume=False); case("no volume")
+sc = fresh(volume=False)
+ob = bpy.data.objects.new("Cloud", bpy.data.volumes.new("Cloud")); sc.collection.objects.link(ob)
+ob.data.filepath = os.path.join(TMP, "missing.vdb"); case("volume not loaded")
+sc = fresh(volume=False)
+scene_io.add_volume_from_file(vec_path, sc, density=None); case("no density grid")
+fresh(camera=False); case("no camera")
+fresh(sun=False); case("no sun")
+fresh(photo=None); case("photo missing")
+sc = fresh(); img = sc.cloud_inverse.photo; img.filepath = os.path.join(TMP, "gone.png"); case("photo file gone")
+fresh(photo=junk); case("photo unreadable")
+fresh(); case("apply without candidates", bpy.ops.cloud_inverse.apply_candidate)
+emit(cases)
+"""
+
+
+@needs_openvdb
+def test_bad_inputs_are_reported_and_nothing_is_written():
+    cases = run_bpy(BAD)
+    want = {"no volume": "no Volume object", "volume not loaded": "not found",
+            "no density grid": "no float density grid", "no camera": "no active camera",
+            "no sun": "no Sun light", "photo missing": "no photograph",
+            "photo file gone": "not found", "photo unreadable": "photo",
+            "apply without candidates": "no candidates"}
+    for name, needle in want.items():
+        c = cases[name]
+        assert c["result"] == ["CANCELLED"], (name, c)
+        assert c["message"] and needle.lower() in c["message"].lower(), (name, c["message"])
+        assert "\\n" not in c["message"] and len(c["message"]) < 300, (name, c["message"])
+        assert c["unchanged"], f"{name}: the scene changed"

@@ -1,0 +1,94 @@
+"""The image model on hand-made terms: each equation term where it should be."""
+import numpy as np
+
+from cloud_inverse.core.model import compose as model
+from cloud_inverse.core.params import Params
+from cloud_inverse.core.terms import Precomputed
+
+
+def _pre(P=6, S=5, G=4, tail=False):
+    rng = np.random.default_rng(0)
+    sigma, g = np.linspace(0, 2, S), np.linspace(0, 0.9, G)
+    multiple = rng.random((2, G, S, P)).astype(np.float32)
+    kw = {}
+    if tail:
+        kw = dict(tail=rng.random((3, G, S, P)).astype(np.float32), tail_beta=np.array([0.0, 0.5, 1.0]))
+    return Precomputed(3, 4, np.arange(P, dtype=np.int32) * 2, rng.random(P).astype(np.float32) * 5,
+                       np.linspace(-1, 1, P).astype(np.float32), rng.random(P).astype(np.float32),
+                       sigma, g, rng.random((S, P)).astype(np.float32), rng.random((S, P)).astype(np.float32),
+                       multiple, np.array([2, 3]), meta={}, **kw)
+
+
+def test_terms_on_grid_nodes_match_the_equations():
+    pre = _pre()
+    p = np.array([[2.0, 0.3, 1.0, 0.8, 0.5]])  # g=0.3 and sigma=1.0 are grid nodes
+    sun, amb, trans = model.cloud_terms(pre, p)
+    s, gi = 2, 1
+    ph = model.hg_phase(pre.cos_theta.astype(float), 0.3)
+    want = 2.0 * (0.8 * ph * pre.single[s] + 0.8 ** 2 * pre.multiple[0, gi, s] + 0.8 ** 3 * pre.multiple[1, gi, s])
+    assert np.allclose(sun[0], want, rtol=1e-5)
+    assert np.allclose(amb[0], 0.5 * pre.ambient[s], rtol=1e-6)
+    assert np.allclose(trans[0], np.exp(-1.0 * pre.depth), rtol=1e-6)
+
+
+def test_sigma_stencil_is_cubic_lagrange_on_any_grid():
+    rng = np.random.default_rng(1)
+    grid = 5.0 * np.linspace(0, 1, 11) ** 2                    # quadratic σ nodes
+    x = np.concatenate([rng.uniform(0, 5, 200), grid, [-1.0, 7.0]])
+    idx, w = model.sigma_stencil(grid, x)
+    assert idx.shape == w.shape == (x.size, 4) and np.allclose(w.sum(1), 1.0)
+    cubic = lambda s: 0.3 - 1.2 * s + 0.7 * s ** 2 - 0.09 * s ** 3
+    want = cubic(np.clip(x, 0, 5))
+    assert np.allclose((w * cubic(grid[idx])).sum(1), want, atol=1e-9)   # exact for cubics
+    on = np.arange(200, 211)                                   # on a node: that node alone
+    assert np.allclose(w[on].max(1), 1.0) and np.array_equal(grid[idx[on, np.argmax(w[on], 1)]], grid)
+    for n in (1, 2, 3):                                        # fewer nodes: lower degree, padded
+        g = np.linspace(0, 2, n)
+        i, ww = model.sigma_stencil(g, np.array([0.5, 1.7]))
+        assert np.allclose(ww.sum(1), 1.0) and np.all(i < n)
+        if n == 2:
+            assert np.allclose(ww[:, :2], [[0.75, 0.25], [0.15, 0.85]])
+
+
+def test_interpolation_is_cubic_in_sigma_linear_in_g_and_batched():
+    pre = _pre(tail=True)
+    # terms that are cubic polynomials of σ per pixel: the model reproduces them off-node
+    s = pre.sigma[:, None]
+    coef = np.random.default_rng(2).random((4, pre.n_pixels))
+    poly = (coef[0] + coef[1] * s + coef[2] * s ** 2 + coef[3] * s ** 3).astype(np.float32)
+    pre.single[:], pre.ambient[:] = poly, 2 * poly
+    pre.multiple[:] = poly
+    pre.tail[:] = poly
+    x = 0.83
+    exact = coef[0] + coef[1] * x + coef[2] * x ** 2 + coef[3] * x ** 3
+    sun, amb, _ = model.cloud_terms(pre, np.array([[1.0, 0.3, x, 0.5, 1.0]]))
+    assert np.allclose(amb[0], 2 * exact, rtol=1e-5)
+    ph = model.hg_phase(pre.cos_theta.astype(float), 0.3)
+    tail = exact                                               # every tail node holds the same
+    assert np.allclose(sun[0], 0.5 * ph * exact + 0.25 * exact + 0.125 * exact + tail, rtol=1e-5)
+    # linear in g between g nodes, and one call per individual = one batched call
+    pre = _pre(tail=True)
+    pre.single[:] = 0.0                                        # (its phase is exact in g)
+    lo = np.array([1.0, 0.0, 0.75, 0.5, 0.1])
+    hi = lo.copy(); hi[1] = 0.3
+    mid = lo.copy(); mid[1] = 0.15
+    batch = model.cloud_terms(pre, np.stack([lo, hi, mid]))[0]
+    assert np.allclose(batch[2], 0.5 * (batch[0] + batch[1]), rtol=1e-6)
+    one = model.cloud_terms(pre, mid[None])[0]
+    assert np.allclose(one[0], batch[2])
+
+
+def test_hg_phase_normalised():
+    mu = np.linspace(-1, 1, 200001)
+    for g in (0.0, 0.5, 0.85):
+        integral = 2 * np.pi * np.trapezoid(model.hg_phase(mu, g), mu)
+        assert abs(integral - 1) < 1e-3
+
+
+def test_compose_image_keeps_sky_outside_cloud_and_applies_haze():
+    pre = _pre()
+    sky = np.full((3, 4, 3), 0.25, np.float32)
+    clear = model.compose_image(pre, Params(kappa_a=(0, 0, 0)), sky)
+    hazy = model.compose_image(pre, Params(kappa_a=(50.0, 50.0, 50.0)), sky)
+    m = pre.mask()
+    assert np.allclose(clear[~m], 0.25) and np.allclose(hazy[m], 0.25, atol=1e-3)

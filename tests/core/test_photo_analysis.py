@@ -1,0 +1,190 @@
+"""Photograph analysis end to end: on every shared photograph, and on the hard inputs."""
+import numpy as np
+import pytest
+
+from cloud_inverse.core.colour import srgb_to_linear
+from cloud_inverse.core.errors import CloudInverseError
+from cloud_inverse.core.photo.analysis import analyze_photo, estimate_c_in, photo_from_array
+from cloud_inverse.core.photo.sky_region import RegionSpec, border_dp
+
+from conftest import shared_file
+from test_photo_loading import synthetic_sky
+
+# Per photograph, from looking at each one: the row (fraction of the height) below which
+# everything is ground, sea or buildings, and a plausible range for the cloud fraction.
+# commons_cumulus shows sky down to the bottom edge (no ground at all).
+PHOTOS = {
+    "commons_cumulonimbus_malpensa_ximonic.jpg": (0.90, (0.20, 0.50)),
+    "commons_cumulus_clouds_in_the_sky_cc0.jpg": (None, (0.35, 0.80)),
+    "commons_sunnystormcloud_versageek_sunset.jpg": (0.90, (0.20, 0.65)),
+    "humus_heroessquare_posx_overcast.jpg": (0.52, (0.30, 0.60)),
+    "humus_maskonaive_negx_cumulus.jpg": (0.55, (0.10, 0.35)),
+    "humus_nissibeach2_negx_cumulus.jpg": (0.50, (0.20, 0.50)),
+    "humus_nissibeach2_negz_cumulus.jpg": (0.50, (0.15, 0.45)),
+    "humus_ryfjallet_posx_cumulus.jpg": (0.70, (0.12, 0.40)),
+    "polyhaven_rhodes_memorial_negz_cumulus.png": (0.65, (0.10, 0.35)),
+    "polyhaven_the_sky_is_on_fire_negx_sunset.png": (0.55, (0.15, 0.50)),
+}
+SUNSETS = ("commons_sunnystormcloud_versageek_sunset.jpg", "polyhaven_the_sky_is_on_fire_negx_sunset.png")
+
+_cache = {}
+
+
+def _analysis(name):
+    if name not in _cache:
+        _cache[name] = analyze_photo(shared_file(f"photos/{name}"))
+    return _cache[name]
+
+
+@pytest.mark.parametrize("name", sorted(PHOTOS))
+def test_shared_photo_ground_is_not_cloud_and_fraction_is_plausible(name):
+    a = _analysis(name)
+    ground_row, (lo, hi) = PHOTOS[name]
+    h = a.mask.shape[0]
+    bottom = a.mask[int(0.9 * h):].mean()
+    if ground_row is None:
+        # no ground: the sky region must reach the bottom edge; the hazy sky there is
+        # mostly not cloud (a few cloud bases reach into the bottom tenth)
+        assert a.region[-1].mean() > 0.9
+        assert bottom < 0.10, bottom
+    else:
+        assert bottom == 0.0, f"{bottom:.4f} of the bottom tenth marked cloud"
+        below = a.mask[int(ground_row * h):].mean()
+        assert below < 0.005, f"{below:.4f} of the rows below {ground_row} (ground) marked cloud"
+    assert lo <= a.cloud_fraction <= hi, a.cloud_fraction
+    assert a.histogram.shape == (3, 64) and np.allclose(a.histogram.sum(axis=1), 1.0)
+    assert a.sky_linear.shape == a.photo.linear.shape and np.isfinite(a.sky_linear).all()
+    assert a.c_in.shape == (3,) and abs(a.c_in.max() - 1.0) < 1e-9 and a.c_in.min() > 0.2
+    full = a.mask_full()
+    assert full.shape == a.photo.full_size
+
+
+@pytest.mark.parametrize("name", sorted(PHOTOS))
+def test_shared_photo_overcast_and_colour_of_light(name):
+    a = _analysis(name)
+    if "overcast" in name:
+        assert a.overcast and np.allclose(a.c_in, 1.0)
+        assert any("overcast" in w for w in a.warnings)
+        assert np.allclose(a.sky_linear, a.sky_linear[0, 0])          # the uniform fallback
+    else:
+        assert not a.overcast and not any("overcast" in w for w in a.warnings)
+        # the sky fill keeps clear sky exactly and is smooth behind the clouds
+        assert np.array_equal(a.sky_linear[a.anchor], a.photo.linear[a.anchor])
+    if name in SUNSETS:
+        assert a.c_in[0] > a.c_in[1] > a.c_in[2], a.c_in           # warm light
+    elif "overcast" not in name:
+        assert a.c_in.min() > 0.85, a.c_in                           # daylight: near white
+
+
+def test_sky_for_frame_stretches_the_sky_over_the_render_frame():
+    a = analyze_photo(synthetic_sky(240, 320))
+    s = a.sky_for_frame(60, 80)
+    assert s.shape == (60, 80, 3) and s.dtype == np.float32
+    # top of the frame is the top of the photo's sky: the deep blue
+    assert s[0].mean(axis=0)[2] > s[0].mean(axis=0)[0] * 2
+    big = a.sky_for_frame(480, 640)
+    assert big.shape == (480, 640, 3)
+    with pytest.raises(CloudInverseError):
+        a.sky_for_frame(0, 10)
+
+
+def test_synthetic_photo_mask_matches_the_painted_clouds():
+    img = synthetic_sky(240, 320)
+    a = analyze_photo(img)
+    diff = np.abs(img.astype(int) - img[:, :1].astype(int)).sum(axis=2)   # against the row's clear sky
+    diff[int(0.75 * 240):] = 0                                               # the ground
+    core, painted = diff > 150, diff > 20        # cloud cores; anything touched by cloud paint
+    assert (a.mask & core).sum() / core.sum() > 0.85
+    assert (a.mask & painted).sum() / a.mask.sum() > 0.95
+    assert not a.mask[int(0.75 * 240):].any()
+    behind = core & a.mask
+    # the sky fill behind the clouds is close to the clear-sky gradient painted there
+    sky_truth = srgb_to_linear(synthetic_sky(240, 320, clouds=False) / 255.0)
+    rows = slice(20, 150)
+    err = np.abs(a.sky_linear[rows] - sky_truth[rows])[behind[rows]]
+    assert err.mean() < 0.03, err.mean()
+
+
+def test_clear_sky_is_refused():
+    with pytest.raises(CloudInverseError, match="no clouds"):
+        analyze_photo(synthetic_sky(120, 160, clouds=False))
+
+
+def test_overcast_synthetic_gives_grey_c_in_a_warning_and_a_uniform_sky():
+    rng = np.random.default_rng(0)
+    img = np.clip(rng.normal(170, 2, (120, 160, 3)), 0, 255).astype(np.uint8)
+    img[90:] = np.clip(rng.normal(70, 30, (30, 160, 3)), 0, 255).astype(np.uint8)
+    a = analyze_photo(img)
+    assert a.overcast and np.allclose(a.c_in, 1.0) and a.warnings
+    assert np.allclose(a.sky_linear, a.sky_linear[0, 0])
+    assert a.sky_full_srgb8().shape == (120, 160, 3)
+
+
+def test_tiny_20x20_photo_is_handled_with_a_warning():
+    a = analyze_photo(synthetic_sky(20, 20, ground=False))
+    assert a.mask.shape == (20, 20) and a.mask.any()
+    assert any("only 20×20" in w for w in a.warnings)
+
+
+def test_rgba_transparent_part_is_never_cloud():
+    img = synthetic_sky(120, 160)
+    rgba = np.dstack([img, np.full((120, 160), 255, np.uint8)])
+    rgba[:, :40, 3] = 0
+    a = analyze_photo(rgba)
+    assert not a.mask[:, :40].any() and a.mask[:, 40:].any()
+    assert not a.mask_full()[:, :40].any()
+    assert any("transparent" in w for w in a.warnings)
+
+
+def test_user_horizon_crop_and_masks_override_the_automatic_region():
+    img = synthetic_sky(240, 320)
+    full = analyze_photo(img)
+    # horizon above the lower cloud: that cloud is outside the sky region
+    a = analyze_photo(img, region=RegionSpec(horizon=80))
+    assert not a.mask[81:].any() and a.region_info["source"] == "user horizon"
+    # tilted horizon through two points
+    t = analyze_photo(img, region=RegionSpec(horizon=(0, 60, 320, 140)))
+    assert not t.mask[141:].any() and t.mask[:60].any()
+    # crop to the left half
+    c = analyze_photo(img, region=RegionSpec(crop=(0, 0, 160, 240)))
+    assert not c.mask[:, 161:].any()
+    # a painted sky-region mask (any size) and a painted cloud mask fed back
+    reg = np.zeros((120, 160), np.uint8)
+    reg[:50] = 255
+    r = analyze_photo(img, region=RegionSpec(mask=reg))
+    assert not r.mask[101:].any() and r.region_info["source"] == "user mask"
+    painted = (full.mask_full().astype(np.uint8) * 255)
+    painted[:, :100] = 0                       # the user erased the left clouds
+    u = analyze_photo(img, cloud_mask=painted)
+    assert not u.mask[:, :100].any() and u.classify_info["source"] == "user cloud mask"
+    assert np.array_equal(u.mask[:, 110:], full.mask[:, 110:])
+    # a painted mask covering the whole region leaves no sky to fill from: uniform fallback
+    everything = analyze_photo(img, cloud_mask=np.full((240, 320), 255, np.uint8))
+    assert any("no clear sky" in w for w in everything.warnings)
+    assert np.allclose(everything.sky_linear, everything.sky_linear[0, 0])
+    with pytest.raises(CloudInverseError, match="outside"):
+        analyze_photo(img, region=RegionSpec(horizon=1000))
+    with pytest.raises(CloudInverseError, match="no area"):
+        analyze_photo(img, region=RegionSpec(crop=(10, 10, 10, 50)))
+
+
+def test_c_in_is_the_mean_of_the_brighter_otsu_class():
+    lin = np.zeros((10, 10, 3), np.float32)
+    lin[:5] = [0.8, 0.6, 0.4]          # bright, warm
+    lin[5:] = [0.05, 0.05, 0.06]       # dark base
+    c, info = estimate_c_in(lin, np.ones((10, 10), bool))
+    assert np.allclose(c, [1.0, 0.75, 0.5])
+
+
+def test_border_dp_is_the_exact_optimum_on_a_small_case():
+    rng = np.random.default_rng(4)
+    g = rng.normal(0, 1, (5, 3))
+    lam = 0.7
+    b = border_dp(g, lam)
+    csum = np.vstack([np.zeros((1, 3)), np.cumsum(g, 0)])
+
+    def cost(bb):
+        return sum(csum[bb[x], x] for x in range(3)) + lam * sum(abs(bb[x] - bb[x - 1]) for x in range(1, 3))
+
+    best = min(((i, j, k) for i in range(6) for j in range(6) for k in range(6)), key=cost)
+    assert np.isclose(cost(tuple(b)), cost(best))

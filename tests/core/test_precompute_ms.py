@@ -1,0 +1,220 @@
+"""Multiple-scattering estimator: an independent analog walk in the analytic sphere,
+reweighting unbiasedness (mixture over nodes vs a plain walk at exactly that node),
+the tail being the β-weighted sum of the same orders, symmetry, and HG sampling."""
+import numpy as np
+import pytest
+
+from cloud_inverse.core.precompute.backends.numpy_backend import (NumpyBackend, hg_phase, sample_hg_cos)
+from cloud_inverse.core.precompute.engine import PrecomputeConfig, precompute, prepare_geometry
+
+from helpers_volumes import analog_sphere_walk, sphere_scene
+
+SIGMA = np.linspace(0.0, 2.0, 5)
+G = np.linspace(0.0, 0.9, 4)
+ORDERS = [2, 3, 4]
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    sc = sphere_scene(width=12, height=12)
+    return sc, prepare_geometry(sc)
+
+
+def _walk(sc, geo, pix, sigma, g, n, seeds, **kw):
+    kw.setdefault("sun_mis", 2)
+    be = NumpyBackend()
+    runs = [be.random_walk(geo.density, geo.sun_depth, geo.origins[pix], geo.dirs[pix], geo.t0[pix],
+                           geo.t1[pix], sc.sun.to_sun, sigma, g, ORDERS, n, s,
+                           linear=geo.index_to_world[:3, :3], **kw) for s in seeds]
+    return np.stack(runs)                               # (seeds, K, G, S, R)
+
+
+PIX = [5 * 12 + 5, 4 * 12 + 6, 2 * 12 + 6]
+
+
+@pytest.mark.parametrize("gi,si,mis", [(1, 2, 2), (3, 3, 2), (3, 3, 1), (0, 1, 0)])
+def test_orders_match_independent_analog_walk(sphere, gi, si, mis):
+    sc, geo = sphere
+    ours = _walk(sc, geo, PIX, SIGMA, G, 3000, seeds=range(4), sun_mis=mis)[:, :, gi, si, :].mean(axis=-1)  # (seeds, K)
+    for j, k in enumerate(ORDERS):
+        refs = [analog_sphere_walk(sc, p, SIGMA[si], G[gi], ORDERS, 12000, seed=10 + i)[k] for i, p in enumerate(PIX)]
+        ref = np.mean([r[0] for r in refs])
+        se_ref = np.sqrt(np.sum([r[1] ** 2 for r in refs])) / len(PIX)
+        se_ours = ours[:, j].std(ddof=1) / 2.0
+        assert abs(ours[:, j].mean() - ref) < 4.0 * np.hypot(se_ref, se_ours) + 0.005 * ref, (k, ours[:, j], ref)
+
+
+def test_reweighted_mixture_matches_plain_walk_at_node(sphere):
+    sc, geo = sphere
+    gi, si = 2, 3
+    mix = _walk(sc, geo, PIX, SIGMA, G, 3000, seeds=range(4))[:, :, gi, si].mean(axis=-1)
+    plain = _walk(sc, geo, PIX, SIGMA[si:si + 1], G[gi:gi + 1], 1500, seeds=range(100, 104))[:, :, 0, 0].mean(axis=-1)
+    se = np.hypot(mix.std(axis=0, ddof=1), plain.std(axis=0, ddof=1)) / 2.0
+    assert np.all(np.abs(mix.mean(0) - plain.mean(0)) < 4.0 * se + 1e-3 * plain.mean(0)), (mix, plain)
+    # per-path weights are bounded (by M·G): the mixture's spread is not wild
+    assert np.all(mix.std(axis=0) < 0.25 * mix.mean(axis=0))
+
+
+def test_tail_is_beta_weighted_sum_of_the_same_walks(sphere):
+    sc, geo = sphere
+    be = NumpyBackend()
+    args = (geo.density, geo.sun_depth, geo.origins[PIX], geo.dirs[PIX], geo.t0[PIX], geo.t1[PIX],
+            sc.sun.to_sun, SIGMA, G)
+    beta = np.array([0.0, 0.5, 0.9, 1.0])
+    per = be.random_walk(*args, list(range(2, 9)), 500, 7, linear=geo.index_to_world[:3, :3])
+    m, tail = be.random_walk(*args, ORDERS, 500, 7, k_max=8, tail_beta=beta, linear=geo.index_to_world[:3, :3])
+    np.testing.assert_allclose(m, per[:3], rtol=1e-5, atol=1e-9)
+    want = np.einsum("bk,kgsr->bgsr", beta[:, None] ** np.arange(5, 9)[None], per[3:])
+    np.testing.assert_allclose(tail, want, rtol=1e-4, atol=1e-8)
+    assert np.all(per >= 0) and np.all(per[:, :, 0] == 0)      # σ = 0: no scattering
+
+
+def test_symmetric_scene_gives_symmetric_multiple_scattering():
+    # sun straight behind the camera, centred sphere: the image is mirror-symmetric
+    sc = sphere_scene(width=16, height=16, sun_dir=(0.0, 0.0, -1.0))
+    pre = precompute(sc, PrecomputeConfig.paper(sigma_max=2.0, n_sigma=3, n_g=1, spp=256, ms_scale=1, seed=3),
+                     backend="numpy")
+    img = np.zeros((pre.multiple.shape[0], 2, 256))
+    img[..., pre.pixels] = pre.multiple[:, 0, 1:].astype(float)      # g = 0, σ = 1, 2
+    img = img.reshape(-1, 16, 16)
+    left, right = img[:, :, :8].sum(axis=(1, 2)), img[:, :, 8:].sum(axis=(1, 2))
+    top, bottom = img[:, :8].sum(axis=(1, 2)), img[:, 8:].sum(axis=(1, 2))
+    np.testing.assert_allclose(left, right, rtol=0.04)
+    np.testing.assert_allclose(top, bottom, rtol=0.04)
+    # orders fall off monotonically in this thin-ish sphere at σ = 1
+    assert img[0].sum() > img[2].sum() > img[4].sum() > 0
+
+
+@pytest.mark.parametrize("g", [0.0, 0.3, 0.85, -0.5])
+def test_hg_sampling_matches_the_phase_function(g):
+    rng = np.random.default_rng(0)
+    c = sample_hg_cos(np.full(200000, g), rng.random(200000))
+    assert abs(c.mean() - g) < 0.005                                 # <cos θ> = g, 1 = forward
+    hist, edges = np.histogram(c, bins=20, range=(-1, 1), density=True)
+    mid = 0.5 * (edges[1:] + edges[:-1])
+    if g < 0.8:
+        np.testing.assert_allclose(hist, 2 * np.pi * hg_phase(mid, g), rtol=0.06)
+
+
+def test_energy_furnace_all_orders_average_over_sun_directions():
+    """Energy: with albedo 1, lighting averaged over every sun direction is a
+    uniform environment of radiance E/4π, and a non-absorbing medium in it looks
+    exactly like it: τ_b/4π + <Σ_k L_k>_sun = 1/4π, so single + all orders averaged
+    over the sphere of sun directions must equal (1 − e^{−σ·depth})/4π."""
+    from cloud_inverse.core.scene import Sun
+    sigma, g = np.array([0.0, 0.6, 1.2]), np.array([0.0, 0.5])
+    n_dir = 32
+    i = np.arange(n_dir) + 0.5
+    z = 1 - 2 * i / n_dir
+    phi = np.pi * (1 + 5 ** 0.5) * i
+    suns = np.stack([np.sqrt(1 - z * z) * np.cos(phi), np.sqrt(1 - z * z) * np.sin(phi), z], 1)
+    be = NumpyBackend()
+    pix = [40, 42, 22]                                   # centre, right of it, above it
+    acc = 0.0
+    for j, l in enumerate(suns):
+        sc = sphere_scene(n=32, radius=1.2, width=9, height=9, lens_mm=900.0)
+        sc.sun = Sun(-l)
+        geo = prepare_geometry(sc)
+        a = (geo.density, geo.sun_depth, geo.origins[pix], geo.dirs[pix], geo.t0[pix], geo.t1[pix])
+        prim = be.march_primary(*a, 0.05, sigma)
+        m, tail = be.random_walk(*a, sc.sun.to_sun, sigma, g, ORDERS, 300, j, k_max=16, tail_beta=[1.0],
+                                 linear=geo.index_to_world[:3, :3], sun_mis=True)
+        cos = geo.dirs_world[pix] @ -sc.sun.direction
+        single = hg_phase(cos[None, :], g[:, None])[:, None, :] * prim["single"][None]
+        acc = acc + single + m.sum(axis=0) + tail[0]
+    want = (1 - np.exp(-sigma[:, None] * prim["depth"][None])) / (4 * np.pi)
+    np.testing.assert_allclose((acc / n_dir)[:, 1:], np.broadcast_to(want[1:], (2, 2, 3)), rtol=0.03)
+
+
+def test_auto_sample_count_follows_the_backend():
+    """spp=None ('auto') takes the backend's count (more paths where the walk is
+    faster), records it in meta, and resolved() gives it to a cache key."""
+    from cloud_inverse.core.precompute import backends
+    from cloud_inverse.core.precompute.engine import AUTO_SPP, auto_spp
+    sc = sphere_scene(width=6, height=6)
+    cfg = PrecomputeConfig(sigma_max=2.0, n_sigma=2, n_g=2, n_m=2, k_max=3, tail_beta=(0.5, 1.0), seed=1)
+    assert cfg.spp is None and cfg.to_dict()["spp"] is None
+    for name in backends.available():
+        be = backends.get(name)
+        pre = precompute(sc, cfg, backend=be)
+        want = AUTO_SPP["opencl-gpu" if getattr(be, "is_gpu", False) else name]
+        assert auto_spp(be) == want and pre.meta["spp"] == want and pre.meta["spp_auto"]
+        assert pre.meta["paths_per_pixel"] == round(want / pre.meta["ms_window"] ** 2)
+        assert cfg.resolved(be).spp == want and cfg.resolved(be).to_dict() != cfg.to_dict()
+        assert np.all(np.isfinite(pre.multiple.astype(float))) and pre.multiple.max() > 0
+    assert AUTO_SPP["opencl"] > AUTO_SPP["numpy"]
+    fixed = PrecomputeConfig(spp=64)
+    assert fixed.resolved("numpy") is fixed
+
+
+def test_auto_ms_window_follows_the_cloud_size():
+    """ms_scale None: the MS filter window scales with the cloud's linear size in
+    pixels (its bias is set by the window relative to the cloud), odd, MS_WINDOW_REF
+    at the bench case's pixel count; and precompute records the window it used."""
+    from cloud_inverse.core.precompute.engine import MS_REF_PIXELS, MS_WINDOW_REF, auto_ms_scale
+    assert auto_ms_scale(MS_REF_PIXELS) == MS_WINDOW_REF
+    ws = [auto_ms_scale(n) for n in (0, 50, 1380, 3460, MS_REF_PIXELS, 4 * MS_REF_PIXELS)]
+    assert all(w % 2 == 1 for w in ws) and ws == sorted(ws) and ws[0] == 1 and ws[-1] > MS_WINDOW_REF
+    sc = sphere_scene(width=6, height=6)
+    pre = precompute(sc, PrecomputeConfig(sigma_max=2.0, n_sigma=2, n_g=2, n_m=2, k_max=None, spp=9, seed=1))
+    assert pre.meta["ms_scale_auto"] and pre.meta["ms_window"] == auto_ms_scale(pre.n_pixels) == 1
+    assert pre.meta["config"]["ms_scale"] == 1 and pre.meta["order_windows"] == [1]
+
+
+# ---- sampling components: stratified per window, independent across windows ----------
+def test_component_bases_stratify_windows_and_decorrelate_them():
+    from cloud_inverse.core.precompute.backends.numpy_backend import component_bases
+    win, N, C = 2, 4, 16                              # a 2×2 window's 4 rays × 4 paths = C
+    H = W = 20
+    pix = np.arange(H * W)
+    strata = ((pix // W) % win) * win + (pix % W) % win
+    windows = (pix // W // win) * (W // win) + (pix % W) // win
+    base = component_bases(pix.size, N, C, [3, 0], strata, windows)
+    comps = (base[:, None] + np.arange(N)) % C        # (R, N)
+    for w in np.unique(windows):                      # every window covers each component once
+        assert np.array_equal(np.sort(comps[windows == w].ravel()), np.arange(C))
+    # offsets (component of stratum 0) are independent across windows: all values appear
+    off = base[strata == 0]
+    counts = np.bincount(off, minlength=C)
+    assert counts.min() > 0 and counts.max() < 0.3 * off.size, counts
+    # a ray's base depends on (seed, window, stratum) only, not on the other rays of the call
+    sub = slice(37, 123)
+    np.testing.assert_array_equal(component_bases(86, N, C, [3, 0], strata[sub], windows[sub]), base[sub])
+    assert not np.array_equal(component_bases(pix.size, N, C, [4, 0], strata, windows), base)
+    # no windows: one window per ray, so the strata alone no longer tie rays together
+    solo = component_bases(pix.size, N, C, 3, np.zeros_like(pix))
+    assert np.unique(solo).size == C
+
+
+def _image_mean_noise(backend, sc, geo, n_seeds, **kw):
+    """(relative std over seeds of the image mean, the same expected if the pixels
+    were independent: sqrt(Σ_p var_p)/P), pooled over g and σ > 0, per order."""
+    pix = np.flatnonzero(geo.t1 > geo.t0)
+    a = (geo.density, geo.sun_depth, geo.origins[pix], geo.dirs[pix], geo.t0[pix], geo.t1[pix],
+         sc.sun.to_sun, SIGMA, G, [2, 3])
+    x = np.stack([backend.random_walk(*a, 6, [s, 0], linear=geo.index_to_world[:3, :3], **kw)
+                  for s in range(n_seeds)])[:, :, :, 1:].astype(np.float64).mean((2, 3))   # (seeds, K, P)
+    keep = x.mean((0, 1)) > 0                          # pixels the walk reaches
+    x = x[..., keep]
+    img = x.mean(-1)                                   # (seeds, K)
+    expect = np.sqrt(x.var(0, ddof=1).sum(-1)) / x.shape[-1]
+    return img.std(0, ddof=1) / img.mean(0), expect / img.mean(0), x.shape[-1]
+
+
+def test_image_mean_noise_is_that_of_independent_pixels():
+    """ms_scale = 1 (every pixel stratum 0, 6 paths < 16 components): the run-to-run
+    noise of the image mean must be the per-pixel noise / sqrt(P), not the noise of
+    one shared choice of components. Sharing one offset across the image (what
+    windows = 0 everywhere asks for: the old per-chunk offset) must fail the same test,
+    so the test has the power to see the defect."""
+    sc = sphere_scene(width=20, height=20)
+    geo = prepare_geometry(sc)
+    be = NumpyBackend()
+    n = int((geo.t1 > geo.t0).sum())
+    rel, expect, P = _image_mean_noise(be, sc, geo, 10, strata=np.zeros(n, int), sun_mis=2)
+    assert P > 200
+    # 10 seeds: the std ratio of independent pixels is < 1.7 with p ≈ 0.998
+    assert np.all(rel < 1.7 * expect), (rel, expect)
+    shared, expect_s, _ = _image_mean_noise(be, sc, geo, 10, strata=np.zeros(n, int),
+                                            windows=np.zeros(n, int), sun_mis=2)
+    assert np.all(shared > 3.0 * expect_s), (shared, expect_s)      # measured ≈ 9×

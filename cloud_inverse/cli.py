@@ -1,15 +1,18 @@
-"""Headless command line (SPEC §7): ``python -m cloud_inverse COMMAND ...``.
+"""Headless command line: ``python -m cloud_inverse COMMAND ...``.
 
-Each command lives in ``commands/<name>.py`` with ``add_arguments(parser)`` and
-``run(args) -> int``; they are imported only when called, so ``--help`` is instant
-and the core commands work without bpy.
+Each command is the module (or package) ``commands/<name>`` with
+``add_arguments(parser)`` and ``run(args) -> int``; a command module imports its
+heavy dependencies inside ``run``, so ``--help`` is instant and the core commands
+work without bpy. A listed command whose module does not exist yet answers "not
+built yet". A command reports bad input by raising CloudInverseError: one line on
+stderr, ``error: …``, and exit status 2.
 """
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
 
+from .commands import add_subcommands, load
 from .core.errors import CloudInverseError
 
 COMMANDS = {
@@ -17,29 +20,16 @@ COMMANDS = {
     "analyze": "photograph analysis: cloud mask, sky behind the clouds, c_in",
     "estimate": "estimate parameters for a .blend scene from a photograph",
     "bench": "measure precompute, GA and Cycles timings (one JSON line)",
-    "experiment": "the paper's experiments (optimizer comparison)",
+    "experiment": "the paper's experiments and the checks against Cycles (optimizers, objectives, cycles)",
 }
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m cloud_inverse", description=__doc__.splitlines()[0])
-    sub = p.add_subparsers(dest="command", metavar="COMMAND")
-    for name, helptext in COMMANDS.items():
-        sp = sub.add_parser(name, help=helptext, description=helptext)
-        mod = _load(name)
-        if mod is not None:
-            mod.add_arguments(sp)
-        sp.set_defaults(_module=name)
+    p = argparse.ArgumentParser(prog="python -m cloud_inverse",
+                                description="Cloud Inverse without Blender's UI: estimate cloud rendering "
+                                            "parameters from a photograph (Dobashi et al. 2012)")
+    add_subcommands(p, COMMANDS, f"{__package__}.commands", dest="command", metavar="COMMAND")
     return p
-
-
-def _load(name):
-    try:
-        return importlib.import_module(f".commands.{name}", __package__)
-    except ModuleNotFoundError as e:
-        if e.name and e.name.endswith(f"commands.{name}"):
-            return None
-        raise
 
 
 def main(argv=None) -> int:
@@ -48,7 +38,7 @@ def main(argv=None) -> int:
     if not args.command:
         parser.print_help()
         return 2
-    mod = _load(args._module)
+    mod = load(f"{__package__}.commands", args.command)
     if mod is None:
         print(f"error: '{args.command}' is not built yet", file=sys.stderr)
         return 2

@@ -1,12 +1,12 @@
-"""Best O on each shared photograph with one shared volume (issue #5's real-photo check).
+"""Best O on each shared photograph with one shared volume: the real-photo check.
 
     .venv/bin/python scripts/shared_photos.py [--volume ../shared/data/volumes/wdas_cloud_sixteenth.vdb]
                                               [--out DIR] [--seed S]
 
 Frames the volume as ``procedural.scene_for_volume`` does (320×240), precomputes once
 with the defaults, runs the default search against each photo in ../shared/data/photos
-and writes DIR/<photo>.png (the photo | the three best candidates, display space) and
-DIR/result.json (best O, parameters, seconds per photo). The photos and volumes are
+and writes DIR/<photo>.png (the photo | the three best candidates with their O, in
+display space) and DIR/result.json (best O, parameters, seconds per photo). The photos and volumes are
 third-party files read in place (../shared/data/LICENSES.md), never copied.
 """
 from __future__ import annotations
@@ -17,28 +17,17 @@ import sys
 import time
 from pathlib import Path
 
-import cv2
-import numpy as np
-
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-from cloud_inverse.core import colour, pipeline  # noqa: E402
-from cloud_inverse.core.precompute import engine as pc
-from cloud_inverse.core.io import procedural, vdb
-from cloud_inverse.core.photo import analysis as ph  # noqa: E402
+from cloud_inverse.commands import common  # noqa: E402
+from cloud_inverse.core import pipeline  # noqa: E402
+from cloud_inverse.core import precompute as pc  # noqa: E402
+from cloud_inverse.core.io import procedural, vdb  # noqa: E402
+from cloud_inverse.core import photo as ph  # noqa: E402
 from cloud_inverse.core.errors import CloudInverseError  # noqa: E402
 from cloud_inverse.core.params import default_ranges  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data"
-
-
-def contact_sheet(photo_linear: np.ndarray, images, height: int = 240) -> np.ndarray:
-    """(height, ·, 3) uint8 BGR: the photo and the candidate images side by side."""
-    tiles = []
-    for img in [photo_linear, *images]:
-        d = np.clip(colour.linear_to_srgb(np.asarray(img, np.float32)), 0.0, 1.0)
-        tiles.append(cv2.resize(d, (int(round(d.shape[1] * height / d.shape[0])), height)))
-    return (np.concatenate(tiles, axis=1)[..., ::-1] * 255 + 0.5).astype(np.uint8)
 
 
 def main(argv=None) -> int:
@@ -72,7 +61,9 @@ def main(argv=None) -> int:
         best = est.candidates[0]
         result[f.stem] = {"O": best.O, "seconds": time.perf_counter() - t, "params": best.params.to_dict()}
         print(f"{f.stem}: O {best.O:.3f}", flush=True)
-        cv2.imwrite(str(out / f"{f.stem}.png"), contact_sheet(photo.linear, [c.image for c in est.candidates[:3]]))
+        tiles = [(common.srgb8(photo.linear), f.stem, None)]
+        tiles += [(common.srgb8(c.image), f"#{c.rank} O={c.O:.3f}", None) for c in est.candidates[:3]]
+        common.write_png(out / f"{f.stem}.png", common.contact_sheet(tiles, height=240))
     (out / "result.json").write_text(json.dumps(result, indent=1))
     return 0
 

@@ -9,7 +9,7 @@ by their colour space here.
 The cloud mask and the sky behind the clouds go the other way, as images the user can
 inspect and paint in the image editor: the mask as a Non-Color byte image (white =
 cloud, the same convention as the command line's mask.png), fed back with
-``image_to_mask``.
+``image_to_mask``; the sky as a float image, which Apply's World shows too.
 """
 from __future__ import annotations
 
@@ -70,7 +70,7 @@ def image_to_linear(img) -> tuple[np.ndarray, np.ndarray | None, str]:
 
 def image_to_photo(img, max_side: int | None = None):
     """A bpy Image → core.photo.Photo (any format Blender reads, EXR included)."""
-    from ..core.photo.analysis import WORK_MAX_SIDE, photo_from_array
+    from ..core.photo import WORK_MAX_SIDE, photo_from_array
 
     rgb, alpha, note = image_to_linear(img)
     arr = rgb if alpha is None else np.dstack([rgb, alpha])
@@ -107,44 +107,44 @@ def _set_space(img, names) -> None:
             continue
 
 
+def _packed_image(name: str, rgb: np.ndarray, float_buffer: bool, is_data: bool, spaces, file_format=None):
+    """The image ``name`` (replaced when its size or depth differ) holding (H, W, 3) ``rgb``
+    (row 0 at the top), packed into the .blend."""
+    h, w = rgb.shape[:2]
+    img = _new_image(name, w, h, float_buffer=float_buffer, is_data=is_data)
+    _set_space(img, spaces)
+    rgba = np.ones((h, w, 4), np.float32)
+    rgba[..., :3] = rgb[::-1]
+    img.pixels.foreach_set(rgba.ravel())
+    img.update()
+    if file_format is not None:
+        img.file_format = file_format
+    img.pack()
+    return img
+
+
 def mask_to_image(mask: np.ndarray, name: str = PREFIX + "Cloud Mask"):
     """(H, W) bool cloud mask (row 0 at the top) → a Non-Color byte image, white = cloud,
     packed into the .blend so the user's painting is saved with it."""
     m = np.asarray(mask, dtype=bool)
     if m.ndim != 2:
         raise CloudInverseError(f"mask must be (H, W), got {m.shape}")
-    h, w = m.shape
-    img = _new_image(name, w, h, float_buffer=False, is_data=True)
-    _set_space(img, ("Non-Color",))
-    rgba = np.ones((h, w, 4), np.float32)
-    rgba[..., :3] = m[::-1, :, None]
-    img.pixels.foreach_set(rgba.ravel())
-    img.update()
-    img.pack()
-    return img
+    return _packed_image(name, np.repeat(m[:, :, None], 3, axis=2), float_buffer=False, is_data=True,
+                         spaces=("Non-Color",))
 
 
 def sky_to_image(sky_linear: np.ndarray, name: str = PREFIX + "Sky Behind Clouds"):
-    """(H, W, 3) linear RGB (row 0 at the top) → a float image in linear Rec.709, packed."""
+    """(H, W, 3) linear RGB (row 0 at the top) → a float image in linear Rec.709, packed as
+    OpenEXR (float, not 8-bit PNG). Used for the analysis' sky and for Apply's World."""
     s = np.asarray(sky_linear, dtype=np.float32)
     if s.ndim != 3 or s.shape[2] < 3:
-        raise CloudInverseError(f"sky must be (H, W, 3), got {s.shape}")
-    h, w = s.shape[:2]
-    img = _new_image(name, w, h, float_buffer=True, is_data=False)
-    _set_space(img, ("Linear Rec.709", "Linear"))
-    rgba = np.ones((h, w, 4), np.float32)
-    rgba[..., :3] = s[::-1, :, :3]
-    img.pixels.foreach_set(rgba.ravel())
-    img.update()
-    img.file_format = "OPEN_EXR"
-    img.pack()
-    return img
+        raise CloudInverseError(f"sky image must be (H, W, 3), got {s.shape}")
+    return _packed_image(name, s[:, :, :3], float_buffer=True, is_data=False,
+                         spaces=("Linear Rec.709", "Linear"), file_format="OPEN_EXR")
 
 
 def analysis_to_images(analysis, prefix: str = PREFIX) -> tuple:
     """A core PhotoAnalysis → (mask image, sky image) at the photo's own size."""
-    from ..core.colour import srgb_to_linear as s2l
-
     mask = mask_to_image(analysis.mask_full(), prefix + "Cloud Mask")
-    sky = sky_to_image(s2l(analysis.sky_full_srgb8() / 255.0), prefix + "Sky Behind Clouds")
+    sky = sky_to_image(srgb_to_linear(analysis.sky_full_srgb8() / 255.0), prefix + "Sky Behind Clouds")
     return mask, sky

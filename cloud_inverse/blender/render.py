@@ -6,7 +6,7 @@ The view transform is set to Standard (exposure 0, gamma 1, no look) so what
 Blender displays is sRGB(linear), the model's display convention.
 
 A World is guaranteed (a black one is created when missing): without one Cycles
-renders a heterogeneous VDB black (ENVIRONMENT.md).  Every other setting this
+renders a heterogeneous VDB black.  Every other setting this
 helper touches is restored afterwards, so rendering does not change the scene.
 Works with Blender 4.2 and 5.x (``volume_biased`` exists only in 5.x).
 """
@@ -21,23 +21,7 @@ import bpy
 import numpy as np
 
 from ..core.errors import CloudInverseError
-
-
-def ensure_world(scene=None):
-    """scene.world, created black when missing (returns it)."""
-    scene = scene if scene is not None else bpy.context.scene
-    if scene.world is None:
-        world = bpy.data.worlds.new("CI World")
-        world.color = (0.0, 0.0, 0.0)
-        if bpy.app.version < (5, 0, 0):
-            world.use_nodes = True
-        nt = world.node_tree
-        if nt is not None:
-            bg = next((n for n in nt.nodes if n.type == "BACKGROUND"), None)
-            if bg is not None:
-                bg.inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
-        scene.world = world
-    return scene.world
+from .world import ensure_world
 
 
 class _Settings:

@@ -18,6 +18,7 @@ import numpy as np
 from ..core.errors import CloudInverseError
 from ..core.scene import Camera, Scene, Sun, Volume
 from ..core.io import vdb as core_vdb
+from .nodes import ensure_node_tree
 
 
 def _m(matrix) -> np.ndarray:
@@ -78,7 +79,7 @@ def volume_filepath(ob, scene=None) -> Path:
 def volume_from_object(ob, scene=None, grid: str | None = None) -> Volume:
     """Core Volume of a Blender Volume object: its .vdb's float grid ('density', else
     the first float grid, with a warning) and index→world = matrix_world @ grid
-    transform @ offset of the active box (see core/vdb.py)."""
+    transform @ offset of the active box (see core/io/vdb.py)."""
     if ob.type != "VOLUME":
         raise CloudInverseError(f"object '{ob.name}' is not a Volume object")
     path = volume_filepath(ob, scene)
@@ -92,8 +93,7 @@ def volume_from_object(ob, scene=None, grid: str | None = None) -> Volume:
     if names and not any(t in ("FLOAT", "DOUBLE") for _, t in names) and grid is None:
         raise CloudInverseError(f"Volume object '{ob.name}' has no float density grid "
                                 f"(grids: {', '.join(f'{n} ({t.lower()})' for n, t in names)})")
-    vol_core = core_vdb.read_vdb(path, grid=grid, object_matrix=_m(ob.matrix_world), name=ob.name)
-    return vol_core
+    return core_vdb.read_vdb(path, grid=grid, object_matrix=_m(ob.matrix_world), name=ob.name)
 
 
 # -- camera ------------------------------------------------------------------------------
@@ -187,9 +187,7 @@ def read_scene(scene=None, volume_name: str | None = None, sun_name: str | None 
 def simple_volume_material(ob, density: float = 1.0, name: str = "Cloud"):
     """Give a Volume object a Principled Volume material (Density = ``density`` × grid)."""
     mat = bpy.data.materials.new(name)
-    if bpy.app.version < (5, 0, 0):
-        mat.use_nodes = True  # 4.x only; in 5.x materials always have node trees
-    nt = mat.node_tree
+    nt = ensure_node_tree(mat)
     for n in list(nt.nodes):
         nt.nodes.remove(n)
     out = nt.nodes.new("ShaderNodeOutputMaterial")

@@ -1,10 +1,11 @@
-"""``analyze --photo P --out DIR [--json]``: photograph analysis alone (SPEC §3, §7).
+"""``analyze --photo P --out DIR [--json]``: photograph analysis alone.
 
 Writes DIR/mask.png (8-bit, 255 = cloud, the photo's own size), DIR/sky.png (the sky
 behind the clouds, 8-bit sRGB, the photo's size) and DIR/analysis.json (c_in,
 cloud_fraction, sky region, warnings, timings). Region options are in the photo's own
 pixel coordinates, row 0 at the top. A mask.png corrected by painting can be fed back
-with --mask.
+with --mask. ``--method`` picks the classifier (sky_model, or chroma: the paper's);
+analysis.json's "classification" says which made the mask and how confident it is.
 """
 from __future__ import annotations
 
@@ -14,12 +15,13 @@ import time
 from pathlib import Path
 
 from ..core.errors import CloudInverseError
+from . import common
 
 
 def add_arguments(p) -> None:
     p.add_argument("--photo", required=True, help="photograph (PNG, JPEG, TIFF, EXR, HDR, …)")
     p.add_argument("--out", required=True, help="output folder (created if missing)")
-    p.add_argument("--json", action="store_true", help="also print analysis.json to stdout")
+    common.add_option(p, "json", help="also print analysis.json on stdout")
     p.add_argument("--crop", nargs=4, type=float, metavar=("X0", "Y0", "X1", "Y1"),
                    help="keep only this rectangle of the photo as sky region")
     p.add_argument("--horizon", nargs="+", type=float, metavar="V",
@@ -28,14 +30,13 @@ def add_arguments(p) -> None:
     p.add_argument("--mask", metavar="PNG",
                    help="cloud mask to use instead of the classifier (white = cloud), e.g. a painted mask.png")
     p.add_argument("--levels", type=int, default=64, help="histogram levels n_L (default 64)")
+    common.add_option(p, "method")
 
 
 def _read_grey(path: str, what: str):
-    from ..core.photo.analysis import decode_image
+    from ..core.photo import decode_image
 
-    p = Path(path)
-    if not p.is_file():
-        raise CloudInverseError(f"{what} not found: {p}")
+    p = common.require_file(path, what)
     img, _ = decode_image(p.read_bytes(), p.name)
     return img
 
@@ -44,8 +45,7 @@ def run(args) -> int:
     import cv2
     import numpy as np
 
-    from ..core.photo.analysis import analyze_photo
-    from ..core.photo.sky_region import RegionSpec
+    from ..core.photo import RegionSpec, analyze_photo
 
     t0, c0 = time.perf_counter(), time.process_time()
     if args.horizon is not None and len(args.horizon) not in (1, 4):
@@ -58,24 +58,20 @@ def run(args) -> int:
         mask=_read_grey(args.region_mask, "region mask") if args.region_mask else None,
     )
     user_mask = _read_grey(args.mask, "cloud mask") if args.mask else None
-    a = analyze_photo(args.photo, region=spec, n_levels=args.levels, cloud_mask=user_mask)
+    a = analyze_photo(args.photo, region=spec, n_levels=args.levels, cloud_mask=user_mask,
+                      method=args.method)
 
     t = time.perf_counter()
     out = Path(args.out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise CloudInverseError(f"cannot create output folder {out}: {e.strerror or e}") from None
+    common.make_out_dir(out)
     mask8 = a.mask_full().astype(np.uint8) * 255
     sky8 = a.sky_full_srgb8()
     # fast PNG settings: these are large and read back by tools, not archived
     # (adaptive filtering, the default, costs 3× more here than the SUB filter)
     params = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE,
               cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
-    if not cv2.imwrite(str(out / "mask.png"), mask8, params):
-        raise CloudInverseError(f"cannot write {out / 'mask.png'}")
-    if not cv2.imwrite(str(out / "sky.png"), cv2.cvtColor(sky8, cv2.COLOR_RGB2BGR), params):
-        raise CloudInverseError(f"cannot write {out / 'sky.png'}")
+    common.write_png(out / "mask.png", mask8, params)
+    common.write_png(out / "sky.png", sky8, params)
     a.timings["write_s"] = time.perf_counter() - t
     a.timings["command_s"] = time.perf_counter() - t0
     # CPU seconds of this process (all threads): on a busy machine wall time says little

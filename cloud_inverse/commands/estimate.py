@@ -1,39 +1,40 @@
-"""``estimate --blend scene.blend --photo P --out DIR [--object NAME] [--seed S] [--apply]``
-(SPEC §7): the scene's camera, Volume object and sun lamp → precompute (cached) →
+"""``estimate --blend scene.blend --photo P --out DIR [--object NAME] [--seed S] [--apply]``:
+the scene's camera, Volume object and sun lamp → precompute (cached) →
 photo analysis → the search → DIR/result.json and one PNG per candidate;
 ``--apply`` writes the best candidate into the scene and saves DIR/applied.blend.
 """
 from __future__ import annotations
 
 import json
-import os
 import time
 from pathlib import Path
 
 from ..core.errors import CloudInverseError
+from . import common
 
 
 def add_arguments(p):
     p.add_argument("--blend", required=True, help="the .blend with a Volume object, a camera and a sun")
-    p.add_argument("--photo", required=True, help="photograph of real clouds")
+    common.add_option(p, "photo", required=True, help="photograph of real clouds")
     p.add_argument("--out", required=True, help="output folder (created if missing)")
     p.add_argument("--object", help="the Volume object's name (default: the only one)")
     p.add_argument("--sun", help="the sun lamp's name (default: the only one)")
-    p.add_argument("--seed", type=int, default=0, help="random seed of the search")
+    common.add_option(p, "seed", help="random seed of the search (default 0)")
     p.add_argument("--apply", action="store_true", help="write the best candidate and save applied.blend")
     p.add_argument("--optimizer", default="memetic",
                    help="memetic (default: the GA, then a local CMA-ES polish), ga (the paper's), cmaes, gd, gd1, random")
     p.add_argument("--objective", default="l1", help="l1 (eq. 2), correlation, chi2, intersection, bhattacharyya, emd")
     p.add_argument("--top-k", type=int, default=5, help="candidates kept (distinct)")
-    p.add_argument("--generations", type=int, default=100, help="GA n_max")
+    common.add_option(p, "generations")
     p.add_argument("--eps", type=float, default=None,
                    help="stop threshold ε_O (default: 0.5, the paper's, for --optimizer ga; none otherwise)")
     p.add_argument("--n-suc", type=int, default=20, help="GA stop after the best is unchanged this long")
     p.add_argument("--levels", type=int, default=64, help="histogram levels n_L")
-    p.add_argument("--spp", type=int, default=None,
-                   help="multiple-scattering paths per pixel (default: the backend's automatic count)")
-    p.add_argument("--width", type=int, help="model width (default: the scene's render size, ≤ 320)")
-    p.add_argument("--cache", help="precompute cache folder (default: the user cache)")
+    common.add_option(p, "method")
+    common.add_option(p, "spp")
+    common.add_option(p, "width", default=None,
+                      help="model width in pixels (default: the scene's render width, at most 320)")
+    common.add_option(p, "cache")
     p.add_argument("--no-cache", action="store_true", help="recompute even when a cached entry exists")
 
 
@@ -45,27 +46,17 @@ def model_size(w: int, h: int, width: int | None) -> tuple[int, int]:
 
 def run(args) -> int:
     """Validate every input (files, scene, photo, --out) before DIR exists, then search."""
-    from ..core.photo.analysis import analyze_photo
+    from ..core.photo import analyze_photo
 
-    try:
-        import bpy  # noqa: F401
-    except ImportError:
-        raise CloudInverseError("estimate needs Blender's Python module (bpy): run it with .venv/bin/python") from None
+    bpy = common.require_bpy("estimate")
     from ..blender import scene_io
     timings = {}
     t0 = time.perf_counter()
-    blend = Path(args.blend)
-    if not blend.is_file():
-        raise CloudInverseError(f"scene not found: {blend}")
-    if not Path(args.photo).is_file():
-        raise CloudInverseError(f"photo not found: {args.photo}")
-    if args.apply:
-        try:
-            from ..blender import apply as bl_apply  # noqa: F401
-        except ImportError:
-            raise CloudInverseError("--apply is not built yet (blender/apply.py is missing)") from None
+    blend = common.require_file(args.blend, "scene")
+    common.require_file(args.photo, "photo")
+    common.require_at_least(args, spp=1, width=1, generations=1, top_k=1, n_suc=1, levels=2)
     out = Path(args.out)
-    check_out_dir(out)  # a bad --out fails now, not after the search; nothing created yet
+    common.check_out_dir(out)  # a bad --out fails now, not after the search; nothing created yet
     try:
         bpy.ops.wm.open_mainfile(filepath=str(blend.resolve()))
     except RuntimeError as e:
@@ -81,56 +72,50 @@ def run(args) -> int:
     timings["read_scene_s"] = time.perf_counter() - t0
 
     t = time.perf_counter()
-    analysis = analyze_photo(args.photo, n_levels=args.levels)
+    analysis = analyze_photo(args.photo, n_levels=args.levels, method=args.method)
     timings["analyze_s"] = time.perf_counter() - t
 
     # the inputs are valid (scene read, photo decoded): only now make DIR, and take the
     # folders made back out if the run fails before writing into them
-    created = make_out_dir(out)
+    created = common.make_out_dir(out)
     try:
-        return _search_and_write(args, bpy, scene_io, core_scene, scene, analysis, out, blend, W, H, timings, t0)
+        return _search_and_write(args, core_scene, scene, analysis, out, blend, (W, H), timings, t0)
     except BaseException:
-        remove_empty(created)
+        common.remove_empty(created)
         raise
 
 
-def _search_and_write(args, bpy, scene_io, core_scene, scene, analysis, out, blend, W, H, timings, t0) -> int:
+def _search_and_write(args, core_scene, scene, analysis, out, blend, size, timings, t0) -> int:
     """Precompute, search, then write DIR's images, result.json (and applied.blend)."""
-    import numpy as np
-
-    from ..core.precompute import cache
+    import bpy
+    from ..blender import scene_io
     from ..core.params import default_ranges
     from ..core.pipeline import EstimateSettings, estimate
-    from ..core.precompute.engine import PrecomputeConfig
+    from ..core.precompute import PrecomputeConfig
     from ..core.search.ga import GASettings
     if args.apply:
         from ..blender import apply as bl_apply
 
-    t = time.perf_counter()
-    cfg = PrecomputeConfig(spp=args.spp)
-    pre = cache.cached_precompute(core_scene, cfg, folder=args.cache, use_cache=not args.no_cache)
-    timings["precompute_s"] = time.perf_counter() - t
-    timings["precompute_cached"] = bool(pre.meta.get("cache_hit"))
+    pre, t_pre = common.precompute_cached(core_scene, PrecomputeConfig(spp=args.spp), folder=args.cache,
+                                          use_cache=not args.no_cache)
+    timings.update(t_pre)
 
     ranges = default_ranges(core_scene.volume, core_scene.camera)
     eps = args.eps if args.eps is not None else (0.5 if args.optimizer == "ga" else 0.0)
     ga = GASettings(n_max=args.generations, eps_O=eps, n_suc=args.n_suc)
     settings = EstimateSettings(ranges=ranges, optimizer=args.optimizer, ga=ga, objective=args.objective,
                                 seed=args.seed, top_k=args.top_k)
+    W, H = size
     sky = analysis.sky_for_frame(H, W)
     t = time.perf_counter()
     est = estimate(pre, settings, target_hist=analysis.histogram, c_in=analysis.c_in, sky=sky)
     timings["estimate_s"] = time.perf_counter() - t
     timings.update({k: v for k, v in est.timings.items() if k not in timings})
 
-    import cv2
-    from ..core.colour import linear_to_srgb
     cands = []
     for c in est.candidates:
         name = f"candidate_{c.rank:02d}.png"
-        img8 = np.round(linear_to_srgb(c.image) * 255).astype(np.uint8)
-        if not cv2.imwrite(str(out / name), cv2.cvtColor(img8, cv2.COLOR_RGB2BGR)):
-            raise CloudInverseError(f"cannot write {out / name}")
+        common.write_png(out / name, c.image)
         p = c.params.to_dict()
         cands.append({"rank": c.rank, "O": c.O, "image": name,
                       "params": {k: p[k] for k in ("L_in", "g", "sigma_t", "beta", "L_amb", "kappa_a", "c_in")}})
@@ -150,52 +135,8 @@ def _search_and_write(args, bpy, scene_io, core_scene, scene, analysis, out, ble
         result["applied"] = {"blend": str(path), "rank": 1, "warnings": warns}
         timings["apply_s"] = time.perf_counter() - t
     timings["total_s"] = time.perf_counter() - t0
-    with open(out / "result.json", "w") as f:
-        json.dump(result, f, indent=1, default=_jsonable)
+    common.write_json(out / "result.json", result)
     best = est.candidates[0]
     print(f"best O = {best.O:.4f}  {json.dumps(cands[0]['params'])}")
     print(f"wrote {out / 'result.json'} and {len(cands)} candidate image(s)")
     return 0
-
-
-def check_out_dir(out: Path) -> None:
-    """Raise CloudInverseError when ``out`` cannot become the output folder; creates nothing."""
-    if out.exists():
-        if not out.is_dir():
-            raise CloudInverseError(f"output folder {out} is a file, not a folder")
-        base = out
-    else:
-        base = next((p for p in out.absolute().parents if p.exists()), None)
-        if base is None or not base.is_dir():
-            raise CloudInverseError(f"cannot create output folder {out}: {base} is not a folder")
-    if not os.access(base, os.W_OK | os.X_OK):
-        raise CloudInverseError(f"cannot write into {base} (for output folder {out}): permission denied")
-
-
-def make_out_dir(out: Path) -> list[Path]:
-    """mkdir -p ``out``; returns the folders it created, deepest first (for :func:`remove_empty`)."""
-    missing = [p for p in [out.absolute(), *out.absolute().parents] if not p.exists()]
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise CloudInverseError(f"cannot create output folder {out}: {e.strerror or e}") from None
-    return missing
-
-
-def remove_empty(folders: list[Path]) -> None:
-    """rmdir each folder (deepest first) while it is empty: a failed run that wrote
-    nothing leaves no folder behind, and one that wrote something keeps it."""
-    for d in folders:
-        try:
-            d.rmdir()
-        except OSError:
-            return
-
-
-def _jsonable(o):
-    import numpy as np
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)

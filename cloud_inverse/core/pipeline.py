@@ -1,7 +1,8 @@
 """The estimation pipeline shared by the CLI, the demo and the Blender job (pure core).
 
 precomputed terms + photo analysis (h_usr, c_in, L_sky) + settings
-    → the optimiser (the paper's GA by default) with the κ_a linear search
+    → the optimiser (by default the memetic search: the paper's GA, then CMA-ES
+      polishes; search.memetic) with the κ_a linear search
     → the top-k distinct candidates [(rank, O, Params, linear image (H, W, 3))].
 """
 from __future__ import annotations

@@ -2,7 +2,7 @@
 camera and the sun and render, or edit the result by hand, and Cycles must still show
 what the model predicts for the scene as it now stands.
 
-One bpy script (the CI cloud, 96×72) applies the bench's true parameters, then for
+One bpy script (the test cloud, 96×72) applies the bench's true parameters, then for
 three situations reads the scene back (scene_io.read_scene, apply.read_applied),
 precomputes the model for that view and compares it with a Cycles render:
 
@@ -29,11 +29,12 @@ import math, time
 import cv2
 from mathutils import Vector
 from cloud_inverse.core.io import procedural
-from cloud_inverse.core.precompute import engine as pc, backends
+from cloud_inverse.core import precompute as pc
+from cloud_inverse.core.precompute import backends
 from cloud_inverse.core.model import compose as model, objective
 from cloud_inverse.core import pipeline
 from cloud_inverse.core.params import Params, default_ranges
-from cloud_inverse.commands import bench
+from cloud_inverse.commands import common
 from cloud_inverse.blender import scene_io, apply, render
 
 W, H, K, SPP = 96, 72, 4, __SPP__
@@ -41,9 +42,9 @@ sc_core = procedural.default_scene(shape=(48, 30, 48), width=W, height=H)
 obs = scene_io.build_scene(sc_core, TMP, density=1.0)
 vol_ob, sun_ob, cam_ob = obs["volume"], obs["sun"], obs["camera"]
 scene = bpy.context.scene
-p_true = bench.true_params(default_ranges(sc_core.volume, sc_core.camera))
+p_true = common.true_params(default_ranges(sc_core.volume, sc_core.camera))
 assert tuple(p_true.kappa_a) == (0.0, 0.0, 0.0)
-sky_full = bench.synthetic_sky(H, W)
+sky_full = procedural.synthetic_sky(H, W)
 apply.apply_candidate(scene, vol_ob, sun_ob, p_true, k_max=K, sky_image=sky_full)
 backend = "opencl" if "opencl" in backends.available() else "numpy"
 
@@ -142,25 +143,9 @@ out["sigma_t_applied"] = p_true.sigma_t
 emit(out)
 """
 
-#: Cycles samples per pixel: 256, not 512, to keep the test near 90 s on 2 cores.
-#: Measured 2026-12-15 03:40 UTC (bpy 5.3.1, opencl on pocl, 2 cores shared with another
-#: helper's run, so timings are noisy), `.venv/bin/python -m pytest -q tests/test_after_apply.py -s`:
-#:   (a) as applied:        ratio 1.0025, O raw 0.176, O 3×3-blurred 0.079 (1380 cloud px)
-#:   (b) camera + sun moved: ratio 1.0006, O raw 0.234, O blurred 0.095 (1381 px; mask IoU
-#:       with (a) 0.85, cloud mean −9 %)
-#:   (c) hand edits:        σ_t read back 1.05 (= 0.6 × 1.75); c_in read back (1, .55, .25);
-#:       ratio 1.0010, RGB 1.0015 / 1.0010 / 1.0006, O raw 0.157, O blurred 0.059 (03:47 UTC,
-#:       with the Emission Color driven by the sun's Color). Before the drivers (c_in read
-#:       from the Emission Color): ratio 0.873, G/B 0.84 / 0.81, O blurred 0.64; with c_in
-#:       from the lamp but the emission left at the applied colour: G/B 1.073 / 1.092, O 0.47.
-#:   (d) ambient alone (Strength 0, 64 spp): RGB ratio 1.0015 / 1.0009 / 1.0003; emission
-#:       (image − sky through the cloud) G/R 0.551, B/R 0.250 (the sun's .55, .25), Cycles /
-#:       model 1.005 / 1.006 / 1.007; against the model with the applied c_in G/B 0.910 /
-#:       0.907. Drivers removed (the emission keeps (1, .95, .85)): G/B 1.10 / 1.10, G/R 0.95.
-#:   at 512 spp (03:35 UTC): (a) ratio 1.0041, O 0.124 / 0.065; (b) 1.0023, O 0.140 / 0.081.
-#: Whole script 97 s (precompute 11-13 s per view, Cycles 18-21 s per 256-spp render,
-#: 10 s for (d)); timings noisy, 2 cores shared with other runs.
-#: The bound leaves ~25 % over the worst blurred O (0.095).
+#: Cycles samples per pixel: 256, not 512, to keep the test near 90 s on 2 cores. The
+#: bound leaves ~25 % over the worst blurred O measured (0.095, camera and sun moved);
+#: the per-situation figures are in docs/design-notes.md.
 SPP = 256
 O_BLUR_LIMIT = 0.12
 

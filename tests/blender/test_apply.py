@@ -1,11 +1,7 @@
-"""Apply (SPEC §5): the Principled Volume mapping, and the check that makes the product
-worth anything — a Cycles render of an applied candidate reproduces the model's
-predicted image (core/model.compose_image from the precompute).
-
-Term by term this was checked on a 32³ sphere against an independent ray march
-(transmittance with β = 0, emission alone, single scattering with volume bounces 0: all
-within 1–2 %), then on the procedural cloud with orders 1..2, 1..4 and 1..8 (mean ratio
-Cycles / model 0.998–1.007). The CI case below is the 1..4 one.
+"""Apply: the Principled Volume mapping, and the check that makes the product worth
+anything — a Cycles render of an applied candidate reproduces the model's predicted image
+(core.model.compose.compose_image from the precompute). The measurements behind the
+bounds are in docs/design-notes.md (the Blender side).
 """
 from __future__ import annotations
 
@@ -162,7 +158,7 @@ def test_principled_volume_mapping():
 RENDER_VS_MODEL = """
 import cv2
 from cloud_inverse.core.io import procedural
-from cloud_inverse.core.precompute import engine as pc
+from cloud_inverse.core import precompute as pc
 from cloud_inverse.core.model import compose as model, objective
 from cloud_inverse.core.params import Params
 from cloud_inverse.blender import scene_io, apply, render
@@ -205,54 +201,30 @@ emit({{"O_raw": O_raw, "rmse_raw": rmse_raw, "O_blur": O_blur, "rmse_blur": rmse
       "bounces": bpy.context.scene.cycles.volume_bounces, "k_max": pre.k_max}})
 """
 
-#: CI size: 96×72 (1380 cloud pixels), Cycles 128 spp, orders 1..4. O here is set by Monte
-#: Carlo noise and by the finite pixel count, not by the mapping. Measured on this case
-#: (ms_scale=1, σ on a node; raw / 3×3-blurred O at 64 bins, RMSE raw / blurred):
-#:   Cycles 1024 vs 1024 (two seeds)            O 0.061 / 0.058, RMSE 2.6 % / 0.9 %
-#:   Cycles 2×1024 vs 2×1024 (four seeds)       O 0.060 / 0.037, RMSE 1.8 % / 0.6 %
-#:   Cycles 128 (8 seeds) vs Cycles 4×1024      O 0.129 / 0.075 [0.060-0.094], RMSE 5.5 % / 1.8 %
-#: The model converged (8192 spp) against converged Cycles (4×1024), 2026-12-15 00:30 UTC:
-#:   sun depth on voxel centres (CODE_VERSION 6) O 0.082 / 0.083, RMSE 1.8 % / 1.2 %, mean 1.002;
-#:       thick interior (τ < 0.005) Cycles 1.0 % brighter, 1.5-3 px inside the silhouette
-#:       1.3 % darker: both the sun optical depth interpolated across sun rays
-#:   on the sun's lattice (version 7)           O 0.056 / 0.054, RMSE 1.1 % / 0.55 %, mean 1.004;
-#:       edge 1.002, interior 1.008; single scattering alone (volume bounces 0) O 0.033 /
-#:       0.023 (below Cycles' own floor), interior 1.003, edge 1.001.
-#:   + the walk's first segment at the primary step (version 8, now, 01:00 UTC)
-#:                                              O 0.050 / 0.046, RMSE 1.0 % / 0.44 %, mean 1.003;
-#:       interior 1.005, edge 1.002.
-#: (Version 7's interior residual was multiple scattering ~1 % low, order 2 +1.0 %, orders
-#: 3-4 +1.3 % Cycles over model; half of it was the view segment's 1-voxel step, whose
-#: lattice starts at the box face for every path of a ray: halving every MS step gave
-#: the same as halving that one, 0.25 voxel no more.) Emission + transmittance alone
-#: (L_in = 0) agree to 0.1 %.
-#: This test (model 1024 spp, Cycles 128 spp) over 3 model × 8 Cycles seeds, version 8:
-#: O 0.140 / 0.075 [0.054-0.096], RMSE 5.5 % / 1.8 % [1.6-2.0 %], mean 1.0005 [0.998-1.002]
-#: — as close as Cycles 128 is to converged Cycles (version 6: O_blur 0.099 [0.071-0.125],
-#: RMSE 2.1 %); the fixed seeds here gave O 0.128 / 0.082, RMSE 5.4 % / 1.8 %, mean 1.001.
-#: The limits below leave ~15 % over the worst of those 24; what they catch (model against
-#: itself, both blurred, measured with version 6): order 4 dropped O 0.42, c_in white instead
-#: of (1, .9, .8) O 0.33, L_in +5 % O 0.18; L_in +2 % fails the mean-ratio bound.
-CI_CASE = dict(W=96, H=72, spp=128, k_max=4, pspp=1024, ms=1, kappa=(0.0, 0.0, 0.0))
-CI_O_LIMIT = 0.11
+#: The test size: 96×72 (1380 cloud pixels), Cycles 128 spp, orders 1..4, model 1024 spp.
+#: O here is set by Monte Carlo noise and by the finite pixel count, not by the mapping:
+#: Cycles 128 spp against converged Cycles gives O_blur up to ~0.094. The limits leave
+#: ~15 % over the worst measured seed, and fail a dropped order, a wrong c_in or L_in +2 %.
+SMALL_CASE = dict(W=96, H=72, spp=128, k_max=4, pspp=1024, ms=1, kappa=(0.0, 0.0, 0.0))
+SMALL_O_LIMIT = 0.11
 
 
 @pytest.mark.blender
 @needs_openvdb
 def test_cycles_reproduces_model():
-    r = run_bpy(RENDER_VS_MODEL.format(**CI_CASE))
+    r = run_bpy(RENDER_VS_MODEL.format(**SMALL_CASE))
     print(r)
     assert r["bounces"] == r["k_max"] - 1
     assert not r["world_volume"], "κ_a = 0 must leave no world volume (it slows Cycles down)"
     assert r["sky_err"] <= 1e-4, r
     assert 0.985 <= r["ratio"] <= 1.015, r
     assert r["rmse_blur"] <= 0.025, r
-    assert r["O_blur"] <= CI_O_LIMIT, r
+    assert r["O_blur"] <= SMALL_O_LIMIT, r
 
 
 ATMOSPHERE = """
 SPP = 16
-from cloud_inverse.blender import apply, render
+from cloud_inverse.blender import render, world
 sc = bpy.context.scene
 cam = bpy.data.objects.new("Cam", bpy.data.cameras.new("Cam")); sc.collection.objects.link(cam); sc.camera = cam
 cam.data.type = "ORTHO"; cam.data.ortho_scale = 4.0; cam.data.clip_start = 1e-3; cam.data.clip_end = 100.0
@@ -272,7 +244,7 @@ W, H = 32, 24
 yy, xx = np.mgrid[0:H, 0:W]
 sky = np.stack([0.1 + 0.3 * xx / W, 0.2 + 0.2 * yy / H, 0.6 + 0 * xx], -1).astype(np.float32)
 kappa = (0.015, 0.025, 0.035)
-apply.write_world(sc, apply.sky_image_from_array(sky), kappa)
+world.write_world(sc, world.sky_image(sky), kappa)
 sc.render.resolution_x, sc.render.resolution_y = W, H
 img, wall = render.render(samples=SPP, filter_size=0.01, seed=1)
 a = np.exp(-np.asarray(kappa) * (20.0 - 1e-3))
@@ -290,10 +262,9 @@ emit({"quad_err": float(np.abs(got[2:-2, left] - want_q[2:-2, left]).max()),
 def test_world_volume_is_eq3():
     """The κ_a World Volume alone, no cloud, no OpenVDB (so 4.2 runs it too): an emissive
     quad 20 BU in front of an orthographic camera must render E e^{-κ t} + (1 − e^{-κ t}) L_sky
-    and the open sky L_sky. Measured 2026-12-15 01:41 UTC, 16 spp: Cycles 5.3 (null
-    scattering: noisy, unbiased) per-channel mean 0.9985 / 0.9998 / 1.0002, max pixel error
-    0.056; Cycles 4.2 (ray marching, analytic per step) mean 1.000000, max error 1e-4; the sky
-    2.5e-4 on both (texture filtering)."""
+    and the open sky L_sky. At 16 spp Cycles 5.3 (null scattering: noisy, unbiased) is
+    within 0.2 % per channel in mean, 4.2 (ray marching, analytic per step) within 1e-4;
+    the sky within the texture filtering's 2.5e-4."""
     r = run_bpy(ATMOSPHERE)
     print(r)
     assert r["a"][2] < 0.55 < 0.7 < r["a"][0], r
@@ -302,26 +273,13 @@ def test_world_volume_is_eq3():
 
 
 #: κ_a rendered (eq. 3) by the camera-ray World Volume Apply writes. κ_a = (0.015, 0.025,
-#: 0.035) /BU gives e^{-κ t_c} 0.45-0.79 on the cloud (t_c 16-23 BU). Cycles 5.3, 96×72,
-#: orders 1..4, model 1024 spp, measured 2026-12-15 01:20-01:30 UTC (loaded 2 cores):
-#:   Cycles 128 spp  O 0.202 / 0.149, RMSE 4.6 % / 2.5 %, mean 1.011 (R 0.998, G 1.006,
-#:   B 1.021), clear sky = L_sky to 5e-6; render 215-292 s against 10.7 s for κ = 0.
-#:   Single scattering alone (orders 1..1, 128 spp): mean 1.023 (R 1.012, G 1.020, B 1.028),
-#:   O_blur 0.283, RMSE_blur 2.9 %.
-#: The residual is the wiring, not noise: the world volume also acts INSIDE the cloud on the
-#: camera ray (extra absorption κ·s of light scattered at depth s, extra sky emission κ·L_sky
-#: while the cloud is still thin), where the model (eq. 3) stops at the cloud front t_c. It
-#: grows with κ, so with the channel: blue (largest κ) is brightest. The render is slow
-#: because a texture-driven world volume is heterogeneous: Cycles then estimates its
-#: majorant by shader evaluations on every volume segment of every ray (a constant-emission
-#: world volume, homogeneous, costs nothing: 7.0 s against 6.9 s at 16 spp).
-#: CI: 80×60 (961 cloud pixels), 32 spp, measured 01:45-01:48 UTC, two seed pairs (model /
-#: Cycles seeds 1 / 3 and 5 / 11): O 0.325 / 0.184 and 0.316 / 0.194, RMSE 8.1 % / 3.3 % and
-#: 8.5 % / 3.5 %, mean 1.012 (R 0.998, G 1.007, B 1.022) and 1.009 (0.994, 1.003, 1.019),
-#: sky 2e-5; render 65-69 s on the loaded 2 cores (96×72 at 32 spp: 61 s, mean 1.015).
-#: Bounds: mean ratio within [0.99, 1.03] (κ_a itself moves it by 21 %: the κ = 0 model gives
-#: 1.214, so a κ off by ~15 % or a missing term fails), channel spread ≤ 0.035, blurred RMSE
-#: ≤ 4.5 % (noise at 32 spp is most of the 3.5 %). No O bound: at 32 spp it is noise.
+#: 0.035) /BU gives e^{-κ t_c} 0.45-0.79 on the cloud (t_c 16-23 BU). The world volume also
+#: acts inside the cloud on the camera ray, where the model (eq. 3) stops at the cloud
+#: front, so Cycles is ~1 % brighter (blue, the largest κ, ~2 %): the wiring, not noise.
+#: Bounds: mean ratio within [0.99, 1.03] (κ_a itself moves it by 21 %, so a κ off by ~15 %
+#: or a missing term fails), channel spread ≤ 0.035, blurred RMSE ≤ 4.5 % (noise at 32 spp
+#: is most of the measured 3.5 %). No O bound: at 32 spp it is noise. 80×60 at 32 spp
+#: because a κ_a > 0 render is slow (a textured world volume is heterogeneous).
 KAPPA_CASE = dict(W=80, H=60, spp=32, k_max=4, pspp=1024, ms=1, kappa=(0.015, 0.025, 0.035))
 
 
@@ -338,12 +296,8 @@ def test_cycles_renders_kappa_a():
     assert r["rmse_blur"] <= 0.045, r
 
 
-#: The SPEC target at a larger size: 8590 cloud pixels, orders 1..8, Cycles 256 spp, model
-#: 2048 spp, ms_scale 1. Measured 2026-12-15 00:44 UTC (CODE_VERSION 7, 107 s render, 245 s
-#: in all, loaded machine): O 0.104 raw / 0.053 blurred, RMSE 4.4 % / 1.6 %, mean 1.005 —
-#: fails O_blur ≤ 0.05 by a hair, at about Cycles' own floor at 256 spp (two seeds at
-#: 120×90: O 0.077 / 0.053). Before (05:50 UTC, version 6, ms_scale 2): O 0.154 / 0.117,
-#: RMSE 4.8 % / 2.6 %, mean 1.003.
+#: The target at a larger size: 8590 cloud pixels, orders 1..8, Cycles 256 spp, model
+#: 2048 spp, ms_scale 1 (at about Cycles' own noise floor at 256 spp).
 @pytest.mark.blender
 @needs_openvdb
 @pytest.mark.skipif(not os.environ.get("CLOUD_INVERSE_FULL_CHECK"),
@@ -355,61 +309,8 @@ def test_cycles_reproduces_model_full():
     assert r["O_blur"] <= 0.05, r
 
 
-def _primary_terms(sigma):
-    """single, ambient (S, P) float64 of the CI cloud at σ nodes ``sigma`` (no MS)."""
-    import numpy as np
-    from cloud_inverse.core.precompute import backends, engine as pc
-    from cloud_inverse.core.io import procedural
-    sc = procedural.default_scene(shape=(48, 30, 48), width=64, height=48, seed=0)
-    geo = pc.prepare_geometry(sc)
-    hit = np.flatnonzero(geo.t1 > geo.t0)
-    out = backends.get("numpy").march_primary(geo.density, geo.sun_depth, geo.origins[hit], geo.dirs[hit],
-                                              geo.t0[hit], geo.t1[hit], 0.5 * geo.voxel_bu,
-                                              np.asarray(sigma, np.float64))
-    cloud = out["depth"] > 0
-    return out["single"][:, cloud].astype(np.float64), out["ambient"][:, cloud].astype(np.float64)
-
-
-def test_sigma_grid_interpolation_error_off_nodes():
-    """Off-node σ_t: the model interpolates every term cubically over 4 σ nodes
-    (model.sigma_stencil, as the search's TermTable does). Measured, image proxy
-    0.36·single + 0.05·ambient on the CI cloud over σ 0.02–5: the default quadratic
-    11-node grid within 1.35 % in mean (per-pixel rms 1.24 %; linear interpolation:
-    3.3 % / 2.6 %), a uniform grid 12.7 % (linear: 18 %); the default 16 quadratic
-    nodes 0.31 % (rms 0.28 %). Multiple scattering and the composed image:
-    model.sigma_stencil's and precompute.sigma_grid's docstrings."""
-    import numpy as np
-    from cloud_inverse.core.model import compose as model
-    from cloud_inverse.core.precompute import engine as pc
-    dense = np.linspace(0.02, 5.0, 120)
-    sd, ad = _primary_terms(dense)
-
-    def worst(nodes):
-        sn, an = _primary_terms(nodes)
-        idx, w = model.sigma_stencil(nodes, dense)
-        img_all = 0.36 * model.stencil_rows(sn, idx, w) + 0.05 * model.stencil_rows(an, idx, w)
-        errs = []
-        for j in range(dense.size):
-            img, ref = img_all[j], 0.36 * sd[j] + 0.05 * ad[j]
-            errs.append((abs(img.mean() / ref.mean() - 1), np.sqrt(np.mean((img / ref - 1) ** 2))))
-        return np.max(errs, axis=0)
-
-    quad = pc.sigma_grid(pc.PrecomputeConfig(sigma_max=5.0, n_sigma=11), None)
-    assert quad[0] == 0 and np.all(np.diff(quad) > 0) and quad[1] < 0.1
-    uni = pc.sigma_grid(pc.PrecomputeConfig(sigma_max=5.0, n_sigma=11, sigma_spacing=1.0), None)
-    np.testing.assert_allclose(uni, np.linspace(0, 5, 11))
-    # the irregular-grid path of _grid_weights is the same interpolation as the regular one
-    a, b = model._grid_weights(uni, dense), model._grid_weights_irregular(uni, dense)
-    assert np.array_equal(a[0], b[0]) and np.allclose(a[1], b[1])
-    q, u = worst(quad), worst(uni)
-    d = worst(pc.sigma_grid(pc.PrecomputeConfig(sigma_max=5.0), None))      # the default, 16 nodes
-    assert q[0] <= 0.02 and q[1] <= 0.018, q
-    assert u[0] >= 3 * q[0], (u, q)
-    assert d[0] <= 0.005 and d[1] <= 0.005, d
-
-
 USER_WORLD_VOLUME = """
-from cloud_inverse.blender import apply
+from cloud_inverse.blender import apply, world
 from cloud_inverse.core.params import Params
 
 def setup():   # in a function: no Python references to data across the undo steps
@@ -437,7 +338,7 @@ def state():
     wt = bpy.context.scene.world.node_tree
     out = next(n for n in wt.nodes if n.bl_idname == "ShaderNodeOutputWorld")
     links = out.inputs["Volume"].links
-    rec = bpy.context.scene.world.get(apply.USER_VOLUME)
+    rec = bpy.context.scene.world.get(world.USER_VOLUME)
     return {"from": links[0].from_node.name if links else None, "fog_kept": "My Fog" in wt.nodes,
             "record": rec.get("node") if rec is not None else None}
 

@@ -1,4 +1,4 @@
-"""`estimate` end to end through the command line (SPEC §7), in a subprocess with bpy:
+"""`estimate` end to end through the command line, in a subprocess with bpy:
 a small procedural scene saved as .blend, a shared photograph, result.json and the
 candidate images; --apply writes applied.blend; bad input is a one-line error."""
 import json

@@ -1,12 +1,8 @@
-"""``experiment cycles`` (SPEC §7, §9): the model against Cycles renders of the applied
-parameters, as a command. Here a tiny case checks the plumbing (every field there and
-finite, the images written, the mean brightness agreeing); the converged figure is the
-command's default (the bench case, ~20 min on 2 cores), not a test.
-
-Tiny case measured 2026-12-15 01:45 UTC (loaded 2 cores, opencl backend, 29 s): 438 cloud
-pixels, mean ratio Cycles / model 1.011 ± 0.001 over the 2 model seeds, O 0.39 raw / 0.21
-blurred against a Cycles floor (16 spp, seed 1 vs 2) of 0.28 / 0.22 — at 16 spp O is
-Cycles' noise, so only the ratio is bounded here.
+"""``experiment cycles``: the model against Cycles renders of the applied parameters,
+as a command. A tiny case checks the plumbing (every field there and finite, the
+images written, the mean brightness agreeing); at 16 spp O measures Cycles' noise, so
+only the brightness ratio is bounded here. The converged figure is the command's
+default (the bench case), not a test.
 """
 from __future__ import annotations
 

@@ -3,7 +3,7 @@ into an isolated user extension repository, and registers/unregisters cleanly tw
 
 Checks whatever the add-on defines: every module in ``cloud_inverse.blender._modules``
 must have a ``classes`` tuple, each class registered after enable and none after
-disable.  Wheels are cached in wheels/ (the first run downloads ~250 MB).
+disable, and the preferences found under the add-on's module name.  Wheels are cached in wheels/ (the first run downloads ~250 MB).
 """
 from __future__ import annotations
 
@@ -91,6 +91,8 @@ def cycle(log):
     classes = addon_classes()
     bad = [c.__name__ for c in classes if not registered(c)]
     assert not bad, f"not registered after enable: {bad}"
+    # the preferences belong to the add-on's own module (their bl_idname)
+    assert bpy.context.preferences.addons[MODULE].preferences is not None, "no add-on preferences"
     addon_utils.disable(MODULE, default_set=True, handle_error=raise_error)
     assert not enabled()
     bad = [c.__name__ for c in classes if registered(c)]

@@ -83,7 +83,7 @@ def test_worker_runs_off_the_main_thread_and_progress_cancels():
 
 
 def test_cancel_mid_precompute_within_a_second():
-    from cloud_inverse.core.precompute import engine as precompute
+    from cloud_inverse.core import precompute
     from cloud_inverse.core.io import procedural
     sc = procedural.default_scene(shape=(40, 26, 40), width=64, height=48)
     cfg = precompute.PrecomputeConfig(n_sigma=3, n_g=3, n_m=2, k_max=16, spp=4096, ms_scale=1)
@@ -98,9 +98,10 @@ def test_cancel_mid_precompute_within_a_second():
 def test_cancel_mid_search_within_a_second():
     from cloud_inverse.core.pipeline import EstimateSettings, estimate
     from cloud_inverse.core.search.ga import GASettings
-    from cloud_inverse.core.search.synthetic import (synthetic_precomputed, synthetic_ranges, synthetic_sky)
+    from cloud_inverse.core.search.synthetic import synthetic_precomputed, synthetic_ranges
+    from cloud_inverse.core.io.procedural import synthetic_sky
     pre = synthetic_precomputed()
-    sky = synthetic_sky(pre)
+    sky = synthetic_sky(pre.height, pre.width)
     hist = np.full((3, 64), 1 / 64)
     st = EstimateSettings(ranges=synthetic_ranges(),
                           ga=GASettings(n_individuals=20, n_max=100000, eps_O=0.0, n_suc=100000))
@@ -122,7 +123,7 @@ tmp = tempfile.mkdtemp(); os.environ["CLOUD_INVERSE_CACHE"] = os.path.join(tmp, 
 import numpy as np, bpy, cv2
 from cloud_inverse import blender as B
 from cloud_inverse.blender import scene_io
-from cloud_inverse.blender.ui import operators
+from cloud_inverse.blender.ui import session
 from cloud_inverse.core.io import procedural
 B.register()
 bpy.ops.wm.read_homefile(use_empty=True, use_factory_startup=True)
@@ -150,10 +151,11 @@ def snapshot():
     return d
 
 def cancel_at(pred):
+    ses = session.for_scene(scene)    # here, on the main thread: the watcher reads no bpy data
     def watch():
         while True:
-            job = operators._RUNNING["job"]
-            if job is not None and pred(job):
+            job = ses.job                 # read only: poll() is the main thread's
+            if job is not None and not job.finished and pred(job):
                 job.cancel(); return
             time.sleep(0.005)
     threading.Thread(target=watch, daemon=True).start()
@@ -165,7 +167,8 @@ for name, pred in (("precompute", lambda j: j.stage == "multiple scattering"),
     cancel_at(pred)
     t = time.perf_counter()
     r = bpy.ops.cloud_inverse.estimate()
-    out[name] = {{"result": sorted(r), "stage": s.stage, "message": s.message,
+    ses = session.for_scene(scene)
+    out[name] = {{"result": sorted(r), "stage": ses.stage, "message": ses.message,
                   "wall_s": time.perf_counter() - t, "same": snapshot() == before}}
 print("RESULT " + json.dumps(out))
 """

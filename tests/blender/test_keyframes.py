@@ -9,7 +9,7 @@ from blender_subprocess import run_bpy
 pytestmark = pytest.mark.blender
 
 SCRIPT = """
-from cloud_inverse.blender import keyframes
+from cloud_inverse.blender import keyframes, nodes
 # no .vdb needed to keyframe (and the bpy 4.2 wheel cannot write one): an empty Volume
 sc = bpy.context.scene
 vol_ob = bpy.data.objects.new("Cloud", bpy.data.volumes.new("Cloud")); sc.collection.objects.link(vol_ob)
@@ -44,7 +44,7 @@ es = next(s for s in pv.inputs if s.identifier == "Emission Color")
 ep = es.path_from_id("default_value")
 out["emission_125"] = list(es.default_value)[:3]
 out["sun_125"] = list(sun.data.color)
-out["emission_fcurves"] = [f.array_index for f in keyframes.fcurves(nt) if f.data_path == ep]
+out["emission_fcurves"] = [f.array_index for f in nodes.fcurves(nt) if f.data_path == ep]
 out["emission_drivers"] = sorted(f.array_index for f in nt.animation_data.drivers if f.data_path == ep)
 emit(out)
 """

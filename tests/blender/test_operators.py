@@ -12,7 +12,7 @@ pytestmark = pytest.mark.blender
 COMMON = """
 import cv2
 from cloud_inverse.blender import scene_io, render, apply
-from cloud_inverse.blender.ui import operators
+from cloud_inverse.blender.ui import session
 from cloud_inverse.core.io import procedural
 from cloud_inverse.core.model import compose as model, objective
 
@@ -66,7 +66,7 @@ s.n_m, s.k_max, s.samples = 4, 4, 3000
 s.ga_size, s.ga_iterations, s.top_k, s.seed = 20, 15, 3, 1
 blend = os.path.join(TMP, "scene.blend")
 bpy.ops.wm.save_as_mainfile(filepath=blend)
-bpy.ops.wm.open_mainfile(filepath=blend)            # what a user (or CI) starts from
+bpy.ops.wm.open_mainfile(filepath=blend)            # what a user (or a farm) starts from
 bpy.ops.ed.undo_push(message="open")                # background mode starts with undo off
 s = bpy.context.scene.cloud_inverse
 # ('EXEC_DEFAULT', True): push undo steps as the panel's buttons do (bpy.ops from a
@@ -80,8 +80,8 @@ before = snapshot()
 r_apply = run_op(bpy.ops.cloud_inverse.apply_candidate, "EXEC_DEFAULT", True, index=0)
 after = snapshot()
 img, wall = render.render(samples=2048, filter_size=0.01, seed=2)
-pred = operators.session(bpy.context.scene)["images"][1]
-pre = operators.session(bpy.context.scene)["pre"]
+pred = session.for_scene(bpy.context.scene).images[1]
+pre = session.for_scene(bpy.context.scene).pre
 m = pre.mask()
 cyc = img[..., :3]
 def O(a, b):
@@ -114,11 +114,8 @@ def test_estimate_apply_render_on_a_saved_blend():
     assert r["thumb"][0] > 0 and r["thumb"][1] > 0.01, "the thumbnail has pixels (icon_id is 0 headless)"
     assert r["apply"] == [["FINISHED"], None] and r["changed"]
     # the Cycles render of the applied best candidate against the model's image of it,
-    # over the cloud's pixels (3760 at 160×120). Measured (opencl, 2026-12-15): best
-    # candidate β 0.956, g 0.55, σ_t 1.11 (off the σ nodes): O 0.036 raw (Cycles at 1024
-    # spp: 0.051, so 2048 here), 0.012 after a 3×3 box on both, mean ratio 1.0001.
-    # O is that sensitive: a 0.25 % brightness offset alone is O ≈ 0.02 at this size
-    # (with the former linear σ look-up between 11 nodes, 5 % off at low σ: O ≈ 0.3)
+    # over the cloud's pixels (3760 at 160×120), 2048 spp: O is that sensitive (a 0.25 %
+    # brightness offset alone is O ≈ 0.02 at this size); figures in docs/design-notes.md
     assert 0.99 <= r["ratio"] <= 1.01, r
     assert r["O_raw"] <= 0.05, r
     assert r["O_blur"] <= 0.03, r
@@ -191,3 +188,54 @@ def test_bad_inputs_are_reported_and_nothing_is_written():
         assert c["message"] and needle.lower() in c["message"].lower(), (name, c["message"])
         assert "\\n" not in c["message"] and len(c["message"]) < 300, (name, c["message"])
         assert c["unchanged"], f"{name}: the scene changed"
+
+
+POLL = """
+import time
+from cloud_inverse.blender.ui import session
+from cloud_inverse.core.job import Job
+from cloud_inverse.core.params import Params
+sc = bpy.context.scene
+ops = bpy.ops.cloud_inverse
+def polls():
+    return {n: getattr(ops, n).poll() for n in ("analyze_photo", "precompute", "estimate", "cancel",
+                                                 "apply_candidate", "keyframe_candidate")}
+res = {"empty": polls()}
+c = sc.cloud_inverse.candidates.add(); c.set_params(Params()); c.rank = 1
+res["candidate"] = polls()
+sc.cloud_inverse.active_candidate = 3          # nothing selected
+res["none_selected"] = polls()
+sc.cloud_inverse.active_candidate = 0
+ses = session.for_scene(sc)
+ses.job = Job(lambda progress, cancel: [time.sleep(0.01) for _ in range(1000) if not cancel()], name="spin").start()
+res["running"] = polls()
+res["cancel"] = sorted(ops.cancel())
+ses.job.pump(interval=0.01, timeout=10)
+res["after"] = polls()
+try:
+    sc.cloud_inverse.candidates.clear()
+    ops.apply_candidate()
+    res["message"] = None
+except RuntimeError as e:
+    res["message"] = str(e)
+# runtime state is not saved with the scene; the preferences hold what is read
+settings = type(sc.cloud_inverse).bl_rna.properties.keys()
+res["saved_state"] = [k for k in ("running", "progress", "stage", "message") if k in settings]
+from cloud_inverse.blender.ui import prefs
+res["prefs"] = sorted(k for k in prefs.CLOUDINVERSE_AP_preferences.bl_rna.properties.keys() if k not in ("rna_type", "bl_idname"))
+emit(res)
+"""
+
+
+def test_buttons_grey_out_by_state():
+    r = run_bpy(POLL)
+    job_ops = ("analyze_photo", "precompute", "estimate")
+    assert r["empty"] == {**dict.fromkeys(job_ops, True), "cancel": False,
+                          "apply_candidate": False, "keyframe_candidate": False}, r
+    assert r["candidate"]["apply_candidate"] and r["candidate"]["keyframe_candidate"], r
+    assert not r["none_selected"]["apply_candidate"] and not r["none_selected"]["keyframe_candidate"], r
+    assert r["running"] == {**dict.fromkeys(job_ops, False), "cancel": True,
+                            "apply_candidate": True, "keyframe_candidate": True}, r
+    assert r["cancel"] == ["FINISHED"] and r["after"] == r["candidate"], r
+    assert r["message"] and "no candidates yet" in r["message"].lower(), r
+    assert r["saved_state"] == [] and r["prefs"] == ["backend", "cache_dir"], r

@@ -35,7 +35,7 @@ def test_byte_png_matches_the_core_loader(bpy_scene):
     import bpy
 
     from cloud_inverse.blender import images
-    from cloud_inverse.core.photo.analysis import load_photo
+    from cloud_inverse.core.photo import load_photo
 
     path = shared_file("photos/polyhaven_rhodes_memorial_negz_cumulus.png")
     img = bpy.data.images.load(str(path))
@@ -64,7 +64,7 @@ def test_exr_is_read_through_blender(bpy_scene, tmp_path):
     assert np.allclose(rgb, data, rtol=2e-3, atol=1e-4)          # half float at worst
     # the core's loader reads Blender's EXR too (its own reader when OpenCV has no OpenEXR)
     from cloud_inverse.core.errors import CloudInverseError
-    from cloud_inverse.core.photo.analysis import load_photo
+    from cloud_inverse.core.photo import load_photo
     try:
         core = load_photo(path)
     except CloudInverseError as e:   # a codec the built-in reader lacks: said in one line
@@ -85,10 +85,10 @@ def test_exr_is_read_through_blender(bpy_scene, tmp_path):
 
 def test_analysis_results_become_editable_images(bpy_scene):
     from cloud_inverse.blender import images
-    from cloud_inverse.core.photo.analysis import analyze_photo
-    from test_photo_loading import synthetic_sky
+    from cloud_inverse.core.photo import analyze_photo
+    from sky_photos import sky_photo
 
-    src = synthetic_sky(120, 160).astype(np.float32) / 255.0
+    src = sky_photo(120, 160).astype(np.float32) / 255.0
     from cloud_inverse.core.colour import srgb_to_linear
 
     simg = images.sky_to_image(srgb_to_linear(src), "synthetic photo")

@@ -4,7 +4,7 @@ import pytest
 
 from cloud_inverse.core.precompute.cache import PrecomputeCache, cache_key, cached_precompute
 from cloud_inverse.core.errors import Cancelled
-from cloud_inverse.core.precompute.engine import PrecomputeConfig, precompute
+from cloud_inverse.core.precompute import PrecomputeConfig, precompute
 from cloud_inverse.core.scene import Sun
 
 from helpers_volumes import sphere_scene

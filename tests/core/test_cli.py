@@ -1,5 +1,5 @@
-"""The headless command line (SPEC §7): --help lists every command; a command that is
-not built yet says so and exits non-zero; a built one answers --help."""
+"""The headless command line: --help lists every command; a command that is not built
+yet says so and exits non-zero; a built one answers --help; so do the experiments."""
 from __future__ import annotations
 
 import importlib.util
@@ -56,3 +56,20 @@ def test_unbuilt_command_message(monkeypatch, capsys):
     assert cli.main(["not_a_real_command"]) != 0
     err = capsys.readouterr().err.strip()
     assert err == "error: 'not_a_real_command' is not built yet"
+
+
+def test_each_experiment_is_built_or_says_it_is_not():
+    """Every listed experiment answers --help, or (its module missing) one line."""
+    from cloud_inverse.commands.experiment import EXPERIMENTS
+    for name in EXPERIMENTS:
+        if importlib.util.find_spec(f"cloud_inverse.commands.experiment.{name}") is not None:
+            p = _cli("experiment", name, "--help")
+            assert p.returncode == 0 and "usage" in p.stdout.lower(), (name, p.stderr[-2000:])
+        else:
+            p = _cli("experiment", name)
+            assert p.returncode == 2 and p.stderr.strip() == f"error: 'experiment {name}' is not built yet", name
+
+
+def test_experiment_without_a_name_fails_in_one_line():
+    p = _cli("experiment")
+    assert p.returncode == 2 and p.stderr.strip().startswith("error: name an experiment")

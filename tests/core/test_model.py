@@ -92,3 +92,57 @@ def test_compose_image_keeps_sky_outside_cloud_and_applies_haze():
     hazy = model.compose_image(pre, Params(kappa_a=(50.0, 50.0, 50.0)), sky)
     m = pre.mask()
     assert np.allclose(clear[~m], 0.25) and np.allclose(hazy[m], 0.25, atol=1e-3)
+
+
+def _primary_terms(sigma):
+    """single, ambient (S, P) float64 of the test cloud at σ nodes ``sigma`` (no MS)."""
+    import numpy as np
+    from cloud_inverse.core import precompute as pc
+    from cloud_inverse.core.precompute import backends
+    from cloud_inverse.core.io import procedural
+    sc = procedural.default_scene(shape=(48, 30, 48), width=64, height=48, seed=0)
+    geo = pc.prepare_geometry(sc)
+    hit = np.flatnonzero(geo.t1 > geo.t0)
+    out = backends.get("numpy").march_primary(geo.density, geo.sun_depth, geo.origins[hit], geo.dirs[hit],
+                                              geo.t0[hit], geo.t1[hit], 0.5 * geo.voxel_bu,
+                                              np.asarray(sigma, np.float64))
+    cloud = out["depth"] > 0
+    return out["single"][:, cloud].astype(np.float64), out["ambient"][:, cloud].astype(np.float64)
+
+
+def test_sigma_grid_interpolation_error_off_nodes():
+    """Off-node σ_t: the model interpolates every term cubically over 4 σ nodes
+    (model.sigma_stencil, as the search's TermTable does). Measured, image proxy
+    0.36·single + 0.05·ambient on the test cloud over σ 0.02–5: the default quadratic
+    11-node grid within 1.35 % in mean (per-pixel rms 1.24 %; linear interpolation:
+    3.3 % / 2.6 %), a uniform grid 12.7 % (linear: 18 %); the default 16 quadratic
+    nodes 0.31 % (rms 0.28 %). Multiple scattering and the composed image:
+    model.sigma_stencil's and precompute.sigma_grid's docstrings."""
+    import numpy as np
+    from cloud_inverse.core.model import compose as model
+    from cloud_inverse.core import precompute as pc
+    dense = np.linspace(0.02, 5.0, 120)
+    sd, ad = _primary_terms(dense)
+
+    def worst(nodes):
+        sn, an = _primary_terms(nodes)
+        idx, w = model.sigma_stencil(nodes, dense)
+        img_all = 0.36 * model.stencil_rows(sn, idx, w) + 0.05 * model.stencil_rows(an, idx, w)
+        errs = []
+        for j in range(dense.size):
+            img, ref = img_all[j], 0.36 * sd[j] + 0.05 * ad[j]
+            errs.append((abs(img.mean() / ref.mean() - 1), np.sqrt(np.mean((img / ref - 1) ** 2))))
+        return np.max(errs, axis=0)
+
+    quad = pc.sigma_grid(pc.PrecomputeConfig(sigma_max=5.0, n_sigma=11), None)
+    assert quad[0] == 0 and np.all(np.diff(quad) > 0) and quad[1] < 0.1
+    uni = pc.sigma_grid(pc.PrecomputeConfig(sigma_max=5.0, n_sigma=11, sigma_spacing=1.0), None)
+    np.testing.assert_allclose(uni, np.linspace(0, 5, 11))
+    # the irregular-grid path of _grid_weights is the same interpolation as the regular one
+    a, b = model._grid_weights(uni, dense), model._grid_weights_irregular(uni, dense)
+    assert np.array_equal(a[0], b[0]) and np.allclose(a[1], b[1])
+    q, u = worst(quad), worst(uni)
+    d = worst(pc.sigma_grid(pc.PrecomputeConfig(sigma_max=5.0), None))      # the default, 16 nodes
+    assert q[0] <= 0.02 and q[1] <= 0.018, q
+    assert u[0] >= 3 * q[0], (u, q)
+    assert d[0] <= 0.005 and d[1] <= 0.005, d

@@ -6,21 +6,16 @@ import pytest
 from cloud_inverse.core.model import compose as model, objective
 from cloud_inverse.core.colour import display_levels
 from cloud_inverse.core.errors import CloudInverseError
-from cloud_inverse.core.params import Params
+from cloud_inverse.core.photo import cloud_histogram
 from cloud_inverse.core.search import kappa_grid
-from cloud_inverse.core.search.synthetic import (synthetic_precomputed, synthetic_ranges,
-                                                 synthetic_sky)
+from cloud_inverse.core.search.synthetic import synthetic_precomputed, synthetic_ranges
 
-TRUE = Params(L_in=3.0, g=0.6, sigma_t=0.35, beta=0.9, L_amb=0.1, kappa_a=(0.05, 0.03, 0.0),
-              c_in=(1.0, 0.95, 0.85))
+from synthetic_case import TRUE, composed_source
 
 
 @pytest.fixture(scope="module")
 def case():
-    pre = synthetic_precomputed(24, 32)
-    sky_img = synthetic_sky(pre)
-    img = model.compose_image(pre, TRUE, sky_img)
-    px = img.reshape(-1, 3)[pre.pixels]
+    pre, sky_img, _, px = composed_source(24, 32)
     return pre, sky_img, model.sky_at_pixels(pre, sky_img), px
 
 
@@ -39,12 +34,11 @@ def test_rgb_histograms_take_pixels_last_channel():
     assert h.shape == (2, 3, 8) and np.allclose(h[1, 2], objective.histograms(px[1, :, 2], 8))
 
 
-def test_photo_histogram_agrees_when_present():
-    photo = pytest.importorskip("cloud_inverse.core.photo.analysis")
+def test_photo_histogram_is_the_objectives_histogram():
     rng = np.random.default_rng(1)
     img = rng.random((20, 30, 3)).astype(np.float32)
     mask = rng.random((20, 30)) < 0.5
-    a = photo.cloud_histogram(img, mask, 64)
+    a = cloud_histogram(img, mask, 64)
     b = objective.histograms(img[mask].T, 64)
     assert np.allclose(a, b)
 

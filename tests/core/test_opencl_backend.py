@@ -29,7 +29,7 @@ def nb():
 def _blob(n=16, to_sun=(0.3, 0.2, 0.93)):
     """Smooth sphere of density ≤ 1 in an n³ grid, with its sun optical depth (on the
     sun lattice). The rays of _rays look along +z: the default sun is behind the cloud."""
-    from cloud_inverse.core.precompute.engine import sun_depth_lattice
+    from cloud_inverse.core.precompute import sun_depth_lattice
     x = np.arange(n) - (n - 1) / 2
     X, Y, Z = np.meshgrid(x, x, x, indexing="ij")
     rho = np.clip(1 - np.sqrt(X ** 2 + Y ** 2 + Z ** 2) / (0.45 * n), 0, None).astype(np.float32)
@@ -47,7 +47,7 @@ def _rays(n, m=6, seed=0):
     o[:, 2] = -10.0
     d = np.tile([0.0, 0.0, 1.0], (m, 1)) + rng.normal(0, 0.05, (m, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
-    from cloud_inverse.core.precompute.engine import clip_to_box
+    from cloud_inverse.core.precompute import clip_to_box
     t0, t1 = clip_to_box(o, d, (n, n, n))
     return o, d, t0, t1
 
@@ -205,8 +205,8 @@ def test_random_walk_reproducible_and_layout_independent(be):
 def test_image_mean_noise_is_that_of_independent_pixels(be):
     """Every pixel in stratum 0 (ms_scale = 1), 3 paths < 9 components: the seed-to-seed
     noise of the image mean is the per-pixel noise / sqrt(P), as in the NumPy
-    reference, and one offset shared by all pixels (windows all 0: the old per-chunk
-    offset) shows the correlated noise the test must catch."""
+    reference, and one offset shared by all pixels (windows all 0) shows the correlated
+    noise the test must catch."""
     rho, sd, to_sun = _blob(16)
     o, d, t0, t1 = _rays(16, 1000, seed=4)
     n = o.shape[0]
@@ -242,7 +242,7 @@ def test_random_walk_cancel_and_progress():
 
 @needs_cl
 def test_precompute_end_to_end_agrees_with_numpy(be):
-    from cloud_inverse.core.precompute.engine import PrecomputeConfig, precompute
+    from cloud_inverse.core.precompute import PrecomputeConfig, precompute
     from cloud_inverse.core.io.procedural import default_scene
     scene = default_scene((32, 20, 32), 40, 30)
     cfg = PrecomputeConfig(n_sigma=5, n_g=4, spp=256, ms_scale=2, k_max=8,
@@ -265,9 +265,9 @@ def test_precompute_end_to_end_agrees_with_numpy(be):
 
 def test_numpy_grid_cache_is_never_stale(nb):
     """NumpyBackend caches padded grids per array; a new array that reuses a freed one's
-    id and buffer must not get the old grid (keyed by id and address alone, 4 of these
-    400 look-ups were stale on Python 3.13)."""
-    from cloud_inverse.core.precompute.backends.numpy_backend import PaddedGrid
+    id and buffer must not get the grid of the freed one (keyed by id and address
+    alone, some of these 400 look-ups are stale on Python 3.13)."""
+    from cloud_inverse.core.precompute.backends.numpy_march import PaddedGrid
     rng = np.random.default_rng(0)
     for _ in range(200):
         rho = rng.random((16, 16, 16)).astype(np.float32)

@@ -4,11 +4,11 @@ import pytest
 
 from cloud_inverse.core.colour import srgb_to_linear
 from cloud_inverse.core.errors import CloudInverseError
-from cloud_inverse.core.photo.analysis import analyze_photo, estimate_c_in, photo_from_array
-from cloud_inverse.core.photo.sky_region import RegionSpec, border_dp
+from cloud_inverse.core.photo import RegionSpec, analyze_photo, estimate_c_in
+from cloud_inverse.core.photo.sky_region import border_dp
 
 from conftest import shared_file
-from test_photo_loading import synthetic_sky
+from sky_photos import sky_photo
 
 # Per photograph, from looking at each one: the row (fraction of the height) below which
 # everything is ground, sea or buildings, and a plausible range for the cloud fraction.
@@ -77,7 +77,7 @@ def test_shared_photo_overcast_and_colour_of_light(name):
 
 
 def test_sky_for_frame_stretches_the_sky_over_the_render_frame():
-    a = analyze_photo(synthetic_sky(240, 320))
+    a = analyze_photo(sky_photo(240, 320))
     s = a.sky_for_frame(60, 80)
     assert s.shape == (60, 80, 3) and s.dtype == np.float32
     # top of the frame is the top of the photo's sky: the deep blue
@@ -89,7 +89,7 @@ def test_sky_for_frame_stretches_the_sky_over_the_render_frame():
 
 
 def test_synthetic_photo_mask_matches_the_painted_clouds():
-    img = synthetic_sky(240, 320)
+    img = sky_photo(240, 320)
     a = analyze_photo(img)
     diff = np.abs(img.astype(int) - img[:, :1].astype(int)).sum(axis=2)   # against the row's clear sky
     diff[int(0.75 * 240):] = 0                                               # the ground
@@ -99,7 +99,7 @@ def test_synthetic_photo_mask_matches_the_painted_clouds():
     assert not a.mask[int(0.75 * 240):].any()
     behind = core & a.mask
     # the sky fill behind the clouds is close to the clear-sky gradient painted there
-    sky_truth = srgb_to_linear(synthetic_sky(240, 320, clouds=False) / 255.0)
+    sky_truth = srgb_to_linear(sky_photo(240, 320, clouds=False) / 255.0)
     rows = slice(20, 150)
     err = np.abs(a.sky_linear[rows] - sky_truth[rows])[behind[rows]]
     assert err.mean() < 0.03, err.mean()
@@ -107,7 +107,7 @@ def test_synthetic_photo_mask_matches_the_painted_clouds():
 
 def test_clear_sky_is_refused():
     with pytest.raises(CloudInverseError, match="no clouds"):
-        analyze_photo(synthetic_sky(120, 160, clouds=False))
+        analyze_photo(sky_photo(120, 160, clouds=False))
 
 
 def test_overcast_synthetic_gives_grey_c_in_a_warning_and_a_uniform_sky():
@@ -121,13 +121,13 @@ def test_overcast_synthetic_gives_grey_c_in_a_warning_and_a_uniform_sky():
 
 
 def test_tiny_20x20_photo_is_handled_with_a_warning():
-    a = analyze_photo(synthetic_sky(20, 20, ground=False))
+    a = analyze_photo(sky_photo(20, 20, ground=False))
     assert a.mask.shape == (20, 20) and a.mask.any()
     assert any("only 20×20" in w for w in a.warnings)
 
 
 def test_rgba_transparent_part_is_never_cloud():
-    img = synthetic_sky(120, 160)
+    img = sky_photo(120, 160)
     rgba = np.dstack([img, np.full((120, 160), 255, np.uint8)])
     rgba[:, :40, 3] = 0
     a = analyze_photo(rgba)
@@ -137,7 +137,7 @@ def test_rgba_transparent_part_is_never_cloud():
 
 
 def test_user_horizon_crop_and_masks_override_the_automatic_region():
-    img = synthetic_sky(240, 320)
+    img = sky_photo(240, 320)
     full = analyze_photo(img)
     # horizon above the lower cloud: that cloud is outside the sky region
     a = analyze_photo(img, region=RegionSpec(horizon=80))
@@ -188,3 +188,42 @@ def test_border_dp_is_the_exact_optimum_on_a_small_case():
 
     best = min(((i, j, k) for i in range(6) for j in range(6) for k in range(6)), key=cost)
     assert np.isclose(cost(tuple(b)), cost(best))
+
+
+@pytest.mark.parametrize("method", ["sky_model", "chroma"])
+def test_both_mask_methods_on_a_synthetic_photo(method):
+    """analyze_photo(method=…): either classifier finds the synthetic clouds, keeps the
+    ground out, and reports itself in classify_info (scalars only)."""
+    import json
+    img = sky_photo(180, 240)
+    a = analyze_photo(img, method=method)
+    assert a.classify_info["method"] == method and "confidence" in a.classify_info
+    json.dumps(a.report())                                       # no arrays in the report
+    assert a.mask.any() and not a.mask[int(0.76 * 180):].any()
+    assert 0.05 < a.cloud_fraction < 0.7 and not a.overcast and not a.clear
+
+
+def test_sky_model_keeps_the_users_region():
+    """With a crop or a horizon the sky_model method neither refines nor grows the region."""
+    img = sky_photo(180, 240)
+    for spec in (RegionSpec(crop=(0, 0, 240, 120)), RegionSpec(horizon=120.0)):
+        a = analyze_photo(img, region=spec, method="sky_model")
+        assert not a.region[120:].any() and not a.mask[120:].any()
+        assert "region_refined" not in a.classify_info
+
+
+def test_unknown_mask_method_is_an_error():
+    with pytest.raises(CloudInverseError, match="unknown cloud mask method"):
+        analyze_photo(sky_photo(60, 80), method="nope")
+
+
+def test_clear_sky_flagged_when_allowed():
+    from cloud_inverse.core.photo.benchmark import analyse
+    t = np.linspace(0, 1, 120, dtype=np.float32)[:, None, None]
+    sky = np.broadcast_to(np.array([0.05, 0.15, 0.55], np.float32) + np.array([0.2, 0.23, 0.1], np.float32) * t,
+                          (120, 160, 3)).copy()
+    with pytest.raises(CloudInverseError, match="no clouds"):
+        analyze_photo(sky, method="sky_model")
+    a = analyze_photo(sky, method="sky_model", allow_clear=True)
+    assert a.clear and np.allclose(a.c_in, 1.0)
+    assert analyse(sky, "sky_model")["clear"]

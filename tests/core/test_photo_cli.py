@@ -1,4 +1,4 @@
-"""``python -m cloud_inverse analyze``: files, JSON and one-line errors (SPEC §7)."""
+"""``python -m cloud_inverse analyze``: mask.png, sky.png, analysis.json, and one-line errors."""
 import json
 import subprocess
 import sys
@@ -6,15 +6,16 @@ import sys
 import numpy as np
 
 from cloud_inverse.cli import main
-from cloud_inverse.core.photo.analysis import cv2
+import cloud_inverse.core.photo  # noqa: F401 (before cv2: it sets OpenCV's environment)
+import cv2  # noqa: E402
 
 from conftest import REPO, shared_file
-from test_photo_loading import synthetic_sky
+from sky_photos import sky_photo
 
 
 def _photo(tmp_path, h=180, w=240):
     p = tmp_path / "photo.png"
-    cv2.imwrite(str(p), cv2.cvtColor(synthetic_sky(h, w), cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(p), cv2.cvtColor(sky_photo(h, w), cv2.COLOR_RGB2BGR))
     return p
 
 
@@ -81,7 +82,7 @@ def test_bad_input_exits_2_with_one_line(tmp_path):
 
 def test_clear_sky_is_a_clear_error(tmp_path):
     p = tmp_path / "clear.png"
-    cv2.imwrite(str(p), cv2.cvtColor(synthetic_sky(120, 160, clouds=False), cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(p), cv2.cvtColor(sky_photo(120, 160, clouds=False), cv2.COLOR_RGB2BGR))
     r = _run("--photo", str(p), "--out", str(tmp_path / "o"))
     assert r.returncode == 2 and "no clouds" in r.stderr
 
@@ -95,3 +96,22 @@ def test_overcast_photo_warns_on_the_command_line(tmp_path):
     assert "warning: overcast" in r.stderr
     mask = cv2.imread(str(tmp_path / "o" / "mask.png"), cv2.IMREAD_UNCHANGED)
     assert mask.shape == (2048, 2048) and not mask[int(0.52 * 2048):].any()
+
+
+def test_analyze_method_option_names_the_mask_in_the_json(tmp_path, capsys):
+    """--method picks the classifier; analysis.json's classification says which made the
+    mask and how confident it is, with no arrays in it."""
+    photo = _photo(tmp_path)
+    reports = {}
+    for m in ("sky_model", "chroma"):
+        assert main(["analyze", "--photo", str(photo), "--out", str(tmp_path / m), "--json", "--method", m]) == 0
+        rep = json.loads(capsys.readouterr().out)
+        cls = rep["classification"]
+        assert cls["method"] == m and "confidence" in cls
+        assert all(not isinstance(v, list) or len(v) <= 4 for v in cls.values())
+        mask = cv2.imread(str(tmp_path / m / "mask.png"), cv2.IMREAD_UNCHANGED)
+        assert mask.any() and not mask[int(0.76 * 180):].any()
+        reports[m] = rep
+    assert 0.0 <= reports["sky_model"]["classification"]["confidence"] <= 1.0
+    r = _run("--photo", str(photo), "--out", str(tmp_path / "bad"), "--method", "nope")
+    assert r.returncode == 2 and "invalid choice" in r.stderr

@@ -5,32 +5,12 @@ import struct
 import numpy as np
 import pytest
 
-from cloud_inverse.core.photo import analysis as ph
+from cloud_inverse.core import photo as ph   # before cv2: it sets OpenCV's environment
 from cloud_inverse.core.colour import srgb_to_linear
 from cloud_inverse.core.errors import CloudInverseError
+from sky_photos import sky_photo
 
-cv2 = ph.cv2   # imported by photo.py after enabling OpenEXR
-
-
-def synthetic_sky(h=240, w=320, seed=0, clouds=True, ground=True):
-    """An sRGB uint8 RGB photo: blue sky getting paler downwards, white cumulus blobs,
-    textured brown ground in the bottom quarter."""
-    rng = np.random.default_rng(seed)
-    y = np.linspace(0, 1, h)[:, None, None]
-    sky = (1 - y) * np.array([55, 105, 200]) + y * np.array([150, 180, 225])
-    img = np.broadcast_to(sky, (h, w, 3)).astype(np.float64).copy()
-    if clouds:
-        yy, xx = np.mgrid[0:h, 0:w]
-        for cx, cy, rx, ry in ((0.3, 0.3, 0.15, 0.08), (0.7, 0.45, 0.2, 0.1), (0.5, 0.15, 0.1, 0.05)):
-            d = ((xx / w - cx) / rx) ** 2 + ((yy / h - cy) / ry) ** 2
-            a = np.clip(2.5 * (1.2 - d), 0, 1)[..., None]   # a soft edge a few pixels wide
-            shade = 235 - 50 * np.clip((yy / h - cy) / ry, 0, 1)[..., None]
-            img = img * (1 - a) + a * shade
-    if ground:
-        g0 = int(h * 0.75)
-        tex = rng.normal(0, 25, (h - g0, w, 1))
-        img[g0:] = np.array([110, 85, 55]) + tex
-    return np.clip(img, 0, 255).astype(np.uint8)
+import cv2  # noqa: E402
 
 
 def _write(path, rgb, params=()):
@@ -41,7 +21,7 @@ def _write(path, rgb, params=()):
 
 
 def test_8bit_jpeg_is_linearised_with_the_srgb_curve(tmp_path):
-    img = synthetic_sky()
+    img = sky_photo()
     p = _write(tmp_path / "a.png", img)
     photo = ph.load_photo(p)
     assert photo.full_size == (240, 320) and photo.work_size == (240, 320)
@@ -138,7 +118,7 @@ def test_radiance_hdr(tmp_path):
 
 
 def test_greyscale_jpeg_becomes_rgb(tmp_path):
-    grey = cv2.cvtColor(synthetic_sky(), cv2.COLOR_RGB2GRAY)
+    grey = cv2.cvtColor(sky_photo(), cv2.COLOR_RGB2GRAY)
     photo = ph.load_photo(_write(tmp_path / "g.jpg", grey, (cv2.IMWRITE_JPEG_QUALITY, 95)))
     assert photo.linear.shape == (240, 320, 3)
     assert np.array_equal(photo.linear[..., 0], photo.linear[..., 1])
@@ -146,7 +126,7 @@ def test_greyscale_jpeg_becomes_rgb(tmp_path):
 
 
 def test_rgba_png_alpha_is_a_validity_mask(tmp_path):
-    img = synthetic_sky()
+    img = sky_photo()
     rgba = np.dstack([img, np.full(img.shape[:2], 255, np.uint8)])
     rgba[:, :80, 3] = 0                       # left quarter transparent
     photo = ph.load_photo(_write(tmp_path / "a.png", rgba))
@@ -203,7 +183,7 @@ def test_unreadable_empty_missing_and_folder(tmp_path):
 
 @pytest.mark.parametrize("ext", [".jpg", ".png"])
 def test_truncated_file_is_refused(tmp_path, ext):
-    ok, enc = cv2.imencode(ext, cv2.cvtColor(synthetic_sky(), cv2.COLOR_RGB2BGR))
+    ok, enc = cv2.imencode(ext, cv2.cvtColor(sky_photo(), cv2.COLOR_RGB2BGR))
     data = enc.tobytes()
     path = tmp_path / f"cut{ext}"
     path.write_bytes(data[: len(data) // 2])
@@ -213,7 +193,7 @@ def test_truncated_file_is_refused(tmp_path, ext):
 
 def test_tiny_photo_is_refused_below_the_minimum(tmp_path):
     with pytest.raises(CloudInverseError, match="at least 16 pixels"):
-        ph.load_photo(_write(tmp_path / "tiny.png", synthetic_sky(8, 8)))
+        ph.load_photo(_write(tmp_path / "tiny.png", sky_photo(8, 8)))
 
 
 def test_black_photo_is_refused():
@@ -257,7 +237,7 @@ def test_16bit_tiff_and_lossless_webp(tmp_path):
     photo = ph.load_photo(p)
     assert photo.info["format"] == "tiff" and photo.info["dtype"] == "uint16"
     assert np.allclose(photo.linear, srgb_to_linear(img16 / 65535.0), atol=1e-5)
-    img8 = synthetic_sky(40, 50)
+    img8 = sky_photo(40, 50)
     w = _write(tmp_path / "a.webp", img8, (cv2.IMWRITE_WEBP_QUALITY, 101))   # > 100: lossless
     photo = ph.load_photo(w)
     assert photo.info["format"] == "webp" and np.array_equal(photo.full_srgb, img8)

@@ -5,21 +5,17 @@ import pytest
 from cloud_inverse.core.baselines import colour_transfer
 from cloud_inverse.core.model import compose as model, objective
 from cloud_inverse.core.errors import Cancelled, CloudInverseError
-from cloud_inverse.core.params import Params
 from cloud_inverse.core.pipeline import EstimateSettings, estimate
 from cloud_inverse.core.search.ga import GASettings
-from cloud_inverse.core.search.synthetic import (synthetic_precomputed, synthetic_ranges, synthetic_sky)
+from cloud_inverse.core.search.synthetic import synthetic_ranges
 
-TRUE = Params(L_in=3.0, g=0.6, sigma_t=0.35, beta=0.9, L_amb=0.1, kappa_a=(0.05, 0.03, 0.0),
-              c_in=(1.0, 0.95, 0.85))
+from synthetic_case import TRUE, composed_source
 
 
 @pytest.fixture(scope="module")
 def case():
-    pre = synthetic_precomputed(24, 32)
-    sky = synthetic_sky(pre)
-    img = model.compose_image(pre, TRUE, sky)
-    return pre, sky, objective.histograms(img.reshape(-1, 3)[pre.pixels].T, 32), img
+    pre, sky, img, px = composed_source(24, 32)
+    return pre, sky, objective.histograms(px.T, 32), img
 
 
 def _settings(**kw):

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from cloud_inverse.core.errors import CloudInverseError
-from cloud_inverse.core.precompute.engine import (PrecomputeConfig, crop_to_density, precompute, sun_depth_volume)
+from cloud_inverse.core.precompute import (PrecomputeConfig, crop_to_density, precompute, sun_depth_volume)
 from cloud_inverse.core.scene import Volume
 
 from helpers_volumes import slab_profile, slab_reference, slab_scene, sphere_reference, sphere_scene
@@ -79,15 +79,15 @@ def test_empty_volume_and_bad_config_are_clear_errors():
 
 def test_sun_lattice_lookup_against_exact_shadow_rays():
     """D_sun looked up anywhere in the cloud (not only at voxel centres) against exact
-    shadow rays (fine midpoint march, trilinear density). Measured on these 3000
-    points (CI cloud, sun oblique to every axis): transmittance e^{−σD} off by −0.19 %
-    (σ = 1.5 /BU) and −0.85 % (σ = 5) weighted by itself; the former voxel-centred
-    volume, trilinearly interpolated, +2.6 % / −4.5 % (and D rms 0.50 against 0.007 BU:
-    it fell to zero within one voxel of the crop's faces)."""
+    shadow rays (fine midpoint march, trilinear density), on 3000 points of the
+    48×30×48 procedural cloud (seed 0) with the sun oblique to every axis. The
+    transmittance e^{−σD} must be within tol and 3× closer than D read back to the
+    voxel centres and interpolated trilinearly (``old``). Figures: docs/design-notes.md."""
     from cloud_inverse.core.io import procedural
-    from cloud_inverse.core.precompute.backends.numpy_backend import PaddedGrid, box_exit
+    from cloud_inverse.core.precompute.backends.numpy_march import PaddedGrid
+    from cloud_inverse.core.precompute.box import box_exit
     from cloud_inverse.core.precompute.backends.sun_lattice import SunLattice
-    from cloud_inverse.core.precompute.engine import sun_depth_lattice
+    from cloud_inverse.core.precompute import sun_depth_lattice
     sc = procedural.default_scene(shape=(48, 30, 48), width=32, height=24, seed=0)
     rho, i2w = crop_to_density(sc.volume)
     ts = np.linalg.inv(i2w)[:3, :3] @ sc.sun.to_sun

@@ -4,8 +4,9 @@ the tail being the β-weighted sum of the same orders, symmetry, and HG sampling
 import numpy as np
 import pytest
 
-from cloud_inverse.core.precompute.backends.numpy_backend import (NumpyBackend, hg_phase, sample_hg_cos)
-from cloud_inverse.core.precompute.engine import PrecomputeConfig, precompute, prepare_geometry
+from cloud_inverse.core.phase import hg_phase, sample_hg_cos
+from cloud_inverse.core.precompute.backends.numpy_backend import NumpyBackend
+from cloud_inverse.core.precompute import PrecomputeConfig, precompute, prepare_geometry
 
 from helpers_volumes import analog_sphere_walk, sphere_scene
 
@@ -130,7 +131,7 @@ def test_auto_sample_count_follows_the_backend():
     """spp=None ('auto') takes the backend's count (more paths where the walk is
     faster), records it in meta, and resolved() gives it to a cache key."""
     from cloud_inverse.core.precompute import backends
-    from cloud_inverse.core.precompute.engine import AUTO_SPP, auto_spp
+    from cloud_inverse.core.precompute import AUTO_SPP, auto_spp
     sc = sphere_scene(width=6, height=6)
     cfg = PrecomputeConfig(sigma_max=2.0, n_sigma=2, n_g=2, n_m=2, k_max=3, tail_beta=(0.5, 1.0), seed=1)
     assert cfg.spp is None and cfg.to_dict()["spp"] is None
@@ -151,7 +152,7 @@ def test_auto_ms_window_follows_the_cloud_size():
     """ms_scale None: the MS filter window scales with the cloud's linear size in
     pixels (its bias is set by the window relative to the cloud), odd, MS_WINDOW_REF
     at the bench case's pixel count; and precompute records the window it used."""
-    from cloud_inverse.core.precompute.engine import MS_REF_PIXELS, MS_WINDOW_REF, auto_ms_scale
+    from cloud_inverse.core.precompute import MS_REF_PIXELS, MS_WINDOW_REF, auto_ms_scale
     assert auto_ms_scale(MS_REF_PIXELS) == MS_WINDOW_REF
     ws = [auto_ms_scale(n) for n in (0, 50, 1380, 3460, MS_REF_PIXELS, 4 * MS_REF_PIXELS)]
     assert all(w % 2 == 1 for w in ws) and ws == sorted(ws) and ws[0] == 1 and ws[-1] > MS_WINDOW_REF
@@ -163,7 +164,7 @@ def test_auto_ms_window_follows_the_cloud_size():
 
 # ---- sampling components: stratified per window, independent across windows ----------
 def test_component_bases_stratify_windows_and_decorrelate_them():
-    from cloud_inverse.core.precompute.backends.numpy_backend import component_bases
+    from cloud_inverse.core.precompute.backends.components import component_bases
     win, N, C = 2, 4, 16                              # a 2×2 window's 4 rays × 4 paths = C
     H = W = 20
     pix = np.arange(H * W)
@@ -204,9 +205,8 @@ def _image_mean_noise(backend, sc, geo, n_seeds, **kw):
 def test_image_mean_noise_is_that_of_independent_pixels():
     """ms_scale = 1 (every pixel stratum 0, 6 paths < 16 components): the run-to-run
     noise of the image mean must be the per-pixel noise / sqrt(P), not the noise of
-    one shared choice of components. Sharing one offset across the image (what
-    windows = 0 everywhere asks for: the old per-chunk offset) must fail the same test,
-    so the test has the power to see the defect."""
+    one shared choice of components. Sharing one offset across the image (windows = 0
+    everywhere) must fail the same test, so the test has the power to see the defect."""
     sc = sphere_scene(width=20, height=20)
     geo = prepare_geometry(sc)
     be = NumpyBackend()

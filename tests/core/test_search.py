@@ -1,25 +1,23 @@
 """The GA and the baselines on analytic terms: coding, operators, stopping,
 reproducibility, budgets, top-k, and the synthetic recovery of paper Fig. 5."""
+import os
+
 import numpy as np
 import pytest
 
 from cloud_inverse.core.model import compose as model, objective
 from cloud_inverse.core.errors import Cancelled
-from cloud_inverse.core.params import Params
 from cloud_inverse.core.search import Problem, kappa_grid, optimizers
 from cloud_inverse.core.search import ga
 from cloud_inverse.core.search.topk import TopK
-from cloud_inverse.core.search.synthetic import (synthetic_precomputed, synthetic_ranges, synthetic_sky)
+from cloud_inverse.core.search.synthetic import synthetic_ranges
 
-TRUE = Params(L_in=3.0, g=0.6, sigma_t=0.35, beta=0.9, L_amb=0.1, kappa_a=(0.05, 0.03, 0.0),
-              c_in=(1.0, 0.95, 0.85))
+from synthetic_case import TRUE, composed_source
 
 
 def make_objective(h=24, w=32, n_levels=32, params=TRUE, **kw):
-    pre = synthetic_precomputed(h, w)
-    sky = synthetic_sky(pre)
-    img = model.compose_image(pre, params, sky)
-    target = objective.histograms(img.reshape(-1, 3)[pre.pixels].T, n_levels)
+    pre, sky, _, px = composed_source(h, w, params)
+    target = objective.histograms(px.T, n_levels)
     return objective.KappaObjective(pre, target, params.c_in, model.sky_at_pixels(pre, sky),
                                     kappa_grid(synthetic_ranges()), **kw)
 
@@ -160,14 +158,9 @@ def test_memetic_variants_spend_the_budget(obj, kw):
 # The case matters: a histogram ignores where pixels are, so the objective has a long
 # curved near-degenerate valley (L_in, g, beta trade off at fixed mean brightness) whose
 # floor away from the truth sits at O = 0.01-0.03 here (72x96, ~2.2k px, n_L = 32).
-# Measured (CPU, 2 shared cores, 1920 evals; CLOUD_INVERSE_FULL_RECOVERY=1 runs 100):
-#   before (box-coordinate polish): 22 of 25 seeds 0-24, 72 of 100;
-#   now: 25 of 25 seeds 0-24, 99 of 100 (the miss: seed 78 at 0.0209, on the valley
-#   floor); mean O 0.006; ~150 s for 100 seeds.
-# The GA alone: 0 of 8 at 48x64. CI runs RECOVERY_SEEDS seeds (~40-60 s here) and
-# asserts the >= 95 % rate on them.
-import os  # noqa: E402
-
+# The suite runs RECOVERY_SEEDS seeds and asserts that >= 95 % of them reach O <= 0.02;
+# CLOUD_INVERSE_FULL_RECOVERY=1 runs 100 seeds for memetic, cmaes and the GA (the
+# measured rates: docs/design-notes.md, "Synthetic recovery").
 RECOVERY_BUDGET = 20 + 100 * 19
 RECOVERY_SEEDS = 25
 

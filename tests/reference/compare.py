@@ -100,7 +100,7 @@ def run_comparison(scene, sigma_t: float, g: float, albedo: float, *, spp: int, 
     with the wall times. config: extra PrecomputeConfig fields (choose sigma_max and
     g_range so that sigma_t and g sit on grid nodes)."""
     import time
-    from cloud_inverse.core.precompute.engine import PrecomputeConfig, precompute
+    from cloud_inverse.core.precompute import PrecomputeConfig, precompute
     from . import mitsuba_ref as mr
     t = time.perf_counter()
     runs = [precompute(scene, PrecomputeConfig(seed=s, k_max=k_max, **(config or {})), backend=backend)

@@ -1,4 +1,4 @@
-"""The precompute against Mitsuba 3, an independent volumetric path tracer (SPEC §8).
+"""The precompute against Mitsuba 3, an independent volumetric path tracer.
 
 First the harness itself is proven (camera rays, grid convention, depth counting,
 and τ / single scattering of a homogeneous box against closed form); then the
@@ -9,7 +9,7 @@ the per-pixel RMSE against the Monte Carlo noise of both sides, which we measure
 Mitsuba's from the spread over its independent samples, the precompute's from
 N_RUNS runs with different seeds. The CI case reads a stored 1024-spp Mitsuba
 reference (tests/reference/golden.py; rendered live at fewer samples when stale).
-CLOUD_INVERSE_FULL_CHECKS=1 adds the issue's size (blob 96³ at 160×120, both
+CLOUD_INVERSE_FULL_CHECKS=1 adds a larger case (blob 96³ at 160×120, both
 backends) and the Disney cloud, rendered live (minutes each).
 
 Mitsuba averages each pixel over its area, the precompute takes the pixel centre:
@@ -141,7 +141,7 @@ DEFAULTS = dict(sigma_max=40.0)
 
 
 def _comparison(config):
-    pc = pytest.importorskip("cloud_inverse.core.precompute.engine")
+    pc = pytest.importorskip("cloud_inverse.core.precompute")
     scene = golden.scene_for(CASE)
     try:
         runs = [pc.precompute(scene, pc.PrecomputeConfig(seed=s, **config), backend="numpy")
@@ -213,11 +213,9 @@ def test_term_mean_vs_mitsuba_at_defaults(shipped, ref_key, our_key, tol):
     _check_mean(_stats(shipped, ref_key, our_key), tol)
 
 
-# Shipped defaults per pixel. With the old fixed windows (5, 7, 9 px for orders 2-4, 11 px
-# for the tail) MS light spread from the interior to the silhouette of this ~50 px cloud
-# (spp 1600: pixels 4-8 px from the edge +16 % sun light, interior -7 %, z_rms 2.0). The
-# window now follows the cloud's size (precompute.auto_ms_scale: 3 px here): measured
-# 2026-12-15 01:15 UTC, mean -0.24 % ± 0.35 %, z_rms 0.96 against the stored 1024-spp reference.
+# Shipped defaults per pixel: the MS filter window follows the cloud's size
+# (precompute.auto_ms_scale: 3 px on this ~50 px cloud), small enough that MS light is
+# not spread from the interior to the silhouette. Figures: docs/design-notes.md.
 def test_composed_sun_light_per_pixel_at_defaults(shipped):
     _check_pixels(_stats(shipped, (1, 32), "sun"))
 
@@ -242,7 +240,7 @@ def test_compose_image_vs_mitsuba_terms(physics):
 
 
 # --------------------------------------------------------------------------- bigger, opt-in
-full_only = pytest.mark.skipif(not FULL, reason="set CLOUD_INVERSE_FULL_CHECKS=1 for the issue-sized checks")
+full_only = pytest.mark.skipif(not FULL, reason="set CLOUD_INVERSE_FULL_CHECKS=1 for the larger checks")
 
 
 def _assert_all(stats, mean_tol=0.03):
@@ -258,7 +256,7 @@ def _assert_all(stats, mean_tol=0.03):
 @full_only
 @pytest.mark.parametrize("backend", ["numpy", "opencl"])
 def test_full_blob_orders_vs_mitsuba(backend):
-    """The issue's size: blob 96³ at 160×120, Mitsuba 256 spp, 11×11 (σ, g) grid,
+    """The larger case: blob 96³ at 160×120, Mitsuba 256 spp, 11×11 (σ, g) grid,
     narrow MS filter (PHYSICS)."""
     if backend == "opencl":
         from cloud_inverse.core.precompute import backends
@@ -289,21 +287,15 @@ def test_full_disney_cloud_orders_vs_mitsuba():
 
 
 #: σ_t = 36 is a thick cloud (optical depth ~56, ~3 per voxel), where the look-up of the
-#: sun optical depth matters: the former voxel-centred volume (interpolated, then
-#: exponentiated) put single scattering 3.2 % (1×1 sweep lattice) / 2.1 % (2×2) below
-#: exact shadow rays (Mitsuba agreed: 3.1 % ± 0.3 %); the sun lattice look-up
-#: (backends/sun_lattice.py) gives −0.39 %. Both σ_t are σ nodes (this grid's step
-#: is 4), so the figure is the shadow term alone: off-node, at σ_t = 6.4, the σ
-#: look-up adds its own error on so coarse a grid (optical depth ~6 per node step,
-#: single scattering alone): −1.09 % linear, +4.4 % with the model's cubic stencil,
-#: which is 2–3× closer than linear on the composed image of the default grids
-#: (model.sigma_stencil). Measured 00:15 and 03:00 UTC 2026-12-15.
+#: sun optical depth (backends/sun_lattice.py) matters. Both σ_t are σ nodes (this
+#: grid's step is 4), so the comparison is of the shadow term alone, not of the σ
+#: look-up (model.sigma_stencil). Figures: docs/design-notes.md.
 @pytest.mark.parametrize("sigma_t", [8.0, 36.0])
 def test_single_scattering_vs_exact_shadow_rays(sigma_t):
     """Single scattering on 40 cloud pixels against brute-force exact shadow rays
     (deterministic both sides, so within 1.5% means a real match); the brute force
     agrees with Mitsuba at σ_t = 36 (+0.1% ± 0.8%, 300 px)."""
-    pc = pytest.importorskip("cloud_inverse.core.precompute.engine")
+    pc = pytest.importorskip("cloud_inverse.core.precompute")
     scene = golden.scene_for(CASE)
     pre = pc.precompute(scene, pc.PrecomputeConfig(sigma_max=40.0, sigma_spacing=1.0, n_sigma=11, spp=25, n_g=2, k_max=None),
                         backend="numpy")

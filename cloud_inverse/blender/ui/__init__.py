@@ -1,2 +1,4 @@
-"""What the artist sees and clicks: properties, preferences, operators, the side panel and
-candidate previews. The scene-writing code they call lives one level up (``blender``)."""
+"""What the artist sees and clicks: saved properties (``props``), preferences, this
+session's data and running job (``session``), the background jobs (``jobs``), operators,
+the side panel and candidate thumbnails (``previews``). The scene-writing code they call
+lives one level up (``blender``)."""

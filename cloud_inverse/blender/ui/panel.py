@@ -3,7 +3,8 @@ from __future__ import annotations
 
 import bpy
 
-from . import previews
+from . import previews, session
+from .props import LABELS
 
 
 class CLOUDINVERSE_UL_candidates(bpy.types.UIList):
@@ -12,99 +13,95 @@ class CLOUDINVERSE_UL_candidates(bpy.types.UIList):
         row = layout.row(align=True)
         if ic:
             row.label(text="", icon_value=ic)
-        row.label(text=f"#{item.rank}  O = {item.O:.3f}")
-        row.label(text=f"σ_t {item.sigma_t:.3g}  β {item.beta:.2f}  g {item.g:.2f}")
+        row.label(text=f"#{item.rank}  difference {item.O:.3f}")
+        row.label(text=f"{LABELS['sigma_t']} {item.sigma_t:.3g}  {LABELS['beta']} {item.beta:.2f}  "
+                       f"{LABELS['g']} {item.g:.2f}")
 
 
-class _Base:
+class _Panel:
+    """The tab's panels: each draws into one column, from the scene's settings."""
     bl_space_type = "VIEW_3D"
     bl_region_type = "UI"
     bl_category = "Cloud Inverse"
 
+    def draw(self, context):
+        self.draw_settings(context, self.layout.column(), context.scene.cloud_inverse)
 
-class CLOUDINVERSE_PT_main(_Base, bpy.types.Panel):
+    def draw_settings(self, context, col, s):  # pragma: no cover - abstract
+        raise NotImplementedError
+
+
+class CLOUDINVERSE_PT_main(_Panel, bpy.types.Panel):
     bl_idname = "CLOUDINVERSE_PT_main"
     bl_label = "Cloud Inverse"
 
-    def draw(self, context):
-        s = context.scene.cloud_inverse
-        col = self.layout.column()
+    def draw_settings(self, context, col, s):
         col.prop(s, "volume_object")
         col.prop(s, "sun_object")
         col.template_ID(s, "photo", open="image.open")
         col.prop(s, "mask")
-        row = col.row(align=True)
-        row.prop(s, "use_crop")
+        col.prop(s, "use_crop")
         if s.use_crop:
             col.prop(s, "crop")
         col.prop(s, "horizon")
+        col.prop(s, "mask_method")
         row = col.row(align=True)
-        row.operator("cloud_inverse.analyse_photo", icon="IMAGE_DATA")
+        row.operator("cloud_inverse.analyze_photo", icon="IMAGE_DATA")
         row.operator("cloud_inverse.precompute", icon="PHYSICS")
         col.operator("cloud_inverse.estimate", icon="VIEWZOOM")
         if s.cloud_fraction > 0:
             row = col.row()
             row.label(text=f"cloud {100 * s.cloud_fraction:.0f}% of the photo")
             row.prop(s, "c_in", text="")
-        if s.running:
-            col.progress(factor=s.progress, type="BAR", text=f"{s.stage} {100 * s.progress:.0f}%") \
-                if hasattr(col, "progress") else col.label(text=f"{s.stage} {100 * s.progress:.0f}%")
+        ses = session.for_scene(context.scene)
+        if ses.running:
+            col.progress(factor=ses.progress, type="BAR", text=f"{ses.stage} {100 * ses.progress:.0f}%")
             col.operator("cloud_inverse.cancel", icon="CANCEL")
-        elif s.message:
-            col.label(text=s.message)
+        elif ses.message:
+            col.label(text=ses.message)
 
 
-class CLOUDINVERSE_PT_settings(_Base, bpy.types.Panel):
+class CLOUDINVERSE_PT_settings(_Panel, bpy.types.Panel):
     bl_label = "Settings"
     bl_parent_id = "CLOUDINVERSE_PT_main"
     bl_options = {"DEFAULT_CLOSED"}
 
-    def draw(self, context):
-        s = context.scene.cloud_inverse
-        col = self.layout.column()
+    def draw_settings(self, context, col, s):
         col.prop(s, "auto_ranges")
         for k in ("range_L_in", "range_g", "range_sigma_t", "range_beta", "range_L_amb", "range_kappa_a"):
             row = col.row()
             row.enabled = not (s.auto_ranges and k in ("range_sigma_t", "range_kappa_a"))
             row.prop(s, k)
         col.separator()
-        col.prop(s, "ga_size")
-        col.prop(s, "ga_iterations")
-        col.prop(s, "seed")
-        col.prop(s, "top_k")
-        col.prop(s, "backend")
-        col.prop(s, "resolution_percent")
-        col.prop(s, "samples")
-        col.prop(s, "n_m")
-        col.prop(s, "k_max")
+        for k in ("ga_size", "ga_iterations", "seed", "top_k", "backend", "resolution_percent", "samples",
+                  "n_m", "k_max"):
+            col.prop(s, k)
 
 
-class CLOUDINVERSE_PT_candidates(_Base, bpy.types.Panel):
+class CLOUDINVERSE_PT_candidates(_Panel, bpy.types.Panel):
     bl_label = "Candidates"
     bl_parent_id = "CLOUDINVERSE_PT_main"
 
-    def draw(self, context):
-        s = context.scene.cloud_inverse
-        col = self.layout.column()
+    def draw_settings(self, context, col, s):
         if not len(s.candidates):
             col.label(text="Run Estimate to get candidates")
             return
         col.template_list("CLOUDINVERSE_UL_candidates", "", s, "candidates", s, "active_candidate", rows=3)
-        if 0 <= s.active_candidate < len(s.candidates):
-            c = s.candidates[s.active_candidate]
-            ic = previews.icon_id(context.scene, c.rank)
-            if ic:
-                col.template_icon(icon_value=ic, scale=6.0)
-            box = col.box()
-            box.label(text=f"O = {c.O:.4f}")
-            for k in ("L_in", "g", "sigma_t", "beta", "L_amb", "kappa_a", "c_in"):
-                box.prop(c, k)
-            row = col.row(align=True)
-            row.operator("cloud_inverse.apply_candidate", icon="CHECKMARK").index = s.active_candidate
-            row.operator("cloud_inverse.keyframe_candidate", icon="KEY_HLT").index = s.active_candidate
+        c = s.active()
+        if c is None:
+            return
+        ic = previews.icon_id(context.scene, c.rank)
+        if ic:
+            col.template_icon(icon_value=ic, scale=6.0)
+        box = col.box()
+        box.label(text=f"Difference from the photo: {c.O:.4f}")
+        for k in ("L_in", "g", "sigma_t", "beta", "L_amb", "kappa_a", "c_in"):
+            box.prop(c, k)
+        row = col.row(align=True)
+        row.operator("cloud_inverse.apply_candidate", icon="CHECKMARK").index = s.active_candidate
+        row.operator("cloud_inverse.keyframe_candidate", icon="KEY_HLT").index = s.active_candidate
 
 
 classes = (CLOUDINVERSE_UL_candidates, CLOUDINVERSE_PT_main, CLOUDINVERSE_PT_settings, CLOUDINVERSE_PT_candidates)
-
 
 register, unregister = bpy.utils.register_classes_factory(classes)

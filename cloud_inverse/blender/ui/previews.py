@@ -67,12 +67,15 @@ def icon_id(scene, rank: int) -> int:
 
 classes = ()
 
+_register_classes, _unregister_classes = bpy.utils.register_classes_factory(classes)
+
 
 def register():
-    pass
+    _register_classes()
 
 
 def unregister():
     for pc in _COLLECTIONS.values():
         bpy.utils.previews.remove(pc)
     _COLLECTIONS.clear()
+    _unregister_classes()

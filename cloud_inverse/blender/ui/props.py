@@ -1,24 +1,34 @@
-"""Scene properties of the add-on (``scene.cloud_inverse``): inputs, settings, state.
+"""Scene properties of the add-on (``scene.cloud_inverse``): inputs, settings, candidates.
 
-Heavy data (the photo analysis, the precomputed terms, candidate images) does not live
-in properties: it is kept in :data:`SESSION` (per scene name, this Blender session)
-and, for the precompute, in the on-disk cache. The candidate list here holds what the
-panel shows and Apply needs: rank, O and the parameters.
+These are saved with the .blend. What lasts only for this Blender session (the photo
+analysis, the precomputed terms, candidate images, the running job and its progress)
+lives in :mod:`.session`; the precompute is also cached on disk. The candidate list here
+holds what the panel shows and Apply needs: rank, O and the parameters.
+
+Labels are the words an artist reads; each tooltip starts with the paper's symbol.
 """
 from __future__ import annotations
 
 import bpy
 from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty,
-                       FloatVectorProperty, IntProperty, PointerProperty, StringProperty)
+                       FloatVectorProperty, IntProperty, PointerProperty)
 
+from ...core.errors import CloudInverseError
 from ...core.params import Params
+from .prefs import backend_items
 
-#: per-scene working data of this session: {"analysis", "pre", "sky", "images", "job"}
-SESSION: dict = {}
-
-
-def session(scene) -> dict:
-    return SESSION.setdefault(scene.name_full if hasattr(scene, "name_full") else scene.name, {})
+#: tooltips of the parameters (the candidates' values and the search ranges alike)
+TIPS = {
+    "L_in": "L_in: the sun's strength (Sun light Strength)",
+    "g": "g: forward scattering of the cloud's phase function, −1..1 (Principled Volume Anisotropy)",
+    "sigma_t": "σ_t: extinction per BU at grid density 1 (Principled Volume Density)",
+    "beta": "β: share of the light a droplet scatters rather than absorbs (Principled Volume Color, grey)",
+    "L_amb": "L_amb: ambient sky light the cloud glows with, per unit density (Emission Strength)",
+    "kappa_a": "κ_a: atmospheric extinction between the camera and the cloud, per BU (R, G, B)",
+    "c_in": "c_in: colour of the sunlight and the ambient light",
+}
+LABELS = {"L_in": "Sun Strength", "g": "Anisotropy", "sigma_t": "Density", "beta": "Albedo",
+          "L_amb": "Ambient", "kappa_a": "Haze", "c_in": "Light Color"}
 
 
 def _poll_volume(self, ob):
@@ -29,29 +39,29 @@ def _poll_sun(self, ob):
     return ob.type == "LIGHT" and ob.data.type == "SUN"
 
 
-def _backend_items(self, context):
-    try:
-        from ...core.precompute import backends
-        names = backends.available()
-    except Exception:  # never break the UI over a driver problem
-        names = ["numpy"]
-    items = [("auto", "Auto", "Best available backend")]
-    for n in names:
-        items.append((n, {"opencl": "OpenCL", "numpy": "NumPy"}.get(n, n), f"{n} backend"))
-    return items
+def _value(k, **kw):
+    return FloatProperty(name=LABELS[k], description=TIPS[k], precision=4, **kw)
+
+
+def _range(k, **kw):
+    return FloatVectorProperty(name=LABELS[k], size=2, description="Search range of " + TIPS[k], **kw)
 
 
 class CLOUDINVERSE_PG_candidate(bpy.types.PropertyGroup):
     rank: IntProperty(name="Rank", default=0)
-    O: FloatProperty(name="O", description="Histogram distance to the photograph (eq. 2)", precision=4)
-    L_in: FloatProperty(name="L_in", precision=4)
-    g: FloatProperty(name="g", precision=4)
-    sigma_t: FloatProperty(name="σ_t", precision=4)
-    beta: FloatProperty(name="β", precision=4)
-    L_amb: FloatProperty(name="L_amb", precision=4)
-    kappa_a: FloatVectorProperty(name="κ_a", size=3, precision=4)
-    c_in: FloatVectorProperty(name="c_in", size=3, subtype="COLOR", min=0.0, precision=4)
-    k_max: IntProperty(name="k_max", default=1, description="Scattering orders the model included")
+    O: FloatProperty(name="Difference", precision=4,
+                     description="O: how far the candidate's image is from the photograph (histogram "
+                                 "distance, paper eq. 2); lower is better")
+    L_in: _value("L_in")
+    g: _value("g")
+    sigma_t: _value("sigma_t")
+    beta: _value("beta")
+    L_amb: _value("L_amb")
+    kappa_a: FloatVectorProperty(name=LABELS["kappa_a"], size=3, precision=4, description=TIPS["kappa_a"])
+    c_in: FloatVectorProperty(name=LABELS["c_in"], size=3, subtype="COLOR", min=0.0, precision=4,
+                              description=TIPS["c_in"])
+    k_max: IntProperty(name="Scattering Orders", default=1,
+                       description="k_max: scattering orders the model included (Cycles volume bounces + 1)")
 
     def params(self) -> Params:
         return Params(L_in=self.L_in, g=self.g, sigma_t=self.sigma_t, beta=self.beta, L_amb=self.L_amb,
@@ -77,36 +87,46 @@ class CLOUDINVERSE_PG_settings(bpy.types.PropertyGroup):
                               description="x0, y0, x1, y1 as fractions of the photo (y from the top)")
     horizon: FloatProperty(name="Horizon", default=-1.0, min=-1.0, max=1.0,
                            description="Horizon row as a fraction from the top (negative: automatic)")
-    # -- settings
+    mask_method: EnumProperty(
+        name="Cloud Mask", default="chroma",
+        items=(("sky_model", "Sky Model", "Cloud where the photo departs from a smooth model of the clear sky: "
+                "finds dark shadowed cloud, leaves pale towers and snow out, recognises overcast and clear skies"),
+               ("chroma", "Chroma (paper)", "The paper's classifier: sky is saturated blue, cloud is low-chroma")),
+        description="How the photograph's cloud pixels are found (a painted Sky Mask, crop and horizon still "
+                    "bound the sky)")
+    # -- search settings
     auto_ranges: BoolProperty(name="Automatic Ranges", default=True,
-                              description="Derive σ_t and κ_a ranges from the volume and camera")
-    range_L_in: FloatVectorProperty(name="L_in", size=2, default=(0.0, 10.0), min=0.0)
-    range_g: FloatVectorProperty(name="g", size=2, default=(0.0, 0.9), min=-0.99, max=0.99)
-    range_sigma_t: FloatVectorProperty(name="σ_t", size=2, default=(0.0, 1.0), min=0.0)
-    range_beta: FloatVectorProperty(name="β", size=2, default=(0.0, 1.0), min=0.0, max=1.0)
-    range_L_amb: FloatVectorProperty(name="L_amb", size=2, default=(0.0, 1.0), min=0.0)
-    range_kappa_a: FloatVectorProperty(name="κ_a", size=2, default=(0.0, 1.0), min=0.0)
-    ga_size: IntProperty(name="Individuals", default=20, min=4, max=1000)
-    ga_iterations: IntProperty(name="Max Iterations", default=100, min=1, max=100000)
-    seed: IntProperty(name="Seed", default=0, min=0)
-    top_k: IntProperty(name="Candidates", default=5, min=1, max=20)
-    backend: EnumProperty(name="Backend", items=_backend_items)
+                              description="Derive the Density (σ_t) and Haze (κ_a) ranges from the volume and camera")
+    range_L_in: _range("L_in", default=(0.0, 10.0), min=0.0)
+    range_g: _range("g", default=(0.0, 0.9), min=-0.99, max=0.99)
+    range_sigma_t: _range("sigma_t", default=(0.0, 1.0), min=0.0)
+    range_beta: _range("beta", default=(0.0, 1.0), min=0.0, max=1.0)
+    range_L_amb: _range("L_amb", default=(0.0, 1.0), min=0.0)
+    range_kappa_a: _range("kappa_a", default=(0.0, 1.0), min=0.0)
+    ga_size: IntProperty(name="Population", default=20, min=4, max=1000,
+                         description="Parameter sets the genetic search keeps per generation")
+    ga_iterations: IntProperty(name="Generations", default=100, min=1, max=100000,
+                               description="Most generations the genetic search runs")
+    seed: IntProperty(name="Seed", default=0, min=0, description="Random seed of the search and the precompute")
+    top_k: IntProperty(name="Candidates", default=5, min=1, max=20,
+                       description="How many distinct parameter sets to keep")
+    backend: EnumProperty(name="Backend", items=backend_items,
+                          description="Where the precompute runs (Auto: as the add-on preferences say)")
     resolution_percent: IntProperty(name="Resolution %", default=100, min=1, max=100, subtype="PERCENTAGE",
                                     description="Precompute at this share of the render resolution")
     samples: IntProperty(name="Samples", default=0, min=0,
                          description="Multiple-scattering paths per pixel (0: the backend's automatic count)")
-    n_m: IntProperty(name="Orders n_m", default=4, min=1, max=16, description="Orders stored one by one")
-    k_max: IntProperty(name="Orders k_max", default=32, min=1, max=256,
-                       description="Highest scattering order (Cycles volume bounces = k_max − 1)")
-    # -- state
-    running: BoolProperty(name="Running", default=False)
-    progress: FloatProperty(name="Progress", default=0.0, min=0.0, max=1.0, subtype="FACTOR")
-    stage: StringProperty(name="Stage", default="")
-    message: StringProperty(name="Message", default="")
+    n_m: IntProperty(name="Stored Orders", default=4, min=1, max=16,
+                     description="n_m: scattering orders the precompute stores one by one (the rest as one tail)")
+    k_max: IntProperty(name="Scattering Orders", default=32, min=1, max=256,
+                       description="k_max: highest scattering order (Cycles volume bounces = k_max − 1)")
+    # -- results
     candidates: CollectionProperty(type=CLOUDINVERSE_PG_candidate)
     active_candidate: IntProperty(name="Candidate", default=0, min=0)
-    c_in: FloatVectorProperty(name="c_in", size=3, subtype="COLOR", default=(1.0, 1.0, 1.0), min=0.0)
-    cloud_fraction: FloatProperty(name="Cloud Fraction", default=0.0)
+    c_in: FloatVectorProperty(name="Light Color", size=3, subtype="COLOR", default=(1.0, 1.0, 1.0), min=0.0,
+                              description="c_in: colour of the light, measured in the photograph")
+    cloud_fraction: FloatProperty(name="Cloud Fraction", default=0.0,
+                                  description="Share of the photograph the clouds cover")
 
     def ranges(self, volume=None, camera=None):
         """core.params.Ranges from the settings (σ_t, κ_a automatic when asked)."""
@@ -120,23 +140,26 @@ class CLOUDINVERSE_PG_settings(bpy.types.PropertyGroup):
         for k in ("L_in", "g", "sigma_t", "beta", "L_amb", "kappa_a"):
             lo, hi = getattr(r, k)
             if not hi > lo:
-                from ...core.errors import CloudInverseError
-                raise CloudInverseError(f"range of {k} is empty ({lo} .. {hi}): make the maximum larger")
+                raise CloudInverseError(f"range of {LABELS[k]} ({k}) is empty ({lo} .. {hi}): make the maximum larger")
         return r
+
+    def active(self):
+        """The candidate selected in the list, or None."""
+        i = self.active_candidate
+        return self.candidates[i] if 0 <= i < len(self.candidates) else None
 
 
 classes = (CLOUDINVERSE_PG_candidate, CLOUDINVERSE_PG_settings)
 
+_register_classes, _unregister_classes = bpy.utils.register_classes_factory(classes)
+
 
 def register():
-    for c in classes:
-        bpy.utils.register_class(c)
+    _register_classes()
     bpy.types.Scene.cloud_inverse = PointerProperty(type=CLOUDINVERSE_PG_settings)
 
 
 def unregister():
     if hasattr(bpy.types.Scene, "cloud_inverse"):
         del bpy.types.Scene.cloud_inverse
-    for c in reversed(classes):
-        bpy.utils.unregister_class(c)
-    SESSION.clear()
+    _unregister_classes()

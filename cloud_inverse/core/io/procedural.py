@@ -170,3 +170,34 @@ def default_scene(shape: tuple[int, int, int] = DEFAULT_SHAPE, width: int = 320,
     sc = scene_for_volume(cumulus(shape, seed=seed), width, height)
     sc.meta = {"source": "procedural", "seed": int(seed), "shape": tuple(int(v) for v in shape)}
     return sc
+
+
+def synthetic_sky(height: int, width: int, clouds: bool = False, ground: bool = False,
+                  seed: int = 0) -> np.ndarray:
+    """The project's stand-in sky: (height, width, 3) float32 linear Rec.709.
+
+    A clear daylight gradient, deep blue at the top row and paler towards the horizon
+    at the bottom row (blend (row centre / height)^1.5 from (0.05, 0.13, 0.45) to
+    (0.30, 0.42, 0.70)): the sky behind the synthetic sources of demo, bench and the
+    experiments and behind the optimiser tests' stand-in cloud.
+    clouds: three soft-edged white cumulus ellipses, darker towards their base, laid
+    over the sky (a "photograph" for the photo-analysis tests).
+    ground: a brown band over the bottom quarter with seeded grey grain (``seed``).
+    """
+    from ..colour import srgb_to_linear
+    h, w = int(height), int(width)
+    v = ((np.arange(h, dtype=np.float32) + 0.5) / h)[:, None, None]
+    top, horizon = np.array([0.05, 0.13, 0.45], np.float32), np.array([0.30, 0.42, 0.70], np.float32)
+    img = np.broadcast_to(top + (horizon - top) * v ** 1.5, (h, w, 3)).astype(np.float32)
+    if clouds:
+        yy, xx = np.mgrid[0:h, 0:w]
+        for cx, cy, rx, ry in ((0.3, 0.3, 0.15, 0.08), (0.7, 0.45, 0.2, 0.1), (0.5, 0.15, 0.1, 0.05)):
+            d = ((xx / w - cx) / rx) ** 2 + ((yy / h - cy) / ry) ** 2
+            a = np.clip(2.5 * (1.2 - d), 0.0, 1.0)[..., None]          # an edge a few pixels wide
+            shade = srgb_to_linear((235.0 - 50.0 * np.clip((yy / h - cy) / ry, 0.0, 1.0)) / 255.0)[..., None]
+            img = img * (1.0 - a) + a * shade
+    if ground:
+        g0 = int(h * 0.75)
+        grain = np.random.default_rng(seed).normal(0.0, 25.0, (h - g0, w, 1))
+        img[g0:] = srgb_to_linear(np.clip(np.array([110.0, 85.0, 55.0]) + grain, 0.0, 255.0) / 255.0)
+    return np.ascontiguousarray(img, dtype=np.float32)

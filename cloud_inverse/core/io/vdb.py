@@ -59,29 +59,35 @@ def _bpy_openvdb_dirs() -> list[Path]:
     return [d for d in dirs if any(d.glob("openvdb*")) or any(d.glob("pyopenvdb*"))]
 
 
+def _import_first():
+    """The first of ``openvdb`` (Blender ≥ 4.4) and ``pyopenvdb`` (older) that imports
+    from sys.path as it stands, or None."""
+    for name in ("openvdb", "pyopenvdb"):
+        try:
+            return importlib.import_module(name)
+        except ImportError:
+            pass
+    return None
+
+
 def import_openvdb():
     """The openvdb module (Blender's), or CloudInverseError when none is available."""
     global _openvdb
     if _openvdb is not None:
         return _openvdb
-    for name in ("openvdb", "pyopenvdb"):
-        try:
-            _openvdb = importlib.import_module(name)
-            return _openvdb
-        except ImportError:
-            pass
-    for d in _bpy_openvdb_dirs():
-        if str(d) not in sys.path:
-            sys.path.append(str(d))  # appended: never shadow the venv's own packages
-        for name in ("openvdb", "pyopenvdb"):
-            try:
-                _openvdb = importlib.import_module(name)
-                return _openvdb
-            except ImportError:
-                pass
-    raise CloudInverseError(
-        "OpenVDB's Python module is not available (it ships with Blender >= 4.4 and the "
-        "bpy >= 4.4 wheel; the bpy 4.2 wheel has none), so .vdb files cannot be read here")
+    _openvdb = _import_first()
+    if _openvdb is None:
+        for d in _bpy_openvdb_dirs():
+            if str(d) not in sys.path:
+                sys.path.append(str(d))  # appended: never shadow the venv's own packages
+            _openvdb = _import_first()
+            if _openvdb is not None:
+                break
+    if _openvdb is None:
+        raise CloudInverseError(
+            "OpenVDB's Python module is not available (it ships with Blender >= 4.4 and the "
+            "bpy >= 4.4 wheel; the bpy 4.2 wheel has none), so .vdb files cannot be read here")
+    return _openvdb
 
 
 def have_openvdb() -> bool:

@@ -10,19 +10,8 @@ from __future__ import annotations
 import numpy as np
 
 from ..params import Params
+from ..phase import INV_4PI, hg_phase  # noqa: F401 (INV_4PI: read as model.INV_4PI)
 from ..terms import Precomputed
-
-INV_4PI = 1.0 / (4.0 * np.pi)
-
-
-def hg_phase(cos_theta: np.ndarray, g: np.ndarray) -> np.ndarray:
-    """Henyey–Greenstein phase function (1/sr), normalised over the sphere.
-
-    cos_theta and g broadcast together; cos_theta = 1 is forward scattering.
-    """
-    g = np.asarray(g, dtype=np.float64)
-    denom = 1.0 + g * g - 2.0 * g * cos_theta
-    return (1.0 - g * g) * INV_4PI / np.power(np.maximum(denom, 1e-12), 1.5)
 
 
 def _grid_weights(grid: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -61,14 +50,12 @@ def sigma_stencil(grid: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarr
 
     Why cubic and not linear: every term is ∫ σ^k e^{−σT} over the ray or path
     (k = 0 ambient, 1 single, k order k), convex or bending at the low σ where the
-    nodes are sparse in absolute terms. Measured on the CI cloud (41 quadratic nodes
-    on [0, 5] against their every-4th subsample, 11 nodes; all terms from the same
-    paths, so the difference is the interpolation alone): the composed image (β 0.95,
-    g 0.54) is up to +3.4 % off in mean and 5.4 % per-pixel rms linearly, −0.9 % and
-    1.5 % cubically; single −11 → +2 %, ambient +4 → −1 %, order 2 −7 → −2 %
-    (σ 0.1–1); on the default 16 nodes cubically −0.16 % and 0.3 %. Log-space (exact
-    for one exponential) overshoots: +1–5 %. g stays linear (11 nodes: up to −0.5 %
-    at g ≈ 0.8): a cubic g stencil doubles the search's rows for +0.1 %.
+    nodes are sparse in absolute terms; between nodes a linear look-up is off by
+    several percent in the composed image's mean, the cubic one by a fraction of a
+    percent (less than 0.2 % on the default 16 nodes), and a log-space one (exact for a
+    single exponential) overshoots by 1–5 %. g stays linear: its error is below 1 %,
+    and a cubic g stencil would double the search's table rows. The figures and how
+    they were measured: docs/design-notes.md, "The σ look-up".
     """
     grid = np.asarray(grid, dtype=np.float64)
     x = np.clip(np.atleast_1d(np.asarray(x, dtype=np.float64)), grid[0], grid[-1])

@@ -1,6 +1,6 @@
 """The objective O of eq. 2 and the alternatives the paper tried (§3, §5.1).
 
-Display space (SPEC §2): linear radiance → sRGB transfer (Blender "Standard" view
+Display space (colour.py): linear radiance → sRGB transfer (Blender "Standard" view
 transform, exposure 0) → clamp to [0, 1] → level = floor(v·n_L). Histograms are
 per channel over cloud pixels, normalised by the pixel count.
 
@@ -26,7 +26,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from . import compose as model
-from ..colour import display_levels, linear_to_srgb
+from ..colour import display_levels, histograms, linear_to_srgb, rgb_histograms  # noqa: F401 (the histograms of eq. 2, re-exported)
 from ..errors import CloudInverseError
 from ..terms import Precomputed
 
@@ -43,28 +43,6 @@ def level_lut(n_levels: int) -> np.ndarray:
     m = 1 << LUT_BITS
     x = (np.arange(m + 1, dtype=np.float64) + 0.5) / m
     return display_levels(np.minimum(x, 1.0), n_levels).astype(np.intp)
-
-
-def histograms(linear: np.ndarray, n_levels: int) -> np.ndarray:
-    """Normalised display histograms of rows of linear values.
-
-    linear: (..., P) linear radiance; returns (..., n_levels) float64, rows sum to 1.
-    Exact floor(sRGB(clamp v)·n_L) levels (no look-up table): the reference the fast
-    path is tested against, and what photo analysis should use for h_usr.
-    """
-    linear = np.asarray(linear)
-    lead, P = linear.shape[:-1], linear.shape[-1]
-    lv = display_levels(linear.reshape(-1, P), n_levels).astype(np.intp)
-    rows = lv.shape[0]
-    lv += (np.arange(rows, dtype=np.intp) * n_levels)[:, None]
-    h = np.bincount(lv.ravel(), minlength=rows * n_levels).reshape(rows, n_levels)
-    return (h / max(P, 1)).reshape(*lead, n_levels)
-
-
-def rgb_histograms(pixels: np.ndarray, n_levels: int) -> np.ndarray:
-    """(..., P, 3) linear RGB pixels → (..., 3, n_levels) normalised display histograms
-    (the layout of h_usr); ``histograms`` takes channels first: (..., P) rows."""
-    return histograms(np.moveaxis(np.asarray(pixels), -1, -2), n_levels)
 
 
 # -- per-channel distances between normalised histograms --------------------------
@@ -304,10 +282,6 @@ class KappaObjective:
         except Exception:
             pass
 
-    # radiance before the atmosphere, per channel: L_c = c_in (sun + amb) + trans L_sky
-    def _cloud(self, p5):
-        return self.terms(p5)
-
     def channel_scores(self, p5: np.ndarray) -> np.ndarray:
         """(N, K, 3) per-channel distance for every individual, κ value and channel."""
         p5 = np.atleast_2d(np.asarray(p5, np.float64))
@@ -326,7 +300,7 @@ class KappaObjective:
         return np.concatenate([f.result() for f in futs], axis=0)
 
     def _scores(self, p5):
-        lit, trans = self._cloud(p5)                       # (N, P) each
+        lit, trans = self.terms(p5)                        # (N, P) each: L_c = c_in·lit + trans·L_sky
         N, K, P = p5.shape[0], self.kappas.size, self.pre.n_pixels
         out = np.empty((N, K, 3))
         m = float(1 << LUT_BITS)

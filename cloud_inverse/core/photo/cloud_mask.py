@@ -14,6 +14,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from ..colour import linear_to_srgb8
 
 CHROMA_MIN, CHROMA_MAX = 0.05, 0.15   # bounds of the local chroma threshold (sRGB units)
 MIX_FRACTION = 0.55                    # sky if chroma ≥ this fraction of the local sky chroma
@@ -28,8 +29,6 @@ def hue_chroma(linear: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     display (sRGB) values. linear (H, W, 3) → three (H, W) float32 arrays.
 
     Computed on the 8-bit display codes (what the photograph holds; hue to 1.4°)."""
-    from .analysis import linear_to_srgb8
-
     s8 = linear_to_srgb8(linear)
     hsv = cv2.cvtColor(np.ascontiguousarray(s8.reshape(-1, 1, 3) if s8.ndim != 3 else s8), cv2.COLOR_RGB2HSV_FULL)
     hsv = hsv.reshape(s8.shape)
@@ -39,39 +38,29 @@ def hue_chroma(linear: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return hue, chroma, sat
 
 
-def otsu_threshold(values: np.ndarray, bins: int = 256, lo: float = 0.0, hi: float = 1.0) -> float:
-    """Otsu's threshold (maximum between-class variance) of values in [lo, hi]."""
+def otsu_threshold(values: np.ndarray) -> float:
+    """Otsu's threshold (maximum between-class variance) of values in [0, 1] on 256
+    bins: OpenCV's THRESH_OTSU on the bin codes floor(256·v) (1 in the top bin). Returns
+    the upper edge (t + 1)/256 of the darker class's last bin t; a lone value for one
+    value, 0.5 for none."""
     v = np.asarray(values, dtype=np.float64).ravel()
     if v.size < 2:
-        return float(v[0]) if v.size else 0.5 * (lo + hi)
-    hist, edges = np.histogram(np.clip(v, lo, hi), bins=bins, range=(lo, hi))
-    p = hist.astype(np.float64) / v.size
-    centres = 0.5 * (edges[:-1] + edges[1:])
-    w0 = np.cumsum(p)
-    m = np.cumsum(p * centres)
-    mt = m[-1]
-    w1 = 1.0 - w0
-    with np.errstate(divide="ignore", invalid="ignore"):
-        between = (mt * w0 - m) ** 2 / (w0 * w1)
-    between[~np.isfinite(between)] = -1.0
-    k = int(np.argmax(between))
-    return float(edges[k + 1])
+        return float(v[0]) if v.size else 0.5
+    codes = np.minimum(np.clip(v, 0.0, 1.0) * 256.0, 255.0).astype(np.uint8)
+    t, _ = cv2.threshold(codes.reshape(-1, 1), 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
+    return (float(t) + 1.0) / 256.0
 
 
-def classify(linear: np.ndarray, region: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
+def classify(linear: np.ndarray, region: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
     """Split the sky region into cloud and clear-sky pixels.
 
     linear (H, W, 3) linear RGB; region (H, W) bool.
-    Returns (cloud (H, W) bool, sky (H, W) bool, info with the threshold used);
-    cloud | sky == region, cloud & sky is empty.
+    Returns (cloud, sky, clear, info): the masks (H, W) bool with cloud | sky == region
+    and cloud & sky empty; clear ⊆ sky the confidently clear sky, chroma at least
+    CLEAR_FRACTION of the local sky chroma (thin cloud and haloes that pass the sky test
+    keep part of the cloud's white, and anchoring the Laplace fill to them would pull
+    the sky behind the clouds towards white); info with the chroma threshold's range.
     """
-    cloud, sky, _, info = classify_with_clear(linear, region)
-    return cloud, sky, info
-
-
-def classify_with_clear(linear: np.ndarray, region: np.ndarray):
-    """classify, plus the confidently clear part of the sky (see ``clear_sky``):
-    (cloud, sky, clear, info), the masks (H, W) bool."""
     hue, chroma, sat = hue_chroma(linear)
     cand = region & (hue >= HUE_SKY[0]) & (hue <= HUE_SKY[1]) & (sat >= SAT_FLOOR)
     thr = chroma_threshold(np.where(cand, chroma, 0.0), cand)
@@ -80,16 +69,6 @@ def classify_with_clear(linear: np.ndarray, region: np.ndarray):
     info = {"chroma_threshold_range": [round(float(thr[region].min()), 4), round(float(thr[region].max()), 4)]}
     clear = sky & (chroma >= chroma_threshold(np.where(sky, chroma, 0.0), sky, fraction=CLEAR_FRACTION))
     return cloud, sky, clear, info
-
-
-def clear_sky(linear: np.ndarray, sky: np.ndarray) -> np.ndarray:
-    """The confidently clear part of the sky mask (H, W) bool: chroma at least
-    CLEAR_FRACTION of the local sky chroma. Thin cloud and haloes that pass the sky test
-    keep part of the cloud's white; anchoring the Laplace fill to them would pull the
-    sky behind the clouds towards white."""
-    hue, chroma, sat = hue_chroma(linear)
-    thr = chroma_threshold(np.where(sky, chroma, 0.0), sky, fraction=CLEAR_FRACTION)
-    return sky & (chroma >= thr)
 
 
 def chroma_threshold(sky_chroma: np.ndarray, cand: np.ndarray, fraction: float | None = None) -> np.ndarray:

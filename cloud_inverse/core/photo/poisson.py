@@ -8,10 +8,12 @@ a symmetric positive definite system (every connected unknown region touches a k
 pixel), solved matrix-free by Jacobi-preconditioned conjugate gradients, coarse to fine: each
 pyramid level starts from the upsampled solution of the level below, so the fine
 levels only remove the high-frequency error near the boundary and need few iterations.
-Pure numpy; no scipy (Blender does not ship it).
+NumPy, and OpenCV for the bilinear upsampling; no SciPy (Blender does not ship it, and
+OpenCV has no harmonic fill: its inpainting solves other equations).
 """
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from ..errors import CloudInverseError
@@ -120,8 +122,6 @@ def _downsample(values: np.ndarray, unknown: np.ndarray) -> tuple[np.ndarray, np
 
 def _upsample(coarse: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     """Bilinear upsampling (pixel centres aligned) of (h, w, C) to (H, W, C)."""
-    import cv2  # local: poisson is usable without touching the photo loader
-
     up = cv2.resize(coarse, (2 * coarse.shape[1], 2 * coarse.shape[0]), interpolation=cv2.INTER_LINEAR)
     if up.ndim == 2:
         up = up[..., None]

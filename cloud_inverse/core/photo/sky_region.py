@@ -129,6 +129,20 @@ def border_dp(g: np.ndarray, lam: float = _STEP_COST) -> np.ndarray:
     return b
 
 
+def mask_image(mask: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """A painted mask image → (h, w) bool at ``size`` = (h, w).
+
+    mask (H', W'), (H', W', 1) or (H', W', C ≥ 3) of any size and dtype (colour is
+    averaged over R, G, B); True where it is brighter than half its full scale (255 for
+    uint8, 65535 for uint16, 1 otherwise) after an area resize."""
+    h, w = size
+    m = np.asarray(mask)
+    if m.ndim == 3:
+        m = m[..., :3].mean(axis=2) if m.shape[2] >= 3 else m[..., 0]
+    full = 255.0 if m.dtype == np.uint8 else 65535.0 if m.dtype == np.uint16 else 1.0
+    return cv2.resize(m.astype(np.float32) / full, (w, h), interpolation=cv2.INTER_AREA) > 0.5
+
+
 def _line_border(horizon, full_size: tuple[int, int], work_size: tuple[int, int]) -> np.ndarray:
     """A user horizon (row, or two points, photo pixels) → border (W,) float at working res."""
     h0, w0 = full_size
@@ -207,13 +221,8 @@ def find_sky_region(linear: np.ndarray, full_size: tuple[int, int], spec: Region
     info: dict = {}
     rows = np.arange(h)[:, None] + 0.5
     if spec.mask is not None:
-        m = np.asarray(spec.mask)
-        if m.ndim == 3:
-            m = m[..., :3].mean(axis=2) if m.shape[2] >= 3 else m[..., 0]
-        full = 255.0 if m.dtype == np.uint8 else 65535.0 if m.dtype == np.uint16 else 1.0
-        m = cv2.resize(m.astype(np.float32) / full, (w, h), interpolation=cv2.INTER_AREA) > 0.5
-        region = m
-        border = np.where(m.any(axis=0), h - np.argmax(m[::-1], axis=0), 0).astype(np.float64)
+        region = mask_image(spec.mask, (h, w))
+        border = np.where(region.any(axis=0), h - np.argmax(region[::-1], axis=0), 0).astype(np.float64)
         info["source"] = "user mask"
     elif spec.horizon is not None:
         border = _line_border(spec.horizon, full_size, (h, w))

@@ -3,7 +3,7 @@
 The key hashes everything the result depends on: the volume's content hash, the
 camera (matrix, lens, sensor, shift, resolution), the sun direction, the whole
 PrecomputeConfig (grids, orders, k_max, tail nodes, samples, steps, seed) with the
-resolved σ and g grids, and precompute.CODE_VERSION. A different key is a miss.
+resolved σ and g grids, and config.CODE_VERSION. A different key is a miss.
 Each file carries a SHA-256 of its bytes in a sidecar; a file that fails the
 checksum or Precomputed.load's validation is deleted and rebuilt, never used.
 Writes go to a temporary file in the same folder and are renamed into place, so a
@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .engine import CODE_VERSION, PrecomputeConfig, g_grid, precompute, sigma_grid
+from .config import CODE_VERSION, PrecomputeConfig, g_grid, sigma_grid
+from .engine import precompute
 from ..terms import Precomputed
 
 

@@ -14,9 +14,9 @@
   instead of across a Hamming cliff.
 - Two-point crossover with probability ``p_crossover``; bit-flip mutation with
   probability ``p_mutation`` per bit (default 0.05).
-- Defaults chosen on the synthetic-source experiment (`experiment optimizers`,
-  procedural cloud, 160×120, forced 100 generations, 20 seeds): binary + scaled
-  roulette + 1/160 mutation (``ga_sga``) O = 0.19 ± 0.04; these defaults 0.10 ± 0.03.
+- Defaults chosen on the synthetic source of ``experiment optimizers``, where they end
+  at about half the final O of Goldberg's settings (``ga_sga``: plain binary, scaled
+  roulette, 1/160 mutation); figures in docs/design-notes.md, "The GA's defaults".
 - Elitism: the best individual is carried over unchanged (and not re-evaluated).
 - Stop: best O < eps_O, or the best unchanged for n_suc generations, or n_max
   generations (paper 0.5, 20, 100); ``force_n_max`` runs all n_max (paper §5.1).

@@ -2,8 +2,8 @@
 
 The histogram objective is steep near the optimum, piecewise constant at fine scales
 and, because a histogram ignores where pixels are, it has long curved near-degenerate
-valleys and separate basins. Measured on the synthetic source (known parameters):
-along the valley the cloud's mean sun-lit brightness L_in·A(g, σ, β) and mean ambient
+valleys and separate basins. On the synthetic source (known parameters), along the
+valley the cloud's mean sun-lit brightness L_in·A(g, σ, β) and mean ambient
 brightness L_amb·B(σ) (objective.TermTable.mean_terms) stay within 1 % while L_in
 runs from 2.4 to 10, g from 0.57 to 0.79 and β from 0.95 to 0.58. So both phases
 search in brightness coordinates (:class:`_BrightnessSpace`: L_in and L_amb replaced
@@ -14,7 +14,7 @@ by those two brightnesses), where that thin sheet becomes two axes:
    ``ga_fraction`` of the budget;
 2. ``n_probe`` short polishes (``probe`` evaluations each) from the GA runs' bests
    (then the distinct best so far): one GA's top candidates can all sit in one wrong
-   basin or clipped corner (measured: 1 run in 100 ended at O = 0.30 with one GA);
+   basin or clipped corner;
 3. local CMA-ES (``cmaes._one_run``, λ = ``lam``, step ``sigma``, initial axes
    ``y_scale``: the brightness axes are about 5× sharper) from the best probe,
    restarted from the best with the step shrunk by ``shrink`` down to ``sigma_min``,
@@ -22,14 +22,8 @@ by those two brightnesses), where that thin sheet becomes two axes:
 
 ``space="box"`` polishes in the normalised box instead and ``ga_brightness=False``
 runs the GA on the box genome; ``n_starts`` > 1 splits the budget into independent
-(GA + polish) segments. Measured on 1920 evaluations, final O (mean ± std over seeds):
-`experiment optimizers --width 160 --height 120` (procedural cloud, synthetic source):
-box-coordinate GA + polish 0.021 ± 0.025 (20 runs), now 0.0015 ± 0.0007 (20 runs),
-0.0019 ± 0.0016 (100 runs); GD 0.11–0.16 on the same source; the recovery test's
-analytic case (72×96): O ≤ 0.02 in 72 → 99 of 100 seeds. Dropped after measuring: a
-further split of the sun-lit brightness into single and multiple scattering means (4
-of 25 seeds there), a smaller λ after the first run, a longer GA phase (30–50 %), 3
-probes (94 of 100 on the analytic case). Same Problem (top-k, progress, cancel,
+(GA + polish) segments. The settings' figures, and the variants measured and dropped:
+docs/design-notes.md, "The memetic search". Same Problem (top-k, progress, cancel,
 budget) as every other optimiser; reproducible per seed.
 """
 from __future__ import annotations

@@ -5,13 +5,14 @@ For a pixel whose ray holds optical depth D per unit σ_t (∫ρ dt) and whose s
 depth is f·(view depth) along the ray (a homogeneous-slab toy), the terms of eq. 5
 have closed forms: single = (1 − e^{−σ(1+f)D})/(1+f), ambient = (1 − e^{−σD})/σ.
 Multiple orders are smooth positive functions of (g, σ) that fall with the order
-(not physics, but the shape the optimiser sees). Not a substitute for precompute.py.
+(not physics, but the shape the optimiser sees). Not a substitute for the precompute
+(core/precompute).
 """
 from __future__ import annotations
 
 import numpy as np
 
-from ..params import Params, Ranges
+from ..params import Ranges
 from ..terms import Precomputed
 
 
@@ -55,19 +56,6 @@ def synthetic_precomputed(height: int = 48, width: int = 64, n_sigma: int = 11, 
         kw = dict(tail=np.stack([sum(b ** k * order(k) for k in ks) for b in tb]).astype(np.float32), tail_beta=tb)
     return Precomputed(height, width, pixels, t_c, cos_t, D, sigma, g, single, ambient, multiple,
                        np.asarray(orders, dtype=int), meta={"backend": "synthetic", "k_max": k_max}, **kw)
-
-
-def synthetic_sky(pre: Precomputed) -> np.ndarray:
-    """(H, W, 3) linear blue sky, brighter towards the horizon (bottom rows)."""
-    h = np.linspace(0, 1, pre.height)[:, None, None]
-    base = np.array([0.12, 0.25, 0.6])
-    img = base * (0.6 + 0.6 * h) * np.ones((1, pre.width, 1))
-    return img.astype(np.float32)
-
-
-#: parameters of the synthetic source image (paper Fig. 5(a)); κ on the 0.1 grid
-TRUE_PARAMS = Params(L_in=4.0, g=0.6, sigma_t=0.35, beta=0.9, L_amb=0.15,
-                     kappa_a=(0.05, 0.03, 0.01), c_in=(1.0, 0.95, 0.85))
 
 
 def synthetic_ranges() -> Ranges:

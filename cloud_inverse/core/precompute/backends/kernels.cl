@@ -144,6 +144,22 @@ inline float3 safe_inv(float3 d) {
                     fabs(d.z) > 1e-20f ? 1.0f / d.z : big);
 }
 
+// m v for a (3, 3) row-major matrix m
+inline float3 mat3_mul(__constant float *m, float3 v) {
+    return (float3)(m[0] * v.x + m[1] * v.y + m[2] * v.z,
+                    m[3] * v.x + m[4] * v.y + m[5] * v.z,
+                    m[6] * v.x + m[7] * v.y + m[8] * v.z);
+}
+
+// Ray r of the (R, 8) ray table: origin, direction (index space), t0, t1
+inline void load_ray(__global const float *ray, int r, float3 *o, float3 *d, float *t0, float *t1) {
+    __global const float *q = ray + (size_t)r * 8;
+    *o = (float3)(q[0], q[1], q[2]);
+    *d = (float3)(q[3], q[4], q[5]);
+    *t0 = q[6];
+    *t1 = q[7];
+}
+
 // ---- primary rays ---------------------------------------------------------------
 // One work item per ray. Steps of `step` BU from t0, the last one partial; density
 // constant over a step (its midpoint value) and the eq. 5 integrals exact over it:
@@ -159,9 +175,9 @@ __kernel void march_primary(__global const float *density, __global const float 
                             __global float *single, __global float *ambient) {
     int r = r0 + get_global_id(0);
     if (r >= R) return;
-    __global const float *q = ray + (size_t)r * 8;
-    float3 o = (float3)(q[0], q[1], q[2]), d = (float3)(q[3], q[4], q[5]);
-    float t0 = q[6], t1 = q[7];
+    float3 o, d;
+    float t0, t1;
+    load_ray(ray, r, &o, &d, &t0, &t1);
     float sg[NS], am[NS], ev[NS];  // ev[s] = e^{-σ_s Dv}, updated by one factor a step
     for (int s = 0; s < NS; ++s) { sg[s] = 0.0f; am[s] = 0.0f; ev[s] = 1.0f; }
     float Dv = 0.0f, tc = t1;
@@ -254,13 +270,14 @@ inline float3 rotate_dir(float3 w, float c, float phi) {
     return normalize(u * (s * cos(phi)) + v * (s * sin(phi)) + w * c);
 }
 
-// Walk from p along d (index space, BU parametrised) until the optical depth per unit
-// sigma reaches u, within [0, tmax]. Same step lattice as march_primary (steps of
-// `step` from 0, last one partial, density constant over a step). Returns the
-// distance, or -1 when the ray leaves the box first.
-inline float march_to_depth(__global const float *density, __global const uchar *macro,
-                            grid_t G, float3 p, float3 d, float tmax, float step, float u) {
-    if (tmax <= 0.0f) return -1.0f;
+// March p + t d (index space, BU) over [0, tmax]: steps of `step` from 0, the last one
+// partial, density constant over a step (its midpoint value), as march_primary; empty
+// macro cells are skipped. find 1: the distance where the optical depth per unit sigma
+// reaches u, or -1 when the ray leaves [0, tmax] first; find 0: the optical depth over
+// [0, tmax] (the same lattice and sums, so a u below it is always reached there).
+inline float march(__global const float *density, __global const uchar *macro, grid_t G,
+                   float3 p, float3 d, float tmax, float step, int find, float u) {
+    if (tmax <= 0.0f) return find ? -1.0f : 0.0f;
     int n = (int)ceil(tmax / step);
     float3 inv_d = safe_inv(d);
     float D = 0.0f;
@@ -277,45 +294,33 @@ inline float march_to_depth(__global const float *density, __global const uchar 
             continue;
         }
         float rho = trilinear(density, G, x);
-        float du = rho * h;
-        if (du >= u - D && rho > 0.0f) return t + (u - D) / rho;
-        D += du;
+        if (find) {
+            float du = rho * h;
+            if (du >= u - D && rho > 0.0f) return t + (u - D) / rho;
+            D += du;
+        } else {
+            D += rho * h;
+        }
         ++i;
     }
-    return -1.0f;
+    return find ? -1.0f : D;
 }
 
-// Optical depth per unit sigma of p + t d over [0, tmax], with march_to_depth's rule
-// (same lattice and sums, so a u below it is always reached there).
+inline float march_to_depth(__global const float *density, __global const uchar *macro,
+                            grid_t G, float3 p, float3 d, float tmax, float step, float u) {
+    return march(density, macro, G, p, d, tmax, step, 1, u);
+}
+
 inline float march_depth(__global const float *density, __global const uchar *macro,
                          grid_t G, float3 p, float3 d, float tmax, float step) {
-    if (tmax <= 0.0f) return 0.0f;
-    int n = (int)ceil(tmax / step);
-    float3 inv_d = safe_inv(d);
-    float D = 0.0f;
-    int i = 0;
-    while (i < n) {
-        float t = i * step;
-        float h = fmin(step, tmax - t);
-        if (h <= 0.0f) break;
-        float tm = t + 0.5f * h;
-        float3 x = p + d * tm;
-        float e = empty_exit(macro, G, x, inv_d);
-        if (e >= 0.0f) {
-            i = max(i + 1, (int)floor((tm + e) / step));
-            continue;
-        }
-        D += trilinear(density, G, x) * h;
-        ++i;
-    }
-    return D;
+    return march(density, macro, G, p, d, tmax, step, 0, 0.0f);
 }
 
 // ---- multiple scattering --------------------------------------------------------
-// Estimator of precompute.py (path-level one-sample MIS): each path takes a σ node m
+// Estimator of numpy_walk.py (path-level one-sample MIS): each path takes a σ node m
 // (of the M nodes with σ > 0) and a g node j ONCE, as the joint component
 // (comp_base[ray] + path) mod G·M (stratified, uniform marginal; comp_base from the
-// host's numpy_backend.component_bases: one random offset per filter window), then
+// host's components.component_bases: one random offset per filter window), then
 // samples every u_i ~ Exp(σ_m) (u_1 truncated to the view segment's optical depth
 // Dv: the first vertex is forced into the cloud, q_m = 1 - e^{-σ_m Dv}) and every
 // direction from HG(g_j). At vertex k, with U = Σ u_i, the weights are
@@ -325,7 +330,7 @@ inline float march_depth(__global const float *density, __global const uchar *ma
 // leaving x_{k-1} is also drawn from HG(g_j) about the sun (strategy B, ending at its
 // own x_k); both strategies are weighted by the balance heuristic: the g-node n
 // factor becomes Π_{i<k-1} p_i(g_n) p(cos_turn, g_n) p(cos_sun, g_n) / ((1/G) Σ_j
-// Π_{i<k-1} p_i(g_j) [p(cos_turn, g_j) + p(cos_sun, g_j)]), as numpy_backend.py.
+// Π_{i<k-1} p_i(g_j) [p(cos_turn, g_j) + p(cos_sun, g_j)]), as numpy_walk.py.
 // One work item per ray, looping over its paths (no atomics; the RNG counter is
 // (ray, path, vertex), so results do not depend on the launch layout). Per ray a
 // scratch of the sums for every order 2..KMAX (KMAX-1, NG, NS); at the end
@@ -343,6 +348,26 @@ inline void sigma_weights(__constant float *sigma, const float *lsig, const floa
     float lden = lmax + log(mean / M);
     for (int s = 0; s < NS; ++s)
         sv[s] = sigma[s] > 0.0f ? exp(k * lsig[s] - sigma[s] * (U + ds) - lden) : 0.0f;
+}
+
+// A direction drawn from HG(g) about the sun (ts, world; *v) and a distance u ~ Exp(sig)
+// in optical depth per unit sigma (*u), from the random numbers rnd.xyz, marched from p
+// along *d (the index-space image of *v): the BU distance to the vertex, or -1 when the
+// ray leaves the box first. Strategies B and C.
+inline float sun_lobe_segment(__global const float *density, __global const uchar *macro, grid_t G,
+                              __constant float *w2i, float3 ts, float step, float3 p, float g,
+                              float sig, uint4 rnd, float3 *v, float3 *d, float *u) {
+    *v = rotate_dir(ts, hg_sample_cos(g, u01(rnd.x)), TWO_PI * u01(rnd.y));
+    *u = -log(u01(rnd.z)) / sig;
+    *d = mat3_mul(w2i, *v);
+    return march_to_depth(density, macro, G, p, *d, box_exit(G, p, safe_inv(*d)), step, *u);
+}
+
+// F[a + j NS + s] += gv[j] * id * sv[s]: one sample's outer(g weights, σ weights),
+// g weights scaled by id (the balance heuristic's 1/mean density)
+inline void tally(__global float *F, int a, const float *gv, float id, const float *sv, int chunk_stride) {
+    for (int j = 0; j < NG; ++j)
+        for (int s = 0; s < NS; ++s) AT(F, a + j * NS + s) += gv[j] * id * sv[s];
 }
 
 // D_sun at a walk vertex x (inside random_walk)
@@ -377,12 +402,10 @@ __kernel void random_walk(__global const float *density, __global const float *s
 #endif
     for (int i = 0; i < NO * NGS; ++i) AT(F, i) = 0.0f;
 
-    __global const float *q = ray + (size_t)r * 8;
-    float3 o = (float3)(q[0], q[1], q[2]), d0 = (float3)(q[3], q[4], q[5]);
-    float t0 = q[6], t1 = q[7];
-    float3 w0 = normalize((float3)(i2w[0] * d0.x + i2w[1] * d0.y + i2w[2] * d0.z,
-                                   i2w[3] * d0.x + i2w[4] * d0.y + i2w[5] * d0.z,
-                                   i2w[6] * d0.x + i2w[7] * d0.y + i2w[8] * d0.z));
+    float3 o, d0;
+    float t0, t1;
+    load_ray(ray, r, &o, &d0, &t0, &t1);
+    float3 w0 = normalize(mat3_mul(i2w, d0));
     float3 ts = to_sun.xyz;
 
     int M = 0;
@@ -435,14 +458,10 @@ __kernel void random_walk(__global const float *density, __global const float *s
                     // strategy B: the direction leaving x_{k-1} drawn from the path's HG
                     // lobe about the sun instead of the walk's own turn (a dead-end
                     // branch); balance heuristic with strategy A below
-                    uint4 rb = philox((uint4)(r, path, (uint)k, 0x5A11u), key);
-                    float3 wb = rotate_dir(ts, hg_sample_cos(g_l, u01(rb.x)), TWO_PI * u01(rb.y));
-                    float ub = -log(u01(rb.z)) / sig_m;
-                    float3 db = (float3)(w2i[0] * wb.x + w2i[1] * wb.y + w2i[2] * wb.z,
-                                         w2i[3] * wb.x + w2i[4] * wb.y + w2i[5] * wb.z,
-                                         w2i[6] * wb.x + w2i[7] * wb.y + w2i[8] * wb.z);
-                    float tb = march_to_depth(density, macro, G, p, db, box_exit(G, p, safe_inv(db)),
-                                              step, ub);
+                    float3 wb, db;
+                    float ub;
+                    float tb = sun_lobe_segment(density, macro, G, w2i, ts, step, p, g_l, sig_m,
+                                                philox((uint4)(r, path, (uint)k, 0x5A11u), key), &wb, &db, &ub);
                     if (tb >= 0.0f && wanted) {  // B's own sample of order k
                         float3 xb = p + db * tb;
                         sigma_weights(sigma, lsig, lq, M, k, U + ub, SUN_D(xb), sv);
@@ -459,24 +478,17 @@ __kernel void random_walk(__global const float *density, __global const float *s
 #endif
                             gv[j] = pa * hs;
                         }
-                        float id = NG / den;
-                        const int a = (k - 2) * NGS;
-                        for (int j = 0; j < NG; ++j)
-                            for (int s = 0; s < NS; ++s) AT(F, a + j * NS + s) += gv[j] * id * sv[s];
+                        tally(F, (k - 2) * NGS, gv, NG / den, sv, chunk_stride);
                     }
 #if SUN_MIS >= 2
                     if (tb >= 0.0f && c_next) {
                         // strategy C, order k+1: a second direction about the sun from
                         // B's vertex y1 (x_{k-1} → y1 → y2 → sun)
                         float3 y1 = p + db * tb;
-                        uint4 rc = philox((uint4)(r, path, (uint)k, 0xC2C2u), key);
-                        float3 v2 = rotate_dir(ts, hg_sample_cos(g_l, u01(rc.x)), TWO_PI * u01(rc.y));
-                        float u2 = -log(u01(rc.z)) / sig_m;
-                        float3 d2 = (float3)(w2i[0] * v2.x + w2i[1] * v2.y + w2i[2] * v2.z,
-                                             w2i[3] * v2.x + w2i[4] * v2.y + w2i[5] * v2.z,
-                                             w2i[6] * v2.x + w2i[7] * v2.y + w2i[8] * v2.z);
-                        float t2 = march_to_depth(density, macro, G, y1, d2, box_exit(G, y1, safe_inv(d2)),
-                                                  step, u2);
+                        float3 v2, d2;
+                        float u2;
+                        float t2 = sun_lobe_segment(density, macro, G, w2i, ts, step, y1, g_l, sig_m,
+                                                    philox((uint4)(r, path, (uint)k, 0xC2C2u), key), &v2, &d2, &u2);
                         if (t2 >= 0.0f) {
                             float3 y2 = y1 + d2 * t2;
                             sigma_weights(sigma, lsig, lq, M, k + 1, U + ub + u2, SUN_D(y2), sv);
@@ -488,10 +500,7 @@ __kernel void random_walk(__global const float *density, __global const float *s
                                 den += wgp[j] * (h1 * h12 + h1 * hs2 + hg(cs1, gj) * hs2);
                                 gv[j] = wgp[j] * h1 * h12 * hs2;
                             }
-                            float id = NG / den;
-                            const int a = (k - 1) * NGS;
-                            for (int j = 0; j < NG; ++j)
-                                for (int s = 0; s < NS; ++s) AT(F, a + j * NS + s) += gv[j] * id * sv[s];
+                            tally(F, (k - 1) * NGS, gv, NG / den, sv, chunk_stride);
                         }
                     }
 #endif
@@ -526,10 +535,7 @@ __kernel void random_walk(__global const float *density, __global const float *s
 #endif
                         gv[j] = wg[j] * hs;
                     }
-                    float id = NG / den;
-                    const int a = (k - 2) * NGS;
-                    for (int j = 0; j < NG; ++j)
-                        for (int s = 0; s < NS; ++s) AT(F, a + j * NS + s) += gv[j] * id * sv[s];
+                    tally(F, (k - 2) * NGS, gv, NG / den, sv, chunk_stride);
                 }
                 if (k == KMAX) break;
                 float c = hg_sample_cos(g_l, u01(rnd.y));
@@ -552,9 +558,7 @@ __kernel void random_walk(__global const float *density, __global const float *s
                 for (int j = 0; j < NG; ++j) wgpp[j] *= im;
 #endif
                 dw = nw;
-                di = (float3)(w2i[0] * nw.x + w2i[1] * nw.y + w2i[2] * nw.z,
-                              w2i[3] * nw.x + w2i[4] * nw.y + w2i[5] * nw.z,
-                              w2i[6] * nw.x + w2i[7] * nw.y + w2i[8] * nw.z);
+                di = mat3_mul(w2i, nw);
                 tmax = box_exit(G, p, safe_inv(di));
             }
         }

@@ -6,7 +6,7 @@ chunks of rays sized to take ~0.25 s each, so ``progress`` is reported and ``can
 honoured between chunks. Random numbers are Philox4x32-10 keyed by the seed with
 counter (ray, path, vertex): results do not depend on the chunking or the device's
 work-group layout. The estimator, step lattice and keywords follow the NumPy
-reference (numpy_backend.py; estimator described in precompute.py) exactly, so the
+reference (numpy_backend.py; estimator described in numpy_walk.py) exactly, so the
 two agree to float rounding on the primary terms and within Monte Carlo noise on
 the walk.
 
@@ -15,14 +15,13 @@ skipping) plus ≤ 96 MB (CPU) / ≤ 512 MB (GPU) of per-ray sums per launch.
 """
 from __future__ import annotations
 
-import os
 import time
 from pathlib import Path
 
 import numpy as np
 
 from ...errors import Cancelled, CloudInverseError
-from .numpy_backend import component_bases
+from .components import component_bases
 from .sun_lattice import SunLattice
 
 KERNEL_FILE = Path(__file__).with_name("kernels.cl")
@@ -272,7 +271,7 @@ class OpenCLBackend:
         components strata[r]·N + 0..N-1 (mod G·M, plus a random offset per window;
         None: a random start per ray); windows (R,) int: each ray's MS filter window,
         rays of one window share the offset (None: one window per ray; the same
-        ``numpy_backend.component_bases`` as the reference); view_step (BU): the first
+        ``components.component_bases`` as the reference); view_step (BU): the first
         segment's step, on the view ray (default: step; as the reference); sun_mis: 1/True also draws the last direction of
         every order from the path's HG lobe about the sun, 2 the last two (the
         NumPy reference's strategies B and C under the balance heuristic; far less

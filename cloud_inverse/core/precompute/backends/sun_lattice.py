@@ -1,18 +1,17 @@
 """The sun optical depth D_sun(x) = ∫ρ ds towards the sun, stored on the sun's own lattice.
 
-``precompute.sun_depth_lattice`` sweeps D plane by plane along the index axis most
-aligned with the sun, on a lattice of sun rays ``sup``× finer than the voxels laterally.
-The former voxel-centred volume read D back to voxel centres and the kernels then
-interpolated it again, trilinearly: twice across sun rays, once at 1 voxel. D rises
-sharply under the lit surface and its interpolation overestimated it there, so
-single scattering came out low (CI cloud, 8000 points in the cloud against exact
-shadow rays: exp(−σD) −1.4 % at σ = 1.5, −4.5 % at σ = 5 with a 2× sweep lattice).
+``geometry.sun_depth_lattice`` sweeps D plane by plane along the index axis most
+aligned with the sun, on a lattice of sun rays ``sup``× finer than the voxels laterally,
+and keeps D on that lattice: D rises sharply under the lit surface, and every
+interpolation across sun rays overestimates it there (single scattering then comes
+out low), so a look-up interpolates across sun rays once, at 1/sup voxel. Accuracy
+against exact shadow rays: docs/design-notes.md.
 
-Here a look-up at p goes along the sun ray to the next sweep plane towards the sun,
+A look-up at p goes along the sun ray to the next sweep plane towards the sun,
 c' = ⌈c⌉ (t = (c' − c)·step_bu BU away, at q = p + t·to_sun), takes D there from the
 plane's lattice (bilinear across sun rays at 1/sup voxel: the only interpolation) and
 adds the short piece by Simpson, t/6·(ρ(p) + 4ρ(p + t/2·to_sun) + ρ(q)), density
-trilinear. Same test: −0.19 % / −0.85 % at sup = 2, −0.09 % / −0.41 % at sup = 3.
+trilinear.
 
 Layout. Sweep plane i (i = −1 … n_a, plane coordinate c = i) keeps the window of lattice
 columns that a box point within one plane of it can need, (wy, wz) columns from the
@@ -99,7 +98,7 @@ class SunLattice:
     def sample(self, x, y, z, density=None, rho=None) -> np.ndarray:
         """D at crop index points (float arrays of equal shape) → float32.
 
-        density: a sampler with ``sample(x, y, z)`` (numpy_backend.PaddedGrid) for the
+        density: a sampler with ``sample(x, y, z)`` (numpy_march.PaddedGrid) for the
         piece to the next plane (needed unless step_bu = 0); rho: the density at the
         points when the caller has it already."""
         flat, off = self.padded()

@@ -1,0 +1,72 @@
+"""The sun lamp Apply writes, and the drivers that make it the one source of c_in.
+
+Sun lamp: Strength = L_in, Color = c_in, angle 0 (a parallel light). The model has one
+c_in for the sun and the ambient term, so the lamp's Color is its single source: three
+drivers (no Python expression, so no auto-run needed) copy it into the cloud's Emission
+Color, and an artist who recolours the sun by hand (paper Fig. 11a) recolours the ambient
+glow too.
+"""
+from __future__ import annotations
+
+from .material import PRINCIPLED
+from .nodes import TAG, applied_node, input_socket
+
+#: name of the one variable of the drivers Apply puts on the Emission Color: it marks
+#: them as ours (an F-curve has no custom properties), so a re-apply reuses them and a
+#: user's own driver on the socket is left alone
+SUN_VAR = TAG + "_sun"
+
+
+def write_sun(sun_obj) -> None:
+    """What Apply sets on the lamp besides its parameters: a parallel light (angle 0)."""
+    sun_obj.data.angle = 0.0
+
+
+def _is_our_driver(fc) -> bool:
+    vs = fc.driver.variables
+    return len(vs) == 1 and vs[0].name == SUN_VAR
+
+
+def emission_colour_socket(nt):
+    """The Principled Volume's Emission Color input (c_in, driven by the sun)."""
+    return input_socket(applied_node(nt, PRINCIPLED), "Emission Color")
+
+
+def drive_emission_colour(mat, sun_obj) -> list[str]:
+    """Drive the Principled Volume's Emission Color channels 0..2 by the sun lamp's
+    ``color[i]`` (AVERAGE of one SINGLE_PROP variable: a copy, evaluated by the depsgraph
+    and so by Cycles at every frame). Returns warnings.
+
+    Our drivers (variable :data:`SUN_VAR`) are reused and retargeted to this sun, never
+    stacked; a channel the user drives themselves keeps their driver (with a warning:
+    the ambient colour then need not follow the sun)."""
+    nt = mat.node_tree
+    sock = emission_colour_socket(nt)
+    path = sock.path_from_id("default_value")
+    ad = nt.animation_data or nt.animation_data_create()
+    existing = {fc.array_index: fc for fc in ad.drivers if fc.data_path == path}
+    user = []
+    for i in range(3):
+        fc = existing.get(i)
+        if fc is not None and not _is_our_driver(fc):
+            user.append("RGB"[i])
+            continue
+        if fc is None:
+            fc = sock.driver_add("default_value", i)
+            for v in list(fc.driver.variables):
+                fc.driver.variables.remove(v)
+        for m in list(fc.modifiers):  # a plain copy: no mapping curve, no generator
+            fc.modifiers.remove(m)
+        fc.keyframe_points.clear()    # driver_add gives (0,0),(1,1) Bezier keys: not exact
+        d = fc.driver
+        d.type = "AVERAGE"
+        v = d.variables[0] if len(d.variables) else d.variables.new()
+        v.name, v.type = SUN_VAR, "SINGLE_PROP"
+        t = v.targets[0]
+        t.id_type = "LIGHT"
+        t.id = sun_obj.data
+        t.data_path = "color[%d]" % i
+    if user:
+        return [f"the Emission Color of '{mat.name}' has your own driver on {'/'.join(user)}: left as it is, "
+                "so the cloud's ambient colour there need not follow the sun's Color (the model assumes it does)"]
+    return []

@@ -1,0 +1,323 @@
+"""How the background operators (Analyze Photo, Precompute, Estimate) run their work.
+
+1. On the main thread, :func:`read_job_inputs` reads the scene and the panel into a
+   :class:`JobInputs` (plain core data, settings already built) and validates them: a
+   bad input is a one-line report and CANCELLED, before anything is written.
+2. A :class:`core.job.Job` runs the pure-core work (``work_*``) in a worker thread, on
+   that object alone: the worker never touches bpy.
+3. ``Job.poll()`` brings progress and the result back to the main thread: from a modal
+   timer in the UI (Esc cancels), or from a blocking pump in ``execute`` when Blender
+   runs headless (``bpy.app.timers`` never fire in the bpy module). One code path.
+4. :func:`store_result` (main thread) stores the result: the candidate list,
+   thumbnails. A cancelled or failed job writes nothing.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+from typing import TYPE_CHECKING, Any
+
+import bpy
+import numpy as np
+
+from ...core.errors import Cancelled, CloudInverseError
+from ...core.job import CANCELLED, DONE, Job
+from . import previews, session
+
+if TYPE_CHECKING:  # core types, imported when a job starts
+    from ...core.params import Ranges
+    from ...core.photo import RegionSpec
+    from ...core.pipeline import EstimateSettings
+    from ...core.precompute import PrecomputeConfig
+    from ...core.scene import Scene
+
+
+@dataclasses.dataclass(frozen=True)
+class JobInputs:
+    """Everything a job's worker needs, read on the main thread (no bpy inside)."""
+    scene: Scene | None = None                 # volume, camera (at the model's size), sun
+    ranges: Ranges | None = None
+    precompute: PrecomputeConfig | None = None
+    backend: str = "auto"
+    cache_dir: str | None = None               # None: the default cache folder
+    photo: Any = None                          # a file path, or a core Photo Blender decoded
+    region: RegionSpec | None = None           # where the sky is in the photo
+    mask_method: str | None = None             # the cloud mask's classifier (None: the core's default)
+    search: EstimateSettings | None = None
+
+
+# -- reading inputs (main thread) ---------------------------------------------------------
+
+def _try_load(img) -> bool:
+    try:
+        img.reload()
+        _ = img.pixels[0]
+        return img.size[0] > 0
+    except Exception:
+        return False
+
+
+def photo_input(img):
+    """What core photo analysis accepts: the file on disk when there is one (full
+    fidelity), else the image as Blender decoded it (blender/images.py: EXR included)."""
+    if img is None:
+        raise CloudInverseError("no photograph chosen: pick an image in the Cloud Inverse panel")
+    if img.source == "FILE" and img.packed_file is None and img.filepath:
+        path = bpy.path.abspath(img.filepath, library=img.library)
+        if not os.path.isfile(path):
+            raise CloudInverseError(f"photo '{img.name}': file not found: {path}")
+        if not path.lower().endswith((".exr", ".hdr")):
+            return path
+    if not img.has_data and not _try_load(img):
+        raise CloudInverseError(f"photo '{img.name}' could not be loaded (unreadable image)")
+    from .. import images
+    return images.image_to_photo(img)
+
+
+def region_spec(s, photo_size=None):
+    """The panel's sky-region inputs (mask, crop, horizon) as a core RegionSpec, in pixels
+    of a photo of ``photo_size`` (height, width)."""
+    from ...core.photo import RegionSpec
+    mask = None
+    if s.mask is not None:
+        from .. import images
+        if not s.mask.has_data and not _try_load(s.mask):
+            raise CloudInverseError(f"sky mask '{s.mask.name}' could not be loaded")
+        mask = images.image_to_mask(s.mask).astype(np.float32)
+    crop = horizon = None
+    if photo_size is not None:
+        h, w = photo_size
+        if s.use_crop:
+            x0, y0, x1, y1 = s.crop
+            if not (x1 > x0 and y1 > y0):
+                raise CloudInverseError("the crop rectangle is empty: x1 must exceed x0 and y1 exceed y0")
+            crop = (int(x0 * w), int(y0 * h), int(np.ceil(x1 * w)), int(np.ceil(y1 * h)))
+        if s.horizon >= 0:
+            horizon = float(s.horizon * h)
+    return RegionSpec(crop=crop, horizon=horizon, mask=mask)
+
+
+def precompute_config(s, ranges):
+    from ...core.precompute import PrecomputeConfig
+    return PrecomputeConfig(n_m=s.n_m, k_max=s.k_max if s.k_max > s.n_m else None, spp=s.samples or None,
+                            sigma_max=float(ranges.sigma_t[1]), g_range=tuple(float(x) for x in ranges.g),
+                            seed=s.seed)
+
+
+def search_settings(s, ranges):
+    from ...core.pipeline import EstimateSettings
+    from ...core.search.ga import GASettings
+    return EstimateSettings(ranges=ranges, ga=GASettings(n_individuals=s.ga_size, n_max=s.ga_iterations),
+                            seed=s.seed, top_k=s.top_k)
+
+
+def _model_scene(context, s):
+    """The core Scene, its camera at the panel's share of the render resolution."""
+    from .. import scene_io
+    vol_name = s.volume_object.name if s.volume_object is not None else None
+    sun_name = s.sun_object.name if s.sun_object is not None else None
+    core_scene = scene_io.read_scene(context.scene, volume_name=vol_name, sun_name=sun_name)
+    pct = s.resolution_percent / 100.0
+    if pct == 1.0:
+        return core_scene
+    cam = core_scene.camera
+    cam = dataclasses.replace(cam, width=max(8, int(round(cam.width * pct))),
+                              height=max(6, int(round(cam.height * pct))))
+    return dataclasses.replace(core_scene, camera=cam)
+
+
+def read_job_inputs(context, photo: bool = True, scene: bool = True, search: bool = False) -> JobInputs:
+    """What a job needs, as plain data; raises CloudInverseError on bad input."""
+    from . import prefs
+    s = context.scene.cloud_inverse
+    kw = {}
+    if scene:
+        core_scene = _model_scene(context, s)
+        ranges = s.ranges(core_scene.volume, core_scene.camera)
+        p = prefs.get(context)
+        kw.update(scene=core_scene, ranges=ranges, precompute=precompute_config(s, ranges),
+                  backend=s.backend if s.backend != "auto" else (p.backend if p else "auto"),
+                  cache_dir=(p.cache_dir if p and p.cache_dir else None))
+        if search:
+            kw["search"] = search_settings(s, ranges)
+    if photo:
+        img = s.photo
+        kw.update(photo=photo_input(img),
+                  region=region_spec(s, (int(img.size[1]), int(img.size[0])) if img is not None else None),
+                  mask_method=s.mask_method)
+    return JobInputs(**kw)
+
+
+# -- pure work (worker thread: no bpy) ------------------------------------------------------
+
+def _analyze(inp: JobInputs, progress):
+    from ...core.photo import analyze_photo
+    progress(0.0, "photo analysis")
+    return analyze_photo(inp.photo, region=inp.region, method=inp.mask_method)
+
+
+def work_analyze(inp: JobInputs):
+    def fn(progress, cancel):
+        a = _analyze(inp, progress)
+        progress(1.0, "photo analysis")
+        return {"analysis": a}
+    return fn
+
+
+def work_precompute(inp: JobInputs, lo: float = 0.0, hi: float = 1.0):
+    def fn(progress, cancel):
+        from ...core.precompute import cache
+        sub = lambda f, st: progress(lo + (hi - lo) * f, st)
+        pre = cache.cached_precompute(inp.scene, inp.precompute, backend=inp.backend,
+                                      folder=inp.cache_dir, progress=sub, cancel=cancel)
+        return {"pre": pre}
+    return fn
+
+
+def work_estimate(inp: JobInputs):
+    """Analysis, precompute (a cache hit when nothing changed), search."""
+    def fn(progress, cancel):
+        from ...core.pipeline import estimate
+        a = _analyze(inp, progress)
+        if cancel():
+            raise Cancelled("estimate cancelled")
+        pre = work_precompute(inp, 0.05, 0.7)(progress, cancel)["pre"]
+        cam = inp.scene.camera
+        sky = a.sky_for_frame(cam.height, cam.width)
+        sub = lambda f, stg: progress(0.7 + 0.3 * f, stg or "search")
+        est = estimate(pre, inp.search, target_hist=a.histogram, c_in=a.c_in, sky=sky, progress=sub, cancel=cancel)
+        return {"analysis": a, "pre": pre, "estimate": est, "sky": sky}
+    return fn
+
+
+# -- results into Blender (main thread) -------------------------------------------------------
+
+def store_result(context, res: dict) -> None:
+    scene = context.scene
+    s = scene.cloud_inverse
+    ses = session.for_scene(scene)
+    if "analysis" in res:
+        a = res["analysis"]
+        ses.analysis = a
+        s.c_in = [float(x) for x in a.c_in]
+        s.cloud_fraction = float(a.cloud_fraction)
+    if "pre" in res:
+        ses.pre = res["pre"]
+    if "estimate" in res:
+        est, pre = res["estimate"], res["pre"]
+        ses.sky = res["sky"]
+        ses.images = {c.rank: c.image for c in est.candidates}
+        s.candidates.clear()
+        for c in est.candidates:
+            item = s.candidates.add()
+            item.rank, item.O, item.k_max = c.rank, float(c.O), int(pre.k_max)
+            item.set_params(c.params)
+        s.active_candidate = 0
+        previews.set_thumbnails(scene, [(c.rank, c.image) for c in est.candidates])
+
+
+# -- the job-running operator base -------------------------------------------------------------
+
+class JobOperator:
+    """Mixin of the operators that run a job: subclasses define ``make_job(context) ->
+    (fn, name)`` and may override ``finish``. Greyed out while any job runs."""
+
+    # a finished job is an undo step of its own, so Ctrl+Z after Apply goes back to the
+    # estimated scene (candidates, masks) rather than to before the estimate
+    bl_options = {"REGISTER", "UNDO"}
+    _timer = None
+    _job = None
+
+    @classmethod
+    def poll(cls, context):
+        if session.running_job() is not None:
+            cls.poll_message_set("Cloud Inverse is running a job: wait for it or cancel it")
+            return False
+        return True
+
+    def make_job(self, context):  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def finish(self, context, res):
+        store_result(context, res)
+
+    def _start(self, context) -> bool:
+        try:
+            fn, name = self.make_job(context)
+        except CloudInverseError as e:
+            self.report({"ERROR"}, str(e))
+            return False
+        ses = session.for_scene(context.scene)
+        ses.job, ses.message = Job(fn, name=name).start(), ""
+        self._job = ses.job
+        return True
+
+    def _update(self, context) -> bool:
+        """poll() the job (its progress is what the panel shows); True when finished."""
+        job = self._job
+        done = job.poll()
+        if context.workspace is not None:
+            try:
+                context.workspace.status_text_set(f"Cloud Inverse: {job.stage} {100 * job.fraction:.0f}%"
+                                                  if not done else None)
+            except Exception:
+                pass
+        return done
+
+    def _end(self, context):
+        job, ses = self._job, session.for_scene(context.scene)
+        if job.state == DONE:
+            try:
+                self.finish(context, job.result)
+            except CloudInverseError as e:
+                ses.message = str(e)
+                self.report({"ERROR"}, str(e))
+                return {"CANCELLED"}
+            ses.message = f"{job.name} done"
+            self.report({"INFO"}, ses.message)
+            return {"FINISHED"}
+        ses.message = job.error or job.state.lower()
+        if job.traceback:
+            print(job.traceback)
+        self.report({"WARNING"} if job.state == CANCELLED else {"ERROR"}, ses.message)
+        return {"CANCELLED"}
+
+    # headless and `bpy.ops.x()` from scripts: pump the same job to completion
+    def execute(self, context):
+        if not self._start(context):
+            return {"CANCELLED"}
+        while not self._update(context):
+            time.sleep(0.05)
+        return self._end(context)
+
+    def invoke(self, context, event):
+        if bpy.app.background:
+            return self.execute(context)
+        if not self._start(context):
+            return {"CANCELLED"}
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(0.1, window=context.window)
+        wm.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context, event):
+        if event.type == "ESC":
+            self._job.cancel()
+        if event.type != "TIMER" and event.type != "ESC":
+            return {"PASS_THROUGH"}
+        if not self._update(context):
+            for area in context.screen.areas if context.screen else ():
+                if area.type == "VIEW_3D":
+                    area.tag_redraw()
+            return {"RUNNING_MODAL"}
+        context.window_manager.event_timer_remove(self._timer)
+        return self._end(context)
+
+    def cancel(self, context):
+        """Blender ends a modal operator without modal() (a file load, a closed window):
+        stop the worker too; it writes nothing."""
+        if self._job is not None:
+            self._job.cancel()
+        if self._timer is not None:
+            context.window_manager.event_timer_remove(self._timer)

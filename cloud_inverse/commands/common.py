@@ -1,0 +1,327 @@
+"""What the commands share: their input checks and logging, the scene and its
+precompute, the bench case's known parameters and the source made from them, the
+model's image against a Cycles render, and what they write (the output folder,
+PNGs, contact sheets, JSON).
+
+Everything heavy (OpenCV, bpy, the precompute) is imported inside the functions,
+so importing this module costs nothing and ``--help`` stays instant.
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..core.errors import CloudInverseError
+from ..core.params import Params
+
+#: histogram levels n_L of every comparison the commands report
+N_LEVELS = 64
+#: Cycles' pixel filter width (px) for renders scored against the model: the model
+#: samples each pixel at its centre, and Cycles' 1.5 px default would blur the render
+CYCLES_FILTER_PX = 0.01
+#: the bench case's known parameters (a bright, fairly thick cumulus); σ_t, κ_a and
+#: c_in are set by :func:`true_params`
+TRUE_PARAMS = dict(L_in=4.0, g=0.6, beta=0.95, L_amb=0.05)
+
+
+# -- options several commands take ----------------------------------------------
+#: name → argparse keywords; "{default}" in a help is filled in by add_option
+OPTIONS = {
+    "json": dict(action="store_true", help="print one JSON object on the last line of stdout"),
+    "photo": dict(default=None, help="a photograph to match instead of the synthetic source"),
+    "volume": dict(default=None, help="a .vdb density volume instead of the procedural cloud"),
+    "width": dict(type=int, default=320, help="image width in pixels (default {default})"),
+    "height": dict(type=int, default=240, help="image height in pixels (default {default})"),
+    "spp": dict(type=int, default=None,
+                help="multiple-scattering paths per pixel in the precompute (default: the backend's automatic count)"),
+    "backend": dict(default="auto", help="precompute backend: auto, numpy or opencl (default auto)"),
+    "cache": dict(default=None, help="precompute cache folder (default: the user cache)"),
+    "generations": dict(type=int, default=100, help="GA generations at most (default {default})"),
+    "seed": dict(type=int, default=0, help="random seed (default {default})"),
+    # the choices are core.photo.analysis.MASK_METHODS (not imported here: no OpenCV at parse time)
+    "method": dict(choices=("sky_model", "chroma"), default="chroma",
+                   help="cloud mask: sky_model (deviation from a smooth clear-sky model) or chroma (the paper's "
+                        "chroma classifier, the baseline); default {default}"),
+}
+
+
+def add_option(p, name: str, **kw) -> None:
+    """Add the shared option ``--name`` (OPTIONS) to parser ``p``; ``kw`` overrides its
+    keywords (default, help, required, …)."""
+    spec = {**OPTIONS[name], **kw}
+    if "help" in spec and "default" in spec:
+        spec["help"] = spec["help"].replace("{default}", str(spec["default"]))
+    p.add_argument(f"--{name.replace('_', '-')}", **spec)
+
+
+# -- input checks and logging -----------------------------------------------------
+def require_file(path, what: str) -> Path:
+    """``path`` as a Path; CloudInverseError "<what> not found: <path>" unless it is a file."""
+    p = Path(path)
+    if not p.is_file():
+        raise CloudInverseError(f"{what} not found: {p}")
+    return p
+
+
+def require_at_least(args, **least: int) -> None:
+    """CloudInverseError "--name must be at least N, got V" for the first option of
+    ``args`` below its bound (an option left None is not checked)."""
+    for name, n in least.items():
+        v = getattr(args, name)
+        if v is not None and v < n:
+            raise CloudInverseError(f"--{name.replace('_', '-')} must be at least {n}, got {v}")
+
+
+def require_bpy(what: str):
+    """The bpy module; CloudInverseError "<what> needs Blender's Python module (bpy)" without it."""
+    try:
+        import bpy
+    except ImportError as e:
+        raise CloudInverseError(f"{what} needs Blender's Python module (bpy), as in .venv: {e}") from None
+    return bpy
+
+
+def logger(to_stderr: bool, prefix: str = ""):
+    """A print for progress lines: on stderr when stdout carries the JSON result."""
+    stream = sys.stderr if to_stderr else sys.stdout
+
+    def log(msg: str) -> None:
+        print(f"{prefix}{msg}", file=stream, flush=True)
+    return log
+
+
+# -- the scene and its precompute -------------------------------------------------
+def command_scene(volume: str | None = None, shape=None, width: int = 320, height: int = 240, seed: int = 0):
+    """The core Scene a command works on: the .vdb ``volume`` or the procedural cumulus
+    of ``shape`` voxels (default procedural.DEFAULT_SHAPE, seeded), framed by
+    procedural.scene_for_volume at width × height."""
+    from ..core.io import procedural
+    if volume:
+        from ..core.io import vdb
+        vol = vdb.read_vdb(require_file(volume, ".vdb file"))
+        return procedural.scene_for_volume(vol, width, height)
+    shape = procedural.DEFAULT_SHAPE if shape is None else tuple(int(s) for s in shape)
+    return procedural.default_scene(shape, width=width, height=height, seed=seed)
+
+
+def precompute_cached(scene, cfg, *, folder=None, backend="auto", use_cache: bool = True,
+                      progress=None, log=None):
+    """cache.cached_precompute with its wall time → (Precomputed, {"precompute_s",
+    "precompute_cached"}); ``log`` gets one line (cloud pixels, seconds, cache hit)."""
+    from ..core.precompute import cache
+    t = time.perf_counter()
+    pre = cache.cached_precompute(scene, cfg, backend=backend, folder=folder, progress=progress,
+                                  use_cache=use_cache)
+    timings = {"precompute_s": time.perf_counter() - t, "precompute_cached": bool(pre.meta.get("cache_hit"))}
+    if log is not None:
+        log(f"precompute: {pre.n_pixels} cloud pixels, {timings['precompute_s']:.1f} s"
+            f"{' (cached)' if timings['precompute_cached'] else ''}")
+    return pre, timings
+
+
+# -- the known parameters and the search target made from them ---------------------
+def true_params(ranges) -> Params:
+    """The bench case's known parameters: TRUE_PARAMS, σ_t at 0.35 of the volume's
+    range (params.default_ranges), no haze, a warm sun colour."""
+    return Params(sigma_t=0.35 * ranges.sigma_t[1], kappa_a=(0.0, 0.0, 0.0), c_in=(1.0, 0.95, 0.85),
+                  **TRUE_PARAMS)
+
+
+@dataclass
+class Target:
+    """What a search matches: hist (3, n_L) display histograms of the cloud pixels,
+    c_in (3,), sky (H, W, 3) linear at the model's frame; for a synthetic source also
+    truth (its Params), image (H, W, 3) linear and pixels (P, 3), the image's cloud
+    pixels in pre.pixels order."""
+    hist: np.ndarray
+    c_in: np.ndarray
+    sky: np.ndarray
+    truth: Params | None = None
+    image: np.ndarray | None = None
+    pixels: np.ndarray | None = None
+
+
+def synthetic_target(pre, params: Params, n_levels: int = N_LEVELS) -> Target:
+    """The model's own image of ``params`` over procedural.synthetic_sky (paper
+    Fig. 5(a)): a noise-free source whose answer is known."""
+    from ..core.io.procedural import synthetic_sky
+    from ..core.model import compose as model
+    from ..core.model.objective import rgb_histograms
+    sky = synthetic_sky(pre.height, pre.width)
+    img = model.compose_image(pre, params, sky)
+    px = img.reshape(-1, 3)[pre.pixels]
+    return Target(rgb_histograms(px, n_levels), np.asarray(params.c_in), sky, params, img, px)
+
+
+def photo_target(path, pre, n_levels: int = N_LEVELS) -> Target:
+    """A photograph's analysis as a search target, its sky resized to the model's frame."""
+    from ..core.photo import analyze_photo
+    a = analyze_photo(str(require_file(path, "photo")), n_levels=n_levels)
+    return Target(a.histogram, np.asarray(a.c_in), a.sky_for_frame(pre.height, pre.width))
+
+
+# -- the model's image against a render ----------------------------------------------
+def compare_images(pred: np.ndarray, ref: np.ndarray, mask: np.ndarray,
+                   n_levels: int = N_LEVELS) -> tuple[float, float]:
+    """(O, relative RMSE) of a render against the model over the cloud pixels.
+
+    pred, ref: (H, W, 3) linear; mask (H, W) bool. O is eq. 2 on display histograms;
+    RMSE is over linear RGB, relative to the RMS of ``ref``.
+    """
+    from ..core.model import objective
+    a, b = pred[mask], ref[mask]
+    O = float(objective.objective(objective.rgb_histograms(a, n_levels), objective.rgb_histograms(b, n_levels)))
+    rmse = float(np.sqrt(np.mean((a - b) ** 2)) / max(np.sqrt(np.mean(b ** 2)), 1e-12))
+    return O, rmse
+
+
+def blur3(img: np.ndarray) -> np.ndarray:
+    """A 3×3 box filter: on both images before comparing, it takes out most of
+    Cycles' Monte Carlo grain and leaves the model's error."""
+    import cv2
+    return cv2.blur(img, (3, 3))
+
+
+def model_vs_render(pred: np.ndarray, ref: np.ndarray, mask: np.ndarray, n_levels: int = N_LEVELS) -> dict:
+    """The model's image ``pred`` against a render ``ref`` over the cloud ``mask``:
+    {"O", "rmse"} (compare_images), {"O_blur", "rmse_blur"} after blur3 on both, and
+    "mean_ratio", the render's mean brightness over the model's."""
+    O, rmse = compare_images(pred, ref, mask, n_levels)
+    O_b, rmse_b = compare_images(blur3(pred), blur3(ref), mask, n_levels)
+    return {"O": O, "O_blur": O_b, "rmse": rmse, "rmse_blur": rmse_b,
+            "mean_ratio": float(ref[mask].mean() / max(pred[mask].mean(), 1e-12))}
+
+
+def applied_blender_scene(core_scene, params: Params, k_max: int, sky, folder):
+    """A fresh empty Blender file holding ``core_scene`` (its VDB written to ``folder``)
+    with ``params`` applied as Apply does → (bpy scene, {'volume', 'camera', 'sun'}
+    objects, Apply's warnings). An empty file: the startup cube and light would render."""
+    import bpy
+    from ..blender import apply, scene_io
+    bpy.ops.wm.read_homefile(use_empty=True, use_factory_startup=True)
+    scene = bpy.context.scene
+    obs = scene_io.build_scene(core_scene, folder, scene=scene, density=1.0)
+    warns = apply.apply_candidate(scene, obs["volume"], obs["sun"], params, k_max=k_max, sky_image=sky)
+    return scene, obs, warns
+
+
+def cycles_renders(core_scene, params: Params, k_max: int, sky, samples: int, seeds,
+                   resolution: tuple[int, int], denoise: bool = False,
+                   filter_size: float | None = CYCLES_FILTER_PX, log=None):
+    """Render ``params`` applied to ``core_scene`` in Cycles once per seed.
+
+    sky: (H, W, 3) linear or None; resolution (width, height) px; filter_size: Cycles'
+    pixel filter width in px (None: the scene's, 1.5). Returns a list of
+    (image (H, W, 3) linear, seconds), one per seed."""
+    from ..blender import render
+    out = []
+    with tempfile.TemporaryDirectory() as tmp:
+        scene, _, _ = applied_blender_scene(core_scene, params, k_max, sky, tmp)
+        for seed in seeds:
+            img, secs = render.render(scene, samples=samples, seed=seed, resolution=resolution,
+                                      denoise=denoise, filter_size=filter_size)
+            out.append((img[..., :3], secs))
+            if log is not None:
+                log(f"Cycles seed {seed}: {secs:.1f} s")
+    return out
+
+
+# -- what the commands write -----------------------------------------------------------
+def check_out_dir(out: Path) -> None:
+    """CloudInverseError when ``out`` cannot become the output folder; creates nothing."""
+    out = Path(out)
+    if out.exists():
+        if not out.is_dir():
+            raise CloudInverseError(f"output folder {out} is a file, not a folder")
+        base = out
+    else:
+        base = next((p for p in out.absolute().parents if p.exists()), None)
+        if base is None or not base.is_dir():
+            raise CloudInverseError(f"cannot create output folder {out}: {base} is not a folder")
+    if not os.access(base, os.W_OK | os.X_OK):
+        raise CloudInverseError(f"cannot write into {base} (for output folder {out}): permission denied")
+
+
+def make_out_dir(out) -> list[Path]:
+    """mkdir -p ``out`` (CloudInverseError when it cannot be made); returns the folders
+    it created, deepest first (for :func:`remove_empty`)."""
+    out = Path(out)
+    check_out_dir(out)
+    missing = [p for p in [out.absolute(), *out.absolute().parents] if not p.exists()]
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise CloudInverseError(f"cannot create output folder {out}: {e.strerror or e}") from None
+    return missing
+
+
+def remove_empty(folders: list[Path]) -> None:
+    """rmdir each folder (deepest first) while it is empty: a failed run that wrote
+    nothing leaves no folder behind, and one that wrote something keeps it."""
+    for d in folders:
+        try:
+            d.rmdir()
+        except OSError:
+            return
+
+
+def srgb8(linear: np.ndarray) -> np.ndarray:
+    """(..., ≥3) linear → (..., 3) 8-bit display values (sRGB of the clipped values)."""
+    from ..core.colour import linear_to_srgb
+    return np.round(linear_to_srgb(np.asarray(linear)[..., :3]) * 255.0).astype(np.uint8)
+
+
+def write_png(path, image: np.ndarray, params=()) -> None:
+    """Write an RGB image: uint8 display values as they are, floats as linear (srgb8);
+    a 2-D array as grey. CloudInverseError when OpenCV cannot write it."""
+    import cv2
+    img = image if image.dtype == np.uint8 else srgb8(image)
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+    if not cv2.imwrite(str(path), img, list(params)):
+        raise CloudInverseError(f"cannot write {path}")
+
+
+def contact_sheet(tiles, height: int | None = None, gap: int = 4, strip: int = 34) -> np.ndarray:
+    """[(RGB uint8 image, caption, sub-caption or None)] → one row of tiles, each scaled
+    to ``height`` (default the tallest's) with its captions on a white strip under it
+    (RGB uint8)."""
+    import cv2
+    h = int(height or max(t[0].shape[0] for t in tiles))
+    row = []
+    for img, text, sub in tiles:
+        if img.shape[0] != h:
+            img = cv2.resize(img, (int(round(img.shape[1] * h / img.shape[0])), h), interpolation=cv2.INTER_AREA)
+        cap = np.full((strip, img.shape[1], 3), 255, np.uint8)
+        cv2.putText(cap, text, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
+        if sub:
+            cv2.putText(cap, sub, (4, 29), cv2.FONT_HERSHEY_SIMPLEX, 0.36, (60, 60, 60), 1, cv2.LINE_AA)
+        row += [np.concatenate([img, cap], axis=0), np.full((h + strip, gap, 3), 255, np.uint8)]
+    return np.concatenate(row[:-1], axis=1)
+
+
+def jsonable(o):
+    """json.dump's ``default`` for NumPy values (anything else as its str)."""
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    return str(o)
+
+
+def print_json(obj) -> None:
+    """The command's result: one JSON object on the last line of stdout."""
+    print(json.dumps(obj, default=jsonable), flush=True)
+
+
+def write_json(path, obj) -> None:
+    with open(path, "w", encoding="utf-8") as f:
+        json.dump(obj, f, indent=1, default=jsonable)
+        f.write("\n")

@@ -1,0 +1,194 @@
+"""Ground objects standing in the sky region: told apart from cloud.
+
+A tower, a snow ridge or pale roofs reach up into the sky region, and the sky-model
+classifier (``sky_model.py``) sees them as "not sky" like a cloud. What tells them
+apart, at the decision size (h, w):
+
+- they are not a mix of cloud and sky: the unmixing residual (``sky_model.unmix_residual``,
+  normalised by |I| plus a noise floor so a dark, noisy cloud base stays explained)
+  is high on beige stone, rock, vegetation;
+- they carry the sky-region detector's ground evidence (``ground_evidence``: texture,
+  vegetation, warm colour) less its darkness term (a cloud's shadowed side is as dark
+  as ground);
+- they stand on the ground: connected to the region's lower edge, and whatever lies
+  below an object pixel in its column is object too;
+- their bright parts (snow patches between rocks, a lit wall) are explained by cloud +
+  sky, but they are enclosed by the object: a candidate island whose surroundings are
+  mostly object (or ground below the region) is object. A cloud behind the ground only
+  touches it along its base; its top borders the sky.
+
+All NumPy / OpenCV; masks (h, w) bool.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from ..colour import luminance
+
+GROUND_RESIDUAL = 0.012        # unexplained by cloud + sky (relative) above this …
+GROUND_EVIDENCE = 0.0          # … with ground evidence above this: object-like
+GROUND_RESIDUAL_WEAK = 0.006   # near the ground, this residual is enough, and so it is anywhere …
+GROUND_EVIDENCE_STRONG = 0.25  # … with ground evidence above this
+WEAK_STEPS = 1                 # a found object grows through weakly unexplained pixels this far (px)
+NEAR_GROUND_PX = 2             # "near the ground": within this many pixels above the region's lower edge
+SPECKLE_OBJECT = 0.07         # a candidate touching an object is object when its median speckle is this
+BASE_STEPS = 12               # a cut-off cloud base is grown at most this many pixels below the border …
+BASE_STEP_LUM = 0.12          # … through pixels this close in log Y to the one above …
+BASE_STEP_CHROMA = 0.02       # … and in chromaticity (L1) …
+BASE_SPECKLE = 0.05           # … and this smooth at the pixel scale (a cloud, not rock or bushes)
+ENCLOSED_RING_PX = 3           # an island's surroundings: a ring this wide around it
+ENCLOSED_BY_OBJECT = 0.5       # island enclosed when this share of its ring is a found object …
+ENCLOSED_BY_GROUND = 0.75      # … and this share is object or below the region (ground)
+ENCLOSED_MAX_SHARE = 0.5       # never an island larger than this share of the object found so far
+
+
+def ground_evidence(lin: np.ndarray, texture_linear: np.ndarray | None = None) -> np.ndarray:
+    """The sky-region detector's ground evidence (``sky_region.ground_score``) less its
+    darkness term: darkness is no evidence against cloud (a cloud's shadowed side is
+    as dark as ground), so inside the sky region it must not count. (h, w) float32."""
+    from .sky_region import ground_score
+    g = ground_score(lin, texture_linear)
+    y = luminance(lin)
+    h = lin.shape[0]
+    y_ref = max(float(np.percentile(y[: max(2, h // 5)], 90)), 1e-4)
+    t_dark = np.clip(np.log(0.35 * y_ref / (y + 1e-4)) / np.log(3.0), -1.5, 1.0)
+    return (g - t_dark).astype(np.float32)
+
+
+def speckle_texture(lin: np.ndarray, texture_linear: np.ndarray | None = None) -> np.ndarray:
+    """Local contrast of log luminance that sensor and render noise do not make (h, w):
+    on ``texture_linear`` (a larger copy of the photo, else ``lin``) log(Y + 0.01),
+    median-filtered (3 px: noise out), |· − blur σ 2 px| averaged over σ 2 px, brought
+    to lin's size. Snow between rocks ≈ 0.10; clouds ≤ 0.02, a 64-spp render's noisy
+    shadowed side ≈ 0.06."""
+    src = lin if texture_linear is None else texture_linear
+    ly = np.log(luminance(src) + 0.01).astype(np.float32)
+    ly = cv2.medianBlur(ly, 3)
+    t = cv2.GaussianBlur(np.abs(ly - cv2.GaussianBlur(ly, (0, 0), 2.0)), (0, 0), 2.0)
+    if t.shape != lin.shape[:2]:
+        t = cv2.resize(t, (lin.shape[1], lin.shape[0]), interpolation=cv2.INTER_AREA)
+    return t
+
+
+def _textured_neighbours(cand: np.ndarray, obj: np.ndarray, texture: np.ndarray) -> np.ndarray:
+    """Components of ``cand`` (h, w) bool that touch the object ``obj`` and whose median
+    ``speckle_texture`` is at least SPECKLE_OBJECT (snow fields between rocks)."""
+    n, lab = cv2.connectedComponents(cand.astype(np.uint8), connectivity=8)
+    if n <= 1:
+        return np.zeros_like(cand)
+    near = cv2.dilate(obj.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    touching = np.unique(lab[near & cand])
+    out = np.zeros_like(cand)
+    for i in touching[touching > 0]:
+        comp = lab == i
+        if float(np.median(texture[comp])) >= SPECKLE_OBJECT:
+            out |= comp
+    return out
+
+
+def _enclosed_islands(cand: np.ndarray, obj: np.ndarray, outside: np.ndarray) -> np.ndarray:
+    """Components of ``cand`` (h, w) bool enclosed by the object ``obj``: at least
+    ENCLOSED_BY_OBJECT of a ring ENCLOSED_RING_PX wide around them is object, and
+    ENCLOSED_BY_GROUND is object or ``outside`` (below the region). (h, w) bool."""
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(cand.astype(np.uint8), connectivity=8)
+    if n <= 1:
+        return np.zeros_like(cand)
+    limit = max(1, int(ENCLOSED_MAX_SHARE * obj.sum()))
+    k = np.ones((2 * ENCLOSED_RING_PX + 1, 2 * ENCLOSED_RING_PX + 1), np.uint8)
+    out = np.zeros_like(cand)
+    for i in range(1, n):
+        if stats[i, cv2.CC_STAT_AREA] > limit:
+            continue
+        x, y, w, h = (stats[i, j] for j in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP, cv2.CC_STAT_WIDTH,
+                                             cv2.CC_STAT_HEIGHT))
+        r = ENCLOSED_RING_PX
+        y0, y1, x0, x1 = max(0, y - r), min(cand.shape[0], y + h + r), max(0, x - r), min(cand.shape[1], x + w + r)
+        comp = lab[y0:y1, x0:x1] == i
+        ring = (cv2.dilate(comp.astype(np.uint8), k) > 0) & ~comp
+        nr = max(1, int(ring.sum()))
+        o = obj[y0:y1, x0:x1]
+        if (ring & o).sum() >= ENCLOSED_BY_OBJECT * nr and \
+                (ring & (o | outside[y0:y1, x0:x1])).sum() >= ENCLOSED_BY_GROUND * nr:
+            out[y0:y1, x0:x1] |= comp
+    return out
+
+
+def exclude_ground(cloud: np.ndarray, region: np.ndarray, lin: np.ndarray, residual: np.ndarray,
+                   texture_linear: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Candidate cloud that is ground (a tower, snow, roofs standing in the sky region).
+
+    cloud     (h, w) bool: the candidate cloud (unlike the sky)
+    region    (h, w) bool: the sky region
+    lin       (h, w, 3) linear RGB at the decision size
+    residual  (h, w) float: the unmixing residual (``sky_model.unmix_residual``)
+    texture_linear: a larger copy of the photo for the texture cue (or None)
+
+    Object-like candidate pixels are those a mix of cloud and sky does not explain
+    (residual ≥ ``GROUND_RESIDUAL``) with some ground evidence (> ``GROUND_EVIDENCE``),
+    or a little unexplained (≥ ``GROUND_RESIDUAL_WEAK``) with clear ground evidence
+    (> ``GROUND_EVIDENCE_STRONG``; texture alone is not enough: a noisy render is
+    textured but fully explained by cloud + sky). Those connected (4-neighbours,
+    through object-like pixels) to the region's lower edge are ground, and so is every
+    candidate pixel below an object-like one in its column (objects stand on the
+    ground), the weakly unexplained rim around them, and the candidate islands the
+    object encloses (``_enclosed_islands``). Returns (cloud without it, the ground
+    part), (h, w) bool."""
+    g = ground_evidence(lin, texture_linear)
+    res = cv2.GaussianBlur(np.asarray(residual, np.float32), (0, 0), 1.0)
+    strong = cloud & (((res >= GROUND_RESIDUAL) & (g > GROUND_EVIDENCE)) |
+                      ((res >= GROUND_RESIDUAL_WEAK) & (g > GROUND_EVIDENCE_STRONG)))
+    weak = cloud & (res >= GROUND_RESIDUAL_WEAK)
+    below = np.zeros_like(region)
+    below[:-1] = ~region[1:]
+    below[-1] = True
+    k = 2 * NEAR_GROUND_PX + 1
+    near_ground = cv2.dilate(below.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
+    touch = strong & near_ground
+    if not touch.any():
+        return cloud, np.zeros_like(cloud)
+    n, lab = cv2.connectedComponents(strong.astype(np.uint8), connectivity=4)
+    keep = np.unique(lab[touch])
+    ground = np.isin(lab, keep[keep > 0])
+    ground |= (np.maximum.accumulate(ground.astype(np.uint8), axis=0) > 0) & cloud
+    # the weakly unexplained rim of the object (its soft, pale edge), a few pixels deep
+    k3 = np.ones((3, 3), np.uint8)
+    for _ in range(WEAK_STEPS):            # a bounded (geodesic) growth, not a flood
+        nxt = ground | (cv2.dilate(ground.astype(np.uint8), k3).astype(bool) & weak)
+        if nxt.sum() == ground.sum():
+            break
+        ground = nxt
+    if ground.any():
+        ground |= _textured_neighbours(cloud & ~ground, ground, speckle_texture(lin, texture_linear))
+        ground |= _enclosed_islands(cloud & ~ground, ground, ~region)
+    return cloud & ~ground, ground
+
+
+def extend_below_border(lin: np.ndarray, region: np.ndarray, cloud: np.ndarray) -> np.ndarray:
+    """The base of a cloud that the automatic sky border cut off (h, w) bool, outside
+    ``region``: grown downwards, column by column, from cloud pixels on the region's
+    lower edge through pixels that continue the pixel above them (|Δ log Y| <
+    ``BASE_STEP_LUM``, chromaticity step < ``BASE_STEP_CHROMA``, smooth at the pixel
+    scale: |log Y − its 3-px median| < ``BASE_SPECKLE``, so the horizon's own step does
+    not spread into the base above it), at most ``BASE_STEPS`` pixels. The true
+    horizon (sea, vegetation, a roof's edge) is a step in colour or brightness and
+    stops it. Only for an automatic region: a user's horizon is the user's say."""
+    ly = np.log(luminance(lin) + 1e-3).astype(np.float32)
+    texture = np.abs(ly - cv2.medianBlur(ly, 3))
+    chi = lin / np.maximum(lin.sum(axis=-1, keepdims=True), 1e-6)
+    front = cloud & region
+    out = np.zeros_like(region)
+    for _ in range(BASE_STEPS):
+        cand = np.zeros_like(region)
+        cand[1:] = front[:-1]                                   # the pixel below a front pixel
+        cand &= ~region & ~out
+        if not cand.any():
+            break
+        ys, xs = np.nonzero(cand)
+        ok = (np.abs(ly[ys, xs] - ly[ys - 1, xs]) < BASE_STEP_LUM) & \
+             (np.abs(chi[ys, xs] - chi[ys - 1, xs]).sum(axis=-1) < BASE_STEP_CHROMA) & \
+             (texture[ys, xs] < BASE_SPECKLE)
+        front = np.zeros_like(region)
+        front[ys[ok], xs[ok]] = True
+        out |= front
+    return out

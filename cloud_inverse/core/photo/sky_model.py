@@ -1,0 +1,391 @@
+"""Cloud mask by deviation from a smooth model of the clear sky.
+
+The chroma classifier (paper §4.1, ``cloud_mask.py``) asks "is this pixel blue?"; a
+dark, neutral, shadowed cloud on a blue sky can pass, and a pale tower never fails.
+Here the question is "how much of the clear sky that would be here does this pixel
+hide?" — the benchmark truth's own question (alpha ≥ 0.5):
+
+1. Confident sky seeds (``sky_seeds``): blue pixels of the sky region (linear blue
+   share B/(R+G+B) ≥ ``SEED_BLUE``, display chroma ≥ ``SEED_CHROMA``, the bluer 70 %),
+   eroded; grown (``extend_seeds``) through the smooth, coloured sky around them (a
+   sunset's warm lower sky is not blue, but as smooth as the blue above it). Fewer
+   than ``OVERCAST_SEEDS`` of the region → overcast (no clear-sky chroma anywhere).
+2. The sky model S(q) (``fit_sky``): the Laplace fill of the seeds' colours (linear
+   RGB, per channel, ``poisson.laplace_fill``), smoothed; seeds the fill itself calls
+   unlike the sky are dropped and S refitted.
+3. The clouds' colour C (``cloud_colour``): grey, unless the brightest candidate
+   pixels are clearly coloured (sunset light).
+4. Per pixel, linear unmixing (``unmix_alpha``): I ≈ u·C + v·S (least squares, any
+   cloud brightness u), α = 1 − v; score = α / 0.5. Where S is close to C's direction
+   (a grey sky, a sunset cloud on a sunset sky) the luminance deviation
+   |log(Y / Y_S)| / ``LUM_DEV`` counts too. Cloud where score ≥ 1 (median-smoothed;
+   islands under ``MIN_ISLAND`` of the region removed).
+5. Ground exclusion (``ground.exclude_ground``): candidate pixels the cloud + sky mix
+   does not explain (``unmix_residual``, relative to |I| + ``RESIDUAL_FLOOR``: beige
+   stone, rock, vegetation) with ground evidence, connected to the ground below the
+   region, are ground, with what lies below them in their column; then the speckled
+   candidates touching the object (snow between rocks) and the islands it encloses.
+   With ``grow_region`` (automatic regions), a cloud base the border cut off is given
+   back (``ground.extend_below_border``).
+6. Steps 3–5 run twice: C again from the clouds found.
+7. Edges: decisions at ``WORK_SIDE`` pixels; the soft map is brought to the caller's
+   resolution through a guided filter (opencv-contrib ``ximgproc.guidedFilter``) on the
+   photo itself and thresholded at 0.5; the soft map is returned in ``info`` for
+   callers that can use a weight.
+
+``refine_region`` gives an automatic sky region back the dark, neutral, shadowed side
+of a cloud low in the frame that the automatic border cut off (a straight vertical edge
+through the cloud comes from the region, not from the classifier).
+
+All of it is NumPy / OpenCV, no bpy. Units: linear Rec.709 RGB in, masks (H, W) bool.
+"""
+from __future__ import annotations
+
+import time
+
+import cv2
+import numpy as np
+
+from ..colour import linear_to_srgb, luminance
+from .ground import exclude_ground, extend_below_border
+
+WORK_SIDE = 320        # decisions at this longest side (pixels)
+SEED_BLUE = 0.40       # linear blue share B/(R+G+B) of a confident sky seed (grey = 1/3)
+SEED_CHROMA = 0.08     # and display (sRGB) chroma max − min at least this
+SEED_LOCAL_LUM = 0.15  # seeds within this |log Y| of their seed neighbourhood …
+SEED_LOCAL_CHROMA = 0.03  # … and this chromaticity distance
+SMOOTH_GRAD = 0.04     # seeds grow through pixels whose log-RGB gradient is below this (per px) …
+EXTEND_CHROMA = 0.10   # … and whose chromaticity is at least this far from grey
+OVERCAST_SEEDS = 0.03  # fewer seeds than this share of the region: overcast
+UNMIX_SIN2 = 0.08      # sky this far from the cloud colour (sin² of the angle) makes the unmixing fully reliable
+WARM_CLOUD = 0.7       # cloud colour with every channel ≥ this (of the largest) is taken as grey
+CHROMA_DEV = 0.5       # first look: chromaticity moved ≥ this fraction of the way to grey
+LUM_DEV = 0.35         # cloud: |log(Y / Y_sky)| ≥ this (a factor 1.42), where colour cannot tell
+LUM_BRIGHT = 0.7       # cloud anywhere: log(Y / Y_sky) ≥ this (twice as bright as the sky)
+NEUTRAL_MIN = 0.04     # sky chromaticity this close to grey: colour cannot tell, luminance must
+RESIDUAL_FLOOR = 0.01   # linear: the unmixing residual is relative to |I| + this (sensor noise on a dark cloud base)
+MIN_ISLAND = 0.0005    # islands (either class) smaller than this share of the region are removed
+
+
+def _resize(img, size_wh, interp=cv2.INTER_AREA):
+    return cv2.resize(img, size_wh, interpolation=interp)
+
+
+def _chromaticity(rgb: np.ndarray) -> np.ndarray:
+    s = rgb.sum(axis=-1, keepdims=True)
+    return rgb / np.maximum(s, 1e-6)
+
+
+def sky_seeds(lin: np.ndarray, region: np.ndarray) -> np.ndarray:
+    """Confident clear-sky pixels (h, w) bool of a (small) linear image: blue share and
+    display chroma above the absolute floors and in the upper part of the frame's
+    blue-share distribution, eroded by one pixel."""
+    s = lin.sum(axis=-1)
+    blue = lin[..., 2] / np.maximum(s, 1e-6)
+    srgb = linear_to_srgb(lin)
+    chroma = srgb.max(axis=-1) - srgb.min(axis=-1)
+    cand = region & (blue >= SEED_BLUE) & (chroma >= SEED_CHROMA) & (lin[..., 2] >= lin[..., 1])
+    if cand.sum() >= 20:
+        # relative: within the sky, seeds are its bluer 70 % (thin cloud and haze are paler)
+        thr = np.percentile(blue[cand], 30) - 0.03
+        cand &= blue >= thr
+    er = cv2.erode(cand.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=1) > 0
+    seeds = er if er.sum() >= 20 else cand
+    return seeds
+
+
+def extend_seeds(lin: np.ndarray, region: np.ndarray, seeds: np.ndarray) -> np.ndarray:
+    """Seeds grown through the smooth sky (a sunset's warm lower sky is not blue but
+    is as smooth as the blue above it): region pixels whose log-RGB gradient (σ 1 px)
+    is below ``SMOOTH_GRAD`` and whose chromaticity is at least ``EXTEND_CHROMA`` from
+    grey, connected to the seeds through such pixels, less a 2-pixel band at their edge."""
+    lg = np.log(np.maximum(cv2.GaussianBlur(lin, (0, 0), 1.0), 1e-4))
+    gx = cv2.Sobel(lg, cv2.CV_32F, 1, 0, ksize=3) / 8.0
+    gy = cv2.Sobel(lg, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+    grad = np.sqrt((gx * gx + gy * gy).sum(axis=-1))
+    grey_dist = np.linalg.norm(_chromaticity(lin) - 1.0 / 3.0, axis=-1)
+    passable = region & (grad < SMOOTH_GRAD) & (grey_dist >= EXTEND_CHROMA)
+    passable = cv2.erode(passable.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=2) > 0
+    n, lab = cv2.connectedComponents((passable | seeds).astype(np.uint8), connectivity=4)
+    keep = np.unique(lab[seeds])
+    return np.isin(lab, keep[keep > 0]) | seeds
+
+
+def fit_sky(lin: np.ndarray, seeds: np.ndarray) -> np.ndarray:
+    """The sky model S (h, w, 3) linear: the Laplace fill of the seeds (their own values
+    lightly smoothed), then smoothed again (σ 3 px)."""
+    from .poisson import laplace_fill
+    sm = cv2.GaussianBlur(lin, (0, 0), 1.0)
+    sky, _ = laplace_fill(sm, ~seeds, tol=1e-3)
+    return cv2.GaussianBlur(sky, (0, 0), 3.0).astype(np.float32)
+
+
+def _unmix(lin: np.ndarray, sky: np.ndarray, cloud_colour) -> tuple:
+    """Least squares I ≈ u·g + v·S per pixel, g the unit cloud colour (3,), S the sky
+    (h, w, 3): (g, u (h, w), v (h, w), det (h, w) of the 2 × 2 normal equations, |S|² (h, w))."""
+    g = np.asarray(cloud_colour, np.float32)
+    g = g / max(float(np.linalg.norm(g)), 1e-9)
+    gs = sky @ g
+    ss = (sky * sky).sum(axis=-1)
+    gi = lin @ g
+    si = (sky * lin).sum(axis=-1)
+    det = ss - gs * gs                        # |g|² = 1
+    v = (si - gs * gi) / np.maximum(det, 1e-9)
+    return g, gi - v * gs, v, det, ss
+
+
+def unmix_alpha(lin: np.ndarray, sky: np.ndarray, cloud_colour=(1.0, 1.0, 1.0)) -> tuple[np.ndarray, np.ndarray]:
+    """Linear unmixing of each pixel into cloud and the sky behind it:
+    I ≈ u·C + v·S in linear RGB (C the cloud's colour, any brightness u), least squares
+    per pixel (2 × 2 normal equations); α = 1 − v is the share of the sky the cloud
+    hides (whatever the cloud's brightness: a dark shadowed cloud and a sunlit one
+    both have α ≈ 1). Returns (α (h, w), reliability (h, w) in [0, 1]: how far S is
+    from C's direction, sin²(angle between S and C) / ``UNMIX_SIN2``)."""
+    g, u, v, det, ss = _unmix(lin, sky, cloud_colour)
+    sin2 = det / np.maximum(ss, 1e-9)
+    return (1.0 - v).astype(np.float32), np.clip(sin2 / UNMIX_SIN2, 0.0, 1.0).astype(np.float32)
+
+
+def unmix_residual(lin: np.ndarray, sky: np.ndarray, cloud_colour=(1.0, 1.0, 1.0)) -> np.ndarray:
+    """|I − u·C − v·S| / |I| (h, w) of the unmixing: what a mix of cloud and sky does
+    not explain (a cloud, noisy or dark, is explained to ~0.005; a beige tower, green
+    trees, rock and snow fields with rocks are not: ≥ 0.01–0.05)."""
+    g, u, v, _, _ = _unmix(lin, sky, cloud_colour)
+    r = lin - u[..., None] * g - v[..., None] * sky
+    return (np.linalg.norm(r, axis=-1) / (np.linalg.norm(lin, axis=-1) + RESIDUAL_FLOOR)).astype(np.float32)
+
+
+def chroma_distance_score(lin: np.ndarray, sky: np.ndarray) -> np.ndarray:
+    """A first, colour-blind look (h, w): the pixel's chromaticity distance from the
+    sky's as a fraction (/ CHROMA_DEV) of the sky's distance from grey, or the
+    luminance deviation / LUM_DEV, whichever is larger; ≥ 1 = unlike the sky."""
+    chi, chi_s = _chromaticity(lin), _chromaticity(sky)
+    to_grey = np.linalg.norm(chi_s - 1.0 / 3.0, axis=-1)
+    c = np.linalg.norm(chi - chi_s, axis=-1) / np.maximum(to_grey, NEUTRAL_MIN) / CHROMA_DEV
+    l_dev = np.abs(np.log(np.maximum(luminance(lin), 1e-5) / np.maximum(luminance(sky), 1e-5)))
+    return np.maximum(c, l_dev / LUM_DEV).astype(np.float32)
+
+
+def cloud_colour(lin: np.ndarray, cand: np.ndarray) -> np.ndarray:
+    """The clouds' colour (3,) linear, max 1: mean of the brightest third of the
+    candidate pixels (what c_in's estimate looks at); grey when there are few, or
+    when it is near grey (every channel ≥ ``WARM_CLOUD``)."""
+    if cand.sum() < 30:
+        return np.ones(3, np.float32)
+    px = lin[cand]
+    y = luminance(px)
+    top = px[y >= np.percentile(y, 67)]
+    c = top.mean(axis=0)
+    c = c / max(float(c.max()), 1e-6)
+    # daylight clouds are grey enough for the unmixing; only a clearly coloured light
+    # (sunset: blue under 0.7 of red) is worth its estimate, which a pale wall or fence
+    # in the first look could otherwise tint
+    if float(c.min()) >= WARM_CLOUD:
+        return np.ones(3, np.float32)
+    return c.astype(np.float32)
+
+
+def deviation_score(lin: np.ndarray, sky: np.ndarray, colour=(1.0, 1.0, 1.0)) -> tuple[np.ndarray, dict]:
+    """score (h, w) float32: ≥ 1 = cloud (see module doc, step 3) and its parts.
+
+    Where the sky's colour differs from the cloud's (reliability 1) the unmixed α
+    decides (score = α / 0.5, so ≥ 1 where the cloud hides at least half of the sky:
+    the truth's own threshold); where they are alike (grey sky, sunset cloud on a
+    sunset sky), the luminance deviation |log(Y / Y_S)| / LUM_DEV counts too."""
+    alpha, rel = unmix_alpha(lin, sky, colour)
+    c_score = np.clip(alpha, -1.0, 4.0) / 0.5
+    y, ys = luminance(lin), luminance(sky)
+    l_dev = np.abs(np.log(np.maximum(y, 1e-5) / np.maximum(ys, 1e-5)))
+    l_score = l_dev / LUM_DEV
+    score = rel * c_score + (1.0 - rel) * np.maximum(c_score, l_score)
+    # much brighter than the sky is cloud whatever its tint: a real cloud's shadowed
+    # side is lit by the blue sky and keeps some of its colour (the unmixing alone would
+    # call it thin)
+    l_bright = np.log(np.maximum(y, 1e-5) / np.maximum(ys, 1e-5)) / LUM_BRIGHT
+    score = np.maximum(score, l_bright)
+    return score.astype(np.float32), {"alpha": alpha, "reliability": rel, "luminance": l_score}
+
+
+def _remove_islands(mask: np.ndarray, within: np.ndarray, min_px: int) -> np.ndarray:
+    """Remove components of ``mask`` and fill holes of it smaller than min_px (inside ``within``)."""
+    out = mask.copy()
+    for val in (True, False):
+        m = (out == val) & within
+        n, lab, stats, _ = cv2.connectedComponentsWithStats(m.astype(np.uint8), connectivity=4)
+        small = np.zeros(n, bool)
+        small[1:] = stats[1:, cv2.CC_STAT_AREA] < min_px
+        flip = small[lab] & m
+        out[flip] = not val
+    return out & within
+
+
+def classify_sky_model(linear: np.ndarray, region: np.ndarray, work_side: int = WORK_SIDE,
+                       guided: bool = True, grow_region: bool = False) -> tuple[np.ndarray, dict]:
+    """The cloud mask of the sky region by deviation from a smooth clear-sky model.
+
+    linear  (H, W, 3) float32 linear Rec.709 (the analysis' working image)
+    region  (H, W) bool: the sky region (automatic, crop, horizon or painted)
+    Returns (cloud (H, W) bool ⊆ region, info): info holds
+      method      "sky_model"
+      confidence  mean over the region of min(1, |score − 1|) — 1 = every pixel far from
+                  the decision boundary, 0 = all on it
+      overcast    True when fewer than OVERCAST_SEEDS of the region look like clear sky
+                  (the caller then takes the whole region as cloud, grey c_in)
+      clear       True when (not overcast) the mask is under 0.2 % of the region
+      seeds_fraction, cloud_fraction_of_region, ground_removed_fraction, warnings,
+      cloud_colour, work_size, seconds; and the arrays (drop them before writing JSON)
+      ``soft`` (H, W) float32 in [0, 1] (the guided-filtered cloud weight), ``sky``
+      (h, w, 3) the sky model at the decision size, ``clear_sky`` (H, W) bool the
+      confident clear-sky seeds outside the mask (the Laplace fill's anchor), ``region``
+      (H, W) bool the region used (grown by the cut-off cloud bases with ``grow_region``).
+    The region is used as given: run ``refine_region`` on an automatic one first, and
+    pass ``grow_region=True`` only for an automatic one (``ground.extend_below_border``).
+    """
+    t0 = time.perf_counter()
+    lin_full = np.asarray(linear, np.float32)
+    H, W = lin_full.shape[:2]
+    region = np.asarray(region, bool)
+    scale = min(1.0, work_side / max(H, W))
+    size = (max(8, round(W * scale)), max(8, round(H * scale)))
+    lin = _resize(lin_full, size) if scale < 1.0 else lin_full.copy()
+    reg = (_resize(region.astype(np.float32), size) > 0.5) if scale < 1.0 else region.copy()
+    n_reg = int(reg.sum())
+    info: dict = {"method": "sky_model", "work_size": [int(size[0]), int(size[1])], "warnings": []}
+    if n_reg == 0:
+        info.update(overcast=False, clear=True, confidence=0.0, clear_sky=np.zeros((H, W), bool),
+                    seconds=time.perf_counter() - t0)
+        return np.zeros((H, W), bool), info
+
+    seeds = sky_seeds(lin, reg)
+    seeds_fraction = float(seeds.sum()) / n_reg
+    info["seeds_fraction"] = round(seeds_fraction, 4)
+    if seeds_fraction < OVERCAST_SEEDS:
+        info.update(overcast=True, clear=False, confidence=round(1.0 - seeds_fraction / OVERCAST_SEEDS, 3),
+                    cloud_fraction_of_region=1.0, clear_sky=np.zeros((H, W), bool),
+                    seconds=time.perf_counter() - t0)
+        info["warnings"].append(f"overcast: only {seeds_fraction:.1%} of the sky region looks like clear sky")
+        return region.copy(), info
+
+    seeds = extend_seeds(lin, reg, seeds)
+    sky = fit_sky(lin, seeds)
+    # seeds that the fit itself calls unlike the sky (the dark, translucent parts of a
+    # cloud keep the sky's chromaticity at a tenth of its brightness) are dropped, twice
+    for _ in range(2):
+        sc0 = chroma_distance_score(lin, sky)
+        bad = seeds & (sc0 >= 1.0)
+        if bad.sum() < 0.002 * seeds.sum():
+            break
+        grown_bad = cv2.dilate(bad.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+        if (seeds & ~grown_bad).sum() < 20:
+            break
+        seeds = seeds & ~grown_bad
+        sky = fit_sky(lin, seeds)
+    first = chroma_distance_score(lin, sky)
+    low = np.zeros_like(reg)
+    low[:-1] = ~reg[1:]
+    band = cv2.dilate(low.astype(np.uint8), np.ones((17, 17), np.uint8)).astype(bool)
+    tex_src = lin_full if max(H, W) <= 768 else _resize(lin_full, (round(W * 768 / max(H, W)),
+                                                                   round(H * 768 / max(H, W))))
+    colour = cloud_colour(lin, reg & (first >= 1.5) & ~seeds & ~band)
+
+    def decide(colour):
+        sc, _ = deviation_score(lin, sky, colour)
+        sc = cv2.medianBlur(np.ascontiguousarray(np.minimum(sc, 4.0), np.float32), 3)
+        cand = reg & (sc >= 1.0) & ~seeds
+        cand = _remove_islands(cand, reg, max(2, int(MIN_ISLAND * n_reg)))
+        cl, gr = exclude_ground(cand, reg, lin, unmix_residual(lin, sky, colour), tex_src)
+        return sc, cl, gr
+
+    # two passes: the clouds' colour from the first look, then again from the clouds
+    # found (the first look can include ground objects reaching into the sky)
+    score, cloud_s, ground = decide(colour)
+    colour2 = cloud_colour(lin, cloud_s & (score >= 1.5) & ~band)
+    if float(np.abs(colour2 - colour).max()) > 0.03:
+        colour = colour2
+        score, cloud_s, ground = decide(colour)
+    info["cloud_colour"] = [round(float(v), 4) for v in colour]
+    info["ground_removed_fraction"] = round(float(ground.sum()) / n_reg, 4)
+    if grow_region:
+        base = extend_below_border(lin, reg, cloud_s)
+        cloud_s = cloud_s | base
+        score = np.where(base, np.maximum(score, 1.5), score)
+        reg = reg | base
+        if base.any():
+            up = base if base.shape == (H, W) else _resize(base.astype(np.uint8), (W, H), cv2.INTER_NEAREST) > 0
+            region = region | up
+        info["region_grown_fraction"] = round(float(base.sum()) / n_reg, 4)
+
+    # back to the caller's resolution: guided filter on the photo (display values)
+    soft_s = np.where(cloud_s, np.clip(0.5 + 0.5 * (score - 1.0), 0.5, 1.0),
+                      np.clip(0.5 * score, 0.0, 0.499)).astype(np.float32)
+    soft_s[~reg] = 0.0
+    soft_s[ground] = 0.0
+    if (H, W) != soft_s.shape:
+        soft = _resize(soft_s, (W, H), cv2.INTER_LINEAR)
+    else:
+        soft = soft_s
+    if guided and hasattr(cv2, "ximgproc"):
+        guide = linear_to_srgb(lin_full) if max(H, W) <= 1024 else linear_to_srgb(lin_full)
+        r = max(2, int(round(2.0 / scale))) if scale < 1.0 else 2
+        soft = cv2.ximgproc.guidedFilter(guide.astype(np.float32), soft.astype(np.float32), r, 1e-3)
+    soft = np.clip(soft, 0.0, 1.0).astype(np.float32)
+    cloud = (soft >= 0.5) & region
+    n_cloud = int(cloud.sum())
+    n_region_full = int(region.sum())
+    clear = n_cloud < max(4, 0.002 * n_region_full)
+    conf = float(np.mean(np.minimum(1.0, np.abs(score[reg] - 1.0))))
+    clear_sky = seeds if seeds.shape == (H, W) else _resize(seeds.astype(np.uint8), (W, H), cv2.INTER_NEAREST) > 0
+    clear_sky &= region & ~cloud
+    info.update(overcast=False, clear=bool(clear), confidence=round(conf, 3),
+                cloud_fraction_of_region=round(n_cloud / max(1, n_region_full), 4),
+                soft=soft, sky=sky, clear_sky=clear_sky, region=region, seconds=time.perf_counter() - t0)
+    if clear:
+        info["warnings"].append("clear sky: no cloud found in the sky region")
+    return cloud, info
+
+
+NEUTRAL_DARK_DISCOUNT = 0.5   # ground evidence taken off neutral pixels when re-finding the border
+REFINE_NEUTRAL = 0.05         # chromaticity distance from grey below which a pixel is neutral
+
+
+def refine_region(linear: np.ndarray, region: np.ndarray) -> tuple[np.ndarray, dict]:
+    """The automatic sky region, with the shadowed parts of clouds given back.
+
+    The automatic border (sky_region.detect_border) counts darkness as ground evidence,
+    so the dark, neutral grey shadowed side of a cloud low in the frame is cut off
+    with a straight vertical edge. Here the border is found again by
+    the same dynamic programme (``sky_region.border_dp``) on the same ground evidence
+    less ``NEUTRAL_DARK_DISCOUNT`` where a pixel is neutral grey (chromaticity within
+    ``REFINE_NEUTRAL`` of grey: not green, not warm, not sea-blue) and darker than the
+    sky, whose darkness then does not count either; the region grows by what lies
+    above the new border and is connected to the old region. Use it only on an
+    automatic region (a user's crop, horizon or painted mask is the user's say).
+
+    linear (H, W, 3) linear RGB; region (H, W) bool (automatic). Returns (region (H, W)
+    bool ⊇ region, info with the added fraction).
+    """
+    from . import sky_region as SR
+    h, w = linear.shape[:2]
+    side = getattr(SR, "_DETECT_SIDE", 192)
+    tside = getattr(SR, "_TEXTURE_SIDE", 768)
+    scale = min(1.0, side / max(h, w))
+    small = _resize(linear, (max(8, round(w * scale)), max(8, round(h * scale))))
+    tscale = min(1.0, tside / max(h, w))
+    tex_img = linear if tscale >= 1.0 else _resize(linear, (round(w * tscale), round(h * tscale)))
+    g = SR.ground_score(small, tex_img)
+    neutral = np.linalg.norm(_chromaticity(small) - 1.0 / 3.0, axis=-1) < REFINE_NEUTRAL
+    y = luminance(small)
+    y_ref = max(float(np.percentile(y[: max(2, small.shape[0] // 5)], 90)), 1e-4)
+    t_dark = np.clip(np.log(0.35 * y_ref / (y + 1e-4)) / np.log(3.0), -1.5, 1.0)
+    # dark neutral pixels (a cloud's shadowed side): their darkness does not count, and
+    # a little less evidence besides; pale neutral ones (walls, fences, snow) keep theirs
+    dark_neutral = neutral & (t_dark > 0.0)
+    b_small = SR.border_dp(g - dark_neutral * (t_dark + NEUTRAL_DARK_DISCOUNT))
+    xs = (np.arange(w) + 0.5) * small.shape[1] / w - 0.5
+    border = np.interp(xs, np.arange(small.shape[1]), b_small.astype(np.float64)) * h / small.shape[0]
+    above = (np.arange(h)[:, None] + 0.5) < border[None, :]
+    grown = above | region
+    n, lab = cv2.connectedComponents(grown.astype(np.uint8), connectivity=4)
+    keep = np.unique(lab[region])
+    grown = np.isin(lab, keep[keep > 0])
+    return grown, {"added_fraction": round(float((grown & ~region).mean()), 4)}

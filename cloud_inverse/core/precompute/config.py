@@ -1,0 +1,200 @@
+"""What the precompute computes: ``PrecomputeConfig``, its node grids and filter windows.
+
+The terms are tabulated on a (g, σ_t) grid: ``sigma_grid`` (σ_t nodes on [0, sigma_max],
+a power law) and ``g_grid`` (uniform on the g range). Multiple scattering is held per
+order 2..n_m and, above n_m up to k_max, summed per albedo node into the tail
+(``PrecomputeConfig.tail_beta``); ``PrecomputeConfig.paper()`` stops at n_m with no tail.
+
+Multiple scattering is smooth across the image, so it is estimated with spp/w² paths
+per cloud pixel and filtered over a w×w window of cloud pixels (``ms_filter``): the
+cost of a 1/w-resolution pass with the noise of spp paths. Any filter moves light from
+the thick interior to the thin parts by an amount set by the window's size RELATIVE TO
+THE CLOUD, so by default (``ms_scale`` None) the window follows the cloud's pixel count
+(``auto_ms_scale``): MS_WINDOW_REF pixels for a cloud of MS_REF_PIXELS pixels, scaled
+with the cloud's linear size, so the bias and the cost (P·spp/w² paths) stay about the
+same at any resolution. Every order and the tail share that window by default
+(``ms_window_growth`` 0, ``tail_window`` None); both stay settable.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, replace
+
+import numpy as np
+
+from . import backends
+from ..errors import CloudInverseError
+from ..params import Ranges, default_ranges
+
+#: bump when the algorithm or its defaults change meaning (invalidates caches)
+CODE_VERSION = 10
+
+#: effective multiple-scattering paths per pixel when ``spp`` is None ('auto'), by
+#: backend: what keeps the paper-sized case (194×122×194 procedural cloud, 320×240,
+#: 16×11 (σ, g) nodes, k_max 32, sun_mis 2, the 3 px MS window) within 60 s on a 2-core
+#: machine (numpy single-threaded); the GPU count is a guess scaled from the CPU
+#: one, not measured here.
+AUTO_SPP = {"numpy": 500, "opencl": 3000, "opencl-gpu": 12000}
+
+#: 'box': mean of MS over the window; 'ratio': the window's MS/guide ratio times the
+#: pixel's own guide (``ms_filter.filter_ms``)
+MS_FILTERS = ("box", "ratio")
+
+#: the automatic MS filter window: MS_WINDOW_REF pixels for a cloud of MS_REF_PIXELS
+#: cloud pixels (the bench case, 194×122×194 at 320×240), scaled with sqrt(pixels).
+#: 3 px: the smallest window that filters at all; against Cycles a 3 px window beat
+#: 5 px at 2.8× the paths per pixel for the same spp (docs/design-notes.md)
+MS_WINDOW_REF = 3
+MS_REF_PIXELS = 13_800
+
+#: the tail's albedo nodes β_b (increasing, in [0, 1])
+DEFAULT_TAIL_BETA = (0.0, 0.3, 0.45, 0.55, 0.65, 0.73, 0.8, 0.86, 0.91, 0.95, 0.98, 1.0)
+
+
+@dataclass
+class PrecomputeConfig:
+    """What to precompute. Width/height come from the Camera.
+
+    sigma_max None → params.default_ranges(volume).sigma_t[1]; sigma_spacing: the
+    σ nodes' power law (``sigma_grid``; 1 = uniform); g_range None →
+    params.Ranges().g. step / ms_step in BU (None → 0.5 / 1 voxel): the primary
+    march's and the walk's (whose first segment, on the view ray, takes ``step``). spp is the
+    effective number of multiple-scattering paths per pixel in the order-2 filter
+    window (ms_scale; None: ``auto_ms_scale`` of the cloud's pixel count); higher
+    orders and the tail may average wider windows (ms_window_growth, tail_window;
+    None = the same window); spp None = 'auto', the backend's
+    count (``AUTO_SPP``: more paths where the walk is faster), recorded in
+    meta["spp"]. sun_mis: 0 plain walk, 1 sun-lobe MIS at the last vertex, 2 at
+    the last two (``backends/numpy_walk.py``). k_max None or == n_m → paper mode (no tail).
+    """
+
+    n_sigma: int = 16
+    sigma_max: float | None = None
+    sigma_spacing: float = 2.0
+    n_g: int = 11
+    g_range: tuple | None = None
+    n_m: int = 4
+    k_max: int | None = 32
+    tail_beta: tuple = DEFAULT_TAIL_BETA
+    spp: int | None = None
+    ms_scale: int | None = None
+    ms_filter: str = "ratio"
+    sun_mis: int = 2
+    ms_window_growth: int = 0
+    tail_window: int | None = None
+    step: float | None = None
+    ms_step: float | None = None
+    seed: int = 0
+    store_float16: bool = True
+    chunk_rays: int = 8192
+    chunk_paths: int = 1 << 17
+
+    @classmethod
+    def paper(cls, **kw) -> "PrecomputeConfig":
+        """The paper's setting: orders 2..4 only, no tail, a regular σ grid of 11 nodes."""
+        kw.setdefault("k_max", None)
+        kw.setdefault("n_sigma", 11)
+        kw.setdefault("sigma_spacing", 1.0)
+        return cls(**kw)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["tail_beta"] = [float(b) for b in self.tail_beta]
+        d["g_range"] = None if self.g_range is None else [float(x) for x in self.g_range]
+        return d
+
+    def validate(self) -> None:
+        if self.n_sigma < 1 or self.n_g < 1:
+            raise CloudInverseError("precompute needs at least one sigma_t and one g node")
+        if self.ms_filter not in MS_FILTERS:
+            raise CloudInverseError(f"ms_filter must be one of {', '.join(MS_FILTERS)}, got '{self.ms_filter}'")
+        if int(self.sun_mis) not in (0, 1, 2):
+            raise CloudInverseError(f"sun_mis must be 0, 1 or 2, got {self.sun_mis}")
+        if self.n_m < 1:
+            raise CloudInverseError(f"n_m must be ≥ 1, got {self.n_m}")
+        if self.k_max is not None and self.k_max < self.n_m:
+            raise CloudInverseError(f"k_max ({self.k_max}) must be ≥ n_m ({self.n_m})")
+        if (self.spp is not None and self.spp < 1) or (self.ms_scale is not None and self.ms_scale < 1) \
+                or self.ms_window_growth < 0:
+            raise CloudInverseError("spp and ms_scale must be ≥ 1, ms_window_growth ≥ 0")
+        if not (self.sigma_spacing >= 1.0):
+            raise CloudInverseError(f"sigma_spacing must be ≥ 1 (1 = uniform), got {self.sigma_spacing}")
+        if self.sigma_max is not None and not (self.sigma_max > 0):
+            raise CloudInverseError(f"sigma_max must be > 0, got {self.sigma_max}")
+        for name in ("step", "ms_step"):
+            v = getattr(self, name)
+            if v is not None and not (v > 0):
+                raise CloudInverseError(f"{name} must be > 0, got {v}")
+
+    @property
+    def has_tail(self) -> bool:
+        return self.k_max is not None and self.k_max > self.n_m
+
+    def resolved(self, backend) -> "PrecomputeConfig":
+        """A copy with spp fixed to ``backend``'s automatic count when it is None
+        (backend: a name or an instance), e.g. to key a cache by the real count."""
+        if self.spp is not None:
+            return self
+        be = backends.get(backend) if isinstance(backend, str) else backend
+        return replace(self, spp=auto_spp(be))
+
+
+def auto_spp(backend) -> int:
+    """``AUTO_SPP`` entry of a backend instance (unknown backends: the NumPy count)."""
+    name = getattr(backend, "name", "numpy")
+    if name == "opencl" and getattr(backend, "is_gpu", False):
+        name = "opencl-gpu"
+    return int(AUTO_SPP.get(name, AUTO_SPP["numpy"]))
+
+
+def sigma_grid(config: PrecomputeConfig, volume) -> np.ndarray:
+    """σ_t nodes (S,) on [0, sigma_max] (1/BU per unit density):
+    σ_i = sigma_max·(i/(n−1))^sigma_spacing.
+
+    The terms bend most at low σ (ambient ∫ρτ is convex in σ, single scattering
+    concave), so a uniform grid is far off between its low nodes; the quadratic
+    spacing (the default) packs nodes there. The walks' (g, σ) mixture is uniform
+    over the nodes, so fewer paths are drawn near the top of the range: MS noise at
+    σ = sigma_max is ~1.25× that of a uniform grid. Figures and the 16-node default:
+    docs/design-notes.md.
+    """
+    hi = config.sigma_max if config.sigma_max is not None else default_ranges(volume).sigma_t[1]
+    if config.n_sigma == 1:
+        return np.array([float(hi)])
+    return float(hi) * np.linspace(0.0, 1.0, config.n_sigma) ** float(config.sigma_spacing)
+
+
+def g_grid(config: PrecomputeConfig) -> np.ndarray:
+    """g nodes (G,): n_g uniform on g_range (default params.Ranges().g)."""
+    lo, hi = config.g_range if config.g_range is not None else Ranges().g
+    return np.linspace(float(lo), float(hi), config.n_g) if config.n_g > 1 else np.array([float(lo)])
+
+
+def ms_window(ms_scale: int) -> int:
+    """Width (pixels) of the centred MS filter window: ms_scale rounded up to odd."""
+    return int(ms_scale) | 1
+
+
+def order_windows(cfg: PrecomputeConfig, orders) -> list[int]:
+    """Filter window (pixels) per stored order: ms_scale for order 2, growing by
+    ms_window_growth pixels per order (higher orders are spatially smoother and
+    noisier), never above the tail's window."""
+    base = ms_window(cfg.ms_scale)
+    if base == 1:                                   # ms_scale = 1: no filtering at all
+        return [1 for _ in orders]
+    top = ms_window(cfg.tail_window) if cfg.tail_window is not None else base
+    return [min(max(base, ms_window(base + cfg.ms_window_growth * (int(k) - 2))), max(top, base))
+            for k in orders]
+
+
+def tail_window(cfg: PrecomputeConfig) -> int:
+    """Filter window (pixels) of the tail: tail_window (odd, at least ms_scale's), else ms_scale's."""
+    base = ms_window(cfg.ms_scale)
+    if base == 1 or cfg.tail_window is None:
+        return base
+    return max(base, ms_window(cfg.tail_window))
+
+
+def auto_ms_scale(n_pixels: int) -> int:
+    """MS filter window (pixels, odd) for a cloud of ``n_pixels`` cloud pixels:
+    MS_WINDOW_REF at MS_REF_PIXELS, proportional to the cloud's linear size."""
+    return ms_window(max(1, int(round(MS_WINDOW_REF * np.sqrt(max(int(n_pixels), 0) / MS_REF_PIXELS)))))

@@ -1,0 +1,90 @@
+"""The multiple-scattering filter: MS averaged over a w×w window of cloud pixels.
+
+Multiple scattering is smooth across the image, so the precompute walks spp/w² paths
+per cloud pixel and filters the MS tables over w×w cloud pixels, normalised over the
+cloud mask, so there are no holes at the silhouette (window sizes:
+``config.order_windows``, ``config.tail_window``). ``ms_filter='ratio'`` (the default)
+filters MS relative to the ambient term ∫ρτ (``filter_ms``): a plain box filter
+('box') blurs the cloud's structure into MS and so into the histogram, which the
+ratio filter does not (docs/design-notes.md).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def box_filter_masked(vals: np.ndarray, pixels: np.ndarray, H: int, W: int, s: int) -> np.ndarray:
+    """Mean of vals (X, P) over the s×s window of cloud pixels around each pixel.
+
+    pixels (P,): flat indices (row·W + column) of the cloud pixels in the H×W image;
+    only cloud pixels count (the mean is normalised by their number in the window).
+    s: odd window width in pixels (≤ 1: vals unchanged). Returns (X, P), vals' dtype."""
+    if s <= 1:
+        return vals
+    if s % 2 == 0:
+        raise ValueError("the MS filter window must be odd (centred)")
+    r0 = r1 = s // 2                            # window [-r, r]: no half-pixel shift
+
+    try:
+        import cv2
+    except ImportError:                         # the NumPy path below is the fallback
+        cv2 = None
+
+    def box(img):                               # (..., H, W) window sums, zero outside
+        if cv2 is not None:
+            flat = img.reshape(-1, *img.shape[-2:]).astype(np.float32, copy=False)
+            out = np.empty_like(flat)
+            for i in range(flat.shape[0]):
+                out[i] = cv2.boxFilter(flat[i], -1, (s, s), normalize=False,
+                                       borderType=cv2.BORDER_CONSTANT)
+            return out.reshape(img.shape)
+        c = np.cumsum(np.pad(img, [(0, 0)] * (img.ndim - 2) + [(r0 + 1, r1), (r0 + 1, r1)]),
+                      axis=-2, dtype=np.float64)
+        c = c[..., s:, :] - c[..., :-s, :]
+        c = np.cumsum(c, axis=-1)
+        return c[..., :, s:] - c[..., :, :-s]
+
+    # work on the bounding box of the cloud pixels only
+    rows, cols = pixels // W, pixels % W
+    y0, x0 = int(rows.min()), int(cols.min())
+    h, w = int(rows.max()) - y0 + 1, int(cols.max()) - x0 + 1
+    local = (rows - y0) * w + (cols - x0)
+    m = np.zeros(h * w, np.float32)
+    m[local] = 1.0
+    cnt = box(m.reshape(h, w)).reshape(-1)[local]
+    out = np.empty_like(vals)
+    step = max(1, int(1e7 // (h * w)))          # bound the temporary images
+    for a in range(0, vals.shape[0], step):
+        b = min(vals.shape[0], a + step)
+        img = np.zeros((b - a, h * w), np.float32)
+        img[:, local] = vals[a:b]
+        out[a:b] = box(img.reshape(b - a, h, w)).reshape(b - a, -1)[:, local] / cnt
+    return out
+
+
+def filter_ms(ms: np.ndarray, guide: np.ndarray | None, pixels, H: int, W: int, s: int) -> np.ndarray:
+    """Filter one (G, S, P) multiple-scattering table over s×s cloud pixels.
+
+    guide None: the window mean (a plain box filter: it blurs the cloud's structure
+    into the MS image, and since MS is a large share of a thick cloud's light that
+    shows in the histogram). guide (S, P), the ambient term ∫ρτ dt at each σ node:
+    ratio filter MS_f = guide · box(MS) / box(guide), i.e. the window's ratio of MS
+    to the visible density times the pixel's own — MS/guide is far smoother than MS
+    (MS follows how much cloud the pixel sees), so the filter averages noise without
+    moving the silhouette's and the thin parts' light onto their neighbours; each
+    (g, σ) image is then rescaled to its unfiltered total (no light created or lost).
+    """
+    G, S, P = ms.shape
+    box = box_filter_masked(ms.reshape(-1, P), pixels, H, W, s).reshape(G, S, P)
+    if guide is None:
+        return box
+    gb = box_filter_masked(guide.astype(np.float32), pixels, H, W, s)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        f = np.where(gb > 0, guide / np.where(gb > 0, gb, 1.0), 1.0)
+    out = box * f[None]
+    # the ratio moves light between pixels but must not create any: keep each (g, σ)
+    # image's total over the cloud (the unfiltered sum is an unbiased estimate of it)
+    tot, tot_f = ms.sum(-1, dtype=np.float64), out.sum(-1, dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out *= np.where(tot_f > 0, tot / np.where(tot_f > 0, tot_f, 1.0), 1.0)[..., None]
+    return out.astype(ms.dtype)

@@ -120,8 +120,9 @@ def test_overcast_synthetic_gives_grey_c_in_a_warning_and_a_uniform_sky():
     assert a.sky_full_srgb8().shape == (120, 160, 3)
 
 
-def test_tiny_20x20_photo_is_handled_with_a_warning():
-    a = analyze_photo(sky_photo(20, 20, ground=False))
+@pytest.mark.parametrize("method", ["chroma", "sky_model"])
+def test_tiny_20x20_photo_is_handled_with_a_warning(method):
+    a = analyze_photo(sky_photo(20, 20, ground=False), method=method)
     assert a.mask.shape == (20, 20) and a.mask.any()
     assert any("only 20×20" in w for w in a.warnings)
 

@@ -29,7 +29,7 @@ OVERCAST_SKY_FRACTION = 0.05   # below this share of clear sky in the region: ov
 MIN_CLOUD_SHARE = 0.002        # fewer cloud pixels than this share of the region (and < 4): clear sky
 CLIPPED = 0.999                # linear value treated as clipped (8-bit 255)
 MASK_METHODS = ("sky_model", "chroma")   # the cloud mask's classifiers (the CLI's --method choices)
-DEFAULT_MASK_METHOD = "chroma"         # sky_model still misses sunset streaks and clouds on tiny photos (docs/design-notes.md §5)
+DEFAULT_MASK_METHOD = "chroma"         # sky_model still misses sunset streaks (sky_is_on_fire: 11 % cloud, plausible ≥ 15 %; docs/design-notes.md §5)
 
 
 @dataclass

@@ -43,12 +43,26 @@ ENCLOSED_BY_GROUND = 0.75      # … and this share is object or below the regio
 ENCLOSED_MAX_SHARE = 0.5       # never an island larger than this share of the object found so far
 
 
-def ground_evidence(lin: np.ndarray, texture_linear: np.ndarray | None = None) -> np.ndarray:
+def _warm_term(lin: np.ndarray) -> np.ndarray:
+    """``sky_region.ground_score``'s warm-colour term (h, w): 0.7 · clip((r − b) /
+    (r + g + b + 0.05) / 0.06, −1, 1) on display (sRGB) values."""
+    from ..colour import linear_to_srgb
+    srgb = linear_to_srgb(lin)
+    r, g, b = srgb[..., 0], srgb[..., 1], srgb[..., 2]
+    return 0.7 * np.clip((r - b) / (r + g + b + 0.05) / 0.06, -1.0, 1.0)
+
+
+def ground_evidence(lin: np.ndarray, texture_linear: np.ndarray | None = None,
+                    warm_light: bool = False) -> np.ndarray:
     """The sky-region detector's ground evidence (``sky_region.ground_score``) less its
     darkness term: darkness is no evidence against cloud (a cloud's shadowed side is
-    as dark as ground), so inside the sky region it must not count. (h, w) float32."""
+    as dark as ground), so inside the sky region it must not count. Under a warm light
+    (``warm_light``: the clouds' colour is a sunset's) warmth is no evidence either:
+    the clouds take the light's colour. (h, w) float32."""
     from .sky_region import ground_score
     g = ground_score(lin, texture_linear)
+    if warm_light:
+        g = g - np.maximum(_warm_term(lin), 0.0)
     y = luminance(lin)
     h = lin.shape[0]
     y_ref = max(float(np.percentile(y[: max(2, h // 5)], 90)), 1e-4)
@@ -115,7 +129,8 @@ def _enclosed_islands(cand: np.ndarray, obj: np.ndarray, outside: np.ndarray) ->
 
 
 def exclude_ground(cloud: np.ndarray, region: np.ndarray, lin: np.ndarray, residual: np.ndarray,
-                   texture_linear: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                   texture_linear: np.ndarray | None = None,
+                   warm_light: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Candidate cloud that is ground (a tower, snow, roofs standing in the sky region).
 
     cloud     (h, w) bool: the candidate cloud (unlike the sky)
@@ -123,6 +138,7 @@ def exclude_ground(cloud: np.ndarray, region: np.ndarray, lin: np.ndarray, resid
     lin       (h, w, 3) linear RGB at the decision size
     residual  (h, w) float: the unmixing residual (``sky_model.unmix_residual``)
     texture_linear: a larger copy of the photo for the texture cue (or None)
+    warm_light: the clouds' colour is warm (sunset): warmth is no ground evidence
 
     Object-like candidate pixels are those a mix of cloud and sky does not explain
     (residual ≥ ``GROUND_RESIDUAL``) with some ground evidence (> ``GROUND_EVIDENCE``),
@@ -134,7 +150,7 @@ def exclude_ground(cloud: np.ndarray, region: np.ndarray, lin: np.ndarray, resid
     ground), the weakly unexplained rim around them, and the candidate islands the
     object encloses (``_enclosed_islands``). Returns (cloud without it, the ground
     part), (h, w) bool."""
-    g = ground_evidence(lin, texture_linear)
+    g = ground_evidence(lin, texture_linear, warm_light)
     res = cv2.GaussianBlur(np.asarray(residual, np.float32), (0, 0), 1.0)
     strong = cloud & (((res >= GROUND_RESIDUAL) & (g > GROUND_EVIDENCE)) |
                       ((res >= GROUND_RESIDUAL_WEAK) & (g > GROUND_EVIDENCE_STRONG)))

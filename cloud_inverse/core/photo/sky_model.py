@@ -7,7 +7,9 @@ hide?" — the benchmark truth's own question (alpha ≥ 0.5):
 
 1. Confident sky seeds (``sky_seeds``): blue pixels of the sky region (linear blue
    share B/(R+G+B) ≥ ``SEED_BLUE``, display chroma ≥ ``SEED_CHROMA``, the bluer 70 %),
-   eroded; grown (``extend_seeds``) through the smooth, coloured sky around them (a
+   eroded (module ``sky_seeds``); those brighter than the seeds' smooth trend dropped
+   (``consistent_seeds``: the shadowed side of a cloud lit by a bluish sky keeps the
+   sky's tint); grown (``extend_seeds``) through the smooth, coloured sky around them (a
    sunset's warm lower sky is not blue, but as smooth as the blue above it). Fewer
    than ``OVERCAST_SEEDS`` of the region → overcast (no clear-sky chroma anywhere).
 2. The sky model S(q) (``fit_sky``): the Laplace fill of the seeds' colours (linear
@@ -18,7 +20,8 @@ hide?" — the benchmark truth's own question (alpha ≥ 0.5):
 4. Per pixel, linear unmixing (``unmix_alpha``): I ≈ u·C + v·S (least squares, any
    cloud brightness u), α = 1 − v; score = α / 0.5. Where S is close to C's direction
    (a grey sky, a sunset cloud on a sunset sky) the luminance deviation
-   |log(Y / Y_S)| / ``LUM_DEV`` counts too. Cloud where score ≥ 1 (median-smoothed;
+   |log(Y / Y_S)| / ``LUM_DEV`` counts too. A thick area ≥ 1.35× the sky's luminance
+   touching the candidates is skylit cloud (``skylit_cloud``). Cloud where score ≥ 1 (median-smoothed;
    islands under ``MIN_ISLAND`` of the region removed).
 5. Ground exclusion (``ground.exclude_ground``): candidate pixels the cloud + sky mix
    does not explain (``unmix_residual``, relative to |I| + ``RESIDUAL_FLOOR``: beige
@@ -28,7 +31,7 @@ hide?" — the benchmark truth's own question (alpha ≥ 0.5):
    With ``grow_region`` (automatic regions), a cloud base the border cut off is given
    back (``ground.extend_below_border``).
 6. Steps 3–5 run twice: C again from the clouds found.
-7. Edges: decisions at ``WORK_SIDE`` pixels; the soft map is brought to the caller's
+7. Edges: decisions at ``WORK_SIDE`` pixels (a photo under ``MIN_WORK_SIDE`` enlarged to it); the soft map is brought to the caller's
    resolution through a guided filter (opencv-contrib ``ximgproc.guidedFilter``) on the
    photo itself and thresholded at 0.5; the soft map is returned in ``info`` for
    callers that can use a weight.
@@ -48,20 +51,20 @@ import numpy as np
 
 from ..colour import linear_to_srgb, luminance
 from .ground import exclude_ground, extend_below_border
+from .sky_seeds import chromaticity as _chromaticity
+from .sky_seeds import consistent_seeds, extend_seeds, fit_sky, sky_seeds
 
 WORK_SIDE = 320        # decisions at this longest side (pixels)
-SEED_BLUE = 0.40       # linear blue share B/(R+G+B) of a confident sky seed (grey = 1/3)
-SEED_CHROMA = 0.08     # and display (sRGB) chroma max − min at least this
-SEED_LOCAL_LUM = 0.15  # seeds within this |log Y| of their seed neighbourhood …
-SEED_LOCAL_CHROMA = 0.03  # … and this chromaticity distance
-SMOOTH_GRAD = 0.04     # seeds grow through pixels whose log-RGB gradient is below this (per px) …
-EXTEND_CHROMA = 0.10   # … and whose chromaticity is at least this far from grey
+MIN_WORK_SIDE = 64     # smaller photos are enlarged to this for the decisions (pixels)
 OVERCAST_SEEDS = 0.03  # fewer seeds than this share of the region: overcast
 UNMIX_SIN2 = 0.08      # sky this far from the cloud colour (sin² of the angle) makes the unmixing fully reliable
 WARM_CLOUD = 0.7       # cloud colour with every channel ≥ this (of the largest) is taken as grey
 CHROMA_DEV = 0.5       # first look: chromaticity moved ≥ this fraction of the way to grey
 LUM_DEV = 0.35         # cloud: |log(Y / Y_sky)| ≥ this (a factor 1.42), where colour cannot tell
 LUM_BRIGHT = 0.7       # cloud anywhere: log(Y / Y_sky) ≥ this (twice as bright as the sky)
+SKYLIT_LUM = 0.30      # skylit shadow: log(Y / Y_sky) ≥ this (a factor 1.35) with the sky's tint …
+SKYLIT_OPEN_PX = 3     # … over an area this thick (radius, px at WORK_SIDE; translucent edges are thinner)
+SKYLIT_SCORE = 1.2     # the score given to it (cloud, a little above the boundary)
 NEUTRAL_MIN = 0.04     # sky chromaticity this close to grey: colour cannot tell, luminance must
 RESIDUAL_FLOOR = 0.01   # linear: the unmixing residual is relative to |I| + this (sensor noise on a dark cloud base)
 MIN_ISLAND = 0.0005    # islands (either class) smaller than this share of the region are removed
@@ -71,53 +74,15 @@ def _resize(img, size_wh, interp=cv2.INTER_AREA):
     return cv2.resize(img, size_wh, interpolation=interp)
 
 
-def _chromaticity(rgb: np.ndarray) -> np.ndarray:
-    s = rgb.sum(axis=-1, keepdims=True)
-    return rgb / np.maximum(s, 1e-6)
-
-
-def sky_seeds(lin: np.ndarray, region: np.ndarray) -> np.ndarray:
-    """Confident clear-sky pixels (h, w) bool of a (small) linear image: blue share and
-    display chroma above the absolute floors and in the upper part of the frame's
-    blue-share distribution, eroded by one pixel."""
-    s = lin.sum(axis=-1)
-    blue = lin[..., 2] / np.maximum(s, 1e-6)
-    srgb = linear_to_srgb(lin)
-    chroma = srgb.max(axis=-1) - srgb.min(axis=-1)
-    cand = region & (blue >= SEED_BLUE) & (chroma >= SEED_CHROMA) & (lin[..., 2] >= lin[..., 1])
-    if cand.sum() >= 20:
-        # relative: within the sky, seeds are its bluer 70 % (thin cloud and haze are paler)
-        thr = np.percentile(blue[cand], 30) - 0.03
-        cand &= blue >= thr
-    er = cv2.erode(cand.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=1) > 0
-    seeds = er if er.sum() >= 20 else cand
-    return seeds
-
-
-def extend_seeds(lin: np.ndarray, region: np.ndarray, seeds: np.ndarray) -> np.ndarray:
-    """Seeds grown through the smooth sky (a sunset's warm lower sky is not blue but
-    is as smooth as the blue above it): region pixels whose log-RGB gradient (σ 1 px)
-    is below ``SMOOTH_GRAD`` and whose chromaticity is at least ``EXTEND_CHROMA`` from
-    grey, connected to the seeds through such pixels, less a 2-pixel band at their edge."""
-    lg = np.log(np.maximum(cv2.GaussianBlur(lin, (0, 0), 1.0), 1e-4))
-    gx = cv2.Sobel(lg, cv2.CV_32F, 1, 0, ksize=3) / 8.0
-    gy = cv2.Sobel(lg, cv2.CV_32F, 0, 1, ksize=3) / 8.0
-    grad = np.sqrt((gx * gx + gy * gy).sum(axis=-1))
-    grey_dist = np.linalg.norm(_chromaticity(lin) - 1.0 / 3.0, axis=-1)
-    passable = region & (grad < SMOOTH_GRAD) & (grey_dist >= EXTEND_CHROMA)
-    passable = cv2.erode(passable.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=2) > 0
-    n, lab = cv2.connectedComponents((passable | seeds).astype(np.uint8), connectivity=4)
-    keep = np.unique(lab[seeds])
-    return np.isin(lab, keep[keep > 0]) | seeds
-
-
-def fit_sky(lin: np.ndarray, seeds: np.ndarray) -> np.ndarray:
-    """The sky model S (h, w, 3) linear: the Laplace fill of the seeds (their own values
-    lightly smoothed), then smoothed again (σ 3 px)."""
-    from .poisson import laplace_fill
-    sm = cv2.GaussianBlur(lin, (0, 0), 1.0)
-    sky, _ = laplace_fill(sm, ~seeds, tol=1e-3)
-    return cv2.GaussianBlur(sky, (0, 0), 3.0).astype(np.float32)
+def _back(mask: np.ndarray, shape_hw) -> np.ndarray:
+    """A decision-size mask (h, w) bool at the caller's (H, W): nearest when enlarging,
+    majority (area mean ≥ 0.5) when shrinking an enlarged tiny photo's mask."""
+    H, W = shape_hw
+    if mask.shape == (H, W):
+        return mask.copy()
+    if mask.shape[0] > H:
+        return _resize(mask.astype(np.float32), (W, H), cv2.INTER_AREA) >= 0.5
+    return _resize(mask.astype(np.uint8), (W, H), cv2.INTER_NEAREST) > 0
 
 
 def _unmix(lin: np.ndarray, sky: np.ndarray, cloud_colour) -> tuple:
@@ -206,6 +171,26 @@ def deviation_score(lin: np.ndarray, sky: np.ndarray, colour=(1.0, 1.0, 1.0)) ->
     return score.astype(np.float32), {"alpha": alpha, "reliability": rel, "luminance": l_score}
 
 
+def skylit_cloud(lin: np.ndarray, sky: np.ndarray, free: np.ndarray, cloud: np.ndarray) -> np.ndarray:
+    """The shadowed side of a cloud lit by the blue sky (h, w) bool: it keeps the sky's
+    tint, so the unmixing calls it sky, but it is brighter than the sky model there by
+    ``SKYLIT_LUM`` or more. A translucent edge of a sunlit cloud is as bright, but thin
+    (a few pixels at the decision size); the skylit side is a thick area touching the
+    cloud. So: ``free`` pixels with log(Y / Y_S) ≥ SKYLIT_LUM, opened by a disc of
+    ``SKYLIT_OPEN_PX`` radius, grown back into the bright pixels by as much, in
+    components touching ``cloud``."""
+    lr = np.log(np.maximum(luminance(lin), 1e-5) / np.maximum(luminance(sky), 1e-5))
+    bright = free & (lr >= SKYLIT_LUM)
+    if not bright.any() or not cloud.any():
+        return np.zeros_like(free)
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * SKYLIT_OPEN_PX + 1,) * 2)
+    thick = cv2.morphologyEx(bright.astype(np.uint8), cv2.MORPH_OPEN, k) > 0
+    thick = (cv2.dilate(thick.astype(np.uint8), k) > 0) & bright
+    n, lab = cv2.connectedComponents(thick.astype(np.uint8), connectivity=8)
+    touch = np.unique(lab[cv2.dilate(cloud.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0])
+    return np.isin(lab, touch[touch > 0])
+
+
 def _remove_islands(mask: np.ndarray, within: np.ndarray, min_px: int) -> np.ndarray:
     """Remove components of ``mask`` and fill holes of it smaller than min_px (inside ``within``)."""
     out = mask.copy()
@@ -245,10 +230,20 @@ def classify_sky_model(linear: np.ndarray, region: np.ndarray, work_side: int = 
     lin_full = np.asarray(linear, np.float32)
     H, W = lin_full.shape[:2]
     region = np.asarray(region, bool)
+    # decisions at work_side; a tiny photo is enlarged (nearest) to MIN_WORK_SIDE so that
+    # the filters sized for the work size do not wipe out clouds a few pixels wide
     scale = min(1.0, work_side / max(H, W))
+    if max(H, W) < MIN_WORK_SIDE:
+        scale = MIN_WORK_SIDE / max(H, W)
     size = (max(8, round(W * scale)), max(8, round(H * scale)))
-    lin = _resize(lin_full, size) if scale < 1.0 else lin_full.copy()
-    reg = (_resize(region.astype(np.float32), size) > 0.5) if scale < 1.0 else region.copy()
+    if scale < 1.0:
+        lin = _resize(lin_full, size)
+        reg = _resize(region.astype(np.float32), size) > 0.5
+    elif scale > 1.0:
+        lin = _resize(lin_full, size, cv2.INTER_NEAREST)
+        reg = _resize(region.astype(np.uint8), size, cv2.INTER_NEAREST) > 0
+    else:
+        lin, reg = lin_full.copy(), region.copy()
     n_reg = int(reg.sum())
     info: dict = {"method": "sky_model", "work_size": [int(size[0]), int(size[1])], "warnings": []}
     if n_reg == 0:
@@ -266,7 +261,7 @@ def classify_sky_model(linear: np.ndarray, region: np.ndarray, work_side: int = 
         info["warnings"].append(f"overcast: only {seeds_fraction:.1%} of the sky region looks like clear sky")
         return region.copy(), info
 
-    seeds = extend_seeds(lin, reg, seeds)
+    seeds = extend_seeds(lin, reg, consistent_seeds(lin, seeds, reg))
     sky = fit_sky(lin, seeds)
     # seeds that the fit itself calls unlike the sky (the dark, translucent parts of a
     # cloud keep the sky's chromaticity at a tenth of its brightness) are dropped, twice
@@ -292,8 +287,12 @@ def classify_sky_model(linear: np.ndarray, region: np.ndarray, work_side: int = 
         sc, _ = deviation_score(lin, sky, colour)
         sc = cv2.medianBlur(np.ascontiguousarray(np.minimum(sc, 4.0), np.float32), 3)
         cand = reg & (sc >= 1.0) & ~seeds
+        sl = skylit_cloud(lin, sky, reg & ~seeds & ~cand, cand)
+        sc = np.where(sl, np.maximum(sc, SKYLIT_SCORE), sc)
+        cand |= sl
         cand = _remove_islands(cand, reg, max(2, int(MIN_ISLAND * n_reg)))
-        cl, gr = exclude_ground(cand, reg, lin, unmix_residual(lin, sky, colour), tex_src)
+        warm = float(np.min(colour)) < WARM_CLOUD
+        cl, gr = exclude_ground(cand, reg, lin, unmix_residual(lin, sky, colour), tex_src, warm)
         return sc, cl, gr
 
     # two passes: the clouds' colour from the first look, then again from the clouds
@@ -311,7 +310,7 @@ def classify_sky_model(linear: np.ndarray, region: np.ndarray, work_side: int = 
         score = np.where(base, np.maximum(score, 1.5), score)
         reg = reg | base
         if base.any():
-            up = base if base.shape == (H, W) else _resize(base.astype(np.uint8), (W, H), cv2.INTER_NEAREST) > 0
+            up = _back(base, (H, W))
             region = region | up
         info["region_grown_fraction"] = round(float(base.sum()) / n_reg, 4)
 
@@ -320,21 +319,26 @@ def classify_sky_model(linear: np.ndarray, region: np.ndarray, work_side: int = 
                       np.clip(0.5 * score, 0.0, 0.499)).astype(np.float32)
     soft_s[~reg] = 0.0
     soft_s[ground] = 0.0
-    if (H, W) != soft_s.shape:
-        soft = _resize(soft_s, (W, H), cv2.INTER_LINEAR)
-    else:
+    use_guided = guided and hasattr(cv2, "ximgproc")
+    if scale > 1.0:
+        # enlarged tiny photo: the guided filter at the work size, then back (area mean)
         soft = soft_s
-    if guided and hasattr(cv2, "ximgproc"):
-        guide = linear_to_srgb(lin_full) if max(H, W) <= 1024 else linear_to_srgb(lin_full)
-        r = max(2, int(round(2.0 / scale))) if scale < 1.0 else 2
-        soft = cv2.ximgproc.guidedFilter(guide.astype(np.float32), soft.astype(np.float32), r, 1e-3)
+        if use_guided:
+            soft = cv2.ximgproc.guidedFilter(linear_to_srgb(lin).astype(np.float32), soft, 2, 1e-3)
+        soft = _resize(soft.astype(np.float32), (W, H), cv2.INTER_AREA)
+    else:
+        soft = _resize(soft_s, (W, H), cv2.INTER_LINEAR) if (H, W) != soft_s.shape else soft_s
+        if use_guided:
+            r = max(2, int(round(2.0 / scale)))
+            soft = cv2.ximgproc.guidedFilter(linear_to_srgb(lin_full).astype(np.float32),
+                                             soft.astype(np.float32), r, 1e-3)
     soft = np.clip(soft, 0.0, 1.0).astype(np.float32)
     cloud = (soft >= 0.5) & region
     n_cloud = int(cloud.sum())
     n_region_full = int(region.sum())
     clear = n_cloud < max(4, 0.002 * n_region_full)
     conf = float(np.mean(np.minimum(1.0, np.abs(score[reg] - 1.0))))
-    clear_sky = seeds if seeds.shape == (H, W) else _resize(seeds.astype(np.uint8), (W, H), cv2.INTER_NEAREST) > 0
+    clear_sky = _back(seeds, (H, W))
     clear_sky &= region & ~cloud
     info.update(overcast=False, clear=bool(clear), confidence=round(conf, 3),
                 cloud_fraction_of_region=round(n_cloud / max(1, n_region_full), 4),

@@ -1,0 +1,134 @@
+"""Confident clear-sky pixels and the smooth sky model fitted to them (``sky_model.py``
+steps 1–2), at the decision size (h, w).
+
+- ``sky_seeds``: blue pixels of the sky region (linear blue share, display chroma).
+- ``consistent_seeds``: seeds that agree with a smooth trend of the seeds' own log
+  luminance and chromaticity. The shadowed side of a cloud lit by a bluish sky keeps
+  the sky's tint (blue share ≥ 0.40), but its brightness is not the sky's there (on a
+  darkened sky it is twice as bright, under a bright sky darker); a seed far off the
+  trend of the seeds around it is no seed.
+- ``extend_seeds``: grown through the smooth, coloured sky (a sunset's warm lower sky).
+- ``fit_sky``: the Laplace fill of the seeds' colours, smoothed.
+
+Units: linear Rec.709 RGB (h, w, 3) float32; masks (h, w) bool.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from ..colour import linear_to_srgb, luminance
+
+SEED_BLUE = 0.40       # linear blue share B/(R+G+B) of a confident sky seed (grey = 1/3)
+SEED_CHROMA = 0.08     # and display (sRGB) chroma max − min at least this
+SMOOTH_GRAD = 0.04     # seeds grow through pixels whose log-RGB gradient is below this (per px) …
+EXTEND_CHROMA = 0.10   # … and whose chromaticity is at least this far from grey
+TREND_SIGMA_X = 0.20   # the seeds' trend: Gaussian σ across, as a share of the longest side …
+TREND_SIGMA_Y = 0.04   # … and up: a clear sky varies slowly across, fast with elevation (the haze
+                       # above the horizon); a cloud's shadow is a compact blob in its rows
+TREND_LUM = 0.30       # a seed within this |log Y| of the trend (a factor 1.35; clear-sky seeds
+                       # of the shared photos stay within ±0.15 of it) …
+TREND_CHROMA = 0.10    # … and within this chromaticity distance (a skylit shadow is paler)
+TREND_EDGE_PX = 5      # seeds this close above the region's lower edge are kept (the haze band over
+                       # the horizon brightens faster than any trend follows)
+TREND_FRINGE_PX = 3    # seeds this close to a rejected one are dropped too (its faint fringe)
+TREND_PASSES = 3       # trend refitted without the rejected seeds this often
+MIN_SEEDS = 20         # fewer seeds than this: none are dropped (nothing left to fit)
+
+
+def chromaticity(rgb: np.ndarray) -> np.ndarray:
+    """rgb / (R + G + B), same shape."""
+    s = rgb.sum(axis=-1, keepdims=True)
+    return rgb / np.maximum(s, 1e-6)
+
+
+def sky_seeds(lin: np.ndarray, region: np.ndarray) -> np.ndarray:
+    """Confident clear-sky pixels (h, w) bool of a (small) linear image: blue share and
+    display chroma above the absolute floors and in the upper part of the frame's
+    blue-share distribution, eroded by one pixel (not on images too small for it)."""
+    s = lin.sum(axis=-1)
+    blue = lin[..., 2] / np.maximum(s, 1e-6)
+    srgb = linear_to_srgb(lin)
+    chroma = srgb.max(axis=-1) - srgb.min(axis=-1)
+    cand = region & (blue >= SEED_BLUE) & (chroma >= SEED_CHROMA) & (lin[..., 2] >= lin[..., 1])
+    if cand.sum() >= MIN_SEEDS:
+        # relative: within the sky, seeds are its bluer 70 % (thin cloud and haze are paler)
+        thr = np.percentile(blue[cand], 30) - 0.03
+        cand &= blue >= thr
+    er = cv2.erode(cand.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=1) > 0
+    return er if er.sum() >= MIN_SEEDS else cand
+
+
+def _trend(values: np.ndarray, weight: np.ndarray, sx: float, sy: float) -> np.ndarray:
+    """Normalised Gaussian average (σ sx across, sy up, px) of values (h, w, k) over
+    weight (h, w) > 0: (h, w, k)."""
+    w = weight.astype(np.float32)
+    num = cv2.GaussianBlur(values * w[..., None], (0, 0), sigmaX=sx, sigmaY=sy)
+    den = cv2.GaussianBlur(w, (0, 0), sigmaX=sx, sigmaY=sy)
+    if num.ndim == 2:
+        num = num[..., None]
+    return num / np.maximum(den, 1e-6)[..., None]
+
+
+def consistent_seeds(lin: np.ndarray, seeds: np.ndarray, region: np.ndarray | None = None) -> np.ndarray:
+    """Seeds (h, w) bool not brighter than ``TREND_LUM`` in log Y and within ``TREND_CHROMA`` in
+    chromaticity of the smooth trend of the seeds (``_trend``, σ ``TREND_SIGMA_X`` across
+    and ``TREND_SIGMA_Y`` up, shares of the longest side), refitted without the rejected ones ``TREND_PASSES`` times (the
+    first trend is pulled towards a contaminating shadow; the refits are not). Darker
+    seeds are kept (vignetted corners; a cloud shadow on a bright sky is grey, no seed);
+    so are those within ``TREND_EDGE_PX`` above the lower edge of ``region`` (h, w) bool."""
+    if seeds.sum() < MIN_SEEDS:
+        return seeds
+    side = max(lin.shape[:2])
+    sx, sy = TREND_SIGMA_X * side, TREND_SIGMA_Y * side
+    feat = np.concatenate([np.log(np.maximum(luminance(lin), 1e-5))[..., None], chromaticity(lin)], axis=-1)
+    feat = feat.astype(np.float32)
+    near_edge = np.zeros_like(seeds)
+    if region is not None:
+        low = np.zeros_like(seeds)
+        low[:-1] = ~region[1:]
+        k = 2 * TREND_EDGE_PX + 1
+        near_edge = cv2.dilate(low.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
+    keep = seeds.copy()
+    for _ in range(TREND_PASSES):
+        t = _trend(feat, keep, sx, sy)
+        dl = feat[..., 0] - t[..., 0]
+        dc = np.linalg.norm(feat[..., 1:] - t[..., 1:], axis=-1)
+        new = seeds & (((dl <= TREND_LUM) & (dc <= TREND_CHROMA)) | near_edge)
+        if new.sum() < MIN_SEEDS or np.array_equal(new, keep):
+            break
+        keep = new
+    if (seeds & ~keep).any():
+        # the rejected blob's fringe fades into the sky's brightness: drop it too
+        k = 2 * TREND_FRINGE_PX + 1
+        fringe = cv2.dilate((seeds & ~keep & ~near_edge).astype(np.uint8), np.ones((k, k), np.uint8)) > 0
+        if (keep & ~fringe).sum() >= MIN_SEEDS:
+            keep = keep & ~fringe
+    return keep
+
+
+def extend_seeds(lin: np.ndarray, region: np.ndarray, seeds: np.ndarray) -> np.ndarray:
+    """Seeds grown through the smooth sky (a sunset's warm lower sky is not blue but
+    is as smooth as the blue above it): region pixels whose log-RGB gradient (σ 1 px)
+    is below ``SMOOTH_GRAD`` and whose chromaticity is at least ``EXTEND_CHROMA`` from
+    grey, connected to the seeds through such pixels, less a 2-pixel band at their edge."""
+    lg = np.log(np.maximum(cv2.GaussianBlur(lin, (0, 0), 1.0), 1e-4))
+    gx = cv2.Sobel(lg, cv2.CV_32F, 1, 0, ksize=3) / 8.0
+    gy = cv2.Sobel(lg, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+    grad = np.sqrt((gx * gx + gy * gy).sum(axis=-1))
+    grey_dist = np.linalg.norm(chromaticity(lin) - 1.0 / 3.0, axis=-1)
+    passable = region & (grad < SMOOTH_GRAD) & (grey_dist >= EXTEND_CHROMA)
+    passable = cv2.erode(passable.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=2) > 0
+    n, lab = cv2.connectedComponents((passable | seeds).astype(np.uint8), connectivity=4)
+    keep = np.unique(lab[seeds])
+    return np.isin(lab, keep[keep > 0]) | seeds
+
+
+def fit_sky(lin: np.ndarray, seeds: np.ndarray) -> np.ndarray:
+    """The sky model S (h, w, 3) linear: the Laplace fill of the seeds (their own values
+    lightly smoothed), then smoothed again (σ 3 px, less on small images)."""
+    from .poisson import laplace_fill
+    sm = cv2.GaussianBlur(lin, (0, 0), 1.0)
+    sky, _ = laplace_fill(sm, ~seeds, tol=1e-3)
+    sigma = min(3.0, max(0.5, max(lin.shape[:2]) / 100.0))
+    return cv2.GaussianBlur(sky, (0, 0), sigma).astype(np.float32)

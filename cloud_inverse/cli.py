@@ -24,8 +24,17 @@ COMMANDS = {
 }
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with the CLI's error convention: bad options are one line on stderr,
+    ``error: …`` naming the command's --help, and exit status 2 (argparse's own
+    usage block is left to --help). Subcommand parsers inherit the class."""
+
+    def error(self, message):
+        self.exit(2, f"error: {message} (see '{self.prog} --help')\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m cloud_inverse",
+    p = _Parser(prog="python -m cloud_inverse",
                                 description="Cloud Inverse without Blender's UI: estimate cloud rendering "
                                             "parameters from a photograph (Dobashi et al. 2012)")
     add_subcommands(p, COMMANDS, f"{__package__}.commands", dest="command", metavar="COMMAND")

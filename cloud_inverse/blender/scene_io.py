@@ -56,13 +56,16 @@ def volume_filepath(ob, scene=None) -> Path:
     """Absolute path of the .vdb file Blender reads for ``ob`` at the current frame.
 
     Frame sequences resolve to the current frame's file (Blender's own
-    ``grids.frame_filepath``); a packed volume is unpacked to a temporary file.
+    ``grids.frame_filepath``); a packed volume is unpacked to a temporary file, which the
+    caller removes (``volume_from_object`` does).
     """
     vol = ob.data
     if getattr(vol, "packed_file", None) is not None:
-        tmp = Path(tempfile.gettempdir()) / f"cloud_inverse_packed_{abs(hash(vol.name_full))}.vdb"
-        tmp.write_bytes(bytes(vol.packed_file.data))
-        return tmp
+        # a fresh name per read: two estimates of one packed volume never share a file
+        fd, tmp = tempfile.mkstemp(prefix="cloud_inverse_packed_", suffix=".vdb")
+        with os.fdopen(fd, "wb") as f:
+            f.write(bytes(vol.packed_file.data))
+        return Path(tmp)
     if not vol.filepath:
         raise CloudInverseError(f"Volume object '{ob.name}' has no .vdb file set")
     path = bpy.path.abspath(vol.filepath, library=vol.library)
@@ -83,6 +86,14 @@ def volume_from_object(ob, scene=None, grid: str | None = None) -> Volume:
     if ob.type != "VOLUME":
         raise CloudInverseError(f"object '{ob.name}' is not a Volume object")
     path = volume_filepath(ob, scene)
+    try:
+        return _read_volume(ob, path, grid)
+    finally:
+        if getattr(ob.data, "packed_file", None) is not None:
+            path.unlink(missing_ok=True)   # the unpacked copy: read, no longer needed
+
+
+def _read_volume(ob, path: Path, grid: str | None) -> Volume:
     if not path.is_file():
         raise CloudInverseError(f"Volume object '{ob.name}': .vdb file not found: {path}")
     vol = ob.data
@@ -117,6 +128,10 @@ def camera_from_object(cam_ob, scene=None) -> Camera:
                                 "supported (set Camera > Lens > Type to Perspective)")
     w, h = render_size(scene)
     r = scene.render
+    if w < 1 or h < 1:
+        raise CloudInverseError(f"scene '{scene.name}' renders {r.resolution_x}×{r.resolution_y} px at "
+                                f"{r.resolution_percentage} %, which rounds to {w}×{h} px: raise Output > "
+                                "Format > Resolution or its %")
     return Camera(camera_to_world=_m(cam_ob.matrix_world), width=w, height=h,
                   lens_mm=float(cd.lens), sensor_width_mm=float(cd.sensor_width),
                   sensor_height_mm=float(cd.sensor_height), sensor_fit=str(cd.sensor_fit),
@@ -176,10 +191,42 @@ def read_scene(scene=None, volume_name: str | None = None, sun_name: str | None 
     notes = [str(w.message) for w in caught if issubclass(w.category, core_vdb.VdbWarning)]
     for n in notes:
         warnings.warn(n, core_vdb.VdbWarning, stacklevel=2)
+    check_clip_range(cam, vol, scene.camera.name)
     return Scene(volume=vol, camera=cam, sun=sun_from_object(sun_ob),
                  meta={"volume_object": vol_ob.name, "sun_object": sun_ob.name,
                        "camera_object": scene.camera.name, "frame": scene.frame_current,
                        "warnings": notes})
+
+
+def cloud_depth_range(camera: Camera, volume: Volume) -> tuple[float, float] | None:
+    """(nearest, farthest) depth in BU along the camera's view axis of the box of the
+    volume's non-zero voxels (Blender clips by that depth, not by distance); None for
+    an empty volume."""
+    nz = np.nonzero(volume.density > 0)
+    if not nz[0].size:
+        return None
+    lo = np.array([a.min() for a in nz], dtype=np.float64) - 0.5
+    hi = np.array([a.max() for a in nz], dtype=np.float64) + 0.5
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    m = volume.index_to_world
+    world = corners @ m[:3, :3].T + m[:3, 3]
+    c2w = camera.camera_to_world
+    depth = -((world - c2w[:3, 3]) @ c2w[:3, 2])  # the camera looks down its -Z axis
+    return float(depth.min()), float(depth.max())
+
+
+def check_clip_range(camera: Camera, volume: Volume, camera_name: str = "Camera") -> None:
+    """CloudInverseError when the camera's clip range [clip_start, clip_end] (BU) cuts
+    the cloud: Cycles would not render what lies outside it, while the model would."""
+    d = cloud_depth_range(camera, volume)
+    if d is None or d[1] <= 0:
+        return  # no cloud, or all of it behind the camera: reported where the pixels are counted
+    near, far = max(d[0], 0.0), d[1]
+    cs, ce = camera.clip_start, camera.clip_end
+    if far > ce or (d[0] > 0 and near < cs):
+        raise CloudInverseError(
+            f"camera '{camera_name}' clips {cs:g}…{ce:g} BU but the cloud lies {near:.4g}…{far:.4g} BU "
+            f"away (depth along the view): set Camera > Clip Start below {near:.4g} and Clip End above {far:.4g}")
 
 
 # -- core types into a scene (tests, demo, bench) -----------------------------------------

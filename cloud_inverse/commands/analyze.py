@@ -22,14 +22,15 @@ def add_arguments(p) -> None:
     p.add_argument("--photo", required=True, help="photograph (PNG, JPEG, TIFF, EXR, HDR, …)")
     p.add_argument("--out", required=True, help="output folder (created if missing)")
     common.add_option(p, "json", help="also print analysis.json on stdout")
-    p.add_argument("--crop", nargs=4, type=float, metavar=("X0", "Y0", "X1", "Y1"),
+    finite = common.float_in((None, None), "a coordinate (px)")
+    p.add_argument("--crop", nargs=4, type=finite, metavar=("X0", "Y0", "X1", "Y1"),
                    help="keep only this rectangle of the photo as sky region")
-    p.add_argument("--horizon", nargs="+", type=float, metavar="V",
+    p.add_argument("--horizon", nargs="+", type=finite, metavar="V",
                    help="sky is above this line: a row Y, or two points X0 Y0 X1 Y1")
     p.add_argument("--region-mask", metavar="PNG", help="sky region image (white = sky region)")
     p.add_argument("--mask", metavar="PNG",
                    help="cloud mask to use instead of the classifier (white = cloud), e.g. a painted mask.png")
-    p.add_argument("--levels", type=int, default=64, help="histogram levels n_L (default 64)")
+    common.add_option(p, "levels")
     common.add_option(p, "method")
 
 
@@ -50,8 +51,6 @@ def run(args) -> int:
     t0, c0 = time.perf_counter(), time.process_time()
     if args.horizon is not None and len(args.horizon) not in (1, 4):
         raise CloudInverseError("--horizon takes one value (a row) or four (x0 y0 x1 y1)")
-    if args.levels < 2 or args.levels > 65536:
-        raise CloudInverseError(f"--levels must be between 2 and 65536, got {args.levels}")
     spec = RegionSpec(
         crop=tuple(args.crop) if args.crop else None,
         horizon=(args.horizon[0] if len(args.horizon) == 1 else tuple(args.horizon)) if args.horizon else None,

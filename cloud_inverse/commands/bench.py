@@ -18,6 +18,7 @@ import time
 
 import numpy as np
 
+from ..core import limits
 from ..core.errors import CloudInverseError
 from ..core.io.procedural import DEFAULT_SHAPE
 from ..core.params import Params, default_ranges
@@ -27,7 +28,8 @@ from . import common
 def add_arguments(p):
     common.add_option(p, "json", help="(always on) print one JSON object on the last line of stdout")
     common.add_option(p, "volume")
-    p.add_argument("--shape", type=int, nargs=3, default=list(DEFAULT_SHAPE), metavar=("NX", "NY", "NZ"),
+    p.add_argument("--shape", type=common.int_in(limits.SHAPE_SIDE, "a side (voxels)"), nargs=3,
+                   default=list(DEFAULT_SHAPE), metavar=("NX", "NY", "NZ"),
                    help="procedural volume size in voxels (default 194 122 194)")
     common.add_option(p, "width")
     common.add_option(p, "height")
@@ -35,7 +37,8 @@ def add_arguments(p):
     common.add_option(p, "spp")
     p.add_argument("--paper", action="store_true", help="orders 2..4 only (the paper's n_m = 4, no tail)")
     common.add_option(p, "photo")
-    p.add_argument("--cycles-samples", type=int, default=64, help="Cycles samples per pixel (default 64)")
+    p.add_argument("--cycles-samples", type=common.OPTIONS["samples"]["type"], default=64,
+                   help="Cycles samples per pixel (default 64)")
     p.add_argument("--cycles-denoise", action="store_true",
                    help="OpenImageDenoise on the Cycles render (as an artist's final render)")
     p.add_argument("--cycles-floor", action="store_true",
@@ -79,7 +82,7 @@ def run(args) -> int:
     from ..core.precompute import backends
     from ..core import precompute as pc
 
-    common.require_at_least(args, width=1, height=1, spp=1, cycles_samples=1)
+    common.require_frame(args.width, args.height)
     if args.photo:
         common.require_file(args.photo, "photo")
     log = common.logger(True, "bench: ")

@@ -8,6 +8,7 @@ so importing this module costs nothing and ``--help`` stays instant.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import sys
@@ -18,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..core import limits
 from ..core.errors import CloudInverseError
 from ..core.params import Params
 
@@ -32,19 +34,57 @@ TRUE_PARAMS = dict(L_in=4.0, g=0.6, beta=0.95, L_amb=0.05)
 
 
 # -- options several commands take ----------------------------------------------
-#: name → argparse keywords; "{default}" in a help is filled in by add_option
+def int_in(limits_: tuple, what: str = "the value"):
+    """argparse ``type``: a whole number within core.limits' ``limits_``."""
+    return limits.arg_type(limits_, what, int)
+
+
+def float_in(limits_: tuple, what: str = "the value"):
+    """argparse ``type``: a finite number within core.limits' ``limits_``."""
+    return limits.arg_type(limits_, what, float)
+
+
+#: the image side option's argparse type (core.limits.IMAGE_SIDE)
+IMAGE_SIDE = int_in(limits.IMAGE_SIDE, "the image side (px)")
+
+
+def require_frame(width: int, height: int, what: str = "the image") -> tuple[int, int]:
+    """(width, height) when each side and their product lie within core.limits
+    (IMAGE_SIDE, IMAGE_PIXELS); else CloudInverseError saying which bound and why."""
+    lo, hi = limits.IMAGE_SIDE
+    if min(width, height) < lo:
+        raise CloudInverseError(f"{what} would be {width}×{height} px; each side must be at least {lo} px "
+                                "(raise the resolution or --width)")
+    if max(width, height) > hi or width * height > limits.IMAGE_PIXELS[1]:
+        raise CloudInverseError(f"{what} would be {width}×{height} px; at most {hi} px a side and "
+                                f"{limits.IMAGE_PIXELS[1]} px in all, as the precompute's memory grows with "
+                                "the pixel count (lower the resolution or --width)")
+    return width, height
+
 OPTIONS = {
     "json": dict(action="store_true", help="print one JSON object on the last line of stdout"),
     "photo": dict(default=None, help="a photograph to match instead of the synthetic source"),
     "volume": dict(default=None, help="a .vdb density volume instead of the procedural cloud"),
-    "width": dict(type=int, default=320, help="image width in pixels (default {default})"),
-    "height": dict(type=int, default=240, help="image height in pixels (default {default})"),
-    "spp": dict(type=int, default=None,
+    "width": dict(type=IMAGE_SIDE, default=320, help="image width in pixels (default {default})"),
+    "height": dict(type=IMAGE_SIDE, default=240, help="image height in pixels (default {default})"),
+    "spp": dict(type=int_in(limits.SPP, "the path count"), default=None,
                 help="multiple-scattering paths per pixel in the precompute (default: the backend's automatic count)"),
     "backend": dict(default="auto", help="precompute backend: auto, numpy or opencl (default auto)"),
     "cache": dict(default=None, help="precompute cache folder (default: the user cache)"),
-    "generations": dict(type=int, default=100, help="GA generations at most (default {default})"),
-    "seed": dict(type=int, default=0, help="random seed (default {default})"),
+    "generations": dict(type=int_in(limits.GENERATIONS, "the generation count"), default=100,
+                        help="GA generations at most (default {default})"),
+    "seed": dict(type=int_in(limits.SEED, "the seed"), default=0, help="random seed (default {default})"),
+    "top_k": dict(type=int_in(limits.TOP_K, "the candidate count"), default=5,
+                  help="candidates kept, distinct (default {default})"),
+    "eps": dict(type=float_in(limits.EPS, "the stop threshold"), default=None, help="stop threshold ε_O"),
+    "n_suc": dict(type=int_in(limits.N_SUC, "the count"), default=20,
+                  help="GA stop after the best is unchanged this long (default {default})"),
+    "levels": dict(type=int_in(limits.LEVELS, "the level count"), default=64,
+                   help="histogram levels n_L (default {default})"),
+    "samples": dict(type=int_in(limits.SAMPLES, "the sample count"), default=128,
+                    help="Cycles samples per pixel (default {default})"),
+    "k_max": dict(type=int_in(limits.K_MAX, "the order"), default=16,
+                  help="highest scattering order (Cycles bounces = k_max - 1; default {default})"),
     # the choices are core.photo.analysis.MASK_METHODS (not imported here: no OpenCV at parse time)
     "method": dict(choices=("sky_model", "chroma"), default="chroma",
                    help="cloud mask: sky_model (deviation from a smooth clear-sky model) or chroma (the paper's "
@@ -77,6 +117,37 @@ def require_at_least(args, **least: int) -> None:
         v = getattr(args, name)
         if v is not None and v < n:
             raise CloudInverseError(f"--{name.replace('_', '-')} must be at least {n}, got {v}")
+
+
+@contextlib.contextmanager
+def quiet_compiler():
+    """Hide pyopencl's CompilerWarning (the OpenCL compiler printed something) for the
+    block: nothing a user can act on."""
+    import warnings
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Non-empty compiler output")
+        yield
+
+
+@contextlib.contextmanager
+def quiet_stdout():
+    """Send what C code prints on file descriptor 1 (Blender's "Read blend: …") to
+    /dev/null for the block; Python's own prints are flushed first and go on after."""
+    sys.stdout.flush()
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):  # no real descriptor (captured): nothing to hide
+        yield
+        return
+    saved = os.dup(fd)
+    try:
+        with open(os.devnull, "wb") as null:
+            os.dup2(null.fileno(), fd)
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, fd)
+        os.close(saved)
 
 
 def require_bpy(what: str):
@@ -117,8 +188,9 @@ def precompute_cached(scene, cfg, *, folder=None, backend="auto", use_cache: boo
     "precompute_cached"}); ``log`` gets one line (cloud pixels, seconds, cache hit)."""
     from ..core.precompute import cache
     t = time.perf_counter()
-    pre = cache.cached_precompute(scene, cfg, backend=backend, folder=folder, progress=progress,
-                                  use_cache=use_cache)
+    with quiet_compiler():
+        pre = cache.cached_precompute(scene, cfg, backend=backend, folder=folder, progress=progress,
+                                      use_cache=use_cache)
     timings = {"precompute_s": time.perf_counter() - t, "precompute_cached": bool(pre.meta.get("cache_hit"))}
     if log is not None:
         log(f"precompute: {pre.n_pixels} cloud pixels, {timings['precompute_s']:.1f} s"
@@ -234,19 +306,20 @@ def cycles_renders(core_scene, params: Params, k_max: int, sky, samples: int, se
 
 
 # -- what the commands write -----------------------------------------------------------
-def check_out_dir(out: Path) -> None:
-    """CloudInverseError when ``out`` cannot become the output folder; creates nothing."""
+def check_out_dir(out: Path, what: str = "output folder") -> None:
+    """CloudInverseError when ``out`` cannot become the ``what`` (a folder this
+    command writes into); creates nothing."""
     out = Path(out)
     if out.exists():
         if not out.is_dir():
-            raise CloudInverseError(f"output folder {out} is a file, not a folder")
+            raise CloudInverseError(f"{what} {out} is a file, not a folder: remove it or choose another path")
         base = out
     else:
         base = next((p for p in out.absolute().parents if p.exists()), None)
         if base is None or not base.is_dir():
-            raise CloudInverseError(f"cannot create output folder {out}: {base} is not a folder")
+            raise CloudInverseError(f"cannot create {what} {out}: {base} is not a folder")
     if not os.access(base, os.W_OK | os.X_OK):
-        raise CloudInverseError(f"cannot write into {base} (for output folder {out}): permission denied")
+        raise CloudInverseError(f"cannot write into {base} (for {what} {out}): permission denied")
 
 
 def make_out_dir(out) -> list[Path]:

@@ -15,6 +15,7 @@ import json
 import time
 from pathlib import Path
 
+from ..core import limits
 from ..core.errors import CloudInverseError
 from . import common
 
@@ -26,12 +27,12 @@ def add_arguments(p):
     common.add_option(p, "width", default=160)
     common.add_option(p, "height", default=120)
     common.add_option(p, "spp")
-    p.add_argument("--k-max", type=int, default=16, help="highest scattering order (Cycles bounces = k_max - 1)")
-    p.add_argument("--samples", type=int, default=128, help="Cycles samples per pixel (default 128)")
+    common.add_option(p, "k_max")
+    common.add_option(p, "samples")
     common.add_option(p, "generations")
-    p.add_argument("--eps", type=float, default=0.05,
-                   help="GA stops below this O (paper: 0.5, which stops a noise-free synthetic source early)")
-    p.add_argument("--top-k", type=int, default=4, help="candidates on the contact sheet (default 4)")
+    common.add_option(p, "eps", default=0.05,
+                      help="GA stops below this O (paper: 0.5, which stops a noise-free synthetic source early)")
+    common.add_option(p, "top_k", default=4, help="candidates on the contact sheet (default 4)")
     common.add_option(p, "seed", help="seed of the cloud, the precompute and the search (default 0)")
     common.add_option(p, "backend")
     common.add_option(p, "cache", help="precompute cache folder (default: DIR/cache)")
@@ -40,11 +41,12 @@ def add_arguments(p):
 def _shape(text):
     try:
         s = tuple(int(v) for v in text.lower().split("x"))
-        if len(s) == 3 and min(s) >= 8:
+        if len(s) == 3 and min(s) >= 8 and max(s) <= limits.SHAPE_SIDE[1]:
             return s
     except ValueError:
         pass
-    raise CloudInverseError(f"--shape must be NXxNYxNZ with each at least 8, got '{text}'")
+    raise CloudInverseError(f"--shape must be NXxNYxNZ with each between 8 and {limits.SHAPE_SIDE[1]}, "
+                            f"got '{text}'")
 
 
 def run(args) -> int:
@@ -63,7 +65,6 @@ def run(args) -> int:
         common.require_file(args.photo, "photo")
     if args.width < 16 or args.height < 12:
         raise CloudInverseError(f"--width/--height must be at least 16×12, got {args.width}×{args.height}")
-    common.require_at_least(args, spp=1, samples=1, generations=1, top_k=1)
     shape = _shape(args.shape)
     out = Path(args.out)
     common.make_out_dir(out)

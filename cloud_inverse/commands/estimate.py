@@ -6,9 +6,12 @@ photo analysis → the search → DIR/result.json and one PNG per candidate;
 from __future__ import annotations
 
 import json
+import sys
 import time
+import warnings
 from pathlib import Path
 
+from ..core import limits
 from ..core.errors import CloudInverseError
 from . import common
 
@@ -24,12 +27,11 @@ def add_arguments(p):
     p.add_argument("--optimizer", default="memetic",
                    help="memetic (default: the GA, then a local CMA-ES polish), ga (the paper's), cmaes, gd, gd1, random")
     p.add_argument("--objective", default="l1", help="l1 (eq. 2), correlation, chi2, intersection, bhattacharyya, emd")
-    p.add_argument("--top-k", type=int, default=5, help="candidates kept (distinct)")
+    common.add_option(p, "top_k")
     common.add_option(p, "generations")
-    p.add_argument("--eps", type=float, default=None,
-                   help="stop threshold ε_O (default: 0.5, the paper's, for --optimizer ga; none otherwise)")
-    p.add_argument("--n-suc", type=int, default=20, help="GA stop after the best is unchanged this long")
-    p.add_argument("--levels", type=int, default=64, help="histogram levels n_L")
+    common.add_option(p, "eps", help="stop threshold ε_O (default: 0.5, the paper's, for --optimizer ga; none otherwise)")
+    common.add_option(p, "n_suc")
+    common.add_option(p, "levels")
     common.add_option(p, "method")
     common.add_option(p, "spp")
     common.add_option(p, "width", default=None,
@@ -38,10 +40,21 @@ def add_arguments(p):
     p.add_argument("--no-cache", action="store_true", help="recompute even when a cached entry exists")
 
 
+#: file names this command writes into DIR (a rerun into the same DIR removes the
+#: previous run's first, so no stale candidate sits beside a new result.json)
+OUTPUTS = ("result.json", "applied.blend", "composite.png")
+CANDIDATE_GLOB = "candidate_[0-9][0-9].png"
+
+
 def model_size(w: int, h: int, width: int | None) -> tuple[int, int]:
-    """The estimation resolution: the render's aspect at ``width`` (default ≤ 320, paper)."""
-    tw = width or min(320, w)
-    return max(1, int(tw)), max(1, int(round(h * tw / w)))
+    """The estimation resolution (px): the render's aspect (w × h px, the percentage
+    applied) at ``width`` (default: the render's width, at most 320, the paper's).
+    CloudInverseError when the render or the result is outside core.limits."""
+    if w < 1 or h < 1:
+        raise CloudInverseError(f"the scene's render size is {w}×{h} px (resolution × percentage rounds to "
+                                "zero): raise Output > Format > Resolution or its %")
+    tw = int(width or min(320, w))
+    return common.require_frame(tw, int(round(h * tw / w)), "the model's image")
 
 
 def run(args) -> int:
@@ -54,15 +67,21 @@ def run(args) -> int:
     t0 = time.perf_counter()
     blend = common.require_file(args.blend, "scene")
     common.require_file(args.photo, "photo")
-    common.require_at_least(args, spp=1, width=1, generations=1, top_k=1, n_suc=1, levels=2)
     out = Path(args.out)
     common.check_out_dir(out)  # a bad --out fails now, not after the search; nothing created yet
+    _check_outputs_writable(out, (blend, args.photo))
+    from ..core.precompute.cache import default_dir
+    common.check_out_dir(Path(args.cache) if args.cache else default_dir(), "cache folder")
     try:
-        bpy.ops.wm.open_mainfile(filepath=str(blend.resolve()))
+        with common.quiet_stdout():
+            bpy.ops.wm.open_mainfile(filepath=str(blend.resolve()))
     except RuntimeError as e:
         raise CloudInverseError(f"cannot open {blend}: {str(e).splitlines()[0]}") from None
     scene = bpy.context.scene
-    core_scene = scene_io.read_scene(scene, volume_name=args.object, sun_name=args.sun)
+    with warnings.catch_warnings(record=True):  # the volume's notes are printed below, one line each
+        warnings.simplefilter("always")
+        core_scene = scene_io.read_scene(scene, volume_name=args.object, sun_name=args.sun)
+    scene_notes = list(dict.fromkeys(core_scene.meta.get("warnings", [])))
     W, H = model_size(core_scene.camera.width, core_scene.camera.height, args.width)
     cam = core_scene.camera
     if (cam.width, cam.height) != (W, H):
@@ -74,12 +93,16 @@ def run(args) -> int:
     t = time.perf_counter()
     analysis = analyze_photo(args.photo, n_levels=args.levels, method=args.method)
     timings["analyze_s"] = time.perf_counter() - t
+    for w in [*scene_notes, *analysis.warnings]:
+        print(f"warning: {w}", file=sys.stderr)
 
     # the inputs are valid (scene read, photo decoded): only now make DIR, and take the
     # folders made back out if the run fails before writing into them
     created = common.make_out_dir(out)
+    _remove_previous_outputs(out)
     try:
-        return _search_and_write(args, core_scene, scene, analysis, out, blend, (W, H), timings, t0)
+        with common.quiet_compiler():
+            return _search_and_write(args, core_scene, scene, analysis, out, blend, (W, H), timings, t0)
     except BaseException:
         common.remove_empty(created)
         raise
@@ -99,6 +122,12 @@ def _search_and_write(args, core_scene, scene, analysis, out, blend, size, timin
     pre, t_pre = common.precompute_cached(core_scene, PrecomputeConfig(spp=args.spp), folder=args.cache,
                                           use_cache=not args.no_cache)
     timings.update(t_pre)
+    try:
+        few = limits.cloud_pixel_notes(pre.n_pixels, args.levels)
+    except ValueError as e:
+        raise CloudInverseError(str(e)) from None
+    if few:
+        print(f"warning: {few}", file=sys.stderr)
 
     ranges = default_ranges(core_scene.volume, core_scene.camera)
     eps = args.eps if args.eps is not None else (0.5 if args.optimizer == "ga" else 0.0)
@@ -140,3 +169,30 @@ def _search_and_write(args, core_scene, scene, analysis, out, blend, size, timin
     print(f"best O = {best.O:.4f}  {json.dumps(cands[0]['params'])}")
     print(f"wrote {out / 'result.json'} and {len(cands)} candidate image(s)")
     return 0
+
+
+def _check_outputs_writable(out: Path, inputs=()) -> None:
+    """CloudInverseError when a file this command writes into ``out`` exists and cannot
+    be replaced (a folder of that name) or is one of the ``inputs`` (paths); creates
+    nothing."""
+    if not out.is_dir():
+        return
+    ins = {Path(p).resolve() for p in inputs}
+    for p in [*(out / n for n in OUTPUTS), *out.glob(CANDIDATE_GLOB)]:
+        if p.is_dir():
+            raise CloudInverseError(f"{p} is a folder; estimate writes a file of that name there: "
+                                    "move it or choose another --out")
+        if p.resolve() in ins:
+            raise CloudInverseError(f"{p} is an input, and estimate writes its own {p.name} there: "
+                                    "choose another --out")
+
+
+def _remove_previous_outputs(out: Path) -> None:
+    """Remove what an earlier estimate wrote into ``out`` (OUTPUTS and the candidate
+    PNGs), nothing else."""
+    for p in [*(out / n for n in OUTPUTS), *out.glob(CANDIDATE_GLOB)]:
+        try:
+            if p.is_file() or p.is_symlink():
+                p.unlink()
+        except OSError as e:
+            raise CloudInverseError(f"cannot replace {p} from an earlier run: {e.strerror or e}") from None

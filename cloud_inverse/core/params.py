@@ -86,8 +86,32 @@ def default_ranges(volume, camera=None, max_optical_depth: float = 40.0) -> Rang
         kap_hi = 3.0 / max(dist, 1e-6)
     else:
         kap_hi = 3.0 / float(np.linalg.norm(span))
-    return Ranges(sigma_t=(0.0, _nice(sig_hi)), kappa_a=(0.0, _nice(kap_hi)),
-                  kappa_step=_nice(kap_hi) / 10.0)
+    return Ranges(sigma_t=(0.0, _nice(sig_hi)), L_amb=(0.0, ambient_upper(sig_hi)),
+                  kappa_a=(0.0, _nice(kap_hi)), kappa_step=_nice(kap_hi) / 10.0)
+
+
+#: σ_t scales (per density unit per BU, the unrounded upper end of default_ranges'
+#: σ_t range) for which L_amb's paper range [0, 1] holds: grids of densities ~1 and a
+#: few to a few hundred BU across (the procedural cloud 4.3, the shared Disney cloud
+#: 0.15, the dragon 11, the smoke 0.49). Outside, L_amb's range follows σ_t's.
+AMBIENT_SIGMA_BAND = (0.1, 20.0)
+
+
+def ambient_upper(sigma_scale: float) -> float:
+    """Upper end of L_amb's range for a volume whose σ_t range ends at ``sigma_scale``.
+
+    The ambient term is L_amb ∫ρτ dt, and where the cloud is optically thick
+    ∫ρτ dt ≈ 1/σ_t: the ambient radiance is L_amb/σ_t, so L_amb's scale is σ_t's.
+    Inside AMBIENT_SIGMA_BAND the paper's 1 stays (the usual volumes keep their
+    ranges); outside, the bound is σ_t's scale over the nearer band edge, rounded up to
+    1, 2 or 5 × 10^k: densities ×10⁴ on the procedural cloud (σ_t 4.3 → 4.3·10⁻⁴) give
+    L_amb ≤ 0.005 instead of 1.
+    """
+    lo, hi = AMBIENT_SIGMA_BAND
+    if not np.isfinite(sigma_scale) or sigma_scale <= 0:
+        return 1.0
+    f = sigma_scale / lo if sigma_scale < lo else sigma_scale / hi if sigma_scale > hi else 1.0
+    return _nice(f)
 
 
 def _nice(x: float) -> float:

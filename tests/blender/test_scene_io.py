@@ -2,6 +2,8 @@
 Camera.project vs bpy_extras' world_to_camera_view, sun direction, bad input."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -282,6 +284,10 @@ def test_packed_volume_is_read_from_the_blend(scene, tmp_path):
     bpy.ops.file.pack_all()
     assert ob.data.packed_file is not None
     src.unlink()
+    import tempfile
+    before = set(Path(tempfile.gettempdir()).glob("cloud_inverse_packed_*.vdb"))
     got = sio.volume_from_object(ob, scene)
     assert np.array_equal(got.density, want.density)
     assert np.allclose(got.index_to_world, want.index_to_world)
+    # the unpacked copy is removed once read: repeated estimates leave nothing behind
+    assert set(Path(tempfile.gettempdir()).glob("cloud_inverse_packed_*.vdb")) == before

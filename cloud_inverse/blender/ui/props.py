@@ -13,6 +13,7 @@ import bpy
 from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty,
                        FloatVectorProperty, IntProperty, PointerProperty)
 
+from ...core import limits
 from ...core.errors import CloudInverseError
 from ...core.params import Params
 from .prefs import backend_items
@@ -103,22 +104,25 @@ class CLOUDINVERSE_PG_settings(bpy.types.PropertyGroup):
     range_beta: _range("beta", default=(0.0, 1.0), min=0.0, max=1.0)
     range_L_amb: _range("L_amb", default=(0.0, 1.0), min=0.0)
     range_kappa_a: _range("kappa_a", default=(0.0, 1.0), min=0.0)
-    ga_size: IntProperty(name="Population", default=20, min=4, max=1000,
+    ga_size: IntProperty(name="Population", default=20, min=limits.POPULATION[0], max=limits.POPULATION[1],
                          description="Parameter sets the genetic search keeps per generation")
-    ga_iterations: IntProperty(name="Generations", default=100, min=1, max=100000,
+    ga_iterations: IntProperty(name="Generations", default=100, min=limits.GENERATIONS[0],
+                               max=limits.GENERATIONS[1],
                                description="Most generations the genetic search runs")
-    seed: IntProperty(name="Seed", default=0, min=0, description="Random seed of the search and the precompute")
-    top_k: IntProperty(name="Candidates", default=5, min=1, max=20,
+    seed: IntProperty(name="Seed", default=0, min=limits.SEED[0], max=limits.SEED[1],
+                      description="Random seed of the search and the precompute")
+    top_k: IntProperty(name="Candidates", default=5, min=limits.TOP_K[0], max=limits.TOP_K[1], soft_max=20,
                        description="How many distinct parameter sets to keep")
     backend: EnumProperty(name="Backend", items=backend_items,
                           description="Where the precompute runs (Auto: as the add-on preferences say)")
-    resolution_percent: IntProperty(name="Resolution %", default=100, min=1, max=100, subtype="PERCENTAGE",
+    resolution_percent: IntProperty(name="Resolution %", default=100, min=limits.RESOLUTION_PERCENT[0],
+                                    max=limits.RESOLUTION_PERCENT[1], subtype="PERCENTAGE",
                                     description="Precompute at this share of the render resolution")
-    samples: IntProperty(name="Samples", default=0, min=0,
+    samples: IntProperty(name="Samples", default=0, min=0, max=limits.SPP[1],
                          description="Multiple-scattering paths per pixel (0: the backend's automatic count)")
     n_m: IntProperty(name="Stored Orders", default=4, min=1, max=16,
                      description="n_m: scattering orders the precompute stores one by one (the rest as one tail)")
-    k_max: IntProperty(name="Scattering Orders", default=32, min=1, max=256,
+    k_max: IntProperty(name="Scattering Orders", default=32, min=limits.K_MAX[0], max=limits.K_MAX[1],
                        description="k_max: highest scattering order (Cycles volume bounces = k_max − 1)")
     # -- results
     candidates: CollectionProperty(type=CLOUDINVERSE_PG_candidate)

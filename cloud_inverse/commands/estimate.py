@@ -171,6 +171,11 @@ def _search_and_write(args, core_scene, scene, analysis, out, blend, size, timin
     return 0
 
 
+def _own_outputs(out: Path) -> list[Path]:
+    """The paths in ``out`` that this command writes (OUTPUTS and candidate PNGs)."""
+    return [*(out / n for n in OUTPUTS), *out.glob(CANDIDATE_GLOB)]
+
+
 def _check_outputs_writable(out: Path, inputs=()) -> None:
     """CloudInverseError when a file this command writes into ``out`` exists and cannot
     be replaced (a folder of that name) or is one of the ``inputs`` (paths); creates
@@ -178,7 +183,7 @@ def _check_outputs_writable(out: Path, inputs=()) -> None:
     if not out.is_dir():
         return
     ins = {Path(p).resolve() for p in inputs}
-    for p in [*(out / n for n in OUTPUTS), *out.glob(CANDIDATE_GLOB)]:
+    for p in _own_outputs(out):
         if p.is_dir():
             raise CloudInverseError(f"{p} is a folder; estimate writes a file of that name there: "
                                     "move it or choose another --out")
@@ -190,7 +195,7 @@ def _check_outputs_writable(out: Path, inputs=()) -> None:
 def _remove_previous_outputs(out: Path) -> None:
     """Remove what an earlier estimate wrote into ``out`` (OUTPUTS and the candidate
     PNGs), nothing else."""
-    for p in [*(out / n for n in OUTPUTS), *out.glob(CANDIDATE_GLOB)]:
+    for p in _own_outputs(out):
         try:
             if p.is_file() or p.is_symlink():
                 p.unlink()

@@ -6,8 +6,9 @@ A candidate (core Params) goes into four places, each its own module:
 * the sun lamp, whose Color drives the material's emission colour (:mod:`.sun`);
 * the World: the photo's sky for camera rays, and κ_a as a camera-ray World Volume
   (:mod:`.world`);
-* Cycles: volume bounces = k_max − 1 (orders 1..k_max), total bounces ≥ that, Standard
-  view transform, exposure 0, gamma 1, look None (:func:`write_render_settings`).
+* Cycles: volume bounces = k_max − 1 (orders 1..k_max), total bounces ≥ that, no sample
+  clamping, Standard view transform, exposure 0, gamma 1, look None
+  (:func:`write_render_settings`).
 
 :func:`channels` is the one list of the values a parameter set changes: Apply writes
 through it, :func:`read_applied` reads back through it, and keyframes key and evaluate
@@ -117,6 +118,11 @@ def write_render_settings(scene, k_max: int) -> None:
     cy.max_bounces = max(cy.max_bounces, vb)
     # null-scattering volumes count their passes as transparent bounces in 5.x
     cy.transparent_max_bounces = max(cy.transparent_max_bounces, 64)
+    # Cycles clamps indirect samples at 10 by default: a peaked phase function (g ≳ 0.8,
+    # water clouds) makes bright multiple-scattering samples, and the clamp took 20 % off
+    # a front-lit cloud at g = 0.9 (the model has no clamp; docs/design-notes.md §3)
+    cy.sample_clamp_direct = 0.0
+    cy.sample_clamp_indirect = 0.0
     vs = scene.view_settings
     vs.view_transform = "Standard"
     vs.look = "None"

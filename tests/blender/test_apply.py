@@ -106,6 +106,7 @@ emit({
     "world_is_camera_only": fac.links[0].from_socket.name == "Is Camera Ray",
     "world_output": wt.nodes[[n.bl_idname for n in wt.nodes].index("ShaderNodeOutputWorld")].inputs["Surface"].links[0].from_node == bg,
     "bounces": [sc.cycles.volume_bounces, sc.cycles.max_bounces], "engine": sc.render.engine,
+    "clamp": [sc.cycles.sample_clamp_direct, sc.cycles.sample_clamp_indirect],
     "view": [sc.view_settings.view_transform, sc.view_settings.look, sc.view_settings.exposure, sc.view_settings.gamma],
     "warnings": [w, w2], "reapplied": p2, "vol0": vol0, "atmo": atmo,
 })
@@ -130,6 +131,7 @@ def test_principled_volume_mapping():
     assert r["sun"][0] == pytest.approx(4.5) and r["sun"][1] == pytest.approx([1.0, 0.8, 0.6]) and r["sun"][2] == 0.0
     assert r["world_is_camera_only"] and r["world_output"]
     assert r["bounces"][0] == 7 and r["bounces"][1] >= 7 and r["engine"] == "CYCLES"
+    assert r["clamp"] == [0.0, 0.0], "Cycles' sample clamping darkens what the model predicts"
     assert r["view"] == ["Standard", "None", 0.0, 1.0]
     assert r["warnings"][0] == [] and "World Volume" in r["warnings"][1][0]
     assert r["reapplied"]["L_in"] == pytest.approx(1.0) and r["reapplied"]["sigma_t"] == pytest.approx(1.0)
@@ -167,13 +169,13 @@ sc_core = procedural.default_scene(shape=(48, 30, 48), width=W, height=H, seed=0
 # σ_t and g on grid nodes (uniform σ grid here): the comparison is about the Blender
 # mapping, not interpolation. ms_scale=1: any MS filter (box or ratio, window ≥ 3)
 # measurably moves light between structures Cycles keeps apart (below)
-cfg = pc.PrecomputeConfig(n_sigma=3, sigma_max=3.0, sigma_spacing=1.0, n_g=3, g_range=(0.0, 0.8),
+cfg = pc.PrecomputeConfig(n_sigma=3, sigma_max=3.0, sigma_spacing=1.0, n_g=3, g_range=(0.0, {g_top}),
                           n_m=min(K, 4), k_max=K if K > 4 else None, spp={pspp}, ms_scale={ms},
                           seed=1, tail_beta=(0.0, 0.5, 0.9, 1.0))
 pre = pc.precompute(sc_core, cfg, backend="auto")
 yy, xx = np.mgrid[0:H, 0:W]
 sky = np.stack([0.15 + 0.1 * xx / W, 0.25 + 0.05 * yy / H, 0.6 + 0 * xx], -1).astype(np.float32)
-p = Params(L_in=4.0, g=0.4, sigma_t=1.5, beta=0.9, L_amb=0.05, c_in=(1.0, 0.9, 0.8), kappa_a={kappa})
+p = Params(L_in={L_in}, g={g}, sigma_t=1.5, beta=0.9, L_amb=0.05, c_in=(1.0, 0.9, 0.8), kappa_a={kappa})
 pred = model.compose_image(pre, p, sky)
 obs = scene_io.build_scene(sc_core, TMP, density=None)
 apply.apply_candidate(bpy.context.scene, obs["volume"], obs["sun"], p, pre.k_max, sky)
@@ -205,7 +207,8 @@ emit({{"O_raw": O_raw, "rmse_raw": rmse_raw, "O_blur": O_blur, "rmse_blur": rmse
 #: O here is set by Monte Carlo noise and by the finite pixel count, not by the mapping:
 #: Cycles 128 spp against converged Cycles gives O_blur up to ~0.094. The limits leave
 #: ~15 % over the worst measured seed, and fail a dropped order, a wrong c_in or L_in +2 %.
-SMALL_CASE = dict(W=96, H=72, spp=128, k_max=4, pspp=1024, ms=1, kappa=(0.0, 0.0, 0.0))
+SMALL_CASE = dict(W=96, H=72, spp=128, k_max=4, pspp=1024, ms=1, kappa=(0.0, 0.0, 0.0), L_in=4.0, g=0.4,
+                  g_top=0.8)
 SMALL_O_LIMIT = 0.11
 
 
@@ -221,6 +224,19 @@ def test_cycles_reproduces_model():
     assert r["rmse_blur"] <= 0.025, r
     assert r["O_blur"] <= SMALL_O_LIMIT, r
 
+
+
+@pytest.mark.blender
+@needs_openvdb
+def test_cycles_reproduces_model_at_high_g():
+    """A water cloud's g (0.9, a node) under a bright sun: the multiple-scattering samples
+    Cycles draws are bright (the phase function's peak), and Cycles' default Clamp
+    Indirect (10) cut them (a front-lit cloud at g 0.9 rendered 20 % dark); Apply
+    turns the clamp off."""
+    r = run_bpy(RENDER_VS_MODEL.format(**dict(SMALL_CASE, L_in=8.0, g=0.9, g_top=0.9)))
+    print(r)
+    assert 0.985 <= r["ratio"] <= 1.015, r
+    assert r["rmse_blur"] <= 0.07, r           # measured 0.046: both images noisier at high g
 
 ATMOSPHERE = """
 SPP = 16
@@ -280,7 +296,7 @@ def test_world_volume_is_eq3():
 #: or a missing term fails), channel spread ≤ 0.035, blurred RMSE ≤ 4.5 % (noise at 32 spp
 #: is most of the measured 3.5 %). No O bound: at 32 spp it is noise. 80×60 at 32 spp
 #: because a κ_a > 0 render is slow (a textured world volume is heterogeneous).
-KAPPA_CASE = dict(W=80, H=60, spp=32, k_max=4, pspp=1024, ms=1, kappa=(0.015, 0.025, 0.035))
+KAPPA_CASE = dict(SMALL_CASE, W=80, H=60, spp=32, kappa=(0.015, 0.025, 0.035))
 
 
 @pytest.mark.blender
@@ -303,7 +319,7 @@ def test_cycles_renders_kappa_a():
 @pytest.mark.skipif(not os.environ.get("CLOUD_INVERSE_FULL_CHECK"),
                     reason="several minutes on 2 cores: set CLOUD_INVERSE_FULL_CHECK=1")
 def test_cycles_reproduces_model_full():
-    r = run_bpy(RENDER_VS_MODEL.format(W=240, H=180, spp=256, k_max=8, pspp=2048, ms=1, kappa=(0.0, 0.0, 0.0)), timeout=3000)
+    r = run_bpy(RENDER_VS_MODEL.format(**dict(SMALL_CASE, W=240, H=180, spp=256, k_max=8, pspp=2048)), timeout=3000)
     print(r)
     assert r["rmse_raw"] <= 0.05, r
     assert r["O_blur"] <= 0.05, r

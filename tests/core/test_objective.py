@@ -1,6 +1,8 @@
 """Eq. 2 and the alternative metrics; the batched κ_a search; the fast paths against
 the reference ones (exact display levels, model.cloud_terms, NumPy vs OpenCL)."""
 import numpy as np
+
+from cloud_inverse.core.model.visible import visible
 import pytest
 
 from cloud_inverse.core.model import compose as model, objective
@@ -161,5 +163,8 @@ def test_fused_kernel_counts_equal_the_per_pixel_reference_kernel(case, n_kappa)
     co = obj.terms.coefficients(p5)
     fast = obj.cl.counts_fused(co, obj.c_in)
     ref = obj.cl.counts_fused(co, obj.c_in, reference=True)
-    assert fast.shape == (6, kap.size, 3, 64) and (fast.sum(-1) == pre.n_pixels).all()
+    # each histogram counts the pixels where that candidate's cloud is visible
+    n_vis = visible(co["sig"], pre.depth).sum(-1)
+    assert fast.shape == (6, kap.size, 3, 64) and (fast.sum(-1) == n_vis[:, None, None]).all()
+    assert (n_vis < pre.n_pixels).any() and (n_vis > 0).all()
     assert np.array_equal(fast, ref)

@@ -29,6 +29,7 @@ from . import compose as model
 from ..colour import display_levels, histograms, linear_to_srgb, rgb_histograms  # noqa: F401 (the histograms of eq. 2, re-exported)
 from ..errors import CloudInverseError
 from ..terms import Precomputed
+from .visible import visible
 
 METRICS = ("l1", "correlation", "chi2", "intersection", "bhattacharyya", "emd", "pixel")
 HIST_METRICS = METRICS[:-1]
@@ -211,6 +212,19 @@ class TermTable:
         return lit, trans
 
 
+def _normalised(h: np.ndarray) -> np.ndarray:
+    """Counts (..., n_L) over the visible pixels → rows summing to 1. A candidate with no
+    visible pixel (a cloud too thin to hide half the sky anywhere) gets all its mass at
+    level 0, black: far from any cloud's histogram under every metric."""
+    h = np.asarray(h, np.float64)
+    n = h.sum(-1, keepdims=True)
+    empty = n[..., 0] == 0
+    if empty.any():
+        h = h.copy()
+        h[empty, 0], n[empty] = 1.0, 1.0
+    return h / n
+
+
 # -- the batched evaluator the optimisers call ----------------------------------
 class KappaObjective:
     """O for N parameter sets with the κ_a linear search per channel (paper §4.2).
@@ -291,8 +305,8 @@ class KappaObjective:
                 h = self.cl.counts_fused(self.terms.coefficients(p5), self.c_in)
             else:
                 lit, trans = self.terms(p5)
-                h = self.cl.counts(lit, trans, self.c_in)
-            return hist_distance(h / float(self.pre.n_pixels), self.target[None, None], self.metric)
+                h = self.cl.counts(lit, trans, visible(p5[:, 2], self.terms.depth), self.c_in)
+            return hist_distance(_normalised(h), self.target[None, None], self.metric)
         if self._pool is None or N < 2:
             return self._scores(p5)
         parts = np.array_split(np.arange(N), self.threads)
@@ -307,6 +321,7 @@ class KappaObjective:
         buf = np.empty((N, K, P), np.float32)
         idx = np.empty((N, K, P), np.intp)
         offs = (np.arange(N * K, dtype=np.intp) * self.n_levels).reshape(N, K, 1)
+        vis = visible(p5[:, 2], self.terms.depth)            # (N, P): the pixels counted
         for c in range(3):
             s = self.sky[c]
             d = lit * self.c_in[c] + (trans - 1.0) * s     # L_c − L_sky, (N, P)
@@ -322,8 +337,10 @@ class KappaObjective:
                 continue
             lv = np.take(self.lut, idx)
             lv += offs
-            h = np.bincount(lv.ravel(), minlength=N * K * self.n_levels)
-            h = h.reshape(N, K, self.n_levels) / P
+            # pixels not counted go to a level past the last one, dropped below
+            lv[~np.broadcast_to(vis[:, None, :], lv.shape)] = N * K * self.n_levels
+            h = np.bincount(lv.ravel(), minlength=N * K * self.n_levels + 1)[:-1]
+            h = _normalised(h.reshape(N, K, self.n_levels))
             out[:, :, c] = hist_distance(h, self.target[c], self.metric)
         return out
 

@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .visible import VISIBLE_DEPTH
+
 KERNEL_FILE = Path(__file__).with_name("objective_kernels.cl")
 
 #: pixels per block in the fused kernel's private term arrays
@@ -39,7 +41,8 @@ class KappaHistCL:
         self.ctx = cl.Context([devs[0]])
         self.queue = cl.CommandQueue(self.ctx)
         self.P, self.K, self.L, self.C = sky.shape[1], att.shape[0], int(n_levels), int(chunks)
-        self.prg = cl.Program(self.ctx, KERNEL_FILE.read_text()).build(options=[f"-DK={self.K}", f"-DL={self.L}", f"-DBP={BLOCK_PIXELS}"])
+        self.prg = cl.Program(self.ctx, KERNEL_FILE.read_text()).build(options=[f"-DK={self.K}", f"-DL={self.L}", f"-DBP={BLOCK_PIXELS}",
+                                                                            f"-DTD={float(VISIBLE_DEPTH)!r}f"])
         self.kernel = cl.Kernel(self.prg, "kappa_hist")
         mf = cl.mem_flags
         self.sky = cl.Buffer(self.ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(sky, np.float32))
@@ -108,13 +111,15 @@ class KappaHistCL:
         h = self.f_host[:m].reshape(n, self.C, 3, self.K, self.L).sum(axis=1, dtype=np.uint32)
         return h.transpose(0, 2, 1, 3)
 
-    def counts(self, lit: np.ndarray, trans: np.ndarray, c_in) -> np.ndarray:
-        """(N, P) float32 lit and trans → (N, K, 3, L) uint32 histogram counts."""
+    def counts(self, lit: np.ndarray, trans: np.ndarray, visible: np.ndarray, c_in) -> np.ndarray:
+        """(N, P) float32 lit and trans, (N, P) bool visible (the pixels counted) →
+        (N, K, 3, L) uint32 histogram counts."""
         cl = self.cl
         n = lit.shape[0]
         self._alloc(n)
         cl.enqueue_copy(self.queue, self.lit, np.ascontiguousarray(lit, np.float32))
-        cl.enqueue_copy(self.queue, self.trans, np.ascontiguousarray(trans, np.float32))
+        # τ > 1 (never a transmittance) marks the pixels the histograms skip (visible.py)
+        cl.enqueue_copy(self.queue, self.trans, np.ascontiguousarray(np.where(visible, trans, 2.0), np.float32))
         c = np.asarray(c_in, np.float32)
         self.kernel(self.queue, (self.C, 3, n), (1, 1, 1), self.lit, self.trans, self.sky, self.att, self.lut,
                     self.out, np.int32(self.P), np.int32(self.C),

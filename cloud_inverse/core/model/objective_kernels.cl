@@ -3,6 +3,9 @@
 // Compile-time constants (build options -D...):
 //   K   number of κ values tried per channel      L   number of display levels n_L
 //   BP  pixels per block in fused_hist's private term arrays
+//   TD  a pixel counts only where the cloud's optical depth σ_t·depth ≥ TD (visible.py,
+//       VISIBLE_DEPTH = ln 2: coverage ≥ 0.5): the pixels a photograph's mask calls cloud.
+//       kappa_hist gets τ from the host, with τ > 1 marking the pixels to skip.
 // K and L are constants so that each work-item's histogram is a private array.
 //
 // Every kernel maps L_cg = L_sky + (L_c − L_sky)·e^{−κ_k t_c}, clamped to [0, 1], to its
@@ -47,6 +50,7 @@ __kernel void kappa_hist(__global const float *lit,    /* (N, P) sun + ambient  
     __global const float *li = lit + (size_t)i * P, *tr = trans + (size_t)i * P;
     __global const float *sk = sky + (size_t)c * P;
     for (int p = p0; p < p1; ++p) {
+        if (tr[p] > 1.0f) continue;
         const float s = sk[p];
         const float d = li[p] * cin + (tr[p] - 1.0f) * s;
         count_kappas(h, att + (size_t)p * K, s, d, lut, M);
@@ -117,7 +121,8 @@ __kernel void fused_hist(FUSED_ARGS)
             const float den = fmax(g2 - 2.0f * g * cosq[pb + q], 1e-12f);
             const float phase = a1 / (den * sqrt(den));
             litb[q] = Lb * phase * sg + La * am;
-            trb[q] = exp(-sig * depth[pb + q]);
+            const float od = sig * depth[pb + q];
+            trb[q] = od >= TD ? exp(-od) : 2.0f;      /* 2: not visible, skipped */
         }
         for (int r = 0; r < R; ++r) {
             const float w = wi[r];
@@ -127,6 +132,7 @@ __kernel void fused_hist(FUSED_ARGS)
         for (int q = 0; q < n; ++q) {
             const int p = pb + q;
             const float lit = litb[q], tr = trb[q];
+            if (tr > 1.0f) continue;
 #if K <= 16
             /* all κ at once in one SIMD vector (att padded to 16 columns), then the
                scalar look-ups and counts */
@@ -167,7 +173,9 @@ __kernel void fused_hist_ref(FUSED_ARGS)
         const float phase = a1 / (den * sqrt(den));
         float lit = Lb * phase * sg + La * am;
         for (int r = 0; r < R; ++r) lit += wi[r] * table[(size_t)ri[r] * P + p];
-        const float tr = exp(-sig * depth[p]);
+        const float od = sig * depth[p];
+        if (od < TD) continue;
+        const float tr = exp(-od);
         for (int c = 0; c < 3; ++c) {
             const float s = sky[(size_t)c * P + p];
             const float cin = c == 0 ? cr : (c == 1 ? cg : cb);

@@ -26,7 +26,7 @@ from ..errors import CloudInverseError
 from ..params import Ranges, default_ranges
 
 #: bump when the algorithm or its defaults change meaning (invalidates caches)
-CODE_VERSION = 10
+CODE_VERSION = 11
 
 #: effective multiple-scattering paths per pixel when ``spp`` is None ('auto'), by
 #: backend: what keeps the paper-sized case (194×122×194 procedural cloud, 320×240,
@@ -61,7 +61,8 @@ class PrecomputeConfig:
     effective number of multiple-scattering paths per pixel in the order-2 filter
     window (ms_scale; None: ``auto_ms_scale`` of the cloud's pixel count); higher
     orders and the tail may average wider windows (ms_window_growth, tail_window;
-    None = the same window); spp None = 'auto', the backend's
+    None = the same window), and strongly forward-scattering g nodes wider still
+    (high_g_growth: ``g_windows``); spp None = 'auto', the backend's
     count (``AUTO_SPP``: more paths where the walk is faster), recorded in
     meta["spp"]. sun_mis: 0 plain walk, 1 sun-lobe MIS at the last vertex, 2 at
     the last two (``backends/numpy_walk.py``). k_max None or == n_m → paper mode (no tail).
@@ -81,6 +82,7 @@ class PrecomputeConfig:
     sun_mis: int = 2
     ms_window_growth: int = 0
     tail_window: int | None = None
+    high_g_growth: int = 4
     step: float | None = None
     ms_step: float | None = None
     seed: int = 0
@@ -184,6 +186,24 @@ def order_windows(cfg: PrecomputeConfig, orders) -> list[int]:
     top = ms_window(cfg.tail_window) if cfg.tail_window is not None else base
     return [min(max(base, ms_window(base + cfg.ms_window_growth * (int(k) - 2))), max(top, base))
             for k in orders]
+
+
+#: g from which the MS windows widen (high_g_growth pixels more at the top of the g range)
+HIGH_G_FROM = 0.6
+
+
+def g_windows(cfg: PrecomputeConfig, window: int, g_nodes) -> list[int]:
+    """The filter window (pixels, odd) of each g node for a term filtered over
+    ``window`` px: wider by high_g_growth × (g − HIGH_G_FROM)/(g_top − HIGH_G_FROM),
+    rounded to an even number, above HIGH_G_FROM. The paths are drawn once for all g
+    nodes, and a strongly forward phase function weights few of them heavily: at
+    g = 0.87 the test cloud's high orders are ~3× noisier per pixel than at 0.6, while
+    their light varies no faster across the image (docs/design-notes.md)."""
+    g = np.asarray(g_nodes, np.float64)
+    if window <= 1 or cfg.high_g_growth <= 0 or g.size == 0 or g.max() <= HIGH_G_FROM:
+        return [int(window)] * int(g.size)
+    f = np.clip((g - HIGH_G_FROM) / (g.max() - HIGH_G_FROM), 0.0, 1.0)
+    return [int(window) + 2 * int(round(cfg.high_g_growth * x / 2.0)) for x in f]
 
 
 def tail_window(cfg: PrecomputeConfig) -> int:

@@ -17,7 +17,8 @@
    with ms_step (1 voxel): the view segment's step lattice starts at the box face for
    every path of a ray, so its midpoint-rule error does not average out, while later
    segments start at random points;
-4. the MS filter (``ms_filter.filter_ms``) per order and for the tail.
+4. the MS filter (``ms_filter.filter_ms``) per order and for the tail, wider at high g
+   (``config.g_windows``).
 
 The step sizes, the windows, the path counts and the timings are recorded in meta.
 """
@@ -34,9 +35,9 @@ from ..errors import Cancelled, CloudInverseError
 from ..scene import Scene
 from ..terms import Precomputed
 from .config import (CODE_VERSION, PrecomputeConfig, auto_ms_scale, auto_spp, g_grid, ms_window,
-                     order_windows, sigma_grid, tail_window)
+                     g_windows, order_windows, sigma_grid, tail_window)
 from .geometry import prepare_geometry
-from .ms_filter import filter_ms
+from .ms_filter import filter_ms_g
 
 
 def precompute(scene: Scene, config: PrecomputeConfig | None = None, backend="auto",
@@ -150,10 +151,11 @@ def precompute(scene: Scene, config: PrecomputeConfig | None = None, backend="au
     guide = prim["ambient"][:, cloud] if cfg.ms_filter == "ratio" else None
     for j in range(K):
         if wins[j] > 1:
-            multiple[j] = filter_ms(multiple[j], guide, pixels, H, W, wins[j])
+            multiple[j] = filter_ms_g(multiple[j], guide, pixels, H, W, g_windows(cfg, wins[j], g))
     tail_win = tail_window(cfg)
     if tail is not None and tail_win > 1:
-        tail = np.stack([filter_ms(t, guide, pixels, H, W, tail_win) for t in tail])
+        tw = g_windows(cfg, tail_win, g)
+        tail = np.stack([filter_ms_g(t, guide, pixels, H, W, tw) for t in tail])
     timings["filter_s"] = time.perf_counter() - t
     ms_dtype = np.float16 if cfg.store_float16 else np.float32
     timings["total_s"] = time.perf_counter() - t_start
@@ -174,6 +176,7 @@ def precompute(scene: Scene, config: PrecomputeConfig | None = None, backend="au
               "paths_per_pixel": n_paths, "effective_spp": n_paths * win ** 2,
               "ms_window": win, "order_windows": order_windows(cfg, orders),
               "tail_window": tail_window(cfg),
+              "tail_g_windows": g_windows(cfg, tail_window(cfg), g),
               "step_bu": step, "ms_step_bu": ms_step, "view_step_bu": step, "volume_shape": list(vol.shape),
               "cropped_shape": list(rho.shape), "timings": timings,
               "peak_memory_mb_estimate": peak_bytes / 2 ** 20,

@@ -88,3 +88,13 @@ def filter_ms(ms: np.ndarray, guide: np.ndarray | None, pixels, H: int, W: int, 
     with np.errstate(divide="ignore", invalid="ignore"):
         out *= np.where(tot_f > 0, tot / np.where(tot_f > 0, tot_f, 1.0), 1.0)[..., None]
     return out.astype(ms.dtype)
+
+
+def filter_ms_g(ms: np.ndarray, guide: np.ndarray | None, pixels, H: int, W: int, windows) -> np.ndarray:
+    """:func:`filter_ms` of a (G, S, P) table with its own window per g node
+    (``windows``, G odd widths; ≤ 1 leaves that g node unfiltered)."""
+    out = np.empty_like(ms)
+    for s in sorted(set(int(w) for w in windows)):
+        idx = [i for i, w in enumerate(windows) if int(w) == s]
+        out[idx] = filter_ms(ms[idx], guide, pixels, H, W, s) if s > 1 else ms[idx]
+    return out

@@ -155,15 +155,17 @@ def load_cached(case: LayerCase, cache=None) -> dict | None:
 
 # -- scene building ------------------------------------------------------------------
 
-def _core_volume(case: LayerCase, data_dir: Path):
-    """(core Volume, matrix_world for a VDB or None, vdb path or None)."""
-    kind, _, rest = case.volume.partition(":")
+def core_volume(spec: str, name: str, data_dir: Path):
+    """A volume spec ("vdb:<path under the shared data folder>" or
+    "procedural:<nx>x<ny>x<nz>:<seed>") → (core Volume, matrix_world for a VDB or None,
+    vdb path or None)."""
+    kind, _, rest = spec.partition(":")
     if kind == "vdb":
         from ..core.io import vdb
         path = Path(data_dir) / rest
         if not path.is_file():
             from ..core.errors import CloudInverseError
-            raise CloudInverseError(f"cloud layer '{case.name}': shared volume not found: {path}")
+            raise CloudInverseError(f"'{name}': shared volume not found: {path}")
         # VDB clouds are Y-up: +90° about X puts their up on Blender's +Z
         rot = np.array([[1, 0, 0, 0], [0, 0, -1, 0], [0, 1, 0, 0], [0, 0, 0, 1]], np.float64)
         vol = vdb.read_vdb(path, object_matrix=rot)
@@ -172,8 +174,8 @@ def _core_volume(case: LayerCase, data_dir: Path):
         from ..core.io.procedural import cumulus
         shape_s, _, seed_s = rest.partition(":")
         shape = tuple(int(v) for v in shape_s.split("x"))
-        return cumulus(shape, seed=int(seed_s or 0), name=case.name), None, None
-    raise ValueError(f"unknown volume spec '{case.volume}'")
+        return cumulus(shape, seed=int(seed_s or 0), name=name), None, None
+    raise ValueError(f"unknown volume spec '{spec}'")
 
 
 def _unit(v):
@@ -181,34 +183,47 @@ def _unit(v):
     return v / np.linalg.norm(v)
 
 
+#: the sun's azimuth relative to the view for the named lights (degrees from the camera side)
+LIGHT_AZIMUTH = {"front": 20.0, "side": 90.0, "back": 165.0}
+
+
 def frame_case(case: LayerCase, volume):
-    """Camera and sun (core types) for a case: the camera looks slightly up at the
-    volume's bounding sphere, framed so the sphere fits the frame height; the sun's
-    azimuth relative to the view is 20° (front), 90° (side) or 165° (back)."""
+    """Camera and sun (core types) for a case: :func:`frame_volume` with the light's
+    azimuth (LIGHT_AZIMUTH)."""
+    return frame_volume(volume, case.width, case.height, case.view_elevation,
+                        LIGHT_AZIMUTH[case.light], case.sun_elevation)
+
+
+def frame_volume(volume, width: int, height: int, view_elevation: float, sun_azimuth: float,
+                 sun_elevation: float):
+    """Camera and sun (core types) for a volume: the camera looks up by
+    ``view_elevation`` degrees at the volume's bounding sphere, moved in until the
+    projected box spans ~90 % of the frame; the sun stands ``sun_azimuth`` degrees from
+    the camera side (0 behind the camera, 90 to the right, 180 behind the cloud) and
+    ``sun_elevation`` degrees above the horizon. → (Camera, Sun, info dict)."""
     from ..core.io.procedural import look_at
     from ..core.scene import Camera, Sun
     lo, hi = volume.world_bounds()
     c = 0.5 * (lo + hi)
     r = 0.5 * float(np.linalg.norm(hi - lo))
     lens, sensor = 35.0, 36.0
-    half_v = np.arctan(0.5 * sensor * case.height / case.width / lens)
+    half_v = np.arctan(0.5 * sensor * height / width / lens)
     dist = 0.95 * r / np.sin(half_v)
-    e = np.radians(case.view_elevation)
+    e = np.radians(view_elevation)
     to_cam = _unit([0.0, -np.cos(e), -np.sin(e)])
     corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
 
     def camera(d):
-        return Camera(camera_to_world=look_at(c + d * to_cam, c), width=case.width, height=case.height,
+        return Camera(camera_to_world=look_at(c + d * to_cam, c), width=width, height=height,
                       lens_mm=lens, sensor_width_mm=sensor, sensor_height_mm=24.0, sensor_fit="AUTO",
                       clip_start=0.01 * d, clip_end=d + 4 * r)
     # move in until the projected box spans ~90 % of the frame (the sphere leaves it small)
     for _ in range(3):
         px = camera(dist).project(corners)
-        span = max(np.ptp(px[:, 0]) / case.width, np.ptp(px[:, 1]) / case.height)
+        span = max(np.ptp(px[:, 0]) / width, np.ptp(px[:, 1]) / height)
         dist = max(1.3 * r, dist * span / 0.9)
     cam = camera(dist)
-    az = {"front": 20.0, "side": 90.0, "back": 165.0}[case.light]
-    a, el = np.radians(az), np.radians(case.sun_elevation)
+    a, el = np.radians(sun_azimuth), np.radians(sun_elevation)
     horiz = _unit([to_cam[0], to_cam[1], 0.0])                  # from the cloud toward the camera
     right = np.cross(horiz, [0.0, 0.0, 1.0])
     to_sun = _unit(np.cos(el) * (np.cos(a) * horiz + np.sin(a) * right) + np.sin(el) * np.array([0, 0, 1.0]))
@@ -226,20 +241,6 @@ def params_for(case: LayerCase, volume, L_in: float = 4.0):
     L_amb = case.ambient * L_in * sigma_t / np.pi
     return Params(L_in=L_in, g=case.g, sigma_t=sigma_t, beta=case.beta, L_amb=L_amb,
                   kappa_a=(0.0, 0.0, 0.0), c_in=tuple(float(v) for v in case.sun_colour))
-
-
-def _apply_candidate():
-    """apply_candidate, wherever the blender/apply split put it."""
-    import importlib
-    for mod in ("cloud_inverse.blender.apply", "cloud_inverse.blender.apply.candidate",
-                "cloud_inverse.blender.apply.core"):
-        try:
-            m = importlib.import_module(mod)
-        except ImportError:
-            continue
-        if hasattr(m, "apply_candidate"):
-            return m.apply_candidate
-    raise ImportError("apply_candidate not found in cloud_inverse.blender.apply")
 
 
 def _set_ambient_colour(volume_obj, colour) -> None:
@@ -261,8 +262,9 @@ def render_layer(case: LayerCase, data_dir: str | os.PathLike | None = None, thr
     """Render one case in a fresh empty Blender scene → {'rgb', 'alpha', 'meta'}."""
     import bpy
     from . import render, scene_io
+    from .apply import apply_candidate
     data_dir = Path(data_dir or default_data_dir())
-    vol, matrix, path = _core_volume(case, data_dir)
+    vol, matrix, path = core_volume(case.volume, case.name, data_dir)
     cam, sun, frame_info = frame_case(case, vol)
     params = params_for(case, vol)
     bpy.ops.wm.read_homefile(use_empty=True, use_factory_startup=True)
@@ -275,7 +277,7 @@ def render_layer(case: LayerCase, data_dir: str | os.PathLike | None = None, thr
         scene_io.add_camera(cam, scene)
         ob_s = scene_io.add_sun(sun, scene)
         bpy.context.view_layer.update()
-        _apply_candidate()(scene, ob_v, ob_s, params, k_max=case.bounces + 1, sky_image=None)
+        apply_candidate(scene, ob_v, ob_s, params, k_max=case.bounces + 1, sky_image=None)
         if case.ambient_colour is not None:
             _set_ambient_colour(ob_v, case.ambient_colour)
         img, wall = render.render(scene, samples=case.samples, seed=case.seed, threads=threads,

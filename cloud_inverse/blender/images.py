@@ -143,6 +143,16 @@ def sky_to_image(sky_linear: np.ndarray, name: str = PREFIX + "Sky Behind Clouds
                          spaces=("Linear Rec.709", "Linear"), file_format="OPEN_EXR")
 
 
+def matte_to_image(matte: np.ndarray, name: str):
+    """(H, W) float matte in [0, 1] (row 0 at the top) → a Non-Color byte image (R = G = B
+    = the matte; 0 and 1 stay exact), packed. The composite's ground matte."""
+    m = np.asarray(matte, dtype=np.float32)
+    if m.ndim != 2:
+        raise CloudInverseError(f"matte must be (H, W), got {m.shape}")
+    return _packed_image(name, np.repeat(np.clip(m, 0.0, 1.0)[:, :, None], 3, axis=2), float_buffer=False,
+                         is_data=True, spaces=("Non-Color",))
+
+
 def analysis_to_images(analysis, prefix: str = PREFIX) -> tuple:
     """A core PhotoAnalysis → (mask image, sky image) at the photo's own size."""
     mask = mask_to_image(analysis.mask_full(), prefix + "Cloud Mask")

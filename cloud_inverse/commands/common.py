@@ -89,6 +89,9 @@ OPTIONS = {
     "method": dict(choices=("sky_model", "chroma"), default="chroma",
                    help="cloud mask: sky_model (deviation from a smooth clear-sky model) or chroma (the paper's "
                         "chroma classifier, the baseline); default {default}"),
+    "no_plausible": dict(action="store_true",
+                         help="match the histogram alone: no preference for cloud-like albedo and anisotropy "
+                              "between near-ties, top-k not spread over distinct looks (core/search/plausible.py)"),
 }
 
 
@@ -227,9 +230,12 @@ def synthetic_target(pre, params: Params, n_levels: int = N_LEVELS) -> Target:
     from ..core.model import compose as model
     from ..core.model.objective import rgb_histograms
     sky = synthetic_sky(pre.height, pre.width)
+    from ..core.model.visible import visible_pixels
     img = model.compose_image(pre, params, sky)
     px = img.reshape(-1, 3)[pre.pixels]
-    return Target(rgb_histograms(px, n_levels), np.asarray(params.c_in), sky, params, img, px)
+    # the histogram over the pixels a cloud mask would see (as the search counts them)
+    hist = rgb_histograms(px[visible_pixels(pre, params.sigma_t)], n_levels)
+    return Target(hist, np.asarray(params.c_in), sky, params, img, px)
 
 
 def photo_target(path, pre, n_levels: int = N_LEVELS) -> Target:

@@ -1,7 +1,9 @@
 """``estimate --blend scene.blend --photo P --out DIR [--object NAME] [--seed S] [--apply]``:
 the scene's camera, Volume object and sun lamp → precompute (cached) →
 photo analysis → the search → DIR/result.json and one PNG per candidate;
-``--apply`` writes the best candidate into the scene and saves DIR/applied.blend.
+``--apply`` writes the best candidate into the scene and saves DIR/applied.blend;
+``--composite`` (with --apply) also sets up Composite into Photo (blender/composite.py)
+in applied.blend and renders it to DIR/composite.png.
 """
 from __future__ import annotations
 
@@ -24,10 +26,18 @@ def add_arguments(p):
     p.add_argument("--sun", help="the sun lamp's name (default: the only one)")
     common.add_option(p, "seed", help="random seed of the search (default 0)")
     p.add_argument("--apply", action="store_true", help="write the best candidate and save applied.blend")
+    p.add_argument("--composite", action="store_true",
+                   help="with --apply: set up Composite into Photo in applied.blend (the photo with its clouds "
+                        "removed, ours in front of its sky and behind its ground) and render it with Cycles to "
+                        "composite.png (8-bit sRGB, Standard view) at the scene's render size, scaled down to "
+                        f"at most {COMPOSITE_MAX_SIDE} px on the longer side")
+    p.add_argument("--composite-samples", type=common.int_in(limits.SAMPLES, "the sample count"), default=64,
+                   help="Cycles samples per pixel of composite.png, denoised with OpenImageDenoise (default 64)")
     p.add_argument("--optimizer", default="memetic",
                    help="memetic (default: the GA, then a local CMA-ES polish), ga (the paper's), cmaes, gd, gd1, random")
     p.add_argument("--objective", default="l1", help="l1 (eq. 2), correlation, chi2, intersection, bhattacharyya, emd")
     common.add_option(p, "top_k")
+    common.add_option(p, "no_plausible")
     common.add_option(p, "generations")
     common.add_option(p, "eps", help="stop threshold ε_O (default: 0.5, the paper's, for --optimizer ga; none otherwise)")
     common.add_option(p, "n_suc")
@@ -39,6 +49,10 @@ def add_arguments(p):
     common.add_option(p, "cache")
     p.add_argument("--no-cache", action="store_true", help="recompute even when a cached entry exists")
 
+
+#: the longer side of composite.png at most (px): Cycles on 2 cores takes ~12 s per
+#: 320×240 at 64 samples, so a 1920×1080 scene would take minutes for a preview
+COMPOSITE_MAX_SIDE = 640
 
 #: file names this command writes into DIR (a rerun into the same DIR removes the
 #: previous run's first, so no stale candidate sits beside a new result.json)
@@ -65,6 +79,8 @@ def run(args) -> int:
     from ..blender import scene_io
     timings = {}
     t0 = time.perf_counter()
+    if args.composite and not args.apply:
+        raise CloudInverseError("--composite needs --apply (it composites the applied candidate into the photo)")
     blend = common.require_file(args.blend, "scene")
     common.require_file(args.photo, "photo")
     out = Path(args.out)
@@ -93,6 +109,11 @@ def run(args) -> int:
     t = time.perf_counter()
     analysis = analyze_photo(args.photo, n_levels=args.levels, method=args.method)
     timings["analyze_s"] = time.perf_counter() - t
+    from ..core.photo.plate import aspect_note
+    r = scene.render
+    note = aspect_note(analysis.photo.full_size, scene_io.render_size(scene), r.pixel_aspect_x / r.pixel_aspect_y)
+    if note:   # the World's sky (and --composite) stretch the photo over the frame
+        analysis.warnings.append(note)
     for w in [*scene_notes, *analysis.warnings]:
         print(f"warning: {w}", file=sys.stderr)
 
@@ -133,7 +154,7 @@ def _search_and_write(args, core_scene, scene, analysis, out, blend, size, timin
     eps = args.eps if args.eps is not None else (0.5 if args.optimizer == "ga" else 0.0)
     ga = GASettings(n_max=args.generations, eps_O=eps, n_suc=args.n_suc)
     settings = EstimateSettings(ranges=ranges, optimizer=args.optimizer, ga=ga, objective=args.objective,
-                                seed=args.seed, top_k=args.top_k)
+                                seed=args.seed, top_k=args.top_k, plausible=not args.no_plausible)
     W, H = size
     sky = analysis.sky_for_frame(H, W)
     t = time.perf_counter()
@@ -146,12 +167,13 @@ def _search_and_write(args, core_scene, scene, analysis, out, blend, size, timin
         name = f"candidate_{c.rank:02d}.png"
         common.write_png(out / name, c.image)
         p = c.params.to_dict()
-        cands.append({"rank": c.rank, "O": c.O, "image": name,
+        cands.append({"rank": c.rank, "O": c.O, "prior": c.prior, "image": name,
                       "params": {k: p[k] for k in ("L_in", "g", "sigma_t", "beta", "L_amb", "kappa_a", "c_in")}})
     result = {"candidates": cands, "analysis": analysis.report(), "timings": timings,
               "search": {"optimizer": est.search.optimizer, "seed": args.seed, "n_evals": est.search.n_evals,
                          "n_iterations": est.search.n_iterations, "stop_reason": est.search.stop_reason,
-                         "history": est.search.history, "objective": args.objective},
+                         "history": est.search.history, "objective": args.objective,
+                         "plausible": settings.plausible, "prior_weight": est.search.weight},
               "ranges": ranges.to_dict(), "model": {"width": W, "height": H, "cloud_pixels": pre.n_pixels,
                                                    "k_max": pre.k_max, "blend": str(blend)}}
     if args.apply:
@@ -159,16 +181,47 @@ def _search_and_write(args, core_scene, scene, analysis, out, blend, size, timin
         vol_ob = scene_io.find_volume_object(scene, args.object)
         sun_ob = scene_io.find_sun_object(scene, args.sun)
         warns = bl_apply.apply_candidate(scene, vol_ob, sun_ob, est.candidates[0].params, pre.k_max, sky_image=sky)
+        if args.composite:   # before the save: applied.blend keeps the compositor set up
+            result["composite"] = _composite(args, scene, analysis, out, timings)
+            warns += result["composite"].pop("warnings")
         path = out / "applied.blend"
         bpy.ops.wm.save_as_mainfile(filepath=str(path.resolve()), copy=True)
         result["applied"] = {"blend": str(path), "rank": 1, "warnings": warns}
-        timings["apply_s"] = time.perf_counter() - t
+        timings["apply_s"] = time.perf_counter() - t - timings.get("composite_s", 0.0)
     timings["total_s"] = time.perf_counter() - t0
     common.write_json(out / "result.json", result)
     best = est.candidates[0]
     print(f"best O = {best.O:.4f}  {json.dumps(cands[0]['params'])}")
     print(f"wrote {out / 'result.json'} and {len(cands)} candidate image(s)")
     return 0
+
+
+def composite_size(w: int, h: int) -> tuple[int, int]:
+    """composite.png's size (px): the render's w × h, scaled down to COMPOSITE_MAX_SIDE on
+    the longer side (never up)."""
+    s = min(1.0, COMPOSITE_MAX_SIDE / max(w, h))
+    return max(1, int(round(w * s))), max(1, int(round(h * s)))
+
+
+def _composite(args, scene, analysis, out: Path, timings: dict) -> dict:
+    """Composite into Photo for ``--composite``: set up for composite.png's size (so its
+    plate needs no resampling), render it with Cycles through the compositor, then set up
+    again for the scene's own size, which applied.blend keeps (F12 / a farm render).
+    Returns {"image", "width", "height", "samples", "warnings"}; the seconds go to
+    ``timings["composite_s"]``."""
+    from ..blender import composite, render, scene_io
+    t = time.perf_counter()
+    w, h = composite_size(*scene_io.render_size(scene))
+    warns = composite.enable(scene, composite.images_for(analysis, (w, h)))
+    img, wall = render.render(scene, samples=args.composite_samples, resolution=(w, h), compositor=True,
+                              denoise=True, seed=args.seed)
+    common.write_png(out / "composite.png", img[..., :3])
+    composite.enable(scene, analysis)
+    timings["composite_render_s"] = wall
+    timings["composite_s"] = time.perf_counter() - t
+    print(f"wrote {out / 'composite.png'} ({w}×{h}, {args.composite_samples} samples, {wall:.1f} s)")
+    return {"image": "composite.png", "width": w, "height": h, "samples": args.composite_samples,
+            "warnings": warns}
 
 
 def _own_outputs(out: Path) -> list[Path]:

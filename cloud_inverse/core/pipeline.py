@@ -4,6 +4,10 @@ precomputed terms + photo analysis (h_usr, c_in, L_sky) + settings
     → the optimiser (by default the memetic search: the paper's GA, then CMA-ES
       polishes; search.memetic) with the κ_a linear search
     → the top-k distinct candidates [(rank, O, Params, linear image (H, W, 3))].
+
+With ``EstimateSettings.plausible`` (the default) the search prefers cloud-like β and
+g between near-ties and the top-k are distinct looks (search.plausible, model.looks);
+off, the search is the histogram's alone, as before the preference existed.
 """
 from __future__ import annotations
 
@@ -14,9 +18,10 @@ import numpy as np
 
 from .model import compose as model
 from .errors import CloudInverseError
+from .model import looks
 from .model.objective import METRICS, KappaObjective
 from .params import Params, Ranges
-from .search import Problem, SearchResult, kappa_grid, optimizers
+from .search import Problem, SearchResult, kappa_grid, optimizers, plausible as plaus
 from .search.ga import GASettings
 from .terms import Precomputed
 
@@ -35,6 +40,10 @@ class EstimateSettings:
     top_tol: float = 0.05            # distinct: Chebyshev distance in normalised parameters
     budget: int | None = None        # evaluations; None = the GA's (n + (n−1)·n_max)
     threads: int = 2
+    # the plausibility preference (search.plausible): between near-ties (O within λ =
+    # search.plausible.WEIGHT) cloud-like β ≥ 0.97 and g 0.6–0.9 win, a search inside
+    # that band supplies them, and the top-k are distinct looks (model.looks)
+    plausible: bool = True
 
     def eval_budget(self) -> int:
         return self.budget or self.ga.n_individuals + (self.ga.n_individuals - 1) * self.ga.n_max
@@ -59,6 +68,7 @@ class Candidate:
     O: float
     params: Params
     image: np.ndarray                # (H, W, 3) linear, the model's prediction
+    prior: float = 0.0               # plausibility penalty P in [0, 1) (0 when off); rank by O + λ·P
 
 
 @dataclass
@@ -101,14 +111,18 @@ def _first(obj, names):
 
 def make_problem(pre: Precomputed, target, c_in, sky_image, settings: EstimateSettings,
                  progress=None, cancel=None, budget=None):
-    """(Problem, objective) for the search; sky_image already at (pre.height, pre.width)."""
+    """(Problem, objective) for the search; sky_image already at (pre.height, pre.width).
+    With settings.plausible the candidates are distinct looks: images at least one
+    histogram level (1/n_L) apart on average (model.looks)."""
     if settings.objective not in METRICS:
         raise CloudInverseError(f"unknown objective '{settings.objective}' (choose from {', '.join(METRICS)})")
     sky_px = model.sky_at_pixels(pre, sky_image)
     obj = KappaObjective(pre, target, c_in, sky_px, kappa_grid(settings.ranges),
                          metric=settings.objective, threads=settings.threads)
+    look = looks.Looks(pre, sky_px, c_in) if settings.plausible else None
     prob = Problem(obj, settings.ranges, c_in, budget=budget, top_k=settings.top_k,
-                   top_tol=settings.top_tol, progress=progress, cancel=cancel)
+                   top_tol=settings.top_tol, progress=progress, cancel=cancel, look=look,
+                   look_d=1.0 / obj.n_levels)
     return prob, obj
 
 
@@ -132,15 +146,20 @@ def estimate(pre: Precomputed, settings: EstimateSettings | None = None, analysi
     budget = None if s.optimizer == "ga" else s.eval_budget()
     prob, obj = make_problem(pre, target, c_in, sky, s, progress, cancel, budget)
     t1 = time.perf_counter()
-    try:
+
+    def run(problem):
         if s.optimizer == "ga":
-            res = runs["ga"](prob, seed=s.seed, settings=s.ga)
-        else:
-            res = runs[s.optimizer](prob, seed=s.seed, **({"settings": s.ga} if s.optimizer == "memetic" else {}))
+            return runs["ga"](problem, seed=s.seed, settings=s.ga)
+        return runs[s.optimizer](problem, seed=s.seed, **({"settings": s.ga} if s.optimizer == "memetic" else {}))
+
+    try:
+        res = plaus.search(run, prob) if s.plausible else run(prob)
     finally:
         obj.close()
     t2 = time.perf_counter()
-    cands = [Candidate(i + 1, o, p, model.compose_image(pre, p, sky)) for i, (o, p) in enumerate(res.top)]
+    priors = res.prior or [0.0] * len(res.top)
+    cands = [Candidate(i + 1, o, p, model.compose_image(pre, p, sky), float(q))
+             for i, ((o, p), q) in enumerate(zip(res.top, priors))]
     t3 = time.perf_counter()
     return Estimate(cands, res, {"setup_s": t1 - t0, "search_s": t2 - t1, "images_s": t3 - t2,
                                  "n_evals": res.n_evals, "n_iterations": res.n_iterations,

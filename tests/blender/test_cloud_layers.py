@@ -27,7 +27,7 @@ def test_layer_alpha_is_the_truth_and_is_cached(tmp_path):
     assert rgb.shape == (48, 64, 3) and alpha.shape == (48, 64)
     assert cl.cache_path(case, tmp_path).is_file()
     # alpha is the coverage: ~1 over dense voxels, ~0 away from the volume's projection
-    vol, _, _ = cl._core_volume(case, cl.default_data_dir())
+    vol, _, _ = cl.core_volume(case.volume, case.name, cl.default_data_dir())
     cam, _, _ = cl.frame_case(case, vol)
     idx = np.argwhere(vol.density >= 0.6 * vol.density.max())
     pts = idx @ vol.index_to_world[:3, :3].T + vol.index_to_world[:3, 3]

@@ -56,9 +56,23 @@ def test_estimate_writes_result_json_and_candidates(blend, tmp_path):
     for x in c:
         assert set(x["params"]) == {"L_in", "g", "sigma_t", "beta", "L_amb", "kappa_a", "c_in"}
         assert len(x["params"]["kappa_a"]) == 3 and len(x["params"]["c_in"]) == 3
-        assert (out / x["image"]).is_file() and 0 <= x["O"] <= 2
+        assert (out / x["image"]).is_file() and 0 <= x["O"] <= 2 and 0 <= x["prior"] < 1
     assert "c_in" in res["analysis"] and "estimate_s" in res["timings"]
     assert (out / "applied.blend").is_file()
+    assert res["search"]["plausible"] is True and res["search"]["prior_weight"] > 0
+
+
+@pytest.mark.blender
+def test_estimate_no_plausible_is_the_histogram_alone(blend, tmp_path):
+    photo = shared_file(PHOTO)
+    out = tmp_path / "out"
+    r = _run("-m", "cloud_inverse", "estimate", "--blend", str(blend), "--photo", str(photo), "--out", str(out),
+             "--cache", str(tmp_path / "cache"), "--no-plausible", *FAST)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads((out / "result.json").read_text())
+    assert res["search"]["plausible"] is False and res["search"]["prior_weight"] == 0
+    o = [x["O"] for x in res["candidates"]]
+    assert o == sorted(o) and all(x["prior"] == 0 for x in res["candidates"])
 
 
 @pytest.mark.blender
@@ -97,7 +111,9 @@ def test_estimate_bad_input_leaves_no_out_dir(blend, tmp_path):
                  "--cache", str(tmp_path / "cache"), *FAST, *(["--optimizer", "nope"] if name == "unknown optimizer" else []))
         err = r.stderr.strip()
         assert r.returncode == 2, (name, r.returncode, err[-2000:])
-        assert err.count("\n") == 0 and needle in err, (name, err[-2000:])
+        # one line of error; the warnings printed before it (e.g. the photo's aspect) aside
+        errs = [ln for ln in err.splitlines() if not ln.startswith("warning: ")]
+        assert len(errs) == 1 and needle in errs[0], (name, err[-2000:])
         assert not out.exists(), f"{name}: {out} was left behind"
     left = {p.name for p in tmp_path.iterdir()} - {"cache"}
     assert left == {"a_file", "empty.blend", "junk.jpg"}, left

@@ -31,6 +31,7 @@ BAD_NUMBERS = [
     (EST, "--spp", ["0", "-1", "1000001"]),
     (EST, "--n-suc", ["0", "-2"]),
     (EST, "--levels", ["1", "0", "65537"]),
+    (EST, "--composite-samples", ["0", "-4", "65537"]),
     (["analyze", "--photo", "p.jpg", "--out", "o"], "--levels", ["1", "-64", "1e9"]),
     (["demo"], "--width", ["-5", "0", "3000"]),
     (["demo"], "--height", ["7", "-1"]),

@@ -7,6 +7,7 @@ from cloud_inverse.core.model import compose as model, objective
 from cloud_inverse.core.errors import Cancelled, CloudInverseError
 from cloud_inverse.core.pipeline import EstimateSettings, estimate
 from cloud_inverse.core.search.ga import GASettings
+from cloud_inverse.core.search.plausible import BAND_SHARE, WEIGHT
 from cloud_inverse.core.search.synthetic import synthetic_ranges
 
 from synthetic_case import TRUE, composed_source
@@ -29,7 +30,8 @@ def test_candidates_ranked_distinct_with_images(case):
     est = estimate(pre, _settings(seed=3), target_hist=hist, c_in=TRUE.c_in, sky=big_sky)
     c = est.candidates
     assert [x.rank for x in c] == list(range(1, len(c) + 1)) and len(c) >= 2
-    assert all(a.O <= b.O for a, b in zip(c, c[1:]))
+    # ranked by O + λ·P (the plausibility preference, on by default), O the raw difference
+    assert all(a.O + WEIGHT * a.prior <= b.O + WEIGHT * b.prior for a, b in zip(c, c[1:]))
     assert c[0].O == pytest.approx(est.search.O)
     assert c[0].image.shape == (pre.height, pre.width, 3)
     assert c[0].params.c_in == TRUE.c_in
@@ -54,7 +56,8 @@ def test_other_optimizers_and_metrics_run(case, opt):
     pre, sky, hist, _ = case
     s = _settings(optimizer=opt, objective="bhattacharyya", budget=60)
     est = estimate(pre, s, target_hist=hist, c_in=TRUE.c_in, sky=sky)
-    assert est.search.n_evals <= 60 and np.isfinite(est.candidates[0].O)
+    # the plausibility preference's band search adds BAND_SHARE × the box search's
+    assert est.search.n_evals <= 60 * (1 + BAND_SHARE) and np.isfinite(est.candidates[0].O)
 
 
 def test_pixel_objective_needs_aligned_source(case):
@@ -88,7 +91,7 @@ def test_presets_default_memetic_on_full_budget_and_paper_ga(case):
     assert est.search.stop_reason == "eps_O" or est.search.O >= 0.5
     s = EstimateSettings.preset(ranges=synthetic_ranges(), budget=200)
     est = estimate(pre, s, target_hist=hist, c_in=TRUE.c_in, sky=sky)
-    assert est.search.optimizer == "memetic" and est.search.n_evals == 200
+    assert est.search.optimizer == "memetic" and est.search.n_evals == 200 * (1 + BAND_SHARE)
     with pytest.raises(CloudInverseError):
         EstimateSettings.preset("fastest")
 

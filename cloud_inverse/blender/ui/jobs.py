@@ -109,7 +109,7 @@ def search_settings(s, ranges):
     from ...core.pipeline import EstimateSettings
     from ...core.search.ga import GASettings
     return EstimateSettings(ranges=ranges, ga=GASettings(n_individuals=s.ga_size, n_max=s.ga_iterations),
-                            seed=s.seed, top_k=s.top_k)
+                            seed=s.seed, top_k=s.top_k, plausible=s.plausible)
 
 
 def _model_scene(context, s):
@@ -212,6 +212,7 @@ def store_result(context, res: dict) -> None:
         for c in est.candidates:
             item = s.candidates.add()
             item.rank, item.O, item.k_max = c.rank, float(c.O), int(pre.k_max)
+            item.prior = float(getattr(c, "prior", 0.0))
             item.set_params(c.params)
         s.active_candidate = 0
         previews.set_thumbnails(scene, [(c.rank, c.image) for c in est.candidates])

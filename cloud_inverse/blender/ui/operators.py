@@ -81,6 +81,40 @@ def _sky_for_render(context):
     return ses.analysis.sky_for_frame(h, w)
 
 
+def _composite_source(context):
+    """What Composite into Photo will be made from (the session's photo analysis, or
+    None: the images an earlier Apply packed); CloudInverseError when the box is checked
+    and there is neither. Unchecked: None."""
+    from .. import composite
+    s, ses = context.scene.cloud_inverse, session.for_scene(context.scene)
+    if not s.composite or ses.analysis is not None:
+        return ses.analysis if s.composite else None
+    if bpy.data.images.get(composite.PLATE_IMAGE) is None:
+        raise CloudInverseError("Composite into Photo needs the photo analysis of this session: run Analyze Photo "
+                                "(or Estimate), then Apply again")
+    return None
+
+
+def _composite_step(context, source) -> list[str]:
+    """After the candidate is written: set Composite into Photo up (box checked) or take
+    it out (unchecked, when an earlier Apply set it up); the photo-vs-camera aspect
+    warning (core.photo.plate.aspect_note) whenever the analysis is at hand."""
+    from ...core.photo.plate import aspect_note
+    from .. import composite, scene_io
+    scene, warns = context.scene, []
+    if scene.cloud_inverse.composite:
+        warns += composite.enable(scene, source)
+    else:
+        composite.disable(scene)
+    an = session.for_scene(scene).analysis
+    if an is not None:
+        r = scene.render
+        note = aspect_note(an.photo.full_size, scene_io.render_size(scene), r.pixel_aspect_x / r.pixel_aspect_y)
+        if note:
+            warns.append(note)
+    return warns
+
+
 class _CandidateOperator:
     """Mixin of Apply and Keyframe: write candidate ``index`` (-1: the selected one) into
     the scene; one undo step. Greyed out until a candidate is selected."""
@@ -114,7 +148,9 @@ class _CandidateOperator:
         try:
             c = self.candidate(context)
             vol, sun = _targets(context)
+            source = _composite_source(context)   # checked before anything is written
             warns = bl_apply.apply_candidate(context.scene, vol, sun, c.params(), c.k_max, _sky_for_render(context))
+            warns += _composite_step(context, source)
             info = self.after_apply(context, c, vol, sun)
         except CloudInverseError as e:
             self.report({"ERROR"}, str(e))

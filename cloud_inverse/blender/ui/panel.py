@@ -73,8 +73,8 @@ class CLOUDINVERSE_PT_settings(_Panel, bpy.types.Panel):
             row.enabled = not (s.auto_ranges and k in ("range_sigma_t", "range_kappa_a"))
             row.prop(s, k)
         col.separator()
-        for k in ("ga_size", "ga_iterations", "seed", "top_k", "backend", "resolution_percent", "samples",
-                  "n_m", "k_max"):
+        for k in ("ga_size", "ga_iterations", "seed", "top_k", "plausible", "backend", "resolution_percent",
+                  "samples", "n_m", "k_max"):
             col.prop(s, k)
 
 
@@ -95,11 +95,14 @@ class CLOUDINVERSE_PT_candidates(_Panel, bpy.types.Panel):
             col.template_icon(icon_value=ic, scale=6.0)
         box = col.box()
         box.label(text=f"Difference from the photo: {c.O:.4f}")
+        if c.prior > 0:
+            box.label(text=f"Unlike a real cloud: {c.prior:.2f} (albedo, anisotropy)")
         for k in ("L_in", "g", "sigma_t", "beta", "L_amb", "kappa_a", "c_in"):
             box.prop(c, k)
         row = col.row(align=True)
         row.operator("cloud_inverse.apply_candidate", icon="CHECKMARK").index = s.active_candidate
         row.operator("cloud_inverse.keyframe_candidate", icon="KEY_HLT").index = s.active_candidate
+        col.prop(s, "composite")   # read by Apply (and Keyframe): operators._composite_step
 
 
 classes = (CLOUDINVERSE_UL_candidates, CLOUDINVERSE_PT_main, CLOUDINVERSE_PT_settings, CLOUDINVERSE_PT_candidates)

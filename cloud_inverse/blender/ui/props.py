@@ -63,6 +63,10 @@ class CLOUDINVERSE_PG_candidate(bpy.types.PropertyGroup):
                               description=TIPS["c_in"])
     k_max: IntProperty(name="Scattering Orders", default=1,
                        description="k_max: scattering orders the model included (Cycles volume bounces + 1)")
+    prior: FloatProperty(name="Unlike a Cloud", precision=2, min=0.0, max=1.0,
+                         description="P: how far Albedo and Anisotropy are from a real water cloud's (0: albedo "
+                                     "≥ 0.97, anisotropy 0.6–0.9; towards 1: absorbing or isotropic). With Plausible "
+                                     "Clouds the list is ranked by Difference + 0.02 × this")
 
     def params(self) -> Params:
         return Params(L_in=self.L_in, g=self.g, sigma_t=self.sigma_t, beta=self.beta, L_amb=self.L_amb,
@@ -113,6 +117,12 @@ class CLOUDINVERSE_PG_settings(bpy.types.PropertyGroup):
                       description="Random seed of the search and the precompute")
     top_k: IntProperty(name="Candidates", default=5, min=limits.TOP_K[0], max=limits.TOP_K[1], soft_max=20,
                        description="How many distinct parameter sets to keep")
+    plausible: BoolProperty(
+        name="Plausible Clouds", default=True,
+        description="Between candidates the photo's histogram can hardly tell apart, prefer cloud-like ones: "
+                    "albedo near 1 and forward scattering (Anisotropy 0.6–0.9), as real water clouds have, "
+                    "so the cloud still looks right when the sun or camera moves; also spreads the candidates "
+                    "over distinct looks. Gives up at most 0.02 of the Difference. Off: the histogram alone")
     backend: EnumProperty(name="Backend", items=backend_items,
                           description="Where the precompute runs (Auto: as the add-on preferences say)")
     resolution_percent: IntProperty(name="Resolution %", default=100, min=limits.RESOLUTION_PERCENT[0],
@@ -124,6 +134,12 @@ class CLOUDINVERSE_PG_settings(bpy.types.PropertyGroup):
                      description="n_m: scattering orders the precompute stores one by one (the rest as one tail)")
     k_max: IntProperty(name="Scattering Orders", default=32, min=limits.K_MAX[0], max=limits.K_MAX[1],
                        description="k_max: highest scattering order (Cycles volume bounces = k_max − 1)")
+    # -- Apply
+    composite: BoolProperty(
+        name="Composite into Photo", default=False,
+        description="Apply also sets up the compositor so that renders (F12, any resolution) show the photograph "
+                    "with its own clouds removed and this cloud in front of its sky, behind its ground "
+                    "(Film > Transparent is turned on); unchecked, the next Apply takes the setup out again")
     # -- results
     candidates: CollectionProperty(type=CLOUDINVERSE_PG_candidate)
     active_candidate: IntProperty(name="Candidate", default=0, min=0)

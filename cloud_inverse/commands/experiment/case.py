@@ -104,8 +104,11 @@ def search_case(args, log):
 
 
 def search_settings(args, ranges: Ranges, objective: str = "l1", optimizer: str = "ga", seed: int = 0):
-    """EstimateSettings of one run: the GA's --generations forced (they set the budget)."""
+    """EstimateSettings of one run: the GA's --generations forced (they set the budget).
+    The plausibility preference is off: these experiments compare the optimisers (and
+    objectives) on the paper's objective alone, with equal evaluation budgets."""
     from ...core.pipeline import EstimateSettings
     from ...core.search.ga import GASettings
     ga = GASettings(n_max=args.generations, force_n_max=True)
-    return EstimateSettings(ranges=ranges, optimizer=optimizer, ga=ga, objective=objective, seed=seed)
+    return EstimateSettings(ranges=ranges, optimizer=optimizer, ga=ga, objective=objective, seed=seed,
+                            plausible=False)

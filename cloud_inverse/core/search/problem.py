@@ -5,6 +5,13 @@ their Ranges; κ_a comes out of the objective's per-channel linear search. Each
 call of :meth:`Problem.evaluate` counts its individuals against ``budget`` (one
 individual = one composed cloud image, every κ value of its linear search included),
 offers them to the top-k list and polls cancel().
+
+With a ``prior`` (search.plausible), what the optimisers see and the top-k list ranks
+is the score S = O + weight·prior(values); the raw O and the prior are kept beside it,
+so candidates still report the histogram difference. Without one, S is O. With a
+``look`` the candidates come from a second list, distinct by their predicted images
+(topk.TopK's look); the optimisers' own list (``top``, which the memetic search reads)
+stays as without it.
 """
 from __future__ import annotations
 
@@ -35,16 +42,25 @@ class SearchResult:
     history: list                    # best O after each iteration (GA generation / batch)
     n_evals: int
     n_iterations: int
-    top: list = field(default_factory=list)   # [(O, Params)] distinct, best first
+    top: list = field(default_factory=list)   # [(O, Params)] distinct, best (lowest S) first
     seed: int | None = None
     stop_reason: str = ""
+    prior: list = field(default_factory=list)  # the prior P of each top entry (0 without one)
+    weight: float = 0.0                        # λ of S = O + λ·P (0: no prior)
 
     def to_dict(self) -> dict:
         return {"optimizer": self.optimizer, "O": self.O, "params": self.best.to_dict(),
                 "n_evals": self.n_evals, "n_iterations": self.n_iterations,
                 "history": [float(h) for h in self.history], "seed": self.seed,
-                "stop_reason": self.stop_reason,
-                "top": [{"O": o, "params": p.to_dict()} for o, p in self.top]}
+                "stop_reason": self.stop_reason, "weight": self.weight,
+                "top": [{"O": o, "prior": float(q), "params": p.to_dict()}
+                        for (o, p), q in zip(self.top, self.prior)]}
+
+
+#: the look-distinct candidate list holds this many × top_k sets and shows the first
+#: top_k: a set that beats several look-alikes replaces them all, and near the end of a
+#: search (the polish) that would leave fewer than top_k
+SHOWN_RESERVE = 4
 
 
 class BudgetExhausted(Exception):
@@ -53,10 +69,14 @@ class BudgetExhausted(Exception):
 
 class Problem:
     """objective: a callable p5 (N, 5) → (O (N,), kappa (N, 3)) such as
-    objective.KappaObjective; ranges: the search box; c_in: goes into every Params."""
+    objective.KappaObjective; ranges: the search box; c_in: goes into every Params;
+    prior: None or p5 (N, 5) → (N,) ≥ 0, added to O times ``weight``; look: None or
+    (p5 (N, 5), kappa (N, 3)) → (N, D) display values of the images (model.looks.Looks),
+    with look_d the mean difference under which two sets are one candidate."""
 
     def __init__(self, objective, ranges: Ranges, c_in=(1.0, 1.0, 1.0), budget: int | None = None,
-                 top_k: int = 5, top_tol: float = 0.05, progress=None, cancel=None):
+                 top_k: int = 5, top_tol: float = 0.05, progress=None, cancel=None,
+                 prior=None, weight: float = 0.0, look=None, look_d: float = 0.0):
         self.objective, self.ranges = objective, ranges
         self.c_in = tuple(float(x) for x in np.asarray(c_in).reshape(3))
         self.lo, self.hi = ranges.lo_hi()
@@ -65,12 +85,27 @@ class Problem:
         self.budget = budget
         self.n_evals = 0
         self.top = TopK(top_k, top_tol)
-        self.best_o, self.best_u, self.best_kappa = np.inf, None, None
+        self.look, self.look_d = look, float(look_d)
+        self.shown = self.new_shown()
+        self.best_o, self.best_u, self.best_kappa = np.inf, None, None   # best_o: lowest S
         self.progress, self.cancel = progress, cancel
+        self.prior, self.weight = prior, float(weight)
 
     def to_params(self, u: np.ndarray) -> np.ndarray:
         """(N, 5) normalised → (N, 5) parameter values."""
         return self.lo + np.clip(u, 0.0, 1.0) * (self.hi - self.lo)
+
+    def new_shown(self) -> TopK | None:
+        """An empty candidate list distinct by looks (None without ``look``)."""
+        if self.look is None:
+            return None
+        return TopK(SHOWN_RESERVE * self.top.k, self.top.tol,
+                    look=lambda u, kap: self.look(self.to_params(u), kap), d_min=self.look_d)
+
+    def to_u(self, values: np.ndarray) -> np.ndarray:
+        """(N, 5) parameter values → (N, 5) normalised (the inverse of to_params)."""
+        span = np.where(self.hi > self.lo, self.hi - self.lo, 1.0)
+        return np.clip((np.atleast_2d(values) - self.lo) / span, 0.0, 1.0)
 
     def params(self, u, kappa) -> Params:
         v = self.to_params(np.asarray(u)[None])[0]
@@ -98,13 +133,41 @@ class Problem:
         m = min(n, left)
         o = np.full(n, np.inf)
         kappa = np.zeros((n, 3))
-        o[:m], kappa[:m] = self.objective(self.to_params(u[:m]))
+        values = self.to_params(u[:m])
+        o[:m], kappa[:m] = self.objective(values)
         self.n_evals += m
-        self.top.add(u[:m], o[:m], kappa[:m])
+        if self.prior is None:
+            self.top.add(u[:m], o[:m], kappa[:m])
+            if self.shown is not None:
+                self.shown.add(u[:m], o[:m], kappa[:m])
+        else:
+            raw, pen = o[:m].copy(), np.asarray(self.prior(values), np.float64)
+            o[:m] = raw + self.weight * pen
+            for t in (self.top, self.shown):
+                if t is not None:
+                    t.add(u[:m], o[:m], kappa[:m], raw=raw, prior=pen)
+        self._keep_best(u, o, kappa)
+        return o, kappa
+
+    def offer(self, values: np.ndarray, kappa: np.ndarray, raw: np.ndarray) -> None:
+        """Take parameter sets found elsewhere (values (N, 5), kappa (N, 3), their raw O
+        (N,)) into the top list and the best, scored (S) here; not counted as evaluations
+        (search.plausible merges the band search's candidates with the box search's)."""
+        if not len(raw):
+            return
+        u = self.to_u(values)
+        raw = np.asarray(raw, np.float64)
+        pen = np.zeros_like(raw) if self.prior is None else np.asarray(self.prior(values), np.float64)
+        s = raw + self.weight * pen
+        for t in (self.top, self.shown):
+            if t is not None:
+                t.add(u, s, np.atleast_2d(kappa), raw=raw, prior=pen)
+        self._keep_best(u, s, np.atleast_2d(kappa))
+
+    def _keep_best(self, u, o, kappa):
         i = int(np.argmin(o))
         if o[i] < self.best_o:
             self.best_o, self.best_u, self.best_kappa = float(o[i]), u[i].copy(), kappa[i].copy()
-        return o, kappa
 
     def report(self, fraction: float, stage: str):
         if self.progress is not None:
@@ -113,6 +176,12 @@ class Problem:
     def result(self, name: str, history, n_iterations: int, seed, stop_reason: str) -> SearchResult:
         if self.best_u is None:
             raise CloudInverseError("the search evaluated nothing (budget 0?)")
-        top = [(float(o), self.params(u, k)) for u, o, k in zip(self.top.u, self.top.o, self.top.kappa)]
-        return SearchResult(name, self.params(self.best_u, self.best_kappa), self.best_o,
-                            list(map(float, history)), self.n_evals, n_iterations, top, seed, stop_reason)
+        t = self.top if self.shown is None else self.shown
+        n = self.top.k                   # the shown list's first top_k
+        top = [(float(o), self.params(u, k)) for u, o, k in zip(t.u[:n], t.raw[:n], t.kappa[:n])]
+        # the raw O of the best: a list's first entry is the best S ever seen (an entry
+        # leaves only for a better one), so its raw O is the best's
+        best_o = float(t.raw[0]) if self.prior is not None and len(t) else self.best_o
+        return SearchResult(name, self.params(self.best_u, self.best_kappa), best_o,
+                            list(map(float, history)), self.n_evals, n_iterations, top, seed, stop_reason,
+                            [float(q) for q in t.prior[:n]], self.weight if self.prior is not None else 0.0)

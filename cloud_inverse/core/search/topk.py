@@ -3,7 +3,12 @@
 Two sets are the same candidate when every searched parameter, normalised to its
 range, differs by at most ``tol`` (Chebyshev distance in [0, 1]^5): the better of
 the two is kept, so the list shows k genuinely different looks, not k copies of
-the elite.
+the elite. With a ``look`` (model.looks, the plausibility preference) two sets are
+the same candidate when their predicted images differ by less than ``d_min`` in mean
+absolute display value instead: along the histogram's near-degenerate valleys sets far
+apart in the box give the same picture. The ranking value ``o`` is the search's score
+(O, or O + λ·P with the plausibility preference); ``raw`` and ``prior`` ride along
+(raw = o, prior = 0 when none is given).
 """
 from __future__ import annotations
 
@@ -11,34 +16,73 @@ import numpy as np
 
 
 class TopK:
-    def __init__(self, k: int = 5, tol: float = 0.05):
+    """k: the list's size; tol: the Chebyshev distance in the normalised box under which
+    two sets are one candidate; look: None or (u (N, 5), kappa (N, 3)) → (N, D) display
+    values of their images, with ``d_min`` the mean absolute difference under which two
+    sets are one candidate (then ``tol`` is not used)."""
+
+    def __init__(self, k: int = 5, tol: float = 0.05, look=None, d_min: float = 0.0):
         self.k, self.tol = max(1, int(k)), float(tol)
+        self.look, self.d_min = look, float(d_min)
         self.u = np.zeros((0, 5))        # normalised parameters, best first
         self.o = np.zeros(0)
         self.kappa = np.zeros((0, 3))
+        self.extra = np.zeros((0, 2))    # (raw O, prior) of each entry
+        self.desc = None                 # (len, D) the entries' looks (with ``look``)
 
-    def add(self, u: np.ndarray, o: np.ndarray, kappa: np.ndarray) -> None:
-        """Offer N sets: u (N, 5) in [0, 1], o (N,), kappa (N, 3)."""
+    @property
+    def raw(self) -> np.ndarray:
+        return self.extra[:, 0]
+
+    @property
+    def prior(self) -> np.ndarray:
+        return self.extra[:, 1]
+
+    def add(self, u: np.ndarray, o: np.ndarray, kappa: np.ndarray, raw=None, prior=None) -> None:
+        """Offer N sets: u (N, 5) in [0, 1], o (N,) the ranking score, kappa (N, 3);
+        raw (N,) their O (default o), prior (N,) their prior (default 0)."""
         u, o, kappa = np.atleast_2d(u), np.atleast_1d(o), np.atleast_2d(kappa)
+        extra = np.stack([o if raw is None else np.atleast_1d(raw),
+                          np.zeros(o.shape) if prior is None else np.atleast_1d(prior)], 1)
         worst = self.o[-1] if self.o.size >= self.k else np.inf
-        for i in np.argsort(o, kind="stable"):
+        order = np.argsort(o, kind="stable")
+        desc = None
+        if self.look is not None:
+            # one batched call for every set that may enter (the worst only falls)
+            may = order[o[order] < worst] if self.o.size >= self.k else order
+            desc = np.zeros((o.size, 0))
+            if may.size:
+                d = np.asarray(self.look(u[may], kappa[may]), np.float64).reshape(may.size, -1)
+                desc = np.zeros((o.size, d.shape[1]))
+                desc[may] = d
+        for i in order:
             if o[i] >= worst and self.o.size >= self.k:
                 break
-            self._insert(u[i], float(o[i]), kappa[i])
+            self._insert(u[i], float(o[i]), kappa[i], extra[i], None if desc is None else desc[i])
             worst = self.o[-1] if self.o.size >= self.k else np.inf
 
-    def _insert(self, u, o, kappa):
+    def _insert(self, u, o, kappa, extra, desc=None):
         if self.o.size:
-            near = np.abs(self.u - u).max(axis=1) <= self.tol
+            if desc is None:
+                near = np.abs(self.u - u).max(axis=1) <= self.tol
+            else:
+                near = np.abs(self.desc - desc).mean(axis=1) < self.d_min
             if near.any():
                 if o >= self.o[near].min():
                     return
                 keep = ~near                # the new one replaces every neighbour it beats
                 self.u, self.o, self.kappa = self.u[keep], self.o[keep], self.kappa[keep]
+                self.extra = self.extra[keep]
+                if desc is not None:
+                    self.desc = self.desc[keep]
         pos = int(np.searchsorted(self.o, o, side="right"))
         self.u = np.insert(self.u, pos, u, axis=0)[: self.k]
         self.o = np.insert(self.o, pos, o)[: self.k]
         self.kappa = np.insert(self.kappa, pos, kappa, axis=0)[: self.k]
+        self.extra = np.insert(self.extra, pos, extra, axis=0)[: self.k]
+        if desc is not None:
+            base = np.zeros((0, desc.size)) if self.desc is None else self.desc
+            self.desc = np.insert(base, pos, desc, axis=0)[: self.k]
 
     def __len__(self) -> int:
         return int(self.o.size)

@@ -103,6 +103,19 @@ def _value_noise2d(shape, cell: float, rng: np.random.Generator) -> np.ndarray:
     return np.clip(big[:h, :w], 0, 1)
 
 
+def sunset_sky(height: int, width: int, horizon_row: float | None = None) -> np.ndarray:
+    """A sunset gradient (height, width, 3) float32 linear: violet-blue at the top row,
+    rose at 60 % of the way down, orange at ``horizon_row`` (default: the bottom row)
+    and below."""
+    rows = np.arange(height, dtype=np.float32)[:, None] + 0.5
+    t = np.clip(rows / max(float(horizon_row or height), 1.0), 0, 1)[..., None]   # 0 top → 1 horizon
+    top = np.array([0.10, 0.09, 0.30], np.float32)
+    mid = np.array([0.55, 0.28, 0.30], np.float32)
+    low = np.array([0.95, 0.55, 0.22], np.float32)
+    col = np.where(t < 0.6, top + (mid - top) * (t / 0.6), mid + (low - mid) * ((t - 0.6) / 0.4))
+    return np.ascontiguousarray(np.broadcast_to(col, (height, width, 3)), dtype=np.float32)
+
+
 def build_background(spec: BackgroundSpec, data_dir: str | Path) -> Background:
     """The background of a spec (see BackgroundSpec)."""
     from ..sky_region import detect_border, find_sky_region, RegionSpec
@@ -133,13 +146,7 @@ def build_background(spec: BackgroundSpec, data_dir: str | Path) -> Background:
         grey *= (1.0 - rng.uniform(0.25, 0.45) * np.clip((patches - 0.5) * 2.5, 0, 1))[..., None]
         sky = grey.astype(np.float32)
     elif spec.kind == "sunset":
-        t = np.clip(rows / max(float(np.median(border)), 1.0), 0, 1).astype(np.float32)   # 0 top → 1 horizon
-        top = np.array([0.10, 0.09, 0.30], np.float32)
-        mid = np.array([0.55, 0.28, 0.30], np.float32)
-        low = np.array([0.95, 0.55, 0.22], np.float32)
-        col = np.where(t[..., None] < 0.6, top + (mid - top) * (t[..., None] / 0.6),
-                       mid + (low - mid) * ((t[..., None] - 0.6) / 0.4))
-        sky = np.broadcast_to(col, (h, w, 3)).astype(np.float32) * rng.uniform(0.7, 1.0)
+        sky = sunset_sky(h, w, float(np.median(border))) * rng.uniform(0.7, 1.0)
         lin = lin * np.array([1.0, 0.8, 0.6], np.float32) * 0.6        # the ground in warm low light
     out = np.where(ground[..., None], lin, sky).astype(np.float32)
     return Background(rgb=out, ground=ground, border=border, info=info)

@@ -1,0 +1,59 @@
+"""What a candidate looks like: the model's display values at a cloud-pixel subsample,
+for telling candidates apart by their images (search.topk.TopK's ``look``).
+
+The search's top list keeps parameter sets at least ``top_tol`` apart in the normalised
+box, but along the histogram's near-degenerate valleys sets that far apart give the same
+picture: on the shared photographs the five best of a run differed by 0.0001–0.01 in
+mean display value, most pairs by less than one level of 256. With the plausibility
+preference on, two candidates count as one unless their images differ by at least one
+histogram level (1/n_L) on average over the cloud pixels (pipeline.estimate).
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from ..colour import linear_to_srgb
+from ..terms import Precomputed
+from . import compose as model
+
+#: looks are compared on every ⌈P / MAX_PIXELS⌉-th cloud pixel: a mean over 1024
+#: pixels is exact to ~1/1000 of a level, and the search computes one look per set
+#: that enters its list
+MAX_PIXELS = 1024
+
+
+def subsample(pre: Precomputed, max_pixels: int = MAX_PIXELS) -> tuple[Precomputed, np.ndarray]:
+    """(the terms at every ⌈P / max_pixels⌉-th cloud pixel, those pixels' indices (P',))."""
+    stride = max(1, -(-pre.n_pixels // max(int(max_pixels), 1)))
+    idx = np.arange(0, pre.n_pixels, stride)
+    if stride == 1:
+        return pre, idx
+    cut = {name: getattr(pre, name)[..., idx] for name in
+           ("pixels", "t_c", "cos_theta", "depth", "single", "ambient", "multiple")}
+    if pre.tail is not None:
+        cut["tail"] = pre.tail[..., idx]
+    return dataclasses.replace(pre, **cut), idx
+
+
+class Looks:
+    """``looks(p5 (N, 5), kappa (N, 3)) -> (N, P'·3)`` display values (sRGB in [0, 1],
+    the objective's space, before quantising) of N parameter sets at the cloud-pixel
+    subsample; sky_px (P, 3): L_sky at pre.pixels; c_in (3,): the light's colour."""
+
+    def __init__(self, pre: Precomputed, sky_px: np.ndarray, c_in, max_pixels: int = MAX_PIXELS):
+        self.pre, idx = subsample(pre, max_pixels)
+        self.sky = np.asarray(sky_px, np.float64)[idx]
+        self.c_in = np.asarray(c_in, np.float64).reshape(3)
+
+    def __call__(self, p5: np.ndarray, kappa: np.ndarray) -> np.ndarray:
+        p5 = np.atleast_2d(np.asarray(p5, np.float64))
+        L_c = model.cloud_radiance(self.pre, p5, self.c_in, self.sky)
+        L_cg = model.apply_atmosphere(L_c, self.pre.t_c, np.atleast_2d(kappa), self.sky)
+        return linear_to_srgb(np.clip(L_cg, 0.0, 1.0)).reshape(p5.shape[0], -1)
+
+
+def look_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Mean absolute display difference between looks a (..., D) and b (..., D)."""
+    return np.abs(np.asarray(a) - np.asarray(b)).mean(-1)

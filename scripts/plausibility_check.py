@@ -3,7 +3,18 @@
     .venv/bin/python scripts/plausibility_check.py [--volume wdas|procedural|PATH.vdb]
         [--seeds 0,1,2] [--variants off,on,band05,penalty,split] [--out /tmp/plaus]
         [--cache DIR] [--photos DIR] [--only NAME,…]
-        [--render NAME,NAME] [--sun-turn 40] [--render-size 160x120] [--samples 32]
+        [--render NAME,…] [--sun-turn 40] [--unturned] [--render-size 160x120] [--samples 32]
+
+The figures of docs/design-notes.md §2 ("The plausibility preference"):
+
+    .venv/bin/python scripts/plausibility_check.py --volume wdas
+    .venv/bin/python scripts/plausibility_check.py --volume procedural
+    .venv/bin/python scripts/plausibility_check.py --volume wdas --variants off2x
+    .venv/bin/python scripts/plausibility_check.py --volume procedural --variants off2x
+    .venv/bin/python scripts/plausibility_check.py --volume wdas --out /tmp/plaus/renders \
+        --cache /tmp/plaus/cache --variants off,on --seeds 0 \
+        --only humus_ryfjallet_posx_cumulus,humus_nissibeach2_negz_cumulus,commons_cumulus_clouds_in_the_sky_cc0 \
+        --render humus_ryfjallet_posx_cumulus,humus_nissibeach2_negz_cumulus,commons_cumulus_clouds_in_the_sky_cc0
 
 Frames the volume as ``procedural.scene_for_volume`` does (320×240), precomputes once
 (cached in --cache), and runs the default search against each photo in
@@ -22,15 +33,15 @@ Frames the volume as ``procedural.scene_for_volume`` does (320×240), precompute
 Other λ than search.plausible.WEIGHT are judged on the on-runs' candidates (their raw
 O and P), re-ranked in the summary.
 
-Prints one line per run and a table per variant (mean best raw O, how many bests lie in
-the band, O against off) and writes OUT/plausibility_<volume>.json (merged into an
-existing one: a later run with other --variants adds to it, the table covers both). With --render, the
-best candidate of the first seed for off and on is rendered in Cycles (denoised) with the sun
-turned --sun-turn degrees in azimuth (--unturned: also at the estimated sun), and
-OUT/render_<volume>_<photo>.png holds the photo | off | on (each unturned, turned).
-OUT/candidates_<volume>_<photo>_<off|on>.png: the photo and the model's candidates of
-the first seed. The photos and volumes are third-party files read in place
-(../shared/data/LICENSES.md).
+Prints one line per run and tables (per photo and variant; per variant: mean best raw
+O, O against off, how many bests lie in the band, seconds) and writes
+OUT/plausibility_<volume>.json, merged into an existing one (a later run with other
+--variants adds to it; the tables cover both). OUT/candidates_<volume>_<photo>_<off|on>.png:
+the photo and the model's candidates of the first seed. With --render, the best
+candidate of the first seed for off and on is rendered in Cycles (denoised) with the
+sun turned --sun-turn degrees in azimuth (--unturned: also at the estimated sun) into
+OUT/render_<volume>_<photo>.png (the photo | off | on). The photos and volumes are
+third-party files read in place (../shared/data/LICENSES.md).
 """
 from __future__ import annotations
 

@@ -38,7 +38,8 @@ class EstimateSettings:
     seed: int = 0
     top_k: int = 5
     top_tol: float = 0.05            # distinct: Chebyshev distance in normalised parameters
-    budget: int | None = None        # evaluations; None = the GA's (n + (n−1)·n_max)
+    budget: int | None = None        # evaluations; None = the GA's (n + (n−1)·n_max); with
+                                     # ``plausible`` the band search adds BAND_SHARE × these
     threads: int = 2
     # the plausibility preference (search.plausible): between near-ties (O within λ =
     # search.plausible.WEIGHT) cloud-like β ≥ 0.97 and g 0.6–0.9 win, a search inside

@@ -9,10 +9,11 @@ wrong once the sun or the camera moves (paper Figs. 10, 15). The rule, in two pa
 
 1. Score S = O + λ·P(β, g) (:func:`penalty`): P = 0 inside the plausible band
    (β ≥ BAND_BETA[0], g ∈ BAND_G) and rises to 1 far outside, λ = ``WEIGHT``. Since
-   0 ≤ P < 1, a candidate ranked first by S is never more than λ worse in raw O than
-   any other the search evaluated: the preference decides near-ties only, and λ is the
-   search's own seed-to-seed noise floor on the shared photographs (figures:
-   docs/design-notes.md, "The plausibility preference").
+   0 ≤ P < 1, the candidate ranked first by S is never more than λ worse in raw O than
+   the best of the box search (step 2): the preference decides near-ties only. λ is
+   2–4× the plain search's median seed-to-seed range of O on the shared photographs,
+   O it cannot resolve itself (figures: docs/design-notes.md, "The plausibility
+   preference").
 2. A search constrained to the band (:func:`band_ranges`) supplies the plausible
    candidates: after the search over the whole box (exactly the search without the
    preference), the same optimiser runs in the band on ``BAND_SHARE`` × its

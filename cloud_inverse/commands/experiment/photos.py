@@ -141,7 +141,7 @@ def _render_saved(path, samples: int, seed: int = 1, haze=None) -> tuple[np.ndar
     img = np.maximum(img[..., :3], 0.0)
     if haze is not None and np.any(kappa > 0):
         from ...core.params import Params
-        img = make_photograph(None, img, np.zeros(img.shape[:2], np.float32), haze[1], haze[0],
+        img = make_photograph(img, np.zeros(img.shape[:2], np.float32), haze[1], haze[0],
                               Params(kappa_a=tuple(kappa)), over=img)
     return img, wall
 
@@ -179,7 +179,7 @@ def _layer_again(case, data, folder: Path, params, pre, args):
     return render_back.render_photo_layer(objs, params, pre.k_max, args.samples, seed=2)
 
 
-def make_photograph(case, rgb, alpha, sky, pre, params, over=None) -> np.ndarray:
+def make_photograph(rgb, alpha, sky, pre, params, over=None) -> np.ndarray:
     """The camera's image (H, W, 3) float32 linear: the cloud layer (premultiplied
     ``rgb``, ``alpha``) over ``sky``, seen through the haze κ_a (params) over the
     distance t_c to the cloud front (the precompute's, at its cloud pixels):
@@ -217,7 +217,7 @@ def run_case(case, folder: Path, data, args, log) -> dict:
         objs, truth_p, pre.k_max, args.samples))
     sky = photo_cases.case_sky(case, data)
     photo_path = folder / ("photo.jpg" if case.jpeg else "photo.png")
-    common.write_png(photo_path, make_photograph(case, rgb, alpha, sky, pre, truth_p),
+    common.write_png(photo_path, make_photograph(rgb, alpha, sky, pre, truth_p),
                      [cv2.IMWRITE_JPEG_QUALITY, case.jpeg] if case.jpeg else [])
     photo = _decode(photo_path)
     truth = alpha >= TRUTH_ALPHA
@@ -254,7 +254,7 @@ def run_case(case, folder: Path, data, args, log) -> dict:
     # photograph alike (O between two Cycles renders of one cloud at these samples)
     rgb2, alpha2, secs["floor_render_s"] = _kept(folder / "photo_layer_seed2.npz", {
         "case": case.to_dict(), "samples": args.samples}, lambda: _layer_again(case, data, folder, truth_p, pre, args))
-    photo2 = _as_8bit(make_photograph(case, rgb2, alpha2, sky, pre, truth_p))
+    photo2 = _as_8bit(make_photograph(rgb2, alpha2, sky, pre, truth_p))
     neutral, secs["neutral_render_s"] = _kept(folder / "neutral_render.npz", {"case": case.to_dict(),
                                               "samples": args.render_samples},
                                               lambda: _render_saved(objs["blend"], args.render_samples))

@@ -229,8 +229,8 @@ def synthetic_target(pre, params: Params, n_levels: int = N_LEVELS) -> Target:
     from ..core.io.procedural import synthetic_sky
     from ..core.model import compose as model
     from ..core.model.objective import rgb_histograms
-    sky = synthetic_sky(pre.height, pre.width)
     from ..core.model.visible import visible_pixels
+    sky = synthetic_sky(pre.height, pre.width)
     img = model.compose_image(pre, params, sky)
     px = img.reshape(-1, 3)[pre.pixels]
     # the histogram over the pixels a cloud mask would see (as the search counts them)

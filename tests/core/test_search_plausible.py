@@ -11,7 +11,7 @@ from cloud_inverse.core.pipeline import EstimateSettings, estimate
 from cloud_inverse.core.search import Problem, kappa_grid, optimizers, plausible as plaus
 from cloud_inverse.core.search.ga import GASettings
 from cloud_inverse.core.search.synthetic import synthetic_precomputed, synthetic_ranges
-from cloud_inverse.core.search.topk import TopK
+from cloud_inverse.core.search.topk import TopK, look_distance
 from cloud_inverse.core.io.procedural import synthetic_sky
 
 from synthetic_case import TRUE, composed_source
@@ -164,7 +164,7 @@ def test_on_spreads_the_top_k_over_distinct_looks():
     def min_gap(est):
         lk = look(np.stack([c.params.vector() for c in est.candidates]),
                   np.array([c.params.kappa_a for c in est.candidates]))
-        return (looks.look_distance(lk[:, None], lk[None]) + np.eye(len(lk))).min()
+        return (look_distance(lk[:, None], lk[None]) + np.eye(len(lk))).min()
 
     on = _estimate(case, seed=1, top_k=4)
     off = _estimate(case, seed=1, top_k=4, plausible=False)

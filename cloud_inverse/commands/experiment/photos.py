@@ -104,16 +104,6 @@ def run(args) -> int:
     return 0
 
 
-def _decode(path) -> np.ndarray:
-    """An 8-bit image file → (H, W, 3) float32 linear."""
-    import cv2
-    from ...core.colour import srgb_to_linear
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise CloudInverseError(f"cannot read {path}")
-    return srgb_to_linear(cv2.cvtColor(img, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0)
-
-
 def _as_8bit(linear: np.ndarray) -> np.ndarray:
     """What an 8-bit file of ``linear`` holds, back in linear (both sides of a score alike)."""
     from ...core.colour import srgb_to_linear
@@ -163,20 +153,13 @@ def _kept(path: Path, key: dict, make):
     return (*arrays, secs)
 
 
-def _photo_layer(folder: Path, case, args, make):
-    """The photograph's Cycles layer (rgb, alpha, seconds), kept in the case folder."""
+def _photo_layer(folder: Path, case, args, seed: int, make):
+    """The photograph's Cycles layer of render seed ``seed`` (rgb, alpha, seconds), kept
+    in the case folder (seed 1: the photograph; seed 2: the floor's second render)."""
     from ...core.precompute.config import CODE_VERSION
-    return _kept(folder / "photo_layer.npz", {"case": case.to_dict(), "samples": args.samples,
-                                              "precompute_code": CODE_VERSION}, make)
-
-
-def _layer_again(case, data, folder: Path, params, pre, args):
-    """The photograph's layer once more, seed 2, in a fresh neutral scene (the
-    estimate opened other files since) → (rgb, alpha, seconds)."""
-    from ...blender import render_back
-    with common.quiet_stdout():
-        objs = render_back.build_neutral_scene(case, data, folder / "floor")
-    return render_back.render_photo_layer(objs, params, pre.k_max, args.samples, seed=2)
+    name = "photo_layer.npz" if seed == 1 else f"photo_layer_seed{seed}.npz"
+    return _kept(folder / name, {"case": case.to_dict(), "samples": args.samples, "seed": seed,
+                                 "precompute_code": CODE_VERSION}, make)
 
 
 def make_photograph(rgb, alpha, sky, pre, params, over=None) -> np.ndarray:
@@ -202,6 +185,7 @@ def run_case(case, folder: Path, data, args, log) -> dict:
     from ...core.baselines.colour_transfer import transfer
     from ...core.params import default_ranges
     from ...core.photo import analyze_photo
+    from ...core.photo.benchmark.backgrounds import load_linear
     from ...core.photo.benchmark.metrics import iou
     from ...core.precompute import PrecomputeConfig
     secs: dict = {}
@@ -213,15 +197,21 @@ def run_case(case, folder: Path, data, args, log) -> dict:
     secs["precompute_s"] = tp["precompute_s"]
     ranges = default_ranges(core_scene.volume, core_scene.camera)
     truth_p = case.params(ranges.sigma_t[1], objs["frame"]["distance"])
-    rgb, alpha, secs["photo_render_s"] = _photo_layer(folder, case, args, lambda: render_back.render_photo_layer(
-        objs, truth_p, pre.k_max, args.samples))
+
+    def layer(seed):
+        return lambda: render_back.render_photo_layer(objs, truth_p, pre.k_max, args.samples, seed=seed)
+    rgb, alpha, secs["photo_render_s"] = _photo_layer(folder, case, args, 1, layer(1))
+    # the floor: the same hidden parameters rendered again with another seed, made into a
+    # photograph alike (O between two Cycles renders of one cloud at these samples)
+    rgb2, alpha2, secs["floor_render_s"] = _photo_layer(folder, case, args, 2, layer(2))
     sky = photo_cases.case_sky(case, data)
     photo_path = folder / ("photo.jpg" if case.jpeg else "photo.png")
     common.write_png(photo_path, make_photograph(rgb, alpha, sky, pre, truth_p),
                      [cv2.IMWRITE_JPEG_QUALITY, case.jpeg] if case.jpeg else [])
-    photo = _decode(photo_path)
+    photo = load_linear(photo_path)
     truth = alpha >= TRUTH_ALPHA
-    secs["case_setup_s"] = time.perf_counter() - t - secs["precompute_s"] - secs["photo_render_s"]
+    secs["case_setup_s"] = (time.perf_counter() - t - secs["precompute_s"] - secs["photo_render_s"]
+                            - secs["floor_render_s"])
 
     est_dir = folder / "estimate"
     argv = ["estimate", "--blend", str(objs["blend"]), "--photo", str(photo_path), "--out", str(est_dir),
@@ -250,15 +240,11 @@ def run_case(case, folder: Path, data, args, log) -> dict:
                                               "samples": args.render_samples},
                                               lambda: _render_saved(est_dir / "applied.blend", args.render_samples,
                                                                     haze=(pre, applied_sky)))
-    # the floor: the same hidden parameters rendered again with another seed, made into a
-    # photograph alike (O between two Cycles renders of one cloud at these samples)
-    rgb2, alpha2, secs["floor_render_s"] = _kept(folder / "photo_layer_seed2.npz", {
-        "case": case.to_dict(), "samples": args.samples}, lambda: _layer_again(case, data, folder, truth_p, pre, args))
     photo2 = _as_8bit(make_photograph(rgb2, alpha2, sky, pre, truth_p))
     neutral, secs["neutral_render_s"] = _kept(folder / "neutral_render.npz", {"case": case.to_dict(),
                                               "samples": args.render_samples},
                                               lambda: _render_saved(objs["blend"], args.render_samples))
-    model_img = _decode(est_dir / best["image"])
+    model_img = load_linear(est_dir / best["image"])
     reinhard = transfer(neutral, pre.mask(), photo, analysis.mask)
     score = {}
     for name, img in (("applied", applied), ("model", model_img), ("neutral", neutral), ("reinhard", reinhard)):

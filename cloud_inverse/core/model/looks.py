@@ -52,8 +52,3 @@ class Looks:
         L_c = model.cloud_radiance(self.pre, p5, self.c_in, self.sky)
         L_cg = model.apply_atmosphere(L_c, self.pre.t_c, np.atleast_2d(kappa), self.sky)
         return linear_to_srgb(np.clip(L_cg, 0.0, 1.0)).reshape(p5.shape[0], -1)
-
-
-def look_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Mean absolute display difference between looks a (..., D) and b (..., D)."""
-    return np.abs(np.asarray(a) - np.asarray(b)).mean(-1)

@@ -321,7 +321,8 @@ class KappaObjective:
         buf = np.empty((N, K, P), np.float32)
         idx = np.empty((N, K, P), np.intp)
         offs = (np.arange(N * K, dtype=np.intp) * self.n_levels).reshape(N, K, 1)
-        vis = visible(p5[:, 2], self.terms.depth)            # (N, P): the pixels counted
+        # (N, P): the pixels a histogram counts (the aligned pixel metric compares all)
+        vis = None if self.metric == "pixel" else visible(p5[:, 2], self.terms.depth)
         for c in range(3):
             s = self.sky[c]
             d = lit * self.c_in[c] + (trans - 1.0) * s     # L_c − L_sky, (N, P)

@@ -66,7 +66,7 @@ class TopK:
             if desc is None:
                 near = np.abs(self.u - u).max(axis=1) <= self.tol
             else:
-                near = np.abs(self.desc - desc).mean(axis=1) < self.d_min
+                near = look_distance(self.desc, desc) < self.d_min
             if near.any():
                 if o >= self.o[near].min():
                     return
@@ -86,3 +86,9 @@ class TopK:
 
     def __len__(self) -> int:
         return int(self.o.size)
+
+
+def look_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Mean absolute display difference between looks a (..., D) and b (..., D): two
+    sets are one candidate below TopK's ``d_min``."""
+    return np.abs(np.asarray(a) - np.asarray(b)).mean(-1)

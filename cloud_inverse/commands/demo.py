@@ -84,7 +84,7 @@ def run(args) -> int:
     photo_path = None if args.synthetic else common.require_file(args.photo or DEMO_PHOTO, "photo")
     shape = _shape(args.shape)
     out = Path(args.out)
-    common.make_out_dir(out)
+    common.check_out_dir(out)   # a bad --out or photo fails before DIR exists
     log = common.logger(False, "demo: ")
     t_all = time.perf_counter()
     timings = {}
@@ -96,6 +96,7 @@ def run(args) -> int:
         for w in analysis.warnings:
             log(f"warning: {w}")
     W, H = _frame(args, None if analysis is None else analysis.photo.full_size)
+    common.make_out_dir(out)
     with common.quiet_compiler():
         return _demo(args, bpy, shape, out, W, H, photo_path, analysis, timings, t_all, log)
 

@@ -86,7 +86,7 @@ OPTIONS = {
     "k_max": dict(type=int_in(limits.K_MAX, "the order"), default=16,
                   help="highest scattering order (Cycles bounces = k_max - 1; default {default})"),
     # the choices are core.photo.analysis.MASK_METHODS (not imported here: no OpenCV at parse time)
-    "method": dict(choices=("sky_model", "chroma"), default="chroma",
+    "method": dict(choices=("sky_model", "chroma"), default="sky_model",
                    help="cloud mask: sky_model (deviation from a smooth clear-sky model) or chroma (the paper's "
                         "chroma classifier, the baseline); default {default}"),
     "no_plausible": dict(action="store_true",

@@ -23,7 +23,9 @@ PHOTOS = {
     "humus_nissibeach2_negz_cumulus.jpg": (0.50, (0.15, 0.45)),
     "humus_ryfjallet_posx_cumulus.jpg": (0.70, (0.12, 0.40)),
     "polyhaven_rhodes_memorial_negz_cumulus.png": (0.65, (0.10, 0.35)),
-    "polyhaven_the_sky_is_on_fire_negx_sunset.png": (0.55, (0.15, 0.50)),
+    # the sky model finds the pink and orange streaks and the grey band (11 %) and calls
+    # the yellow glow over the horizon sky (test_fiery_sunset_streaks_are_cloud_and_its_glow_sky)
+    "polyhaven_the_sky_is_on_fire_negx_sunset.png": (0.55, (0.08, 0.50)),
 }
 SUNSETS = ("commons_sunnystormcloud_versageek_sunset.jpg", "polyhaven_the_sky_is_on_fire_negx_sunset.png")
 
@@ -73,7 +75,23 @@ def test_shared_photo_overcast_and_colour_of_light(name):
     if name in SUNSETS:
         assert a.c_in[0] > a.c_in[1] > a.c_in[2], a.c_in           # warm light
     elif "overcast" not in name:
-        assert a.c_in.min() > 0.85, a.c_in                           # daylight: near white
+        # daylight: near white (the sunlit tops of the CC0 cumulus are a little
+        # yellow, blue 0.84 of red; a sunset's light is blue ≤ 0.6 of red)
+        assert a.c_in.min() > 0.8, a.c_in
+
+
+def test_fiery_sunset_streaks_are_cloud_and_its_glow_sky():
+    """On the fiery sunset (512² px) the default mask holds the pink streak at the upper
+    left and the grey band at the right, and keeps the clear lavender sky at the upper
+    right and most of the glow band over the horizon out (the paper's chroma rule calls
+    the whole glow band cloud)."""
+    a = _analysis("polyhaven_the_sky_is_on_fire_negx_sunset.png")
+    m = a.mask
+    assert a.photo.linear.shape[:2] == (512, 512)
+    assert m[20:110, 40:100].mean() > 0.8          # the pink streak
+    assert m[195:225, 300:480].mean() > 0.5        # the grey band lit from below
+    assert m[20:120, 380:500].mean() < 0.02        # clear sky
+    assert m[215:245, 0:200].mean() < 0.2          # the yellow glow over the horizon
 
 
 def test_sky_for_frame_stretches_the_sky_over_the_render_frame():
@@ -169,12 +187,20 @@ def test_user_horizon_crop_and_masks_override_the_automatic_region():
         analyze_photo(img, region=RegionSpec(crop=(10, 10, 10, 50)))
 
 
-def test_c_in_is_the_mean_of_the_brighter_otsu_class():
-    lin = np.zeros((10, 10, 3), np.float32)
-    lin[:5] = [0.8, 0.6, 0.4]          # bright, warm
-    lin[5:] = [0.05, 0.05, 0.06]       # dark base
-    c, info = estimate_c_in(lin, np.ones((10, 10), bool))
-    assert np.allclose(c, [1.0, 0.75, 0.5])
+def test_c_in_is_the_colour_of_the_brightest_cloud_pixels():
+    """c_in is the mean of the brightest few per cent (the sunlit tops), not of the
+    brighter Otsu class, which here would take in the bluish, skylit mid-tones."""
+    from cloud_inverse.core.photo.analysis import C_IN_MIN_PIXELS
+    lin = np.zeros((40, 50, 3), np.float32)
+    lin[:2] = [0.8, 0.6, 0.4]          # 100 px: bright, warm sunlit tops
+    lin[2:20] = [0.35, 0.4, 0.5]       # 900 px: skylit mid-tones, bluish
+    lin[20:] = [0.05, 0.05, 0.06]      # dark base
+    c, info = estimate_c_in(lin, np.ones((40, 50), bool))
+    assert np.allclose(c, [1.0, 0.75, 0.5]) and info["bright_pixels"] == max(C_IN_MIN_PIXELS, 60)
+    clipped = lin.copy()
+    clipped[:1, :25] = 1.0             # 25 clipped white pixels are left out
+    c2, info2 = estimate_c_in(clipped, np.ones((40, 50), bool))
+    assert np.allclose(c2, [1.0, 0.75, 0.5]) and info2["clipped_excluded"] == 25
 
 
 def test_border_dp_is_the_exact_optimum_on_a_small_case():

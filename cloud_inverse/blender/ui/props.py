@@ -93,7 +93,7 @@ class CLOUDINVERSE_PG_settings(bpy.types.PropertyGroup):
     horizon: FloatProperty(name="Horizon", default=-1.0, min=-1.0, max=1.0,
                            description="Horizon row as a fraction from the top (negative: automatic)")
     mask_method: EnumProperty(
-        name="Cloud Mask", default="chroma",
+        name="Cloud Mask", default="sky_model",
         items=(("sky_model", "Sky Model", "Cloud where the photo departs from a smooth model of the clear sky: "
                 "finds dark shadowed cloud, leaves pale towers and snow out, recognises overcast and clear skies"),
                ("chroma", "Chroma (paper)", "The paper's classifier: sky is saturated blue, cloud is low-chroma")),

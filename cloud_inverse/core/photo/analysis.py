@@ -18,7 +18,7 @@ import numpy as np
 
 from ..colour import linear_to_srgb, linear_to_srgb8, luminance, rgb_histograms
 from ..errors import CloudInverseError
-from .cloud_mask import classify, otsu_threshold
+from .cloud_mask import classify
 from .sky_model import classify_sky_model, refine_region
 from .load import WORK_MAX_SIDE, Photo, load_photo, photo_from_array
 from .poisson import laplace_fill
@@ -28,8 +28,10 @@ OVERCAST_SKY_FRACTION = 0.05   # below this share of clear sky in the region: ov
 # (the shared photographs: 1.8 % on the overcast one, 22–63 % on the cloudy ones)
 MIN_CLOUD_SHARE = 0.002        # fewer cloud pixels than this share of the region (and < 4): clear sky
 CLIPPED = 0.999                # linear value treated as clipped (8-bit 255)
+C_IN_SHARE = 0.03              # c_in: the brightest share of the cloud pixels (the sunlit tops) …
+C_IN_MIN_PIXELS = 50           # … and at least this many pixels (or all of them)
 MASK_METHODS = ("sky_model", "chroma")   # the cloud mask's classifiers (the CLI's --method choices)
-DEFAULT_MASK_METHOD = "chroma"         # sky_model still misses sunset streaks (sky_is_on_fire: 11 % cloud, plausible ≥ 15 %; docs/design-notes.md §5)
+DEFAULT_MASK_METHOD = "sky_model"
 
 
 @dataclass
@@ -146,26 +148,30 @@ def _reliable_sky(sky: np.ndarray) -> np.ndarray:
 
 
 def estimate_c_in(linear: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, dict]:
-    """c_in (paper §4.1): cloud pixels to grey, Otsu's threshold, mean colour of the
-    brighter class (linear RGB), normalised so the largest channel is 1.
+    """c_in: the mean colour (linear RGB) of the brightest ``C_IN_SHARE`` of the cloud
+    pixels (at least ``C_IN_MIN_PIXELS``), normalised so the largest channel is 1.
 
-    Grey is the display-encoded Rec.709 luminance (what the photograph shows); pixels
-    with a clipped channel are left out of the mean when enough others remain, since
+    The paper (§4.1) takes the brighter Otsu class; on the labelled benchmark (``experiment
+    masks``) that class reaches into the shadowed and translucent parts, where the blue
+    sky shows through or lights the cloud, and c_in came out up to 0.08 too blue on
+    thin, back-lit and two-layer clouds. The brightest few per cent are the directly
+    sunlit tops, whose colour is the light's. Brightness is the Rec.709 luminance;
+    pixels with a clipped channel are left out when enough others remain, since
     clipping pulls the colour towards white.
     """
     px = np.asarray(linear, np.float32)[mask]
-    grey = linear_to_srgb(luminance(px))
-    thr = otsu_threshold(grey)
-    bright = px[grey > thr]
-    if bright.shape[0] == 0:
-        bright = px
-    clipped = (bright >= CLIPPED).any(axis=1)
-    used = bright[~clipped] if (~clipped).sum() >= 50 else bright
-    mean = used.mean(axis=0).astype(np.float64)
+    if px.shape[0] == 0:
+        return np.ones(3), {"note": "no cloud pixel; grey used"}
+    clipped = (px >= CLIPPED).any(axis=1)
+    pool = px[~clipped] if (~clipped).sum() >= C_IN_MIN_PIXELS else px
+    y = luminance(pool)
+    n = min(len(pool), max(C_IN_MIN_PIXELS, int(np.ceil(C_IN_SHARE * len(pool)))))
+    bright = pool[np.argpartition(-y, n - 1)[:n]]
+    mean = bright.mean(axis=0).astype(np.float64)
     if mean.max() <= 0:
-        return np.ones(3), {"otsu_threshold": thr, "note": "black clouds; grey used"}
-    info = {"otsu_threshold_display": round(float(thr), 4), "bright_pixels": int(bright.shape[0]),
-            "clipped_excluded": int(clipped.sum()) if used is not bright else 0,
+        return np.ones(3), {"note": "black clouds; grey used"}
+    info = {"rule": f"brightest {C_IN_SHARE:.0%} of the cloud pixels", "bright_pixels": int(n),
+            "clipped_excluded": int(clipped.sum()) if pool is not px else 0,
             "bright_mean_linear": [round(float(v), 6) for v in mean]}
     return mean / mean.max(), info
 
@@ -348,6 +354,10 @@ def analyze_photo(photo, region: RegionSpec | None = None, n_levels: int = 64,
     cloud_fraction = float(cloud.mean())
     if ph.info.get("transparent_fraction", 0.0) > 0:
         warnings.append(f"{ph.info['transparent_fraction']:.0%} of the photo is transparent and was ignored")
+    nf = ph.info.get("non_finite")
+    if nf:
+        warnings.append(f"the photo has {nf['posinf']} +inf pixel(s), taken as its brightest value "
+                        f"({nf['posinf_as']:.3g}), and {nf['no_value']} NaN / −inf pixel(s), left out")
     if not overcast and cloud_fraction > 0.95:
         warnings.append("almost the whole photo is marked cloud: check the mask")
     timings["total_s"] = time.perf_counter() - t0

@@ -34,13 +34,21 @@ WEAK_STEPS = 1                 # a found object grows through weakly unexplained
 NEAR_GROUND_PX = 2             # "near the ground": within this many pixels above the region's lower edge
 SPECKLE_OBJECT = 0.07         # a candidate touching an object is object when its median speckle is this
 BASE_STEPS = 12               # a cut-off cloud base is grown at most this many pixels below the border …
-BASE_STEP_LUM = 0.12          # … through pixels this close in log Y to the one above …
-BASE_STEP_CHROMA = 0.02       # … and in chromaticity (L1) …
+BASE_STEP_LUM = 0.12          # … through pixels at most this much brighter in log Y than the one above …
+BASE_STEP_DARKER = 0.45       # … or this much darker (a cloud's base darkens downwards; ground below is a brighter step or a hue) …
+BASE_STEP_CHROMA = 0.02       # … and this close in chromaticity (L1, noise-floored) …
+BASE_DRIFT_CHROMA = 0.04      # … and this close to the chromaticity at the border (no slow slide into the ground's hue) …
 BASE_SPECKLE = 0.05           # … and this smooth at the pixel scale (a cloud, not rock or bushes)
+BASE_MIN_DEPTH = 4            # grown only below a cloud this many pixels deep above the border
+BASE_LOG_FLOOR = 0.005        # linear: added to Y before its log (steps and texture)
+BASE_CHROMA_FLOOR = 0.004     # linear: added to each channel before the chromaticity (JPEG noise on a dark base)
 ENCLOSED_RING_PX = 3           # an island's surroundings: a ring this wide around it
 ENCLOSED_BY_OBJECT = 0.5       # island enclosed when this share of its ring is a found object …
 ENCLOSED_BY_GROUND = 0.75      # … and this share is object or below the region (ground)
 ENCLOSED_MAX_SHARE = 0.5       # never an island larger than this share of the object found so far
+ROUGH_SPECKLE = 0.07           # "sky" this speckled is no sky (a snow field's shadowed parts keep the sky's colour) …
+ROUGH_WINDOW_PX = 7            # … judged over a window this wide …
+ROUGH_SHARE = 0.3              # … where at least this share is that speckled
 
 
 def _warm_term(lin: np.ndarray) -> np.ndarray:
@@ -101,9 +109,10 @@ def _textured_neighbours(cand: np.ndarray, obj: np.ndarray, texture: np.ndarray)
     return out
 
 
-def _enclosed_islands(cand: np.ndarray, obj: np.ndarray, outside: np.ndarray) -> np.ndarray:
+def _enclosed_islands(cand: np.ndarray, obj: np.ndarray, outside: np.ndarray,
+                      by_object: float = ENCLOSED_BY_OBJECT) -> np.ndarray:
     """Components of ``cand`` (h, w) bool enclosed by the object ``obj``: at least
-    ENCLOSED_BY_OBJECT of a ring ENCLOSED_RING_PX wide around them is object, and
+    ``by_object`` of a ring ENCLOSED_RING_PX wide around them is object, and
     ENCLOSED_BY_GROUND is object or ``outside`` (below the region). (h, w) bool."""
     n, lab, stats, _ = cv2.connectedComponentsWithStats(cand.astype(np.uint8), connectivity=8)
     if n <= 1:
@@ -122,7 +131,7 @@ def _enclosed_islands(cand: np.ndarray, obj: np.ndarray, outside: np.ndarray) ->
         ring = (cv2.dilate(comp.astype(np.uint8), k) > 0) & ~comp
         nr = max(1, int(ring.sum()))
         o = obj[y0:y1, x0:x1]
-        if (ring & o).sum() >= ENCLOSED_BY_OBJECT * nr and \
+        if (ring & o).sum() >= by_object * nr and \
                 (ring & (o | outside[y0:y1, x0:x1])).sum() >= ENCLOSED_BY_GROUND * nr:
             out[y0:y1, x0:x1] |= comp
     return out
@@ -130,7 +139,7 @@ def _enclosed_islands(cand: np.ndarray, obj: np.ndarray, outside: np.ndarray) ->
 
 def exclude_ground(cloud: np.ndarray, region: np.ndarray, lin: np.ndarray, residual: np.ndarray,
                    texture_linear: np.ndarray | None = None,
-                   warm_light: bool = False) -> tuple[np.ndarray, np.ndarray]:
+                   warm_light: bool = False, rough_sky: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Candidate cloud that is ground (a tower, snow, roofs standing in the sky region).
 
     cloud     (h, w) bool: the candidate cloud (unlike the sky)
@@ -139,6 +148,8 @@ def exclude_ground(cloud: np.ndarray, region: np.ndarray, lin: np.ndarray, resid
     residual  (h, w) float: the unmixing residual (``sky_model.unmix_residual``)
     texture_linear: a larger copy of the photo for the texture cue (or None)
     warm_light: the clouds' colour is warm (sunset): warmth is no ground evidence
+    rough_sky: drop the candidate islands lying in speckled "sky" (``_rough_islands``);
+              off for a tiny photo enlarged to the decision size, whose pixels are blocks
 
     Object-like candidate pixels are those a mix of cloud and sky does not explain
     (residual ≥ ``GROUND_RESIDUAL``) with some ground evidence (> ``GROUND_EVIDENCE``),
@@ -148,7 +159,7 @@ def exclude_ground(cloud: np.ndarray, region: np.ndarray, lin: np.ndarray, resid
     through object-like pixels) to the region's lower edge are ground, and so is every
     candidate pixel below an object-like one in its column (objects stand on the
     ground), the weakly unexplained rim around them, and the candidate islands the
-    object encloses (``_enclosed_islands``). Returns (cloud without it, the ground
+    object encloses (``_enclosed_islands``) or rough "sky" does (``_rough_islands``). Returns (cloud without it, the ground
     part), (h, w) bool."""
     g = ground_evidence(lin, texture_linear, warm_light)
     res = cv2.GaussianBlur(np.asarray(residual, np.float32), (0, 0), 1.0)
@@ -161,8 +172,12 @@ def exclude_ground(cloud: np.ndarray, region: np.ndarray, lin: np.ndarray, resid
     k = 2 * NEAR_GROUND_PX + 1
     near_ground = cv2.dilate(below.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
     touch = strong & near_ground
+    texture = speckle_texture(lin, texture_linear)
     if not touch.any():
-        return cloud, np.zeros_like(cloud)
+        ground = np.zeros_like(cloud)
+        if rough_sky:
+            ground = _rough_islands(cloud, region, texture, ground)
+        return cloud & ~ground, ground
     n, lab = cv2.connectedComponents(strong.astype(np.uint8), connectivity=4)
     keep = np.unique(lab[touch])
     ground = np.isin(lab, keep[keep > 0])
@@ -175,24 +190,65 @@ def exclude_ground(cloud: np.ndarray, region: np.ndarray, lin: np.ndarray, resid
             break
         ground = nxt
     if ground.any():
-        ground |= _textured_neighbours(cloud & ~ground, ground, speckle_texture(lin, texture_linear))
+        ground |= _textured_neighbours(cloud & ~ground, ground, texture)
         ground |= _enclosed_islands(cloud & ~ground, ground, ~region)
+    if rough_sky:
+        ground |= _rough_islands(cloud & ~ground, region, texture, ground)
     return cloud & ~ground, ground
+
+
+def _rough_islands(cand: np.ndarray, region: np.ndarray, texture: np.ndarray, ground: np.ndarray) -> np.ndarray:
+    """Candidate islands (h, w) bool lying in rough "sky": the region's pixels called
+    sky whose ``speckle_texture`` is ≥ ROUGH_SPECKLE over ROUGH_SHARE of a
+    ROUGH_WINDOW_PX window are no clear sky (the bluish, shadowed parts of a snow field
+    keep the sky's colour, its lit patches look like cloud). An island whose ring is
+    ENCLOSED_BY_GROUND rough, ground or below the region is ground; a cloud borders
+    smooth sky somewhere."""
+    sky = region & ~cand & ~ground
+    if not sky.any() or not cand.any():
+        return np.zeros_like(cand)
+    rough = (sky & (texture >= ROUGH_SPECKLE)).astype(np.float32)
+    k = (ROUGH_WINDOW_PX, ROUGH_WINDOW_PX)
+    share = cv2.blur(rough, k) / np.maximum(cv2.blur(sky.astype(np.float32), k), 1e-6)
+    rough_area = sky & (share >= ROUGH_SHARE)
+    if not rough_area.any():
+        return np.zeros_like(cand)
+    return _enclosed_islands(cand, rough_area | ground, ~region, by_object=0.0)
 
 
 def extend_below_border(lin: np.ndarray, region: np.ndarray, cloud: np.ndarray) -> np.ndarray:
     """The base of a cloud that the automatic sky border cut off (h, w) bool, outside
     ``region``: grown downwards, column by column, from cloud pixels on the region's
-    lower edge through pixels that continue the pixel above them (|Δ log Y| <
-    ``BASE_STEP_LUM``, chromaticity step < ``BASE_STEP_CHROMA``, smooth at the pixel
-    scale: |log Y − its 3-px median| < ``BASE_SPECKLE``, so the horizon's own step does
-    not spread into the base above it), at most ``BASE_STEPS`` pixels. The true
-    horizon (sea, vegetation, a roof's edge) is a step in colour or brightness and
-    stops it. Only for an automatic region: a user's horizon is the user's say."""
-    ly = np.log(luminance(lin) + 1e-3).astype(np.float32)
-    texture = np.abs(ly - cv2.medianBlur(ly, 3))
-    chi = lin / np.maximum(lin.sum(axis=-1, keepdims=True), 1e-6)
-    front = cloud & region
+    lower edge through pixels that continue the pixel above them, at most
+    ``BASE_STEPS`` pixels, and only below cloud at least ``BASE_MIN_DEPTH`` px deep.
+    Continuing means, on the photo as it is or smoothed over 3×3 px (JPEG blocks and
+    sensor noise out): log Y at most ``BASE_STEP_LUM`` brighter or
+    ``BASE_STEP_DARKER`` darker (a dense cloud's base darkens towards its bottom edge),
+    chromaticity within ``BASE_STEP_CHROMA`` of the pixel above and within
+    ``BASE_DRIFT_CHROMA`` of the column's border pixel (each channel floored by
+    ``BASE_CHROMA_FLOOR``, so a near-black base's noise is not a hue), and smooth at
+    the pixel scale (|log Y − its 3-px median| < ``BASE_SPECKLE``, so the horizon's
+    own step does not spread into the base above it). The true horizon (sea,
+    vegetation, a roof's edge, a sunset's glow band) is a step in colour or a step up
+    in brightness and stops it. Only for an automatic region: a user's horizon is the
+    user's say."""
+    # log Y offset by a noise floor: on a near-black base, 8-bit codes 0–2 are no texture
+    raw_ly = np.log(luminance(lin) + BASE_LOG_FLOOR).astype(np.float32)
+    texture = np.abs(raw_ly - cv2.medianBlur(raw_ly, 3))
+    # each test on the photo as it is and smoothed over 3×3 px; either may pass: smoothed,
+    # JPEG blocks and noise are out; as it is, the last row above the horizon is unmixed
+    planes = []
+    for img in (np.asarray(lin, np.float32), cv2.blur(np.asarray(lin, np.float32), (3, 3))):
+        f = img + BASE_CHROMA_FLOOR
+        planes.append((np.log(luminance(img) + BASE_LOG_FLOOR), f / f.sum(axis=-1, keepdims=True)))
+    # only from cloud standing at least BASE_MIN_DEPTH px above the border in its column:
+    # a cut-off base belongs to a cloud, not to a thin false line along a hazy ridge
+    deep = cloud & region
+    for k in range(1, BASE_MIN_DEPTH):
+        deep[k:] &= cloud[:-k]
+        deep[:k] = False
+    front = deep
+    refs = [chi.copy() for _, chi in planes]                    # the column's chromaticity at the border
     out = np.zeros_like(region)
     for _ in range(BASE_STEPS):
         cand = np.zeros_like(region)
@@ -201,9 +257,14 @@ def extend_below_border(lin: np.ndarray, region: np.ndarray, cloud: np.ndarray) 
         if not cand.any():
             break
         ys, xs = np.nonzero(cand)
-        ok = (np.abs(ly[ys, xs] - ly[ys - 1, xs]) < BASE_STEP_LUM) & \
-             (np.abs(chi[ys, xs] - chi[ys - 1, xs]).sum(axis=-1) < BASE_STEP_CHROMA) & \
-             (texture[ys, xs] < BASE_SPECKLE)
+        ok = np.zeros(len(ys), bool)
+        for (ly, chi), ref in zip(planes, refs):
+            step = ly[ys, xs] - ly[ys - 1, xs]
+            ok |= (step < BASE_STEP_LUM) & (step > -BASE_STEP_DARKER) & \
+                (np.abs(chi[ys, xs] - chi[ys - 1, xs]).sum(axis=-1) < BASE_STEP_CHROMA) & \
+                (np.abs(chi[ys, xs] - ref[ys - 1, xs]).sum(axis=-1) < BASE_DRIFT_CHROMA)
+            ref[ys, xs] = ref[ys - 1, xs]
+        ok &= texture[ys, xs] < BASE_SPECKLE
         front = np.zeros_like(region)
         front[ys[ok], xs[ok]] = True
         out |= front

@@ -292,7 +292,8 @@ def classify_sky_model(linear: np.ndarray, region: np.ndarray, work_side: int = 
         cand |= sl
         cand = _remove_islands(cand, reg, max(2, int(MIN_ISLAND * n_reg)))
         warm = float(np.min(colour)) < WARM_CLOUD
-        cl, gr = exclude_ground(cand, reg, lin, unmix_residual(lin, sky, colour), tex_src, warm)
+        cl, gr = exclude_ground(cand, reg, lin, unmix_residual(lin, sky, colour), tex_src, warm,
+                                rough_sky=scale <= 1.0)
         return sc, cl, gr
 
     # two passes: the clouds' colour from the first look, then again from the clouds

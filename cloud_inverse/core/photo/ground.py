@@ -46,9 +46,9 @@ ENCLOSED_RING_PX = 3           # an island's surroundings: a ring this wide arou
 ENCLOSED_BY_OBJECT = 0.5       # island enclosed when this share of its ring is a found object …
 ENCLOSED_BY_GROUND = 0.75      # … and this share is object or below the region (ground)
 ENCLOSED_MAX_SHARE = 0.5       # never an island larger than this share of the object found so far
-ROUGH_SPECKLE = 0.07           # "sky" this speckled is no sky (a snow field's shadowed parts keep the sky's colour) …
+ROUGH_TEXTURE = 0.035          # "sky" this rough (``roughness``) is no sky: a snow field's shadowed parts keep the sky's colour …
 ROUGH_WINDOW_PX = 7            # … judged over a window this wide …
-ROUGH_SHARE = 0.3              # … where at least this share is that speckled
+ROUGH_SHARE = 0.3              # … where at least this share is that rough
 
 
 def _warm_term(lin: np.ndarray) -> np.ndarray:
@@ -88,6 +88,20 @@ def speckle_texture(lin: np.ndarray, texture_linear: np.ndarray | None = None) -
     ly = np.log(luminance(src) + 0.01).astype(np.float32)
     ly = cv2.medianBlur(ly, 3)
     t = cv2.GaussianBlur(np.abs(ly - cv2.GaussianBlur(ly, (0, 0), 2.0)), (0, 0), 2.0)
+    if t.shape != lin.shape[:2]:
+        t = cv2.resize(t, (lin.shape[1], lin.shape[0]), interpolation=cv2.INTER_AREA)
+    return t
+
+
+def roughness(lin: np.ndarray, texture_linear: np.ndarray | None = None) -> np.ndarray:
+    """Fine texture that edges do not make (h, w): |log(Y + 0.01) − its 5-px median|
+    averaged over 5×5 px, on ``texture_linear`` (a larger copy of the photo, else
+    ``lin``), brought to lin's size. A median keeps a smooth edge (a cloud's outline) and
+    removes speckle, so unlike ``speckle_texture`` the sky beside a cloud stays ≈ 0 while
+    a snow field between rocks is ≈ 0.1–0.4."""
+    src = lin if texture_linear is None else texture_linear
+    ly = np.log(luminance(src) + 0.01).astype(np.float32)
+    t = cv2.blur(np.abs(ly - cv2.medianBlur(ly, 5)), (5, 5))
     if t.shape != lin.shape[:2]:
         t = cv2.resize(t, (lin.shape[1], lin.shape[0]), interpolation=cv2.INTER_AREA)
     return t
@@ -176,7 +190,7 @@ def exclude_ground(cloud: np.ndarray, region: np.ndarray, lin: np.ndarray, resid
     if not touch.any():
         ground = np.zeros_like(cloud)
         if rough_sky:
-            ground = _rough_islands(cloud, region, texture, ground)
+            ground = _rough_islands(cloud, region, roughness(lin, texture_linear), ground)
         return cloud & ~ground, ground
     n, lab = cv2.connectedComponents(strong.astype(np.uint8), connectivity=4)
     keep = np.unique(lab[touch])
@@ -193,13 +207,13 @@ def exclude_ground(cloud: np.ndarray, region: np.ndarray, lin: np.ndarray, resid
         ground |= _textured_neighbours(cloud & ~ground, ground, texture)
         ground |= _enclosed_islands(cloud & ~ground, ground, ~region)
     if rough_sky:
-        ground |= _rough_islands(cloud & ~ground, region, texture, ground)
+        ground |= _rough_islands(cloud & ~ground, region, roughness(lin, texture_linear), ground)
     return cloud & ~ground, ground
 
 
 def _rough_islands(cand: np.ndarray, region: np.ndarray, texture: np.ndarray, ground: np.ndarray) -> np.ndarray:
     """Candidate islands (h, w) bool lying in rough "sky": the region's pixels called
-    sky whose ``speckle_texture`` is ≥ ROUGH_SPECKLE over ROUGH_SHARE of a
+    sky whose ``roughness`` (``texture``) is ≥ ROUGH_TEXTURE over ROUGH_SHARE of a
     ROUGH_WINDOW_PX window are no clear sky (the bluish, shadowed parts of a snow field
     keep the sky's colour, its lit patches look like cloud). An island whose ring is
     ENCLOSED_BY_GROUND rough, ground or below the region is ground; a cloud borders
@@ -207,7 +221,7 @@ def _rough_islands(cand: np.ndarray, region: np.ndarray, texture: np.ndarray, gr
     sky = region & ~cand & ~ground
     if not sky.any() or not cand.any():
         return np.zeros_like(cand)
-    rough = (sky & (texture >= ROUGH_SPECKLE)).astype(np.float32)
+    rough = (sky & (texture >= ROUGH_TEXTURE)).astype(np.float32)
     k = (ROUGH_WINDOW_PX, ROUGH_WINDOW_PX)
     share = cv2.blur(rough, k) / np.maximum(cv2.blur(sky.astype(np.float32), k), 1e-6)
     rough_area = sky & (share >= ROUGH_SHARE)

@@ -61,7 +61,8 @@ UNMIX_SIN2 = 0.08      # sky this far from the cloud colour (sin² of the angle)
 WARM_CLOUD = 0.7       # cloud colour with every channel ≥ this (of the largest) is taken as grey
 CHROMA_DEV = 0.5       # first look: chromaticity moved ≥ this fraction of the way to grey
 LUM_DEV = 0.35         # cloud: |log(Y / Y_sky)| ≥ this (a factor 1.42), where colour cannot tell
-LUM_BRIGHT = 0.7       # cloud anywhere: log(Y / Y_sky) ≥ this (twice as bright as the sky)
+LUM_BRIGHT = 0.7       # cloud anywhere: log(Y / Y_sky) ≥ this (twice as bright as the sky) …
+BRIGHT_OPEN_PX = 2     # … over an area this thick (radius, px at WORK_SIDE), not along a rim
 SKYLIT_LUM = 0.30      # skylit shadow: log(Y / Y_sky) ≥ this (a factor 1.35) with the sky's tint …
 SKYLIT_OPEN_PX = 3     # … over an area this thick (radius, px at WORK_SIDE; translucent edges are thinner)
 SKYLIT_SCORE = 1.2     # the score given to it (cloud, a little above the boundary)
@@ -167,6 +168,13 @@ def deviation_score(lin: np.ndarray, sky: np.ndarray, colour=(1.0, 1.0, 1.0)) ->
     # side is lit by the blue sky and keeps some of its colour (the unmixing alone would
     # call it thin)
     l_bright = np.log(np.maximum(y, 1e-5) / np.maximum(ys, 1e-5)) / LUM_BRIGHT
+    # … but only over areas: a bright cloud's translucent rim (α 0.3–0.5, the truth's
+    # sky side) is as much brighter than a dark blue sky, and it is a thin ring
+    only = ((l_bright >= 1.0) & (score < 1.0)).astype(np.uint8)
+    if only.any():
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * BRIGHT_OPEN_PX + 1,) * 2)
+        thick = cv2.morphologyEx(only, cv2.MORPH_OPEN, k) > 0
+        l_bright = np.where(thick | (only == 0), l_bright, np.minimum(l_bright, score))
     score = np.maximum(score, l_bright)
     return score.astype(np.float32), {"alpha": alpha, "reliability": rel, "luminance": l_score}
 

@@ -57,6 +57,7 @@ from .sky_seeds import consistent_seeds, extend_seeds, fit_sky, sky_seeds
 WORK_SIDE = 320        # decisions at this longest side (pixels)
 MIN_WORK_SIDE = 64     # smaller photos are enlarged to this for the decisions (pixels)
 OVERCAST_SEEDS = 0.03  # fewer seeds than this share of the region: overcast
+ALPHA_PLAUSIBLE = 1.2  # an unmixed α above this is no measure where the unmixing is unreliable
 UNMIX_SIN2 = 0.08      # sky this far from the cloud colour (sin² of the angle) makes the unmixing fully reliable
 WARM_CLOUD = 0.7       # cloud colour with every channel ≥ this (of the largest) is taken as grey
 CHROMA_DEV = 0.5       # first look: chromaticity moved ≥ this fraction of the way to grey
@@ -157,13 +158,17 @@ def deviation_score(lin: np.ndarray, sky: np.ndarray, colour=(1.0, 1.0, 1.0)) ->
     Where the sky's colour differs from the cloud's (reliability 1) the unmixed α
     decides (score = α / 0.5, so ≥ 1 where the cloud hides at least half of the sky:
     the truth's own threshold); where they are alike (grey sky, sunset cloud on a
-    sunset sky), the luminance deviation |log(Y / Y_S)| / LUM_DEV counts too."""
+    sunset sky), the luminance deviation |log(Y / Y_S)| / LUM_DEV counts too, and α only
+    where it is plausible (≤ ``ALPHA_PLAUSIBLE``)."""
     alpha, rel = unmix_alpha(lin, sky, colour)
     c_score = np.clip(alpha, -1.0, 4.0) / 0.5
     y, ys = luminance(lin), luminance(sky)
     l_dev = np.abs(np.log(np.maximum(y, 1e-5) / np.maximum(ys, 1e-5)))
     l_score = l_dev / LUM_DEV
-    score = rel * c_score + (1.0 - rel) * np.maximum(c_score, l_score)
+    # where the unmixing is ill-conditioned (sky and cloud nearly one colour) an α far
+    # above 1 is no cloud, only noise divided by a small determinant (a sunset glow)
+    c_low = np.where(alpha <= ALPHA_PLAUSIBLE, c_score, 0.0)
+    score = rel * c_score + (1.0 - rel) * np.maximum(c_low, l_score)
     # much brighter than the sky is cloud whatever its tint: a real cloud's shadowed
     # side is lit by the blue sky and keeps some of its colour (the unmixing alone would
     # call it thin)

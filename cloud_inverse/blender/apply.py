@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from ..core.errors import CloudInverseError
+from ..core.model import haze as haze_model
 from ..core.params import Params
 from . import material, sun, world
 from .nodes import TAG, applied_node, input_socket
@@ -140,10 +141,15 @@ def check_targets(scene, volume_obj, sun_obj) -> None:
         raise CloudInverseError("no sun lamp in the scene: add a Sun light")
 
 
-def apply_candidate(scene, volume_obj, sun_obj, params: Params, k_max: int, sky_image=None) -> list[str]:
+def apply_candidate(scene, volume_obj, sun_obj, params: Params, k_max: int, sky_image=None,
+                    haze: float | None = None) -> list[str]:
     """Write ``params`` into the scene (material, sun, world, Cycles). Returns warnings.
 
     sky_image: a bpy Image (linear) or an (H, W, 3) array, or None for a black sky.
+    haze: the largest change κ_a makes to the candidate's model image, in display values
+    (core.model.haze.haze_effect), or None when no model is at hand. Under one 8-bit
+    level (haze.HAZE_VISIBLE) κ_a is written as 0 and the warnings say so: the World
+    Volume it needs costs Cycles several times the render for a haze no one can see.
     Validates first, so a bad target leaves the scene untouched.
     """
     check_targets(scene, volume_obj, sun_obj)
@@ -153,18 +159,24 @@ def apply_candidate(scene, volume_obj, sun_obj, params: Params, k_max: int, sky_
     material.write_material(mat)
     sun.write_sun(sun_obj)
     kappa = [float(x) for x in params.kappa_a]
+    skipped = []
+    if any(k > 0 for k in kappa) and not haze_model.is_visible(haze):
+        skipped = [f"κ_a = ({kappa[0]:.3g}, {kappa[1]:.3g}, {kappa[2]:.3g}) /BU is not written (0 instead): it changes "
+                   f"the candidate's model image by at most {haze * 255:.2f}/255 in display values, under one 8-bit "
+                   "level, and the World Volume it needs would make Cycles several times slower"]
+        kappa = [0.0, 0.0, 0.0]
     world.write_world(scene, sky_image, kappa)
     written = replace(params, kappa_a=tuple(max(k, 0.0) for k in kappa))  # as the World holds it
     for ch in channels(volume_obj, sun_obj, scene, include_driven=True):
         ch.write(written)
-    warnings = sun.drive_emission_colour(mat, sun_obj)
+    warnings = skipped + sun.drive_emission_colour(mat, sun_obj)
     write_render_settings(scene, k_max)
     scene[TAG + "_kappa_a"] = kappa
     scene[TAG + "_params"] = str(params.to_dict())
     if any(k > 0 for k in kappa):
         warnings.append("atmospheric extinction κ_a = (%.3g, %.3g, %.3g) /BU is rendered by a camera-ray World "
-                        "Volume: Cycles renders much slower (about 20× on the test cloud), and the volume also "
-                        "acts inside the cloud (about +1 %% brightness there)" % tuple(kappa))
+                        "Volume: Cycles renders much slower (8× on the test cloud, 20–100× on a distant one), "
+                        "and the volume also acts inside the cloud (about +1 %% brightness there)" % tuple(kappa))
         mine = world.user_volume(scene)
         if mine:
             warnings.append(f"your World volume '{mine}' is unlinked while κ_a > 0 (kept in the World's nodes); "

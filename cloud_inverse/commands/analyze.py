@@ -42,11 +42,28 @@ def _read_grey(path: str, what: str):
     return img
 
 
+#: a mask whose aspect ratio differs from the photo's by more than this cannot be placed on it
+MASK_ASPECT_TOL = 0.01
+
+
+def _check_mask_size(mask, full_size, what: str) -> str | None:
+    """A mask image (H', W'[, C]) against the photo's (h, w): None at the photo's size;
+    a warning at another size of the same shape (the analysis scales it); a
+    CloudInverseError when the shapes differ (stretching it would move every pixel)."""
+    (hm, wm), (h, w) = mask.shape[:2], full_size
+    if (hm, wm) == (h, w):
+        return None
+    if abs((wm / hm) / (w / h) - 1.0) > MASK_ASPECT_TOL:
+        raise CloudInverseError(f"the {what} is {wm}×{hm} px, the photo {w}×{h}: a mask of another shape cannot "
+                                "be placed on it (paint the analysis' own mask.png, which is the photo's size)")
+    return f"the {what} is {wm}×{hm} px, the photo {w}×{h}: it was scaled to the photo"
+
+
 def run(args) -> int:
     import cv2
     import numpy as np
 
-    from ..core.photo import RegionSpec, analyze_photo
+    from ..core.photo import RegionSpec, analyze_photo, load_photo
 
     t0, c0 = time.perf_counter(), time.process_time()
     if args.horizon is not None and len(args.horizon) not in (1, 4):
@@ -57,8 +74,12 @@ def run(args) -> int:
         mask=_read_grey(args.region_mask, "region mask") if args.region_mask else None,
     )
     user_mask = _read_grey(args.mask, "cloud mask") if args.mask else None
-    a = analyze_photo(args.photo, region=spec, n_levels=args.levels, cloud_mask=user_mask,
+    photo = load_photo(args.photo)
+    notes = [_check_mask_size(m, photo.full_size, what) for m, what in
+             ((spec.mask, "region mask"), (user_mask, "cloud mask")) if m is not None]
+    a = analyze_photo(photo, region=spec, n_levels=args.levels, cloud_mask=user_mask,
                       method=args.method)
+    a.warnings.extend(n for n in notes if n)
 
     t = time.perf_counter()
     out = Path(args.out)

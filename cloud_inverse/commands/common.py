@@ -277,16 +277,17 @@ def model_vs_render(pred: np.ndarray, ref: np.ndarray, mask: np.ndarray, n_level
             "mean_ratio": float(ref[mask].mean() / max(pred[mask].mean(), 1e-12))}
 
 
-def applied_blender_scene(core_scene, params: Params, k_max: int, sky, folder):
+def applied_blender_scene(core_scene, params: Params, k_max: int, sky, folder, haze=None):
     """A fresh empty Blender file holding ``core_scene`` (its VDB written to ``folder``)
-    with ``params`` applied as Apply does → (bpy scene, {'volume', 'camera', 'sun'}
-    objects, Apply's warnings). An empty file: the startup cube and light would render."""
+    with ``params`` applied as Apply does (``haze``: Apply's, κ_a's effect on the model
+    image) → (bpy scene, {'volume', 'camera', 'sun'} objects, Apply's warnings). An
+    empty file: the startup cube and light would render."""
     import bpy
     from ..blender import apply, scene_io
     bpy.ops.wm.read_homefile(use_empty=True, use_factory_startup=True)
     scene = bpy.context.scene
     obs = scene_io.build_scene(core_scene, folder, scene=scene, density=1.0)
-    warns = apply.apply_candidate(scene, obs["volume"], obs["sun"], params, k_max=k_max, sky_image=sky)
+    warns = apply.apply_candidate(scene, obs["volume"], obs["sun"], params, k_max=k_max, sky_image=sky, haze=haze)
     return scene, obs, warns
 
 
@@ -326,6 +327,46 @@ def check_out_dir(out: Path, what: str = "output folder") -> None:
             raise CloudInverseError(f"cannot create {what} {out}: {base} is not a folder")
     if not os.access(base, os.W_OK | os.X_OK):
         raise CloudInverseError(f"cannot write into {base} (for {what} {out}): permission denied")
+
+
+def check_outputs_writable(paths, inputs=()) -> None:
+    """CloudInverseError when one of ``paths`` (the files a command writes into its
+    --out) is a folder or one of the ``inputs``; creates nothing."""
+    ins = {Path(p).resolve() for p in inputs}
+    for p in paths:
+        if p.is_dir():
+            raise CloudInverseError(f"{p} is a folder; estimate writes a file of that name there: "
+                                    "move it or choose another --out")
+        if p.resolve() in ins:
+            raise CloudInverseError(f"{p} is an input, and estimate writes its own {p.name} there: "
+                                    "choose another --out")
+
+
+def open_scene_for_estimate(bpy, blend: Path, out: Path, own_outputs, inputs, cache):
+    """Before anything is made: ``out`` usable and ``own_outputs(out)`` (the files the
+    command writes there) replaceable and none of ``inputs``; the cache folder usable;
+    then ``blend`` opened. Returns bpy.context.scene; CloudInverseError otherwise."""
+    check_out_dir(out)
+    if out.is_dir():
+        check_outputs_writable(own_outputs(out), inputs)
+    from ..core.precompute.cache import default_dir
+    check_out_dir(Path(cache) if cache else default_dir(), "cache folder")
+    try:
+        with quiet_stdout():
+            bpy.ops.wm.open_mainfile(filepath=str(blend.resolve()))
+    except RuntimeError as e:
+        raise CloudInverseError(f"cannot open {blend}: {str(e).splitlines()[0]}") from None
+    return bpy.context.scene
+
+
+def remove_previous_outputs(paths) -> None:
+    """Remove the files of ``paths`` an earlier run wrote (a reused --out), nothing else."""
+    for p in paths:
+        try:
+            if p.is_file() or p.is_symlink():
+                p.unlink()
+        except OSError as e:
+            raise CloudInverseError(f"cannot replace {p} from an earlier run: {e.strerror or e}") from None
 
 
 def make_out_dir(out) -> list[Path]:

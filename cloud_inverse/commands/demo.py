@@ -106,6 +106,7 @@ def _demo(args, bpy, shape, out, W, H, photo_path, analysis, timings, t_all, log
     from ..blender import composite
     from ..blender import render as bl_render
     from ..core.io import procedural
+    from ..core.model.haze import haze_effect
     from ..core.model.visible import visible_pixels
     from ..core.params import default_ranges
     from ..core.photo import analyze_photo
@@ -152,7 +153,8 @@ def _demo(args, bpy, shape, out, W, H, photo_path, analysis, timings, t_all, log
 
     # 4. apply, composite into the photo, render: the scene is saved as demo.blend -----
     t = time.perf_counter()
-    scene, _, warns = common.applied_blender_scene(core_scene, best.params, pre.k_max, sky_frame, out)
+    scene, _, warns = common.applied_blender_scene(core_scene, best.params, pre.k_max, sky_frame, out,
+                                                   haze=haze_effect(pre, best.params, sky_frame))
     into_photo = truth is None
     if into_photo:
         warns += composite.enable(scene, composite.images_for(analysis, (W, H)))

@@ -20,7 +20,15 @@ from . import common
 
 def add_arguments(p):
     p.add_argument("--blend", required=True, help="the .blend with a Volume object, a camera and a sun")
-    common.add_option(p, "photo", required=True, help="photograph of real clouds")
+    common.add_option(p, "photo", help="photograph of real clouds (or --key for a keyed sequence)")
+    p.add_argument("--key", action="append", metavar="FRAME:PHOTO",
+                   help="a key of a sunset sequence instead of --photo: estimate at scene frame FRAME (the sun "
+                        "and camera as animated there) from PHOTO; repeat for each key (commands/estimate_keys.py)")
+    p.add_argument("--margin", type=common.float_in((0.0, 2.0), "the O margin"), default=0.02,
+                   help="with --key: the O each key may give up against its own best for a coherent sequence "
+                        "(default 0.02)")
+    p.add_argument("--interpolation", choices=("bezier", "linear"), default="bezier",
+                   help="with --key --apply: the keyframes' interpolation (default bezier, Blender's)")
     p.add_argument("--out", required=True, help="output folder (created if missing)")
     p.add_argument("--object", help="the Volume object's name (default: the only one)")
     p.add_argument("--sun", help="the sun lamp's name (default: the only one)")
@@ -75,6 +83,13 @@ def run(args) -> int:
     """Validate every input (files, scene, photo, --out) before DIR exists, then search."""
     from ..core.photo import analyze_photo
 
+    if args.key is not None:
+        if args.photo is not None:
+            raise CloudInverseError("--photo and --key exclude each other: one photo, or one --key FRAME:PHOTO per key")
+        from . import estimate_keys
+        return estimate_keys.run(args, model_size)   # passed in: estimate_keys does not import this module
+    if args.photo is None:
+        raise CloudInverseError("estimate needs --photo P (or --key FRAME:PHOTO, repeated, for a keyed sequence)")
     bpy = common.require_bpy("estimate")
     from ..blender import scene_io
     timings = {}
@@ -84,16 +99,8 @@ def run(args) -> int:
     blend = common.require_file(args.blend, "scene")
     common.require_file(args.photo, "photo")
     out = Path(args.out)
-    common.check_out_dir(out)  # a bad --out fails now, not after the search; nothing created yet
-    _check_outputs_writable(out, (blend, args.photo))
-    from ..core.precompute.cache import default_dir
-    common.check_out_dir(Path(args.cache) if args.cache else default_dir(), "cache folder")
-    try:
-        with common.quiet_stdout():
-            bpy.ops.wm.open_mainfile(filepath=str(blend.resolve()))
-    except RuntimeError as e:
-        raise CloudInverseError(f"cannot open {blend}: {str(e).splitlines()[0]}") from None
-    scene = bpy.context.scene
+    # a bad --out or cache fails now, not after the search; nothing created yet
+    scene = common.open_scene_for_estimate(bpy, blend, out, _own_outputs, (blend, args.photo), args.cache)
     with warnings.catch_warnings(record=True):  # the volume's notes are printed below, one line each
         warnings.simplefilter("always")
         core_scene = scene_io.read_scene(scene, volume_name=args.object, sun_name=args.sun)
@@ -120,7 +127,7 @@ def run(args) -> int:
     # the inputs are valid (scene read, photo decoded): only now make DIR, and take the
     # folders made back out if the run fails before writing into them
     created = common.make_out_dir(out)
-    _remove_previous_outputs(out)
+    common.remove_previous_outputs(_own_outputs(out))
     try:
         with common.quiet_compiler():
             return _search_and_write(args, core_scene, scene, analysis, out, blend, (W, H), timings, t0)
@@ -133,6 +140,7 @@ def _search_and_write(args, core_scene, scene, analysis, out, blend, size, timin
     """Precompute, search, then write DIR's images, result.json (and applied.blend)."""
     import bpy
     from ..blender import scene_io
+    from ..core.model.haze import haze_effect
     from ..core.params import default_ranges
     from ..core.pipeline import EstimateSettings, estimate
     from ..core.precompute import PrecomputeConfig
@@ -180,19 +188,25 @@ def _search_and_write(args, core_scene, scene, analysis, out, blend, size, timin
         t = time.perf_counter()
         vol_ob = scene_io.find_volume_object(scene, args.object)
         sun_ob = scene_io.find_sun_object(scene, args.sun)
-        warns = bl_apply.apply_candidate(scene, vol_ob, sun_ob, est.candidates[0].params, pre.k_max, sky_image=sky)
+        best_p = est.candidates[0].params
+        warns = bl_apply.apply_candidate(scene, vol_ob, sun_ob, best_p, pre.k_max, sky_image=sky,
+                                         haze=haze_effect(pre, best_p, sky))
         if args.composite:   # before the save: applied.blend keeps the compositor set up
             result["composite"] = _composite(args, scene, analysis, out, timings)
             warns += result["composite"].pop("warnings")
         path = out / "applied.blend"
-        bpy.ops.wm.save_as_mainfile(filepath=str(path.resolve()), copy=True)
+        with common.quiet_stdout():      # Blender's "Info: Saved copy as …": the line below says it
+            bpy.ops.wm.save_as_mainfile(filepath=str(path.resolve()), copy=True)
         result["applied"] = {"blend": str(path), "rank": 1, "warnings": warns}
+        for w in warns:
+            print(f"warning: apply: {w}", file=sys.stderr)
         timings["apply_s"] = time.perf_counter() - t - timings.get("composite_s", 0.0)
     timings["total_s"] = time.perf_counter() - t0
     common.write_json(out / "result.json", result)
     best = est.candidates[0]
     print(f"best O = {best.O:.4f}  {json.dumps(cands[0]['params'])}")
-    print(f"wrote {out / 'result.json'} and {len(cands)} candidate image(s)")
+    print(f"wrote {out / 'result.json'} and {len(cands)} candidate image(s)"
+          + (f", {out / 'applied.blend'}" if args.apply else ""))
     return 0
 
 
@@ -228,29 +242,3 @@ def _own_outputs(out: Path) -> list[Path]:
     """The paths in ``out`` that this command writes (OUTPUTS and candidate PNGs)."""
     return [*(out / n for n in OUTPUTS), *out.glob(CANDIDATE_GLOB)]
 
-
-def _check_outputs_writable(out: Path, inputs=()) -> None:
-    """CloudInverseError when a file this command writes into ``out`` exists and cannot
-    be replaced (a folder of that name) or is one of the ``inputs`` (paths); creates
-    nothing."""
-    if not out.is_dir():
-        return
-    ins = {Path(p).resolve() for p in inputs}
-    for p in _own_outputs(out):
-        if p.is_dir():
-            raise CloudInverseError(f"{p} is a folder; estimate writes a file of that name there: "
-                                    "move it or choose another --out")
-        if p.resolve() in ins:
-            raise CloudInverseError(f"{p} is an input, and estimate writes its own {p.name} there: "
-                                    "choose another --out")
-
-
-def _remove_previous_outputs(out: Path) -> None:
-    """Remove what an earlier estimate wrote into ``out`` (OUTPUTS and the candidate
-    PNGs), nothing else."""
-    for p in _own_outputs(out):
-        try:
-            if p.is_file() or p.is_symlink():
-                p.unlink()
-        except OSError as e:
-            raise CloudInverseError(f"cannot replace {p} from an earlier run: {e.strerror or e}") from None

@@ -409,3 +409,40 @@ def test_user_world_volume_is_restored():
     assert r["redo_zero"] == [["FINISHED"], r["apply_zero"][1]], r
     assert r["user_relinked"] == {"from": "My Haze", "fog_kept": True, "record": None}, r
     assert r["user_deleted"] == {"from": None, "fog_kept": True, "record": None}, r
+
+
+INVISIBLE_HAZE = """
+from cloud_inverse.blender import apply, world
+from cloud_inverse.core.params import Params
+sc = bpy.context.scene
+vol_ob = bpy.data.objects.new("Cloud", bpy.data.volumes.new("Cloud")); sc.collection.objects.link(vol_ob)
+sun_ob = bpy.data.objects.new("Sun", bpy.data.lights.new("Sun", "SUN")); sc.collection.objects.link(sun_ob)
+p = Params(L_in=2.0, kappa_a=(0.0, 0.0005, 0.0))
+def linked():
+    return next(n for n in sc.world.node_tree.nodes
+                if n.bl_idname == "ShaderNodeOutputWorld").inputs["Volume"].is_linked
+res = {}
+w = apply.apply_candidate(sc, vol_ob, sun_ob, p, 4, None, haze=0.5 / 255)
+res["invisible"] = [linked(), apply.read_applied(vol_ob, sun_ob, sc)["kappa_a"], w]
+w = apply.apply_candidate(sc, vol_ob, sun_ob, p, 4, None, haze=1.5 / 255)
+res["visible"] = [linked(), apply.read_applied(vol_ob, sun_ob, sc)["kappa_a"], w]
+w = apply.apply_candidate(sc, vol_ob, sun_ob, p, 4, None)
+res["unknown"] = [linked(), apply.read_applied(vol_ob, sun_ob, sc)["kappa_a"], w]
+emit(res)
+"""
+
+
+@pytest.mark.blender
+def test_invisible_kappa_is_not_written():
+    """A κ_a whose effect on the candidate's model image is under one 8-bit display level
+    is written as 0 (no World Volume: Cycles as fast as without), and Apply says so with
+    the figure; a visible one, or one with no model to judge it by, is written."""
+    r = run_bpy(INVISIBLE_HAZE)
+    print(r)
+    on, k, w = r["invisible"]
+    assert not on and k == [0.0, 0.0, 0.0], r
+    assert any("not written" in x and "0.50/255" in x for x in w), w
+    for case in ("visible", "unknown"):
+        on, k, w = r[case]
+        assert on and k == pytest.approx([0.0, 0.0005, 0.0]), r
+        assert not any("not written" in x for x in w), w

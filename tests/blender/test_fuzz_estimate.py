@@ -7,6 +7,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
 import subprocess
 import sys
 
@@ -25,6 +26,18 @@ VARIANTS = {
     "far_camera": "_back(scene.camera, 4.0)",
     "farther_camera": "_back(scene.camera, 12.0)",
     "dense": "",                                                 # densities ×10⁴ (set before building)
+    # scenes without or with several cameras, suns, clouds; cameras that are not perspective
+    "no_camera": "bpy.data.objects.remove(scene.camera)",
+    "no_sun": "bpy.data.objects.remove(_first('LIGHT'))",
+    "two_suns": "_copy(_first('LIGHT'))",
+    "two_volumes": "_copy(_first('VOLUME'))",
+    "two_cameras": "scene.camera = _copy(scene.camera)",        # the active one is used
+    "ortho": "scene.camera.data.type = 'ORTHO'",
+    "panoramic": "scene.camera.data.type = 'PANO'",
+    # the .vdb rewritten after the scene is built: NaN, no active voxel, a vector density
+    "nan_grid": "_rewrite_grid(scene, 'nan')",
+    "empty_grid": "_rewrite_grid(scene, 'empty')",
+    "vector_grid": "_rewrite_grid(scene, 'vector')",
 }
 
 MAKE_BLENDS = r"""
@@ -36,6 +49,22 @@ def _back(cam, k):
     c = __import__("mathutils").Vector(sc.volume.world_bounds()[0] + sc.volume.world_bounds()[1]) / 2
     cam.location = c + (cam.location - c) * k
     cam.data.clip_end = 1e6
+def _first(kind):
+    return next(o for o in bpy.context.scene.objects if o.type == kind)
+def _copy(ob):
+    c = ob.copy(); c.data = ob.data.copy(); bpy.context.scene.collection.objects.link(c)
+    return c
+def _rewrite_grid(scene, kind):
+    import numpy as np
+    from cloud_inverse.core.io.vdb import import_openvdb
+    vdb = import_openvdb()
+    blob = np.zeros((8, 8, 8), np.float32); blob[2:6, 2:6, 2:6] = 1.0
+    g = vdb.Vec3SGrid() if kind == "vector" else vdb.FloatGrid()
+    g.name = "density"
+    g.copyFromArray(np.ones((4, 4, 4, 3), np.float32) if kind == "vector" else blob * (kind != "empty"))
+    if kind == "nan":             # copyFromArray leaves NaN voxels off: set one on by hand
+        g.getAccessor().setValueOn((3, 3, 3), float("nan"))
+    vdb.write(bpy.path.abspath(_first("VOLUME").data.filepath), grids=[g])
 for name, code in variants.items():
     bpy.ops.wm.read_factory_settings(use_empty=True)
     sc = procedural.default_scene((24, 16, 24), width=64, height=48)
@@ -55,7 +84,11 @@ FAST = ["--generations", "2", "--spp", "4", "--top-k", "2", "--optimizer", "ga"]
 
 
 def _run(*args, timeout=300):
-    return subprocess.run([sys.executable, *args], cwd=REPO, capture_output=True, text=True, timeout=timeout)
+    # env: Python's copy of the environment. The bpy this process imported (the fixture)
+    # setenv()s OCIO in C, which a child would inherit, and Blender then logs "Using
+    # config from OCIO" on stdout: the test's doing, not a user's
+    return subprocess.run([sys.executable, *args], cwd=REPO, capture_output=True, text=True, timeout=timeout,
+                          env=dict(os.environ))
 
 
 @pytest.fixture(scope="module")
@@ -82,8 +115,8 @@ def _digest(folder):
             for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
-def _estimate(inputs, work, blend="base", photo="photo.png", extra=(), out=None, cache=None):
-    """Run estimate under the contract; → (rc, stderr, out folder)."""
+def _estimate(inputs, work, blend="base", photo="photo.png", extra=(), out=None, cache=None, stdout=False):
+    """Run estimate under the contract; → (rc, stderr, out folder[, stdout])."""
     out = out or work / "out"
     cache = cache or work / "cache"
     before = _digest(inputs)
@@ -102,7 +135,7 @@ def _estimate(inputs, work, blend="base", photo="photo.png", extra=(), out=None,
             assert all(math.isfinite(v) for v in (c["params"][k] for k in ("L_in", "g", "sigma_t", "beta", "L_amb")))
     assert _digest(inputs) == before, "an input changed"
     assert {p for p in work.iterdir()} - {out, cache} == outside, "files left outside --out and the cache"
-    return r.returncode, r.stderr, out
+    return (r.returncode, r.stderr, out) + ((r.stdout,) if stdout else ())
 
 
 @pytest.mark.blender
@@ -114,6 +147,45 @@ def _estimate(inputs, work, blend="base", photo="photo.png", extra=(), out=None,
 def test_estimate_refuses_a_scene_it_cannot_match(inputs, tmp_path, blend, needle):
     rc, err, out = _estimate(inputs, tmp_path, blend)
     assert rc == 2 and needle in err and not out.exists(), err
+
+
+@pytest.mark.blender
+@pytest.mark.parametrize("blend,needle", [
+    ("no_camera", "no active camera"),
+    ("no_sun", "no Sun light"),
+    ("two_suns", "2 Sun lights"),
+    ("two_volumes", "2 Volume objects"),
+    ("ortho", "only perspective cameras"),
+    ("panoramic", "only perspective cameras"),
+    ("nan_grid", "NaN"),
+    ("empty_grid", "empty"),
+    ("vector_grid", "no float density grid"),
+])
+def test_estimate_refuses_a_scene_without_what_it_needs(inputs, tmp_path, blend, needle):
+    rc, err, out = _estimate(inputs, tmp_path, blend)
+    assert rc == 2 and needle in err and not out.exists(), err
+
+
+@pytest.mark.blender
+def test_estimate_with_two_cameras_uses_the_active_one(inputs, tmp_path):
+    rc, err, out = _estimate(inputs, tmp_path, "two_cameras")
+    assert rc == 0, err
+    res = json.loads((out / "result.json").read_text())
+    assert res["model"]["width"] == 64 and res["model"]["cloud_pixels"] > 0
+
+
+@pytest.mark.blender
+def test_estimate_apply_prints_only_what_a_user_can_act_on(inputs, tmp_path):
+    """No chatter (Blender's "Info: Saved copy as …", "Read blend: …", compiler output,
+    nanobind's leak report): stdout is the result, stderr one "warning:" line each, and
+    Apply's warnings (κ_a's World Volume, …) reach the terminal, not only result.json."""
+    rc, err, out, text = _estimate(inputs, tmp_path, extra=["--apply", "--seed", "2"], stdout=True)
+    assert rc == 0 and (out / "applied.blend").is_file(), err
+    lines = text.strip().splitlines()
+    assert len(lines) == 2 and lines[0].startswith("best O = ") and lines[1].startswith("wrote "), text
+    assert all(ln.startswith("warning: ") for ln in err.strip().splitlines()), err
+    applied = json.loads((out / "result.json").read_text())["applied"]["warnings"]
+    assert all(f"warning: apply: {w}" in err for w in applied), err
 
 
 @pytest.mark.blender

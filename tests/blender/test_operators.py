@@ -173,6 +173,32 @@ fresh(photo=None); case("photo missing")
 sc = fresh(); img = sc.cloud_inverse.photo; img.filepath = os.path.join(TMP, "gone.png"); case("photo file gone")
 fresh(photo=junk); case("photo unreadable")
 fresh(); case("apply without candidates", bpy.ops.cloud_inverse.apply_candidate)
+# the fuzz suite's grids, cameras and suns (issue #16), through the operator
+def grid_file(name, arr, cls=None, nan_at=None):
+    g = (cls or vdb.FloatGrid)(); g.name = "density"; g.copyFromArray(arr)
+    if nan_at is not None:      # copyFromArray leaves NaN voxels off: set one on by hand
+        g.getAccessor().setValueOn(nan_at, float("nan"))
+    path = os.path.join(TMP, name + ".vdb"); vdb.write(path, grids=[g]); return path
+blob = np.zeros((8, 8, 8), np.float32); blob[2:6, 2:6, 2:6] = 1.0
+grids = {"nan grid": grid_file("nan", blob, nan_at=(3, 3, 3)),
+         "empty grid": grid_file("empty", np.zeros((8, 8, 8), np.float32)),
+         "vector density grid": grid_file("vec_density", np.ones((4, 4, 4, 3), np.float32), vdb.Vec3SGrid)}
+for name, path in grids.items():
+    sc = fresh(volume=False)
+    try:
+        scene_io.add_volume_from_file(path, sc, density=None)
+    except Exception as e:     # Blender itself refusing the file is a fine end too
+        cases[name] = {"result": ["CANCELLED"], "message": "add: " + str(e), "unchanged": True}
+        continue
+    case(name)
+sc = fresh(); sc.camera.data.type = "ORTHO"; case("orthographic camera")
+sc = fresh(); sc.camera.data.type = "PANO"; case("panoramic camera")
+sc = fresh(); sc.camera.data.clip_end = 0.01; case("clip end before the cloud")
+sc = fresh(); sc.render.resolution_percentage = 1; case("1 % resolution")
+sc = fresh(); scene_io.add_sun(sc_core.sun, sc, name="Sun 2"); case("two suns")
+sc = fresh(); scene_io.add_volume_object(sc_core.volume, TMP, sc, name="Cloud 2", density=1.0); case("two volumes")
+sc = fresh(); cam2 = scene_io.add_camera(sc_core.camera, sc, name="Camera 2")      # the active one now
+cam2.rotation_euler.x += 3.14159; case("active camera looks away")
 emit(cases)
 """
 
@@ -180,11 +206,17 @@ emit(cases)
 @needs_openvdb
 def test_bad_inputs_are_reported_and_nothing_is_written():
     cases = run_bpy(BAD)
+    for name, c in cases.items():
+        print(f"{name}: {c}")
     want = {"no volume": "no Volume object", "volume not loaded": "not found",
             "no density grid": "no float density grid", "no camera": "no active camera",
             "no sun": "no Sun light", "photo missing": "no photograph",
             "photo file gone": "not found", "photo unreadable": "photo",
-            "apply without candidates": "no candidates"}
+            "apply without candidates": "no candidates",
+            "nan grid": "NaN", "empty grid": "empty", "vector density grid": "float",
+            "orthographic camera": "perspective", "panoramic camera": "perspective",
+            "clip end before the cloud": "Clip End", "1 % resolution": "rounds to",
+            "two suns": "2 Sun lights", "two volumes": "2 Volume objects", "active camera looks away": "cloud"}
     for name, needle in want.items():
         c = cases[name]
         assert c["result"] == ["CANCELLED"], (name, c)

@@ -146,6 +146,14 @@ def _photo_cases(folder):
     img("all_nan.tiff", np.full((16, 16, 3), np.nan, np.float32))
     img("huge_values.tiff", base * 1e30)
     img("negative.tiff", base - 2.0)
+    # OpenEXR (float, the format HDR photos and renders come in), built by hand: the pip
+    # OpenCV cannot write it. +inf over the blob's centre (an overexposed highlight)
+    from test_photo_loading import _minimal_exr
+    raw("nan_inf.exr", _minimal_exr(f))
+    g = base.copy()
+    g[18:30, 24:40] = np.inf
+    raw("inf_blob.exr", _minimal_exr(g))
+    raw("all_nan.exr", _minimal_exr(np.full((16, 16, 3), np.nan, np.float32)))
     raw("empty.png", b"")
     jpg = made["ok.jpg"].read_bytes()
     raw("truncated.jpg", jpg[: len(jpg) // 2])
@@ -157,7 +165,8 @@ def _photo_cases(folder):
 
 PHOTO_NAMES = ["tiny_1x1.png", "tiny_3x2.png", "thin_1x64.png", "grey8.png", "grey16.png", "rgb16.png",
                "rgba8.png", "rgba16.png", "white.png", "black.png", "clear_sky.png", "noise.png", "ok.jpg",
-               "nan_inf.tiff", "nan_inf.hdr", "all_nan.tiff", "huge_values.tiff", "negative.tiff", "empty.png",
+               "nan_inf.tiff", "nan_inf.hdr", "all_nan.tiff", "nan_inf.exr", "inf_blob.exr", "all_nan.exr",
+               "huge_values.tiff", "negative.tiff", "empty.png",
                "truncated.jpg", "header_only.jpg", "text.jpg", "random.png"]
 
 
@@ -203,9 +212,61 @@ def test_analyze_odd_photo(photos, name, tmp_path, capsys):
         assert 0.0 <= rep["cloud_fraction"] <= 1.0
         assert all(math.isfinite(v) and v >= 0 for v in rep["c_in"]), rep["c_in"]
         mask = cv2.imread(str(out / "mask.png"), cv2.IMREAD_UNCHANGED)
-        src = cv2.imread(str(photo), cv2.IMREAD_UNCHANGED)
-        assert mask is not None and mask.dtype == np.uint8 and mask.shape[:2] == src.shape[:2]
+        from cloud_inverse.core.photo import load_photo      # reads EXR too (pip OpenCV does not)
+        assert mask is not None and mask.dtype == np.uint8 and mask.shape[:2] == load_photo(photo).full_size
         assert set(np.unique(mask)) <= {0, 255}
+
+
+@pytest.mark.parametrize("name", ["nan_inf.exr", "inf_blob.exr", "nan_inf.tiff"])
+def test_non_finite_pixels_are_said_and_inf_is_bright(photos, name, tmp_path, capsys):
+    """+inf is light too bright to store: bright (cloud here), not black; NaN / −inf are
+    left out; the analysis says both (not silently black)."""
+    photo = photos[name]
+    out = tmp_path / "out"
+    rc, cap = _run_contract(["analyze", "--photo", str(photo), "--out", str(out)], photo.parent, out, capsys)
+    assert rc == 0 and "+inf pixel(s), taken as its brightest value" in cap.err, cap.err
+    rep = json.loads((out / "analysis.json").read_text())
+    assert any("+inf" in w for w in rep["warnings"]), rep["warnings"]
+    if name == "inf_blob.exr":
+        import cv2
+        mask = cv2.imread(str(out / "mask.png"), cv2.IMREAD_UNCHANGED)
+        assert (mask[18:30, 24:40] == 255).mean() > 0.9        # the +inf highlight is cloud
+
+
+def test_all_nan_exr_is_one_line(photos, tmp_path, capsys):
+    out = tmp_path / "out"
+    rc, cap = _run_contract(["analyze", "--photo", str(photos["all_nan.exr"]), "--out", str(out)],
+                            photos["all_nan.exr"].parent, out, capsys)
+    assert rc == 2 and "no pixel with a value" in cap.err, cap.err
+
+
+#: a cloud mask of another size than the 64×48 photo: same shape → scaled, with a warning;
+#: another shape → refused (stretching would move every pixel); the same for the region mask
+MASK_SIZES = [((64, 48), None), ((32, 24), "scaled"), ((128, 96), "scaled"), ((48, 48), "shape"),
+              ((64, 47), "shape"), ((48, 64), "shape")]
+
+
+@pytest.mark.parametrize("opt", ["--mask", "--region-mask"])
+@pytest.mark.parametrize("size,what", MASK_SIZES, ids=[f"{w}x{h}" for (w, h), _ in MASK_SIZES])
+def test_mask_of_another_size_is_said_or_refused(photos, opt, size, what, tmp_path, capsys):
+    import cv2
+    w, h = size
+    m = np.zeros((h, w), np.uint8)
+    m[h // 4: 3 * h // 4, w // 4: 3 * w // 4] = 255
+    if opt == "--region-mask":
+        m = 255 - m // 2        # most of the frame is sky region
+    src = tmp_path / "in"
+    src.mkdir()
+    assert cv2.imwrite(str(src / "mask.png"), m)
+    out = tmp_path / "out"
+    rc, cap = _run_contract(["analyze", "--photo", str(photos["ok.jpg"]), "--out", str(out), opt,
+                             str(src / "mask.png")], src, out, capsys)
+    if what == "shape":
+        assert rc == 2 and "another shape" in cap.err, cap.err
+    elif what == "scaled":
+        assert rc == 0 and "scaled to the photo" in cap.err, cap.err
+    else:
+        assert rc == 0 and "scaled" not in cap.err, cap.err
 
 
 BAD_ANALYZE_ARGS = [

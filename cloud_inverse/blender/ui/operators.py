@@ -81,6 +81,20 @@ def _sky_for_render(context):
     return ses.analysis.sky_for_frame(h, w)
 
 
+def _haze(context, params):
+    """κ_a's largest change to the candidate's model image (display values, Apply's
+    ``haze``), or None without this session's precompute and sky (a file opened later:
+    κ_a is then written as it is)."""
+    ses = session.for_scene(context.scene)
+    if ses.pre is None or ses.sky is None:
+        return None
+    from ...core.model.haze import haze_effect
+    try:
+        return haze_effect(ses.pre, params, ses.sky)
+    except ValueError:   # a sky of another size than the precompute: no model image
+        return None
+
+
 def _composite_source(context):
     """What Composite into Photo will be made from (the session's photo analysis, or
     None: the images an earlier Apply packed); CloudInverseError when the box is checked
@@ -149,7 +163,9 @@ class _CandidateOperator:
             c = self.candidate(context)
             vol, sun = _targets(context)
             source = _composite_source(context)   # checked before anything is written
-            warns = bl_apply.apply_candidate(context.scene, vol, sun, c.params(), c.k_max, _sky_for_render(context))
+            p = c.params()
+            warns = bl_apply.apply_candidate(context.scene, vol, sun, p, c.k_max, _sky_for_render(context),
+                                             haze=_haze(context, p))
             warns += _composite_step(context, source)
             info = self.after_apply(context, c, vol, sun)
         except CloudInverseError as e:

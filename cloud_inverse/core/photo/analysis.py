@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from ..colour import linear_to_srgb, linear_to_srgb8, luminance, rgb_histograms
+from ..colour import linear_to_srgb8, luminance, rgb_histograms
 from ..errors import CloudInverseError
 from .cloud_mask import classify
 from .sky_model import classify_sky_model, refine_region

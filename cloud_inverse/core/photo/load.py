@@ -8,7 +8,8 @@ spaces, stated once:
 - 8- and 16-bit images (PNG, JPEG, TIFF, WebP, BMP …) are taken as sRGB-encoded
   (what cameras and the web write) and decoded to linear Rec.709 with the sRGB curve;
 - float images (OpenEXR, Radiance HDR, float TIFF) are taken as scene-linear Rec.709,
-  kept as they are (negative and non-finite values set to 0).
+  kept as they are (negative values set to 0; +inf, light too bright to store, to the
+  photo's brightest value; NaN and −inf, no value, left out like transparent pixels);
 Greyscale becomes R = G = B; alpha is kept as a validity mask (alpha < 0.5 = no data),
 never composited; EXIF orientation is applied for JPEG and TIFF.
 
@@ -168,6 +169,28 @@ def _block_mean_linear(img: np.ndarray, k: int) -> tuple[np.ndarray, str]:
     return out, f"sRGB ({bits}-bit, assumed)"
 
 
+def _finite(img: np.ndarray, name: str, info: dict) -> tuple[np.ndarray, np.ndarray | None]:
+    """Non-finite float pixels (H, W, 3) → (the image with finite values, (H, W) bool of
+    the pixels with no value, or None). +inf is light too bright to store (a clipped sun
+    or highlight): it becomes the photo's brightest finite value, at least 1. NaN and
+    −inf carry no value: 0 here, and left out of the analysis like transparent pixels.
+    The counts go to ``info["non_finite"]`` (the analysis warns with them)."""
+    if img.dtype.kind != "f":
+        return img, None
+    finite = np.isfinite(img)
+    if finite.all():
+        return img, None
+    pos = np.isposinf(img)
+    no_value = (~finite & ~pos).any(axis=-1)
+    if no_value.all():
+        raise CloudInverseError(f"photo {name} has no pixel with a value (NaN or −inf everywhere)")
+    bright = max(float(img[finite].max()) if finite.any() else 1.0, 1.0)
+    out = np.where(pos, bright, np.where(finite, img, 0.0)).astype(img.dtype)
+    info["non_finite"] = {"posinf": int(pos.any(axis=-1).sum()), "no_value": int(no_value.sum()),
+                          "posinf_as": bright}
+    return out, (no_value if no_value.any() else None)
+
+
 def photo_from_array(img: np.ndarray, max_side: int = WORK_MAX_SIDE, name: str = "array",
                      info: dict | None = None, linear_input: bool | None = None) -> Photo:
     """An array (H, W), (H, W, 3) or (H, W, 4), RGB(A) order, row 0 at the top → Photo.
@@ -192,6 +215,7 @@ def photo_from_array(img: np.ndarray, max_side: int = WORK_MAX_SIDE, name: str =
         img = img[..., :-1]
     if img.shape[2] == 1:
         img = np.repeat(img, 3, axis=2)
+    img, no_value = _finite(img, name, info)
     if img.dtype.kind == "f" and linear_input is False:
         f = np.clip(np.nan_to_num(img.astype(np.float32)), 0, 1)
         lin, space = srgb_to_linear(f), "sRGB (float, stated by caller)"
@@ -214,8 +238,11 @@ def photo_from_array(img: np.ndarray, max_side: int = WORK_MAX_SIDE, name: str =
         valid_full = a >= 0.5
         if not valid_full.any():
             raise CloudInverseError(f"photo {name} is fully transparent (alpha = 0 everywhere)")
-        if valid_full.all():
-            valid_full = None
+    transparent = 0.0 if valid_full is None else float(1 - valid_full.mean())
+    if no_value is not None:   # NaN / −inf pixels: no data, like transparent ones
+        valid_full = ~no_value if valid_full is None else valid_full & ~no_value
+    if valid_full is not None and valid_full.all():
+        valid_full = None
 
     # display copy at full size for the written outputs
     if img.dtype == np.uint8:
@@ -239,7 +266,7 @@ def photo_from_array(img: np.ndarray, max_side: int = WORK_MAX_SIDE, name: str =
     info.update({"name": name, "colour_space": space, "width": int(w0), "height": int(h0),
                  "work_width": int(work.shape[1]), "work_height": int(work.shape[0]),
                  "has_alpha": alpha is not None,
-                 "transparent_fraction": 0.0 if valid_full is None else float(1 - valid_full.mean())})
+                 "transparent_fraction": transparent})
     return Photo(full_srgb=full_srgb, linear=work.astype(np.float32, copy=False), valid=valid,
                  valid_full=valid_full, info=info)
 

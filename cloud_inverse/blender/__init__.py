@@ -5,7 +5,8 @@
   Cycles render into an array.
 * ``apply``: write a candidate into the scene, through ``material`` (the Principled
   Volume), ``sun`` (the lamp and the drivers of the emission colour) and ``world`` (sky
-  and κ_a), on the node helpers of ``nodes``; ``keyframes``: key applied candidates.
+  and κ_a), on the node helpers of ``nodes``; ``keyframes``: key applied candidates;
+  ``sequence``: a keyed sunset sequence applied (keys at every key, skies blended).
 * ``ui``: what the artist sees: saved properties (``props``), preferences, this session's
   data and job (``session``), the background jobs (``jobs``), operators, the panel and
   thumbnails (``previews``).
@@ -15,9 +16,9 @@ unregister() (``bpy.utils.register_classes_factory``, plus what the module adds:
 scene's property group, preview collections, the session's data). They register in this
 order (property groups before what reads them, the panel last) and unregister in reverse.
 """
-from .ui import operators, panel, prefs, previews, props, session
+from .ui import operators, panel, prefs, previews, props, sequence_ops, session
 
-_modules = (props, prefs, session, previews, operators, panel)
+_modules = (props, prefs, session, previews, operators, sequence_ops, panel)
 
 
 def register():

@@ -19,12 +19,17 @@ from .nodes import TAG, fcurves
 from .world import write_atmosphere
 
 
-def keyframe_applied(scene, volume_obj, sun_obj, frame: int) -> int:
-    """Insert keys at ``frame`` on every value Apply wrote; returns the number of channels."""
-    kappa = [float(k) for k in scene.get(TAG + "_kappa_a", (0.0, 0.0, 0.0))]
-    write_atmosphere(scene, kappa, force=True)  # keyed κ needs the volume linked
+def keyframe_applied(scene, volume_obj, sun_obj, frame: int, atmosphere: bool = True) -> int:
+    """Insert keys at ``frame`` on every value Apply wrote; returns the number of channels.
+    ``atmosphere=False`` leaves κ_a out (neither linked nor keyed): a keyed sequence in
+    which no key writes a κ_a (blender/sequence.py) keeps its renders fast."""
+    if atmosphere:
+        kappa = [float(k) for k in scene.get(TAG + "_kappa_a", (0.0, 0.0, 0.0))]
+        write_atmosphere(scene, kappa, force=True)  # keyed κ needs the volume linked
     n = 0
     for ch in channels(volume_obj, sun_obj, scene):
+        if not atmosphere and ch.param == "kappa_a":
+            continue
         ch.owner.keyframe_insert(ch.prop, frame=frame)
         v = getattr(ch.owner, ch.prop)
         n += len(v) if hasattr(v, "__len__") else 1

@@ -134,10 +134,9 @@ def write_atmosphere(scene, kappa, force: bool = False) -> bool:
     source = tagged(nt, "Atmosphere Emission Color", "ShaderNodeVectorMath", (x - 800, y - 100))
     source.operation = "MULTIPLY"
     link(nt, kn.outputs["Vector"], source.inputs[1])
-    tex = find(nt, "Sky", "ShaderNodeTexImage")
-    sky_linked = tex is not None and any(l.to_node.get(TAG) == "Camera Only" for l in tex.outputs["Color"].links)
-    if sky_linked:
-        link(nt, tex.outputs["Color"], source.inputs[0])
+    sky = sky_output(nt)
+    if sky is not None:
+        link(nt, sky, source.inputs[0])
     else:  # black sky: pure absorption
         unlink(nt, source.inputs[0])
         source.inputs[0].default_value = (0.0, 0.0, 0.0)
@@ -155,6 +154,16 @@ def write_atmosphere(scene, kappa, force: bool = False) -> bool:
     _remember_user_volume(world, out)
     link(nt, cam.outputs[0], out.inputs["Volume"])
     return True
+
+
+def sky_output(nt):
+    """The output socket of ours that feeds the camera-ray sky (the ``Sky`` texture, or a
+    keyed sequence's sky blend, blender/sequence.py), or None for a black sky."""
+    mix = find(nt, "Camera Only", "ShaderNodeMix")
+    if mix is None:
+        return None
+    links = input_socket(mix, "B_Color").links
+    return links[0].from_socket if links and links[0].from_node.get(TAG) is not None else None
 
 
 def _remember_user_volume(world, out) -> None:

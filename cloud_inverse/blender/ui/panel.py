@@ -105,6 +105,41 @@ class CLOUDINVERSE_PT_candidates(_Panel, bpy.types.Panel):
         col.prop(s, "composite")   # read by Apply (and Keyframe): operators._composite_step
 
 
-classes = (CLOUDINVERSE_UL_candidates, CLOUDINVERSE_PT_main, CLOUDINVERSE_PT_settings, CLOUDINVERSE_PT_candidates)
+class CLOUDINVERSE_UL_keys(bpy.types.UIList):
+    def draw_item(self, context, layout, data, item, icon, active_data, active_propname, index=0):
+        row = layout.row(align=True)
+        row.label(text=f"frame {item.frame}", icon="KEYFRAME_HLT" if item.status == "ok" else
+                  "ERROR" if item.status == "failed" else "KEYFRAME")
+        row.label(text=item.photo.name if item.photo else "(no photo)")
+        if item.status == "ok":
+            row.label(text=f"difference {item.chosen.O:.3f}")
+
+
+class CLOUDINVERSE_PT_sequence(_Panel, bpy.types.Panel):
+    """Keys of a sunset sequence: one photograph per frame (ui/sequence_ops.py)."""
+    bl_label = "Sequence"
+    bl_parent_id = "CLOUDINVERSE_PT_main"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw_settings(self, context, col, s):
+        row = col.row()
+        row.template_list("CLOUDINVERSE_UL_keys", "", s, "keys", s, "active_key", rows=3)
+        side = row.column(align=True)
+        side.operator("cloud_inverse.key_add", icon="ADD", text="")
+        side.operator("cloud_inverse.key_remove", icon="REMOVE", text="")
+        if 0 <= s.active_key < len(s.keys):
+            k = s.keys[s.active_key]
+            col.prop(k, "photo")
+            if k.reason:
+                col.label(text=k.reason)
+        col.prop(s, "margin")
+        col.prop(s, "interpolation")
+        row = col.row(align=True)
+        row.operator("cloud_inverse.estimate_sequence", icon="VIEWZOOM")
+        row.operator("cloud_inverse.apply_sequence", icon="KEY_HLT")
+
+
+classes = (CLOUDINVERSE_UL_candidates, CLOUDINVERSE_PT_main, CLOUDINVERSE_PT_settings, CLOUDINVERSE_PT_candidates,
+           CLOUDINVERSE_UL_keys, CLOUDINVERSE_PT_sequence)
 
 register, unregister = bpy.utils.register_classes_factory(classes)

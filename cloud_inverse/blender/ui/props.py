@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import bpy
 from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty,
-                       FloatVectorProperty, IntProperty, PointerProperty)
+                       FloatVectorProperty, IntProperty, PointerProperty, StringProperty)
 
 from ...core import limits
 from ...core.errors import CloudInverseError
@@ -78,6 +78,17 @@ class CLOUDINVERSE_PG_candidate(bpy.types.PropertyGroup):
         self.c_in = [float(x) for x in p.c_in]
 
 
+class CLOUDINVERSE_PG_key(bpy.types.PropertyGroup):
+    """A key of a sunset sequence (issue 14): a frame and its photograph; after Estimate
+    Sequence, the set chosen for it (ui/sequence_ops.py)."""
+    frame: IntProperty(name="Frame", description="The scene frame of this key (the sun as animated there)")
+    photo: PointerProperty(name="Photo", type=bpy.types.Image, description="The photograph of this key")
+    status: StringProperty(name="Status", description="'' (not estimated), 'ok' or 'failed'")
+    reason: StringProperty(name="Reason", description="Why this set was chosen, or why the key failed")
+    best_O: FloatProperty(name="Own Best", precision=4, description="O of this key's own best candidate")
+    chosen: PointerProperty(type=CLOUDINVERSE_PG_candidate)
+
+
 class CLOUDINVERSE_PG_settings(bpy.types.PropertyGroup):
     # -- inputs
     volume_object: PointerProperty(name="Volume", type=bpy.types.Object, poll=_poll_volume,
@@ -140,6 +151,16 @@ class CLOUDINVERSE_PG_settings(bpy.types.PropertyGroup):
         description="Apply also sets up the compositor so that renders (F12, any resolution) show the photograph "
                     "with its own clouds removed and this cloud in front of its sky, behind its ground "
                     "(Film > Transparent is turned on); unchecked, the next Apply takes the setup out again")
+    # -- a keyed sequence (ui/sequence_ops.py)
+    keys: CollectionProperty(type=CLOUDINVERSE_PG_key)
+    active_key: IntProperty(name="Key", default=0, min=0)
+    margin: FloatProperty(name="O Margin", default=0.02, min=0.0, max=2.0, precision=3,
+                          description="The Difference each key may give up against its own best so that the "
+                                      "sequence's Density, Albedo and Anisotropy vary least from key to key")
+    interpolation: EnumProperty(name="Interpolation", default="bezier",
+                                items=(("bezier", "Bézier", "Blender's default: eases in and out of each key"),
+                                       ("linear", "Linear", "Straight lines between the keys")),
+                                description="How Apply Sequence's keyframes interpolate")
     # -- results
     candidates: CollectionProperty(type=CLOUDINVERSE_PG_candidate)
     active_candidate: IntProperty(name="Candidate", default=0, min=0)
@@ -169,7 +190,7 @@ class CLOUDINVERSE_PG_settings(bpy.types.PropertyGroup):
         return self.candidates[i] if 0 <= i < len(self.candidates) else None
 
 
-classes = (CLOUDINVERSE_PG_candidate, CLOUDINVERSE_PG_settings)
+classes = (CLOUDINVERSE_PG_candidate, CLOUDINVERSE_PG_key, CLOUDINVERSE_PG_settings)
 
 _register_classes, _unregister_classes = bpy.utils.register_classes_factory(classes)
 

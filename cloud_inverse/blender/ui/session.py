@@ -25,6 +25,7 @@ class SceneSession:
     pre: Any = None               # the precomputed terms
     sky: Any = None               # the sky behind the clouds at the model's size
     images: dict = field(default_factory=dict)   # candidate rank → model image
+    sequence: dict = field(default_factory=dict)  # key frame → {"sky", "pre"} of Estimate Sequence
     job: Job | None = None        # the last job started from this scene
     message: str = ""             # how the last job ended
 

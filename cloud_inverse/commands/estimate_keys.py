@@ -1,0 +1,273 @@
+"""``estimate --blend S.blend --key FRAME:PHOTO [--key …] --out DIR [--apply]``: a keyed
+sunset sequence (issue 14, paper §6 Figs. 13, 15).
+
+For each key, in frame order: the scene at that frame (the sun lamp's evaluated
+direction, the camera), its own precompute (cached by camera and sun, so a rerun re-uses
+every key already computed), its photograph's analysis and the search, keeping its
+candidates. Then the coherent choice between keys (core/search/sequence.py: the least
+variation of σ_t, β, g among each key's candidates within ``--margin`` of its best), and
+DIR/result.json with one entry per key (frame, photo, sun direction, its best O, the
+chosen O and parameters, the reason) and each key's candidate images in DIR/key_FRAME/.
+``--apply`` keys the chosen sets at their frames and blends the keys' skies
+(blender/sequence.py), saved as DIR/applied.blend.
+
+Bad input: two keys on one frame, or a malformed key, is a one-line error; a key whose
+photo fails analysis (or whose scene cannot be estimated) is reported in result.json and
+the others still run (all failing is an error); a sun that is not animated gives one
+direction for all keys, said once; a key outside the scene's frame range is warned
+about and still keyed.
+"""
+from __future__ import annotations
+
+import dataclasses
+import shutil
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from ..core.errors import CloudInverseError
+from . import common
+
+#: what a run writes into DIR besides the key folders (a rerun removes them first)
+OUTPUTS = ("result.json", "applied.blend")
+KEY_DIR = "key_{frame}"
+
+
+def parse_keys(specs) -> list[tuple[int, str]]:
+    """['FRAME:PHOTO', …] → [(frame, photo path)] sorted by frame; CloudInverseError for
+    a malformed key or two keys on one frame. The frame is what precedes the first ':'
+    (a photo path may hold colons)."""
+    keys, seen = [], {}
+    for s in specs:
+        frame, sep, photo = str(s).partition(":")
+        try:
+            f = int(frame.strip())
+        except ValueError:
+            f = None
+        if not sep or f is None or not photo:
+            raise CloudInverseError(f"--key wants FRAME:PHOTO (a whole frame number, a colon, a photo), got '{s}'")
+        if f in seen:
+            raise CloudInverseError(f"two keys on frame {f} ({seen[f]} and {photo}): one photograph per frame")
+        seen[f] = photo
+        keys.append((f, photo))
+    return sorted(keys)
+
+
+def run(args, model_size) -> int:
+    """Check the inputs, read every key's scene and photo, then estimate and write.
+    model_size: estimate.model_size, the single-photo command's resolution rule."""
+    from ..core.photo import analyze_photo
+    from ..core.photo.plate import aspect_note
+    bpy = common.require_bpy("estimate")
+    from ..blender import scene_io
+    t0 = time.perf_counter()
+    if args.composite:
+        raise CloudInverseError("--composite takes one photograph (--photo), not a keyed sequence (--key)")
+    keys = parse_keys(args.key)
+    blend = common.require_file(args.blend, "scene")
+    out = Path(args.out)
+    scene = common.open_scene_for_estimate(bpy, blend, out, _own_outputs, [blend, *(p for _, p in keys)],
+                                           args.cache)
+    # what every key needs, checked once (one error rather than one per key)
+    scene_io.camera_from_scene(scene)
+    sun_ob = scene_io.find_sun_object(scene, args.sun)
+    vol_ob = scene_io.find_volume_object(scene, args.object)
+    notes: list[str] = []
+    lo, hi = scene.frame_start, scene.frame_end
+    outside = [f for f, _ in keys if not lo <= f <= hi]
+    if outside:
+        notes.append(f"key frame(s) {', '.join(map(str, outside))} outside the scene's frame range {lo}–{hi}: "
+                     "keyed anyway")
+
+    entries, frame0 = [], scene.frame_current   # put back after the keys (applied.blend keeps it)
+    for f, photo in keys:
+        e = {"frame": f, "photo": photo, "status": "ok", "reason": None, "timings": {}}
+        entries.append(e)
+        t = time.perf_counter()
+        try:
+            scene.frame_set(f)
+            with warnings.catch_warnings(record=True):
+                warnings.simplefilter("always")
+                cs = scene_io.read_scene(scene, volume_name=args.object, sun_name=args.sun)
+            for n in cs.meta.get("warnings", []):
+                if n not in notes:
+                    notes.append(n)
+            W, H = model_size(cs.camera.width, cs.camera.height, args.width)
+            if (cs.camera.width, cs.camera.height) != (W, H):
+                cs = dataclasses.replace(cs, camera=dataclasses.replace(cs.camera, width=W, height=H))
+            e["scene"], e["size"] = cs, (W, H)
+            e["sun_direction"] = [float(x) for x in cs.sun.direction]
+            e["timings"]["read_scene_s"] = time.perf_counter() - t
+            common.require_file(photo, "photo")
+            t = time.perf_counter()
+            a = analyze_photo(photo, n_levels=args.levels, method=args.method)
+            e["timings"]["analyze_s"] = time.perf_counter() - t
+            r = scene.render
+            note = aspect_note(a.photo.full_size, scene_io.render_size(scene), r.pixel_aspect_x / r.pixel_aspect_y)
+            if note:
+                a.warnings.append(note)
+            e["analysis"] = a
+        except CloudInverseError as err:
+            e["status"], e["reason"] = "failed", str(err)
+    scene.frame_set(frame0)
+    ok = [e for e in entries if e["status"] == "ok"]
+    dirs = [e["sun_direction"] for e in entries if "sun_direction" in e]
+    sun_animated = len(dirs) < 2 or not np.allclose(dirs, dirs[0], atol=1e-9)
+    if not sun_animated:
+        notes.append(f"the sun lamp '{sun_ob.name}' is not animated: one sun direction for all {len(dirs)} keys "
+                     "(animate its rotation for a sun that moves)")
+    for n in notes:
+        print(f"warning: {n}", file=sys.stderr)
+    for e in entries:
+        for w in (e["analysis"].warnings if "analysis" in e else []):
+            print(f"warning: key {e['frame']}: {w}", file=sys.stderr)
+        if e["status"] == "failed":
+            print(f"warning: key {e['frame']} failed: {e['reason']}", file=sys.stderr)
+    if not ok:
+        raise CloudInverseError("no key could be estimated: " +
+                                "; ".join(f"frame {e['frame']}: {e['reason']}" for e in entries))
+
+    created = common.make_out_dir(out)
+    _remove_previous_outputs(out)
+    try:
+        with common.quiet_compiler():
+            return _estimate_and_write(args, scene, vol_ob, sun_ob, entries, notes, sun_animated, out, blend, t0)
+    except BaseException:
+        common.remove_empty(created)
+        raise
+
+
+def _estimate_and_write(args, scene, vol_ob, sun_ob, entries, notes, sun_animated, out, blend, t0) -> int:
+    """Precompute and search every usable key, choose the sequence, write DIR."""
+    import bpy
+    from ..core import limits
+    from ..core.params import default_ranges
+    from ..core.pipeline import EstimateSettings, estimate
+    from ..core.precompute import PrecomputeConfig
+    from ..core.search import sequence
+    from ..core.search.ga import GASettings
+    eps = args.eps if args.eps is not None else (0.5 if args.optimizer == "ga" else 0.0)
+    ga = GASettings(n_max=args.generations, eps_O=eps, n_suc=args.n_suc)
+    n_ok = sum(e["status"] == "ok" for e in entries)
+    done = 0
+    for e in entries:
+        if e["status"] != "ok":
+            continue
+        done += 1
+        cs, (W, H), a = e["scene"], e["size"], e["analysis"]
+        try:
+            pre, t_pre = common.precompute_cached(cs, PrecomputeConfig(spp=args.spp), folder=args.cache,
+                                                  use_cache=not args.no_cache)
+            e["timings"].update(t_pre)
+            try:
+                few = limits.cloud_pixel_notes(pre.n_pixels, args.levels)
+            except ValueError as err:
+                raise CloudInverseError(str(err)) from None
+            if few:
+                print(f"warning: key {e['frame']}: {few}", file=sys.stderr)
+            ranges = default_ranges(cs.volume, cs.camera)
+            settings = EstimateSettings(ranges=ranges, optimizer=args.optimizer, ga=ga, objective=args.objective,
+                                        seed=args.seed, top_k=args.top_k, plausible=not args.no_plausible)
+            sky = a.sky_for_frame(H, W)
+            t = time.perf_counter()
+            est = estimate(pre, settings, target_hist=a.histogram, c_in=a.c_in, sky=sky)
+            e["timings"]["estimate_s"] = time.perf_counter() - t
+        except CloudInverseError as err:
+            e["status"], e["reason"] = "failed", str(err)
+            print(f"warning: key {e['frame']} failed: {err}", file=sys.stderr)
+            continue
+        e.update(pre=pre, ranges=ranges, sky=sky, est=est)
+        print(f"key {done}/{n_ok} (frame {e['frame']}): {pre.n_pixels} cloud pixels, precompute "
+              f"{t_pre['precompute_s']:.1f} s{' (cached)' if t_pre['precompute_cached'] else ''}, "
+              f"best O {min(c.O for c in est.candidates):.4f}", flush=True)
+    usable = [e for e in entries if e["status"] == "ok"]
+    if not usable:
+        raise CloudInverseError("no key could be estimated: " +
+                                "; ".join(f"frame {e['frame']}: {e['reason']}" for e in entries))
+
+    choice = sequence.choose_sequence(
+        [[(c.O, c.params) for c in e["est"].candidates] if e["status"] == "ok" else None for e in entries],
+        sequence.union_ranges(e["ranges"] for e in usable), margin=args.margin)
+    result_keys = []
+    for e, kc in zip(entries, choice.keys):
+        result_keys.append(_key_entry(e, kc, out))
+    result = {"keys": result_keys,
+              "sequence": {**{k: v for k, v in choice.to_dict().items() if k != "keys"},
+                           "sun_animated": sun_animated, "interpolation": args.interpolation},
+              "warnings": notes,
+              "search": {"optimizer": args.optimizer, "seed": args.seed, "objective": args.objective,
+                         "plausible": not args.no_plausible, "top_k": args.top_k},
+              "model": {"blend": str(blend)}, "timings": {}}
+    if args.apply:
+        from ..blender import sequence as bl_seq
+        t = time.perf_counter()
+        from ..core.model.haze import haze_effect
+        keys = []
+        for e, kc in zip(entries, choice.keys):
+            if e["status"] == "ok":
+                p = e["est"].candidates[kc.index].params
+                keys.append(bl_seq.Key(e["frame"], p, e["pre"].k_max, e["sky"], haze_effect(e["pre"], p, e["sky"])))
+        warns = bl_seq.apply_sequence(scene, vol_ob, sun_ob, keys, interpolation=args.interpolation)
+        path = out / "applied.blend"
+        with common.quiet_stdout():
+            bpy.ops.wm.save_as_mainfile(filepath=str(path.resolve()), copy=True)
+        for w in warns:
+            print(f"warning: apply: {w}", file=sys.stderr)
+        result["applied"] = {"blend": str(path), "frames": [k.frame for k in keys], "warnings": warns}
+        result["timings"]["apply_s"] = time.perf_counter() - t
+    tm = result["timings"]
+    for name in ("read_scene_s", "analyze_s", "precompute_s", "estimate_s"):
+        tm[name] = sum(e["timings"].get(name, 0.0) for e in entries)
+    tm["total_s"] = time.perf_counter() - t0
+    common.write_json(out / "result.json", result)
+    for k in result_keys:
+        c = k.get("chosen")
+        print(f"frame {k['frame']}: " + (f"O {c['O']:.4f} (best {k['best_O']:.4f}) — {k['reason']}" if c
+                                         else f"failed — {k['reason']}"))
+    print(f"wrote {out / 'result.json'} ({len(usable)} of {len(entries)} keys"
+          f"{', applied.blend' if args.apply else ''})")
+    return 0
+
+
+def _key_entry(e, kc, out: Path) -> dict:
+    """One key of result.json (writing its candidate images into DIR/key_FRAME/)."""
+    d = {"frame": e["frame"], "photo": e["photo"], "status": e["status"],
+         "sun_direction": e.get("sun_direction"), "timings": e["timings"]}
+    if e["status"] != "ok":
+        d["reason"] = e["reason"]
+        if "analysis" in e:
+            d["analysis"] = e["analysis"].report()
+        return d
+    folder = out / KEY_DIR.format(frame=e["frame"])
+    folder.mkdir(exist_ok=True)
+    cands = []
+    for c in e["est"].candidates:
+        name = f"{folder.name}/candidate_{c.rank:02d}.png"
+        common.write_png(out / name, c.image)
+        p = c.params.to_dict()
+        cands.append({"rank": c.rank, "O": c.O, "prior": c.prior, "image": name,
+                      "params": {k: p[k] for k in ("L_in", "g", "sigma_t", "beta", "L_amb", "kappa_a", "c_in")}})
+    chosen = cands[kc.index]
+    W, H = e["size"]
+    d.update({"best_O": kc.best_O, "chosen": chosen, "chosen_O": kc.O, "given_up_O": kc.given_up,
+              "reason": kc.reason, "n_within_margin": kc.n_eligible, "candidates": cands,
+              "analysis": e["analysis"].report(),
+              "model": {"width": W, "height": H, "cloud_pixels": e["pre"].n_pixels, "k_max": e["pre"].k_max},
+              "ranges": e["ranges"].to_dict()})
+    return d
+
+
+def _own_outputs(out: Path) -> list[Path]:
+    return [*(out / n for n in OUTPUTS), *out.glob("key_*/candidate_[0-9][0-9].png")]
+
+
+def _remove_previous_outputs(out: Path) -> None:
+    """Remove what an earlier keyed estimate wrote into ``out``, nothing else (a key
+    folder only when it is empty afterwards)."""
+    common.remove_previous_outputs(_own_outputs(out))
+    for d in out.glob("key_*"):
+        if d.is_dir() and not any(d.iterdir()):
+            shutil.rmtree(d, ignore_errors=True)

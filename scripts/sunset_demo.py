@@ -1,0 +1,160 @@
+"""The sunset demo sequence (issue 14, point 6) and the keyed timing against one estimate.
+
+    .venv/bin/python scripts/sunset_demo.py [--out /tmp/sunset] [--shape 194,122,194]
+        [--size 320x240] [--samples 64] [--frames 1,25,50,75,100] [--turn 40]
+        [--keys 1:PHOTO,50:PHOTO,100:PHOTO] [--method sky_model] [--skip-single] [--spp N]
+        [--no-render]
+
+Builds the procedural cumulus of ``--shape`` voxels (the bench's by default) framed at
+``--size``, with its sun animated from high (frame 1) to low (the last frame: turned
+``--turn`` degrees down about the world X axis), saves OUT/scene.blend, then runs
+``estimate --key …`` on it with three shared photographs from day to sunset (``--apply``,
+a fresh cache: every key precomputes), and one plain ``estimate --photo`` of the first
+key without the cache for comparison. Renders ``applied.blend`` in Cycles at the
+``--frames`` (``--samples`` spp, denoised) and writes OUT/strip.png: the key photos over
+the frames, each captioned. Prints one JSON line: the timings and per-key O.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+PHOTOS = REPO.parent / "shared" / "data" / "photos"
+DEFAULT_KEYS = (f"1:{PHOTOS / 'commons_cumulonimbus_malpensa_ximonic.jpg'},"
+                f"50:{PHOTOS / 'commons_sunnystormcloud_versageek_sunset.jpg'},"
+                f"100:{PHOTOS / 'polyhaven_the_sky_is_on_fire_negx_sunset.png'}")
+
+MAKE = r"""
+import sys, math, json, bpy
+sys.path.insert(0, sys.argv[1])
+from mathutils import Quaternion
+from cloud_inverse.core.io import procedural
+from cloud_inverse.blender import scene_io
+a = json.loads(sys.argv[2])
+bpy.ops.wm.read_factory_settings(use_empty=True)
+sc = procedural.default_scene(tuple(a["shape"]), width=a["w"], height=a["h"])
+obs = scene_io.build_scene(sc, a["out"])
+s = bpy.context.scene
+s.render.resolution_x, s.render.resolution_y, s.render.resolution_percentage = a["w"], a["h"], 100
+s.frame_start, s.frame_end = a["first"], a["last"]
+sun = obs["sun"]
+q0 = sun.rotation_quaternion.copy()
+sun.keyframe_insert("rotation_quaternion", frame=a["first"])
+sun.rotation_quaternion = Quaternion((1, 0, 0), math.radians(a["turn"])) @ q0   # the sun goes down
+sun.keyframe_insert("rotation_quaternion", frame=a["last"])
+bpy.ops.wm.save_as_mainfile(filepath=a["blend"])
+"""
+
+RENDER = r"""
+import sys, json, bpy
+sys.path.insert(0, sys.argv[1])
+import numpy as np
+from cloud_inverse.blender import render
+from cloud_inverse.commands import common
+a = json.loads(sys.argv[2])
+bpy.ops.wm.open_mainfile(filepath=a["blend"])
+sc = bpy.context.scene
+out = {}
+for f in a["frames"]:
+    sc.frame_set(f)
+    img, wall = render.render(sc, samples=a["samples"], denoise=True, seed=1)
+    common.write_png(f"{a['out']}/frame_{f:04d}.png", img[..., :3])
+    out[f] = wall
+    print(f"frame {f}: {wall:.1f} s", file=sys.stderr, flush=True)
+print("RESULT " + json.dumps(out))
+"""
+
+
+def _run(args, what):
+    t = time.perf_counter()
+    r = subprocess.run([sys.executable, *args], cwd=REPO, capture_output=True, text=True)
+    if r.returncode != 0:
+        sys.exit(f"{what} failed (rc {r.returncode}):\n{r.stderr[-3000:]}")
+    return r, time.perf_counter() - t
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", default="/tmp/sunset")
+    p.add_argument("--shape", default="194,122,194")
+    p.add_argument("--size", default="320x240")
+    p.add_argument("--samples", type=int, default=64)
+    p.add_argument("--frames", default="1,25,50,75,100")
+    p.add_argument("--turn", type=float, default=40.0)
+    p.add_argument("--keys", default=DEFAULT_KEYS)
+    p.add_argument("--method", default="sky_model")
+    p.add_argument("--skip-single", action="store_true")
+    p.add_argument("--spp", default=None, help="precompute paths per pixel (default: automatic)")
+    p.add_argument("--no-render", action="store_true", help="the timings only: no Cycles frames, no strip")
+    a = p.parse_args(argv)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    w, h = (int(x) for x in a.size.split("x"))
+    frames = [int(x) for x in a.frames.split(",")]
+    keys = a.keys.split(",")
+    key_frames = [int(k.split(":", 1)[0]) for k in keys]
+    blend = out / "scene.blend"
+    _run(["-c", MAKE, str(REPO), json.dumps({"shape": [int(x) for x in a.shape.split(",")], "w": w, "h": h,
+                                             "out": str(out), "first": min(frames + key_frames),
+                                             "last": max(frames + key_frames), "turn": a.turn,
+                                             "blend": str(blend)})], "scene")
+    common = ["--blend", str(blend), "--width", str(w), "--method", a.method, *(["--spp", a.spp] if a.spp else [])]
+    kargs = [x for k in keys for x in ("--key", k)]
+    est = out / "estimate"
+    _, t_keys = _run(["-m", "cloud_inverse", "estimate", *common, *kargs, "--out", str(est), "--apply",
+                      "--cache", str(out / "cache")], "keyed estimate")
+    res = json.loads((est / "result.json").read_text())
+    t_single = None
+    if not a.skip_single:
+        _, t_single = _run(["-m", "cloud_inverse", "estimate", *common, "--photo", keys[0].split(":", 1)[1],
+                            "--out", str(out / "single"), "--no-cache"], "single estimate")
+    walls, t_render = None, None
+    if not a.no_render:
+        r, t_render = _run(["-c", RENDER, str(REPO), json.dumps({"blend": str(est / "applied.blend"),
+                                                                 "frames": frames, "samples": a.samples,
+                                                                 "out": str(out)})], "renders")
+        walls = json.loads([ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")][-1][7:])
+        _strip(out, frames, res)
+    summary = {"keyed_s": t_keys, "single_s": t_single, "ratio": t_keys / t_single if t_single else None,
+               "per_key": [{"frame": k["frame"], "status": k["status"], "best_O": k.get("best_O"),
+                            "chosen_O": k.get("chosen_O"), "reason": k.get("reason"),
+                            "precompute_s": k["timings"].get("precompute_s"),
+                            "estimate_s": k["timings"].get("estimate_s")} for k in res["keys"]],
+               "renders_s": walls, "render_total_s": t_render,
+               "strip": None if a.no_render else str(out / "strip.png")}
+    print(json.dumps(summary))
+    return 0
+
+
+def _strip(out: Path, frames, res) -> None:
+    """OUT/strip.png: the key photos (top row) over the Cycles frames (bottom row)."""
+    import cv2
+    import numpy as np
+    from cloud_inverse.commands.common import contact_sheet
+    tiles = []
+    for f in frames:
+        img = cv2.cvtColor(cv2.imread(str(out / f"frame_{f:04d}.png")), cv2.COLOR_BGR2RGB)
+        k = next((k for k in res["keys"] if k["frame"] == f), None)
+        tiles.append((img, f"frame {f}" + (" (key)" if k else ""),
+                      f"O {k['chosen_O']:.3f}" if k and k.get("chosen_O") is not None else None))
+    frames_row = contact_sheet(tiles)
+    h = frames_row.shape[0] - 34
+    photos = []
+    for k in res["keys"]:
+        img = cv2.cvtColor(cv2.imread(k["photo"]), cv2.COLOR_BGR2RGB)
+        photos.append((img, f"key {k['frame']}: photo", Path(k["photo"]).stem[:34]))
+    photo_row = contact_sheet(photos, height=h)
+    wmax = max(frames_row.shape[1], photo_row.shape[1])
+    pad = lambda r: np.pad(r, ((0, 0), (0, wmax - r.shape[1]), (0, 0)), constant_values=255)
+    sheet = np.concatenate([pad(photo_row), np.full((6, wmax, 3), 255, np.uint8), pad(frames_row)], axis=0)
+    cv2.imwrite(str(out / "strip.png"), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -218,3 +218,26 @@ def test_image_mean_noise_is_that_of_independent_pixels():
     shared, expect_s, _ = _image_mean_noise(be, sc, geo, 10, strata=np.zeros(n, int),
                                             windows=np.zeros(n, int), sun_mis=2)
     assert np.all(shared > 3.0 * expect_s), (shared, expect_s)      # measured ≈ 9×
+
+
+def test_a_firefly_does_not_become_a_square():
+    """One pixel with 50× the MS of a uniform cloud: capped at FIREFLY_CAP × its window's
+    mean before the window mean, so its 7×7 square is 10 % brighter than the rest, not
+    twice as bright, and the image's total is kept (the capped light spread over it)."""
+    from cloud_inverse.core.precompute import ms_filter
+    H = W = 21
+    pixels = np.arange(H * W)
+    ms = np.ones((1, 1, H * W), np.float32)
+    ms[0, 0, 10 * W + 10] = 50.0
+    guide = np.ones((1, H * W), np.float32)
+    out = ms_filter.filter_ms(ms, guide, pixels, H, W, 7)[0, 0].reshape(H, W)
+    assert np.isclose(out.sum(), ms.sum(), rtol=1e-5)
+    square = out[7:14, 7:14]
+    assert square.max() / np.median(out) < 1.15, square.max() / np.median(out)
+    monkey = ms_filter.FIREFLY_CAP
+    try:
+        ms_filter.FIREFLY_CAP = 0.0
+        plain = ms_filter.filter_ms(ms, guide, pixels, H, W, 7)[0, 0].reshape(H, W)
+    finally:
+        ms_filter.FIREFLY_CAP = monkey
+    assert plain[7:14, 7:14].max() / np.median(plain) > 1.9

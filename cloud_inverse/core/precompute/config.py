@@ -26,7 +26,7 @@ from ..errors import CloudInverseError
 from ..params import Ranges, default_ranges
 
 #: bump when the algorithm or its defaults change meaning (invalidates caches)
-CODE_VERSION = 11
+CODE_VERSION = 12
 
 #: effective multiple-scattering paths per pixel when ``spp`` is None ('auto'), by
 #: backend: what keeps the paper-sized case (194×122×194 procedural cloud, 320×240,

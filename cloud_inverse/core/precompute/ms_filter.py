@@ -12,6 +12,10 @@ from __future__ import annotations
 
 import numpy as np
 
+#: MS of a pixel above this multiple of its window's mean (relative to ∫ρτ) is a firefly,
+#: capped there before the window mean (0: no cap); the total is kept by the rescale
+FIREFLY_CAP = 3.0
+
 
 def box_filter_masked(vals: np.ndarray, pixels: np.ndarray, H: int, W: int, s: int) -> np.ndarray:
     """Mean of vals (X, P) over the s×s window of cloud pixels around each pixel.
@@ -81,6 +85,11 @@ def filter_ms(ms: np.ndarray, guide: np.ndarray | None, pixels, H: int, W: int, 
     gb = box_filter_masked(guide.astype(np.float32), pixels, H, W, s)
     with np.errstate(divide="ignore", invalid="ignore"):
         f = np.where(gb > 0, guide / np.where(gb > 0, gb, 1.0), 1.0)
+    if FIREFLY_CAP > 0:
+        # a rare long path (a firefly) would spread into an s×s square of brighter MS:
+        # cap each pixel at FIREFLY_CAP × its window's ratio mean, then filter again
+        capped = np.minimum(ms, FIREFLY_CAP * box * f[None])
+        box = box_filter_masked(capped.reshape(-1, P), pixels, H, W, s).reshape(G, S, P)
     out = box * f[None]
     # the ratio moves light between pixels but must not create any: keep each (g, σ)
     # image's total over the cloud (the unfiltered sum is an unbiased estimate of it)

@@ -342,6 +342,53 @@ def check_outputs_writable(paths, inputs=()) -> None:
                                     "choose another --out")
 
 
+def precompute_and_search(args, core_scene, analysis, size, warn_prefix: str = ""):
+    """``estimate``'s core for one scene and photo (the single-photo command and each key
+    of a keyed sequence): the precompute (cached, ``args.spp`` / ``args.cache`` /
+    ``args.no_cache``), the few-cloud-pixels warning (printed, led by ``warn_prefix``),
+    the search with the command's settings (optimizer, GA stops, objective, seed, top-k,
+    Plausible Clouds). size (W, H) of the model's image. Returns (pre, settings, sky
+    (H, W, 3) linear, est, timings {precompute…, estimate_s})."""
+    from ..core import limits
+    from ..core.params import default_ranges
+    from ..core.pipeline import EstimateSettings, estimate
+    from ..core.precompute import PrecomputeConfig
+    from ..core.search.ga import GASettings
+    pre, timings = precompute_cached(core_scene, PrecomputeConfig(spp=args.spp), folder=args.cache,
+                                     use_cache=not args.no_cache)
+    try:
+        few = limits.cloud_pixel_notes(pre.n_pixels, args.levels)
+    except ValueError as e:
+        raise CloudInverseError(str(e)) from None
+    if few:
+        print(f"warning: {warn_prefix}{few}", file=sys.stderr)
+    eps = args.eps if args.eps is not None else (0.5 if args.optimizer == "ga" else 0.0)
+    settings = EstimateSettings(ranges=default_ranges(core_scene.volume, core_scene.camera),
+                                optimizer=args.optimizer,
+                                ga=GASettings(n_max=args.generations, eps_O=eps, n_suc=args.n_suc),
+                                objective=args.objective, seed=args.seed, top_k=args.top_k,
+                                plausible=not args.no_plausible)
+    W, H = size
+    sky = analysis.sky_for_frame(H, W)
+    t = time.perf_counter()
+    est = estimate(pre, settings, target_hist=analysis.histogram, c_in=analysis.c_in, sky=sky)
+    timings["estimate_s"] = time.perf_counter() - t
+    return pre, settings, sky, est, timings
+
+
+def write_candidates(out: Path, candidates, folder: str = "") -> list[dict]:
+    """Each candidate's model image as ``out/folder/candidate_NN.png`` → its result.json
+    entry (rank, O, prior, image path relative to ``out``, the parameters)."""
+    rows = []
+    for c in candidates:
+        name = f"{folder}/candidate_{c.rank:02d}.png" if folder else f"candidate_{c.rank:02d}.png"
+        write_png(out / name, c.image)
+        p = c.params.to_dict()
+        rows.append({"rank": c.rank, "O": c.O, "prior": c.prior, "image": name,
+                     "params": {k: p[k] for k in ("L_in", "g", "sigma_t", "beta", "L_amb", "kappa_a", "c_in")}})
+    return rows
+
+
 def open_scene_for_estimate(bpy, blend: Path, out: Path, own_outputs, inputs, cache):
     """Before anything is made: ``out`` usable and ``own_outputs(out)`` (the files the
     command writes there) replaceable and none of ``inputs``; the cache folder usable;

@@ -141,42 +141,16 @@ def _search_and_write(args, core_scene, scene, analysis, out, blend, size, timin
     import bpy
     from ..blender import scene_io
     from ..core.model.haze import haze_effect
-    from ..core.params import default_ranges
-    from ..core.pipeline import EstimateSettings, estimate
-    from ..core.precompute import PrecomputeConfig
-    from ..core.search.ga import GASettings
     if args.apply:
         from ..blender import apply as bl_apply
 
-    pre, t_pre = common.precompute_cached(core_scene, PrecomputeConfig(spp=args.spp), folder=args.cache,
-                                          use_cache=not args.no_cache)
-    timings.update(t_pre)
-    try:
-        few = limits.cloud_pixel_notes(pre.n_pixels, args.levels)
-    except ValueError as e:
-        raise CloudInverseError(str(e)) from None
-    if few:
-        print(f"warning: {few}", file=sys.stderr)
-
-    ranges = default_ranges(core_scene.volume, core_scene.camera)
-    eps = args.eps if args.eps is not None else (0.5 if args.optimizer == "ga" else 0.0)
-    ga = GASettings(n_max=args.generations, eps_O=eps, n_suc=args.n_suc)
-    settings = EstimateSettings(ranges=ranges, optimizer=args.optimizer, ga=ga, objective=args.objective,
-                                seed=args.seed, top_k=args.top_k, plausible=not args.no_plausible)
+    pre, settings, sky, est, t_run = common.precompute_and_search(args, core_scene, analysis, size)
+    timings.update(t_run)
+    ranges = settings.ranges
     W, H = size
-    sky = analysis.sky_for_frame(H, W)
-    t = time.perf_counter()
-    est = estimate(pre, settings, target_hist=analysis.histogram, c_in=analysis.c_in, sky=sky)
-    timings["estimate_s"] = time.perf_counter() - t
     timings.update({k: v for k, v in est.timings.items() if k not in timings})
 
-    cands = []
-    for c in est.candidates:
-        name = f"candidate_{c.rank:02d}.png"
-        common.write_png(out / name, c.image)
-        p = c.params.to_dict()
-        cands.append({"rank": c.rank, "O": c.O, "prior": c.prior, "image": name,
-                      "params": {k: p[k] for k in ("L_in", "g", "sigma_t", "beta", "L_amb", "kappa_a", "c_in")}})
+    cands = common.write_candidates(out, est.candidates)
     result = {"candidates": cands, "analysis": analysis.report(), "timings": timings,
               "search": {"optimizer": est.search.optimizer, "seed": args.seed, "n_evals": est.search.n_evals,
                          "n_iterations": est.search.n_iterations, "stop_reason": est.search.stop_reason,

@@ -143,45 +143,24 @@ def run(args, model_size) -> int:
 def _estimate_and_write(args, scene, vol_ob, sun_ob, entries, notes, sun_animated, out, blend, t0) -> int:
     """Precompute and search every usable key, choose the sequence, write DIR."""
     import bpy
-    from ..core import limits
-    from ..core.params import default_ranges
-    from ..core.pipeline import EstimateSettings, estimate
-    from ..core.precompute import PrecomputeConfig
     from ..core.search import sequence
-    from ..core.search.ga import GASettings
-    eps = args.eps if args.eps is not None else (0.5 if args.optimizer == "ga" else 0.0)
-    ga = GASettings(n_max=args.generations, eps_O=eps, n_suc=args.n_suc)
     n_ok = sum(e["status"] == "ok" for e in entries)
     done = 0
     for e in entries:
         if e["status"] != "ok":
             continue
         done += 1
-        cs, (W, H), a = e["scene"], e["size"], e["analysis"]
         try:
-            pre, t_pre = common.precompute_cached(cs, PrecomputeConfig(spp=args.spp), folder=args.cache,
-                                                  use_cache=not args.no_cache)
-            e["timings"].update(t_pre)
-            try:
-                few = limits.cloud_pixel_notes(pre.n_pixels, args.levels)
-            except ValueError as err:
-                raise CloudInverseError(str(err)) from None
-            if few:
-                print(f"warning: key {e['frame']}: {few}", file=sys.stderr)
-            ranges = default_ranges(cs.volume, cs.camera)
-            settings = EstimateSettings(ranges=ranges, optimizer=args.optimizer, ga=ga, objective=args.objective,
-                                        seed=args.seed, top_k=args.top_k, plausible=not args.no_plausible)
-            sky = a.sky_for_frame(H, W)
-            t = time.perf_counter()
-            est = estimate(pre, settings, target_hist=a.histogram, c_in=a.c_in, sky=sky)
-            e["timings"]["estimate_s"] = time.perf_counter() - t
+            pre, settings, sky, est, t_run = common.precompute_and_search(
+                args, e["scene"], e["analysis"], e["size"], warn_prefix=f"key {e['frame']}: ")
+            e["timings"].update(t_run)
         except CloudInverseError as err:
             e["status"], e["reason"] = "failed", str(err)
             print(f"warning: key {e['frame']} failed: {err}", file=sys.stderr)
             continue
-        e.update(pre=pre, ranges=ranges, sky=sky, est=est)
+        e.update(pre=pre, ranges=settings.ranges, sky=sky, est=est)
         print(f"key {done}/{n_ok} (frame {e['frame']}): {pre.n_pixels} cloud pixels, precompute "
-              f"{t_pre['precompute_s']:.1f} s{' (cached)' if t_pre['precompute_cached'] else ''}, "
+              f"{t_run['precompute_s']:.1f} s{' (cached)' if t_run['precompute_cached'] else ''}, "
               f"best O {min(c.O for c in est.candidates):.4f}", flush=True)
     usable = [e for e in entries if e["status"] == "ok"]
     if not usable:
@@ -243,13 +222,7 @@ def _key_entry(e, kc, out: Path) -> dict:
         return d
     folder = out / KEY_DIR.format(frame=e["frame"])
     folder.mkdir(exist_ok=True)
-    cands = []
-    for c in e["est"].candidates:
-        name = f"{folder.name}/candidate_{c.rank:02d}.png"
-        common.write_png(out / name, c.image)
-        p = c.params.to_dict()
-        cands.append({"rank": c.rank, "O": c.O, "prior": c.prior, "image": name,
-                      "params": {k: p[k] for k in ("L_in", "g", "sigma_t", "beta", "L_amb", "kappa_a", "c_in")}})
+    cands = common.write_candidates(out, e["est"].candidates, folder.name)
     chosen = cands[kc.index]
     W, H = e["size"]
     d.update({"best_O": kc.best_O, "chosen": chosen, "chosen_O": kc.O, "given_up_O": kc.given_up,

@@ -5,7 +5,9 @@
    ``--synthetic``: the model's image of KNOWN parameters (common.true_params) over
    procedural.synthetic_sky instead, so the estimate can be judged against the truth;
 2. a procedural cumulus (core.io.procedural.default_scene) seen by a camera of the
-   photograph's aspect;
+   photograph's aspect, framed into the photograph's sky (core.framing: the camera
+   dollies back and shifts its lens until the cloud lies above the ground; ``--framing
+   centre`` keeps it at the image centre);
 3. photo analysis → precompute (cached) → the search;
 4. the best candidate applied to the cloud in a Blender scene, Composite into Photo set
    up (blender/composite.py: the photo's clouds replaced by its filled sky, ours in front
@@ -49,6 +51,9 @@ def add_arguments(p):
     common.add_option(p, "seed", help="seed of the cloud, the precompute and the search (default 0)")
     common.add_option(p, "backend")
     common.add_option(p, "cache", help="precompute cache folder (default: DIR/cache)")
+    p.add_argument("--framing", choices=("sky", "centre"), default="sky",
+                   help="where the cloud stands: in the photograph's sky region (default), or at the "
+                        "image centre as the procedural scene frames it")
 
 
 def _shape(text):
@@ -105,6 +110,7 @@ def _demo(args, bpy, shape, out, W, H, photo_path, analysis, timings, t_all, log
     import cv2
     from ..blender import composite
     from ..blender import render as bl_render
+    from ..core import framing
     from ..core.io import procedural
     from ..core.model.haze import haze_effect
     from ..core.model.visible import visible_pixels
@@ -116,6 +122,11 @@ def _demo(args, bpy, shape, out, W, H, photo_path, analysis, timings, t_all, log
 
     # 1. the scene and its precompute (cached) -----------------------------------------
     core_scene = procedural.default_scene(shape=shape, width=W, height=H, seed=args.seed)
+    framed = None
+    if analysis is not None and args.framing == "sky":
+        core_scene, framed = framing.frame_into_sky(core_scene, analysis.region, seed=args.seed)
+        log(f"cloud framed into the sky: scale {framed.scale:.2f}, box {framed.to_dict()['box_after']} px"
+            + (f" ({framed.note})" if framed.note else ""))
     ranges = default_ranges(core_scene.volume, core_scene.camera)
     log(f"procedural cloud {shape[0]}×{shape[1]}×{shape[2]} voxels, image {W}×{H}")
     last = {"stage": None}
@@ -188,6 +199,7 @@ def _demo(args, bpy, shape, out, W, H, photo_path, analysis, timings, t_all, log
         "candidates": [{"rank": c.rank, "O": c.O, "params": c.params.to_dict()} for c in est.candidates],
         "model_vs_cycles_O": O_model_cycles, "composited": into_photo,
         "analysis": analysis.report(), "warnings": warns, "timings": timings,
+        "framing": None if framed is None else framed.to_dict(),
         "volume": list(shape), "image": [W, H], "k_max": pre.k_max, "cycles_samples": args.samples,
         "search": {"n_iterations": est.search.n_iterations, "n_evals": est.search.n_evals,
                    "stop_reason": est.search.stop_reason},

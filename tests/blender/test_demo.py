@@ -36,6 +36,11 @@ def test_demo_on_the_shipped_photograph(tmp_path):
     sheet = cv2.imread(str(out / "contact_sheet.png"))
     assert sheet is not None and sheet.shape[1] > 5 * 48  # photo, 4 candidates, the render
     assert (out / "demo.blend").is_file() and len(res["candidates"]) == 4
+    # the cloud was framed into the photo's sky (above its trees and colonnade)
+    fr = res["framing"]
+    assert not fr["note"] and fr["window"] is not None
+    (x0, y0, x1, y1), (wx0, wy0, wx1, wy1) = fr["box_after"], fr["window"]
+    assert wx0 - 1 <= x0 and x1 <= wx1 + 1 and wy0 - 1 <= y0 and y1 <= wy1 + 1
 
 
 def test_demo_synthetic_source(tmp_path):

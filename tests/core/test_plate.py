@@ -97,3 +97,15 @@ def test_no_sky_region_is_a_one_line_error(analysed):
     an.region = np.zeros_like(an.region)                   # a hand-made analysis with none
     with pytest.raises(CloudInverseError, match="no sky region"):
         plate.clean_plate(an)
+
+
+def test_an_overcast_photo_is_its_own_plate():
+    # a textured grey deck over a dark ground: no clear sky to fill from, so the plate
+    # keeps the deck (a flat median would erase it) and our cloud goes in front of it
+    rng = np.random.default_rng(0)
+    img = np.clip(rng.normal(170, 6, (120, 160, 3)), 0, 255).astype(np.uint8)
+    img[90:] = np.clip(rng.normal(70, 30, (30, 160, 3)), 0, 255).astype(np.uint8)
+    an = analyze_photo(img)
+    assert an.overcast
+    assert not plate.replaced(an).any()
+    assert np.abs(linear_to_srgb8(plate.clean_plate(an)).astype(int) - img).max() == 0

@@ -5,7 +5,8 @@ differs from the camera's.
 * clean plate (H, W, 3) float32, linear Rec.709: the photograph where it is not cloud,
   the Laplace-filled sky behind the clouds (``PhotoAnalysis.sky_linear``) where it is
   (and on the mixed pixels at the clouds' edges: :func:`replaced`); the ground
-  (everything outside the sky region) is the photograph, untouched.
+  (everything outside the sky region) is the photograph, untouched. An overcast
+  photograph is its own plate: its cloud deck stays behind the synthetic cloud.
 * ground matte (H, W) float32 in [0, 1]: 1 outside the sky region (ground, buildings,
   trees reaching into the sky), 0 inside it. It holds the synthetic cloud out: the
   photo's ground stays in front of the cloud.
@@ -77,9 +78,13 @@ def replaced(analysis, size: tuple[int, int] | None = None, grow: int = GROW_PX)
     reliable clear sky, where the fill is the photo itself), i.e. the cloud mask, the
     band of mixed cloud/sky pixels around it and the small islands of thin cloud,
     grown by ``grow`` working pixels; never outside the sky region (the ground is never
-    replaced). The same split as ``PhotoAnalysis.sky_full_srgb8``."""
+    replaced). The same split as ``PhotoAnalysis.sky_full_srgb8``. None on an overcast
+    photo: its cloud deck is the sky behind ours, and the only fill there is (no clear
+    sky to anchor one) is a flat median that would erase the deck's texture."""
     _check(analysis)
     size = _full_size(analysis) if size is None else tuple(int(v) for v in size)
+    if getattr(analysis, "overcast", False):
+        return np.zeros(size, bool)
     region = np.asarray(analysis.region, bool)
     rep = region & ~np.asarray(analysis.anchor, bool)
     if grow > 0:

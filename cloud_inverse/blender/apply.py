@@ -4,7 +4,8 @@ A candidate (core Params) goes into four places, each its own module:
 
 * the cloud's material, a Principled Volume (:mod:`.material`);
 * the sun lamp, whose Color drives the material's emission colour (:mod:`.sun`);
-* the World: the photo's sky for camera rays, and κ_a as a camera-ray World Volume
+* the World: the photo's sky for camera rays, and κ_a's camera-ray volume (carried by a box
+  around camera and cloud, :mod:`.haze_box`)
   (:mod:`.world`);
 * Cycles: volume bounces = k_max − 1 (orders 1..k_max), total bounces ≥ that, no sample
   clamping, Standard view transform, exposure 0, gamma 1, look None
@@ -25,7 +26,7 @@ import numpy as np
 from ..core.errors import CloudInverseError
 from ..core.model import haze as haze_model
 from ..core.params import Params
-from . import material, sun, world
+from . import haze_box, material, sun, world
 from .nodes import TAG, applied_node, input_socket
 
 
@@ -163,7 +164,7 @@ def apply_candidate(scene, volume_obj, sun_obj, params: Params, k_max: int, sky_
     if any(k > 0 for k in kappa) and not haze_model.is_visible(haze):
         skipped = [f"κ_a = ({kappa[0]:.3g}, {kappa[1]:.3g}, {kappa[2]:.3g}) /BU is not written (0 instead): it changes "
                    f"the candidate's model image by at most {haze * 255:.2f}/255 in display values, under one 8-bit "
-                   "level, and the World Volume it needs would make Cycles several times slower"]
+                   "level, and the haze volume it needs would make Cycles slower"]
         kappa = [0.0, 0.0, 0.0]
     world.write_world(scene, sky_image, kappa)
     written = replace(params, kappa_a=tuple(max(k, 0.0) for k in kappa))  # as the World holds it
@@ -174,9 +175,11 @@ def apply_candidate(scene, volume_obj, sun_obj, params: Params, k_max: int, sky_
     scene[TAG + "_kappa_a"] = kappa
     scene[TAG + "_params"] = str(params.to_dict())
     if any(k > 0 for k in kappa):
-        warnings.append("atmospheric extinction κ_a = (%.3g, %.3g, %.3g) /BU is rendered by a camera-ray World "
-                        "Volume: Cycles renders much slower (8× on the test cloud, 20–100× on a distant one), "
-                        "and the volume also acts inside the cloud (about +1 %% brightness there)" % tuple(kappa))
+        warnings.append("atmospheric extinction κ_a = (%.3g, %.3g, %.3g) /BU is rendered by a camera-ray haze "
+                        "volume, the box '%s' around the camera and the cloud: Cycles renders somewhat slower, "
+                        "a camera moved out of the box sees less haze (Apply again after a large move), and the "
+                        "volume also acts inside the cloud (about +1 %% brightness there)"
+                        % (*kappa, haze_box.NAME))
         mine = world.user_volume(scene)
         if mine:
             warnings.append(f"your World volume '{mine}' is unlinked while κ_a > 0 (kept in the World's nodes); "

@@ -232,15 +232,16 @@ def enable(scene, source=None) -> list[str]:
 
 
 def _kappa_warning(scene) -> list[str]:
-    """κ_a > 0 is a camera-ray World Volume (world.write_atmosphere): a clear-sky camera
-    ray crosses it to infinity, so there the film-transparent render is opaque (alpha 1,
-    the World's sky) and the composite shows that sky instead of the photo's pixels."""
+    """κ_a > 0 is a camera-ray haze volume (world.write_atmosphere, haze_box): a clear-sky
+    camera ray crosses it too, so there the film-transparent render is partly opaque
+    (alpha 1 − e^{-κ·L} over the ray's length L in the box, the World's sky as its colour)
+    and the composite blends the photo's pixels with that sky."""
     from . import world
     kn = world.kappa_node(scene)
     if kn is None or not any(kn.inputs[i].default_value > 0 for i in world.KAPPA_SOCKETS):
         return []
-    return ["Composite into Photo with haze (κ_a > 0): the haze World Volume covers the clear sky too, so there "
-            "the render shows the World's sky (the analysis' fill) rather than the photograph; "
+    return ["Composite into Photo with haze (κ_a > 0): the haze volume covers the clear sky too, so there "
+            "the render blends the photograph with the World's sky (the analysis' fill) by the haze's opacity; "
             "a candidate with κ_a = 0 composites exactly"]
 
 

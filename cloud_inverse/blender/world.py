@@ -1,25 +1,26 @@
-"""The World Apply writes: the photo's sky behind the clouds, and κ_a as a World Volume.
+"""The World Apply writes: the photo's sky behind the clouds, and κ_a's atmosphere nodes.
 
 * Sky: the sky image stretched over the frame by Window coordinates and shown to camera
   rays only (the clouds are lit by the sun alone). A World is always present, since
   Cycles renders a heterogeneous volume black without one.
-* κ_a (eq. 3): a World Volume for camera rays only (:func:`write_atmosphere`): absorption
-  κ_a and emission κ_a·L_sky(q) (the same sky texture, Window coordinates), both from one
+* κ_a (eq. 3): camera-ray-only volume nodes (:func:`write_atmosphere`): absorption κ_a
+  and emission κ_a·L_sky(q) (the same sky texture, Window coordinates), both from one
   ``CI Kappa`` node (R, G, B per BU, what keyframes key). Along a camera ray this is
   L_c e^{-κ t_c} + (1 − e^{-κ t_c}) L_sky in front of the cloud, and L_sky on clear sky.
-  Unlike the model, the volume keeps acting inside the cloud on the camera ray, which
-  brightens the cloud by about 1 %. With κ_a = 0 (and κ not keyframed) no volume is
-  linked, so renders stay as fast; with κ_a > 0 Cycles renders far slower (a textured
-  world volume is heterogeneous, and Cycles then estimates its majorant on every volume
-  segment of every ray), which Apply says in a warning.
+  The nodes live here, beside the sky they read, but render in a box around the camera
+  and the cloud (:mod:`.haze_box`, whose material copies them and is driven by them): as
+  the World's Volume, every clear-sky ray was tracked through a textured volume to
+  infinity, several times the render. Unlike the model, the volume keeps acting inside
+  the cloud on the camera ray, which brightens the cloud by about 1 %. With κ_a = 0 (and
+  κ not keyframed) there is no box, so renders stay as fast.
 * A user's own World Volume link is recorded on the World (:data:`USER_VOLUME`) when
-  ours replaces it, and relinked by the next κ_a = 0 Apply.
+  Apply writes a κ_a (the model has no other haze), and relinked by the next κ_a = 0 Apply.
 """
 from __future__ import annotations
 
 import bpy
 
-from . import images
+from . import haze_box, images
 from .nodes import (PREFIX, TAG, active_output, ensure_node_tree, find, input_socket, is_animated,
                     link, mix_rgb, output_socket, tagged, unlink)
 
@@ -94,19 +95,21 @@ def _set_kappa(kn, kappa) -> None:
 
 
 def write_atmosphere(scene, kappa, force: bool = False) -> bool:
-    """κ_a (eq. 3) as a World Volume seen by camera rays only; returns whether it is linked.
+    """κ_a (eq. 3), seen by camera rays only; returns whether it renders (the haze box).
 
     absorption κ (Volume Absorption, Color = 1 − κ, Density 1: Cycles' absorption is
     (1 − Color)·Density) plus emission κ·L_sky(q) (the World's sky texture, Window
     coordinates: a point on a camera ray projects to its own pixel), both × Is Camera
     Ray. Along a camera ray that meets the cloud front at t_c this is exactly
-    L_c e^{-κ t_c} + (1 − e^{-κ t_c}) L_sky, and a clear-sky ray (infinite path) sees
-    L_sky. Scattered and shadow rays see nothing. One Combine XYZ node holds κ
-    (R, G, B per BU) for both, so keyframes interpolate one value.
-    With κ = 0 (and κ not keyframed, and not ``force``) the Volume is unlinked: no
-    world volume, no slower render. Nodes are kept, user nodes untouched: a user's own
-    World Volume link that ours replaces is recorded (:data:`USER_VOLUME`) and relinked
-    by the κ = 0 Apply that unlinks ours.
+    L_c e^{-κ t_c} + (1 − e^{-κ t_c}) L_sky, and a clear-sky ray sees L_sky whatever its
+    length in the volume. Scattered and shadow rays see nothing. One Combine XYZ node
+    holds κ (R, G, B per BU) for both, so keyframes interpolate one value. The nodes are
+    built in the World and carried by :mod:`.haze_box` (refitted to the camera and the
+    cloud on every call).
+    With κ = 0 (and κ not keyframed, and not ``force``) the box is removed: no volume,
+    no slower render. Nodes are kept, user nodes untouched: a user's own World Volume
+    link is unlinked while a κ_a renders, recorded (:data:`USER_VOLUME`) and relinked by
+    the κ = 0 Apply.
     """
     world = ensure_world(scene)
     nt = ensure_node_tree(world)
@@ -115,11 +118,12 @@ def write_atmosphere(scene, kappa, force: bool = False) -> bool:
     kn = kappa_node(scene)
     if not (force or any(k > 0 for k in kappa) or is_animated(nt, kn)):
         for l in list(out.inputs["Volume"].links):
-            if l.from_node.get(TAG) == "Atmosphere Camera Only":
+            if l.from_node.get(TAG) == "Atmosphere Camera Only":   # a file from before the box
                 nt.links.remove(l)
         _restore_user_volume(world, nt, out)
         if kn is not None:
             _set_kappa(kn, kappa)
+        haze_box.remove(scene)
         return False
     x, y = out.location.x, out.location.y - 400
     kn = tagged(nt, KAPPA, "ShaderNodeCombineXYZ", (x - 1000, y - 300))
@@ -151,8 +155,11 @@ def write_atmosphere(scene, kappa, force: bool = False) -> bool:
     link(nt, lp.outputs["Is Camera Ray"], cam.inputs["Fac"])
     unlink(nt, cam.inputs[1])  # slot 1 (not camera) stays empty: no volume
     link(nt, add.outputs[0], cam.inputs[2])
+    # the box carries the atmosphere (haze_box: the same image for a part of the cost); the
+    # World's own Volume stays free: a user's volume there is recorded and relinked at κ = 0
     _remember_user_volume(world, out)
-    link(nt, cam.outputs[0], out.inputs["Volume"])
+    unlink(nt, out.inputs["Volume"])
+    haze_box.write(scene)
     return True
 
 

@@ -44,8 +44,20 @@ w2 = apply.apply_candidate(sc, vol_ob, sun_ob, Params(L_in=1.0, kappa_a=(0.1, 0.
                            np.full((6, 8, 3), 0.3, np.float32))
 p2 = apply.read_applied(vol_ob, sun_ob, sc)
 W = {n.get("cloud_inverse"): n for n in wt.nodes if n.get("cloud_inverse")}
-cam = wout.inputs["Volume"].links[0].from_node if wout.inputs["Volume"].is_linked else None
+import mathutils
+from cloud_inverse.blender import haze_box
+hz = haze_box.find(sc)
+hnt = hz.data.materials[0].node_tree if hz is not None else None
+hout = next((n for n in hnt.nodes if n.bl_idname == "ShaderNodeOutputMaterial"), None) if hnt else None
+cam = hout.inputs["Volume"].links[0].from_node if hout is not None and hout.inputs["Volume"].is_linked else None
+lo, hi = (np.min([list(v.co) for v in hz.data.vertices], 0), np.max([list(v.co) for v in hz.data.vertices], 0)) if hz else (None, None)
 atmo = {"linked": cam is not None and cam.get("cloud_inverse") == "Atmosphere Camera Only",
+        "world_volume_free": not wout.inputs["Volume"].is_linked,
+        "box_camera_only": hz is not None and hz.visible_camera and not (hz.visible_diffuse or hz.visible_shadow
+                                                                       or hz.visible_volume_scatter),
+        "box_holds_cloud": hz is not None and bool(np.all(lo <= np.min([list(vol_ob.matrix_world @ mathutils.Vector(c)) for c in vol_ob.bound_box], 0)))
+                           and bool(np.all(hi >= np.max([list(vol_ob.matrix_world @ mathutils.Vector(c)) for c in vol_ob.bound_box], 0))),
+        "box_kappa_driven": sorted(d.data_path for d in hnt.animation_data.drivers) if hnt is not None and hnt.animation_data else [],
         "fac": cam.inputs["Fac"].links[0].from_socket.name if cam else None,
         "slot1_empty": cam is not None and not cam.inputs[1].is_linked,
         "kappa": [W["Kappa"].inputs[i].default_value for i in "XYZ"],
@@ -59,7 +71,8 @@ apply.apply_candidate(sc, vol_ob, sun_ob, Params(L_in=1.0, kappa_a=(0.1, 0.2, 0.
 atmo["no_sky_pure_absorption"] = not W["Atmosphere Emission Color"].inputs[0].is_linked
 atmo["same_world_nodes"] = len(wt.nodes) == n_world
 apply.apply_candidate(sc, vol_ob, sun_ob, p, 8, np.full((6, 8, 3), 0.3, np.float32))
-atmo["unlinked_at_zero"] = not wout.inputs["Volume"].is_linked
+atmo["unlinked_at_zero"] = not wout.inputs["Volume"].is_linked and haze_box.find(sc) is None \
+    and "CI Haze" not in bpy.data.materials and "CI Haze" not in bpy.data.meshes
 atmo["user_fog_kept"] = "My Fog" in wt.nodes
 pv = next(n for n in nt.nodes if n.get("cloud_inverse") == "Principled Volume")
 inp = {s.identifier: s for s in pv.inputs}
@@ -133,13 +146,16 @@ def test_principled_volume_mapping():
     assert r["bounces"][0] == 7 and r["bounces"][1] >= 7 and r["engine"] == "CYCLES"
     assert r["clamp"] == [0.0, 0.0], "Cycles' sample clamping darkens what the model predicts"
     assert r["view"] == ["Standard", "None", 0.0, 1.0]
-    assert r["warnings"][0] == [] and "World Volume" in r["warnings"][1][0]
+    assert r["warnings"][0] == [] and "haze volume" in r["warnings"][1][0]
     assert r["reapplied"]["L_in"] == pytest.approx(1.0) and r["reapplied"]["sigma_t"] == pytest.approx(1.0)
-    # κ_a: no world volume for κ_a = 0; a camera-ray-only one otherwise, absorption 1 − κ
+    # κ_a: no haze volume for κ_a = 0; a camera-ray-only one otherwise, absorption 1 − κ
     # and emission κ·sky from one κ node; unlinked again by a κ_a = 0 Apply
     a = r["atmo"]
     assert not r["vol0"] and a["unlinked_at_zero"] and a["user_fog_kept"]
     assert a["linked"] and a["fac"] == "Is Camera Ray" and a["slot1_empty"]
+    # it renders in a box around camera and cloud, camera rays only, κ driven by the World's
+    assert a["world_volume_free"] and a["box_camera_only"] and a["box_holds_cloud"]
+    assert a["box_kappa_driven"] == [f'nodes["CI Kappa"].inputs[{i}].default_value' for i in range(3)]
     assert a["kappa"] == pytest.approx([0.1, 0.2, 0.3]) and r["reapplied"]["kappa_a"] == pytest.approx([0.1, 0.2, 0.3])
     assert a["absorb_from"] == "Atmosphere Absorption Color" and a["one"] == [1.0, 1.0, 1.0]
     assert a["absorb_density"] == 1.0
@@ -163,7 +179,7 @@ from cloud_inverse.core.io import procedural
 from cloud_inverse.core import precompute as pc
 from cloud_inverse.core.model import compose as model, objective
 from cloud_inverse.core.params import Params
-from cloud_inverse.blender import scene_io, apply, render
+from cloud_inverse.blender import scene_io, apply, render, haze_box
 W, H, SPP, K = {W}, {H}, {spp}, {k_max}
 sc_core = procedural.default_scene(shape=(48, 30, 48), width=W, height=H, seed=0)
 # σ_t and g on grid nodes (uniform σ grid here): the comparison is about the Blender
@@ -200,6 +216,7 @@ emit({{"O_raw": O_raw, "rmse_raw": rmse_raw, "O_blur": O_blur, "rmse_blur": rmse
       "sky_err": float(np.abs(cyc[far] - sky[far]).max()), "atten": [float(att.min()), float(att.max())],
       "world_volume": next(n for n in bpy.context.scene.world.node_tree.nodes
                            if n.bl_idname == "ShaderNodeOutputWorld").inputs["Volume"].is_linked,
+      "haze_box": haze_box.find(bpy.context.scene) is not None,
       "bounces": bpy.context.scene.cycles.volume_bounces, "k_max": pre.k_max}})
 """
 
@@ -218,7 +235,7 @@ def test_cycles_reproduces_model():
     r = run_bpy(RENDER_VS_MODEL.format(**SMALL_CASE))
     print(r)
     assert r["bounces"] == r["k_max"] - 1
-    assert not r["world_volume"], "κ_a = 0 must leave no world volume (it slows Cycles down)"
+    assert not r["world_volume"] and not r["haze_box"], "κ_a = 0 must leave no haze volume (it slows Cycles down)"
     assert r["sky_err"] <= 1e-4, r
     assert 0.985 <= r["ratio"] <= 1.015, r
     assert r["rmse_blur"] <= 0.025, r
@@ -275,9 +292,9 @@ emit({"quad_err": float(np.abs(got[2:-2, left] - want_q[2:-2, left]).max()),
 
 
 @pytest.mark.blender
-def test_world_volume_is_eq3():
-    """The κ_a World Volume alone, no cloud, no OpenVDB (so 4.2 runs it too): an emissive
-    quad 20 BU in front of an orthographic camera must render E e^{-κ t} + (1 − e^{-κ t}) L_sky
+def test_haze_volume_is_eq3():
+    """The κ_a volume alone (the haze box around camera and quad), no cloud, no OpenVDB
+    (so 4.2 runs it too): an emissive quad 20 BU in front of an orthographic camera must render E e^{-κ t} + (1 − e^{-κ t}) L_sky
     and the open sky L_sky. At 16 spp Cycles 5.3 (null scattering: noisy, unbiased) is
     within 0.2 % per channel in mean, 4.2 (ray marching, analytic per step) within 1e-4;
     the sky within the texture filtering's 2.5e-4."""
@@ -288,14 +305,14 @@ def test_world_volume_is_eq3():
     assert r["sky_err"] <= 1e-3, r
 
 
-#: κ_a rendered (eq. 3) by the camera-ray World Volume Apply writes. κ_a = (0.015, 0.025,
-#: 0.035) /BU gives e^{-κ t_c} 0.45-0.79 on the cloud (t_c 16-23 BU). The world volume also
+#: κ_a rendered (eq. 3) by the camera-ray haze box Apply writes. κ_a = (0.015, 0.025,
+#: 0.035) /BU gives e^{-κ t_c} 0.45-0.79 on the cloud (t_c 16-23 BU). The volume also
 #: acts inside the cloud on the camera ray, where the model (eq. 3) stops at the cloud
 #: front, so Cycles is ~1 % brighter (blue, the largest κ, ~2 %): the wiring, not noise.
 #: Bounds: mean ratio within [0.99, 1.03] (κ_a itself moves it by 21 %, so a κ off by ~15 %
 #: or a missing term fails), channel spread ≤ 0.035, blurred RMSE ≤ 4.5 % (noise at 32 spp
 #: is most of the measured 3.5 %). No O bound: at 32 spp it is noise. 80×60 at 32 spp
-#: because a κ_a > 0 render is slow (a textured world volume is heterogeneous).
+#: because a κ_a > 0 render is slower (a textured volume is heterogeneous).
 KAPPA_CASE = dict(SMALL_CASE, W=80, H=60, spp=32, kappa=(0.015, 0.025, 0.035))
 
 
@@ -304,7 +321,7 @@ KAPPA_CASE = dict(SMALL_CASE, W=80, H=60, spp=32, kappa=(0.015, 0.025, 0.035))
 def test_cycles_renders_kappa_a():
     r = run_bpy(RENDER_VS_MODEL.format(**KAPPA_CASE))
     print(r)
-    assert r["world_volume"]
+    assert r["haze_box"] and not r["world_volume"]
     assert 0.45 <= r["atten"][0] and r["atten"][1] <= 0.8, r   # κ_a matters on this cloud
     assert r["sky_err"] <= 1e-4, r                              # clear sky stays L_sky
     assert 0.99 <= r["ratio"] <= 1.03, r
@@ -326,7 +343,7 @@ def test_cycles_reproduces_model_full():
 
 
 USER_WORLD_VOLUME = """
-from cloud_inverse.blender import apply, world
+from cloud_inverse.blender import apply, haze_box, world
 from cloud_inverse.core.params import Params
 
 def setup():   # in a function: no Python references to data across the undo steps
@@ -356,7 +373,8 @@ def state():
     links = out.inputs["Volume"].links
     rec = bpy.context.scene.world.get(world.USER_VOLUME)
     return {"from": links[0].from_node.name if links else None, "fog_kept": "My Fog" in wt.nodes,
-            "record": rec.get("node") if rec is not None else None}
+            "record": rec.get("node") if rec is not None else None,
+            "box": haze_box.find(bpy.context.scene) is not None}
 
 def apply_op(i):   # ('EXEC_DEFAULT', True): one undo step, as the panel's button pushes it
     return sorted(bpy.ops.cloud_inverse.apply_candidate("EXEC_DEFAULT", True, index=i))
@@ -391,24 +409,26 @@ emit(res)
 
 @pytest.mark.blender
 def test_user_world_volume_is_restored():
-    """A user's own World Volume link: our κ_a > 0 volume replaces it (their node stays),
-    a κ_a = 0 Apply links theirs again; undo/redo of each Apply (one step) swap the two."""
+    """A user's own World Volume link: our κ_a > 0 Apply unlinks it (their node stays) and
+    renders κ_a in the haze box; a κ_a = 0 Apply links theirs again and removes the box;
+    undo/redo of each Apply (one step) swap the two."""
     r = run_bpy(USER_WORLD_VOLUME)
     print(r)
-    ours = "CI Atmosphere Camera Only"
-    assert r["start"] == {"from": "My Fog", "fog_kept": True, "record": None}
-    assert r["apply_kappa"] == [["FINISHED"], {"from": ours, "fog_kept": True, "record": "My Fog"}], r
+    ours = {"from": None, "fog_kept": True, "record": "My Fog", "box": True}
+    assert r["start"] == {"from": "My Fog", "fog_kept": True, "record": None, "box": False}
+    assert r["apply_kappa"] == [["FINISHED"], ours], r
     assert any("'My Fog' is unlinked" in w for w in r["warnings"]), r["warnings"]
-    assert r["reapply_kappa"] == {"from": ours, "fog_kept": True, "record": "My Fog"}, r
+    assert r["reapply_kappa"] == ours, r
     # undo: the step before the operator's Apply (the direct apply_candidate call above
     # pushed no step of its own, so it is folded into it); redo gives ours back
     assert r["undo"] == [["FINISHED"], r["start"]], r
     assert r["redo"] == [["FINISHED"], r["apply_kappa"][1]], r
-    assert r["apply_zero"] == [["FINISHED"], {"from": "My Fog", "fog_kept": True, "record": None}], r
+    assert r["apply_zero"] == [["FINISHED"], r["start"]], r
     assert r["undo_zero"] == [["FINISHED"], r["apply_kappa"][1]], r
     assert r["redo_zero"] == [["FINISHED"], r["apply_zero"][1]], r
-    assert r["user_relinked"] == {"from": "My Haze", "fog_kept": True, "record": None}, r
-    assert r["user_deleted"] == {"from": None, "fog_kept": True, "record": None}, r
+    # a volume the user links while our box renders is theirs to keep
+    assert r["user_relinked"] == {"from": "My Haze", "fog_kept": True, "record": None, "box": False}, r
+    assert r["user_deleted"] == {"from": None, "fog_kept": True, "record": None, "box": False}, r
 
 
 INVISIBLE_HAZE = """
@@ -418,9 +438,9 @@ sc = bpy.context.scene
 vol_ob = bpy.data.objects.new("Cloud", bpy.data.volumes.new("Cloud")); sc.collection.objects.link(vol_ob)
 sun_ob = bpy.data.objects.new("Sun", bpy.data.lights.new("Sun", "SUN")); sc.collection.objects.link(sun_ob)
 p = Params(L_in=2.0, kappa_a=(0.0, 0.0005, 0.0))
-def linked():
-    return next(n for n in sc.world.node_tree.nodes
-                if n.bl_idname == "ShaderNodeOutputWorld").inputs["Volume"].is_linked
+from cloud_inverse.blender import haze_box
+def linked():   # κ_a renders: in the haze box
+    return haze_box.find(sc) is not None
 res = {}
 w = apply.apply_candidate(sc, vol_ob, sun_ob, p, 4, None, haze=0.5 / 255)
 res["invisible"] = [linked(), apply.read_applied(vol_ob, sun_ob, sc)["kappa_a"], w]
@@ -435,7 +455,7 @@ emit(res)
 @pytest.mark.blender
 def test_invisible_kappa_is_not_written():
     """A κ_a whose effect on the candidate's model image is under one 8-bit display level
-    is written as 0 (no World Volume: Cycles as fast as without), and Apply says so with
+    is written as 0 (no haze volume: Cycles as fast as without), and Apply says so with
     the figure; a visible one, or one with no model to judge it by, is written."""
     r = run_bpy(INVISIBLE_HAZE)
     print(r)

@@ -27,16 +27,19 @@ r2 = bpy.ops.cloud_inverse.keyframe_candidate(index=1, frame=250)
 vol, sun = obs["volume"], obs["sun"]
 out = {"ops": [sorted(r1), sorted(r2)],
        "at": {f: keyframes.evaluate_params(vol, sun, f, sc) for f in (1, 60, 125.5, 200, 250)}}
-wo = next(n for n in sc.world.node_tree.nodes if n.bl_idname == "ShaderNodeOutputWorld")
-# the sunset set has κ_a = 0, keyed after a κ_a > 0 set: the atmosphere stays linked
-out["volume_linked"] = wo.inputs["Volume"].is_linked
+from cloud_inverse.blender import haze_box
+# the sunset set has κ_a = 0, keyed after a κ_a > 0 set: the atmosphere (the haze box) stays
+out["volume_linked"] = haze_box.find(sc) is not None
 # and a later κ_a = 0 Apply keeps it (κ is animated)
 bpy.ops.cloud_inverse.apply_candidate(index=1)
-out["volume_linked_after_apply"] = wo.inputs["Volume"].is_linked
+out["volume_linked_after_apply"] = haze_box.find(sc) is not None
 # what the scene holds at a frame (not only the F-curves): frame_set drives the sockets
 bpy.context.scene.frame_set(125)
 from cloud_inverse.blender import apply
 out["scene_125"] = apply.read_applied(vol, sun, bpy.context.scene)
+# the box's κ follows the World's keyed κ through its drivers
+hm = haze_box.find(sc).data.materials[0].evaluated_get(bpy.context.evaluated_depsgraph_get())
+out["box_kappa_125"] = [hm.node_tree.nodes["CI Kappa"].inputs[i].default_value for i in range(3)]
 # c_in is keyed on the sun only; the Emission Color follows it through its driver
 nt = vol.data.materials[0].node_tree
 pv = next(n for n in nt.nodes if n.get("cloud_inverse") == "Principled Volume")
@@ -82,6 +85,7 @@ def test_two_keyframed_sets_interpolate():
     assert at["125.5"]["kappa_a"] == pytest.approx([0.01, 0.015, 0.02], rel=1e-3)
     assert out["scene_125"]["kappa_a"][2] == pytest.approx(at["125.5"]["kappa_a"][2], abs=0.002)
     assert out["volume_linked"] and out["volume_linked_after_apply"]
+    assert out["box_kappa_125"] == pytest.approx(out["scene_125"]["kappa_a"], abs=1e-6)
     # one source for c_in: the sun's keyed Color; the Emission Color is driven, not keyed
     assert out["emission_fcurves"] == [] and out["emission_drivers"] == [0, 1, 2], out
     assert out["scene_125"]["c_in"] == pytest.approx(at["125.5"]["c_in"], abs=0.01)

@@ -44,11 +44,16 @@ nt = sc.world.node_tree
 out["sky_out"] = world.sky_output(nt).node.name
 emis = nodes.find(nt, "Atmosphere Emission Color")
 out["atmos_sky"] = emis.inputs[0].links[0].from_node.name if emis.inputs[0].links else None
-fac = {}
+from cloud_inverse.blender import haze_box
+hz = haze_box.find(sc)        # a key has a κ_a: the haze box carries the blended sky too
+fac, box_fac = {}, {}
 for f in (1, 8, 15, 22, 30):
     sc.frame_set(f)
     fac[f] = [nodes.input_socket(nodes.find(nt, sequence.blend_role(i)), "Factor_Float").default_value for i in (1, 2)]
-out["fac"] = fac
+    hnt = hz.data.materials[0].evaluated_get(bpy.context.evaluated_depsgraph_get()).node_tree
+    box_fac[f] = [nodes.input_socket(nodes.find(hnt, sequence.blend_role(i)), "Factor_Float").default_value
+                  for i in (1, 2)]
+out["fac"], out["box_fac"] = fac, box_fac
 out["tex_images"] = [nodes.find(nt, sequence.sky_key_role(i)).image.name for i in range(3)]
 out["tex_px"] = [list(nodes.find(nt, sequence.sky_key_role(i)).image.pixels[:3]) for i in range(3)]
 # a later single-key Apply shows its own sky again (the chain is left unused)
@@ -84,6 +89,8 @@ def test_sequence_keys_every_channel_and_blends_the_sky(interp):
     assert 0 < fac["8"][0] < 1 and fac["8"][1] == 0 and fac["22"][0] == 1 and 0 < fac["22"][1] < 1
     if interp == "linear":
         assert fac["8"][0] == pytest.approx(0.5, abs=1e-4)
+    for f, v in out["box_fac"].items():     # the haze box's copy of the chain, driven by the World's
+        assert v == pytest.approx(fac[f], abs=1e-6), (f, v, fac[f])
     assert out["tex_images"] == ["CI Sky Key 1", "CI Sky Key 15", "CI Sky Key 30"]
     for px, want in zip(out["tex_px"], ((0.2, 0.4, 0.9), (0.6, 0.5, 0.5), (0.9, 0.4, 0.1))):
         assert px == pytest.approx(list(want), abs=1e-5)

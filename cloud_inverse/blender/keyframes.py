@@ -6,10 +6,12 @@ Every value Apply writes from a parameter gets a key: the values of
 Color only: the Emission Color is driven by it (:mod:`.sun`), so it follows the keyed
 colour at every frame and has no F-curve of its own to conflict. κ_a is keyed on the
 World's ``CI Kappa`` node, which feeds both the absorption and the sky emission of the
-atmosphere volume, so they interpolate together. Keyframing links the atmosphere volume
-even for κ_a = 0, so a κ_a = 0 set keyed beside a κ_a > 0 one renders its own κ (the
-volume is then animated and a later κ_a = 0 Apply keeps it). Cycles bounces are integers
-and the sky is an image: they do not interpolate.
+atmosphere volume, so they interpolate together. Keyframing builds the atmosphere nodes
+even for κ_a = 0, so a κ_a = 0 set keyed beside a κ_a > 0 one renders its own κ (κ is
+then animated and a later κ_a = 0 Apply keeps it); the haze box that renders them
+(:mod:`.haze_box`) comes only once some key holds a κ_a > 0, so keying sets that all
+have κ_a = 0 leaves renders as fast as without. Cycles bounces are integers and the sky
+is an image: they do not interpolate.
 """
 from __future__ import annotations
 
@@ -25,7 +27,7 @@ def keyframe_applied(scene, volume_obj, sun_obj, frame: int, atmosphere: bool = 
     which no key writes a κ_a (blender/sequence.py) keeps its renders fast."""
     if atmosphere:
         kappa = [float(k) for k in scene.get(TAG + "_kappa_a", (0.0, 0.0, 0.0))]
-        write_atmosphere(scene, kappa, force=True)  # keyed κ needs the volume linked
+        write_atmosphere(scene, kappa, force=True)  # keyed κ needs the nodes
     n = 0
     for ch in channels(volume_obj, sun_obj, scene):
         if not atmosphere and ch.param == "kappa_a":

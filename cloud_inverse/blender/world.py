@@ -21,8 +21,8 @@ from __future__ import annotations
 import bpy
 
 from . import haze_box, images
-from .nodes import (PREFIX, TAG, active_output, ensure_node_tree, find, input_socket, is_animated,
-                    link, mix_rgb, output_socket, tagged, unlink)
+from .nodes import (PREFIX, TAG, active_output, ensure_node_tree, fcurves, find, input_socket,
+                    is_animated, link, mix_rgb, output_socket, tagged, unlink)
 
 #: role of the Combine XYZ node holding κ_a (R, G, B per BU in X, Y, Z)
 KAPPA = "Kappa"
@@ -107,7 +107,8 @@ def write_atmosphere(scene, kappa, force: bool = False) -> bool:
     built in the World and carried by :mod:`.haze_box` (refitted to the camera and the
     cloud on every call).
     With κ = 0 (and κ not keyframed, and not ``force``) the box is removed: no volume,
-    no slower render. Nodes are kept, user nodes untouched: a user's own World Volume
+    no slower render; ``force`` (a keyframe) builds the nodes to key, and the box comes
+    only once κ > 0 now or at some key. Nodes are kept, user nodes untouched: a user's own World Volume
     link is unlinked while a κ_a renders, recorded (:data:`USER_VOLUME`) and relinked by
     the κ = 0 Apply.
     """
@@ -159,8 +160,16 @@ def write_atmosphere(scene, kappa, force: bool = False) -> bool:
     # World's own Volume stays free: a user's volume there is recorded and relinked at κ = 0
     _remember_user_volume(world, out)
     unlink(nt, out.inputs["Volume"])
-    haze_box.write(scene)
-    return True
+    if any(k > 0 for k in kappa) or _keyed_above_zero(nt, kn):
+        return haze_box.write(scene)
+    haze_box.remove(scene)   # keyed, but 0 at every key so far: nothing to render yet
+    return False
+
+
+def _keyed_above_zero(nt, kn) -> bool:
+    """True when a key of ``kn``'s inputs (the κ node) holds a κ > 0."""
+    prefix = 'nodes["%s"]' % kn.name
+    return any(kp.co[1] > 0 for f in fcurves(nt) if f.data_path.startswith(prefix) for kp in f.keyframe_points)
 
 
 def sky_output(nt):

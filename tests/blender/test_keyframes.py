@@ -91,3 +91,32 @@ def test_two_keyframed_sets_interpolate():
     assert out["scene_125"]["c_in"] == pytest.approx(at["125.5"]["c_in"], abs=0.01)
     assert out["emission_125"] == pytest.approx(out["sun_125"], abs=1e-6), out
     assert 0.55 < out["emission_125"][1] < 0.98
+
+
+NO_HAZE = """
+from cloud_inverse.blender import haze_box, keyframes
+sc = bpy.context.scene
+vol_ob = bpy.data.objects.new("Cloud", bpy.data.volumes.new("Cloud")); sc.collection.objects.link(vol_ob)
+sun_ob = bpy.data.objects.new("Sun", bpy.data.lights.new("Sun", "SUN")); sc.collection.objects.link(sun_ob)
+s = sc.cloud_inverse
+for i, (L, k) in enumerate(((6.0, (0, 0, 0)), (2.5, (0, 0, 0)), (3.0, (0.0, 0.02, 0.0)))):
+    c = s.candidates.add(); c.rank = i + 1; c.k_max = 4; c.L_in = L; c.kappa_a = k
+out = {"ops": [sorted(bpy.ops.cloud_inverse.keyframe_candidate(index=0, frame=1)),
+               sorted(bpy.ops.cloud_inverse.keyframe_candidate(index=1, frame=50))]}
+out["box_after_two_clear_keys"] = haze_box.find(sc) is not None
+out["kappa_50"] = keyframes.evaluate_params(vol_ob, sun_ob, 50, sc)["kappa_a"]
+bpy.ops.cloud_inverse.keyframe_candidate(index=2, frame=100)
+out["box_after_a_hazy_key"] = haze_box.find(sc) is not None
+out["kappa_1_100"] = [keyframes.evaluate_params(vol_ob, sun_ob, f, sc)["kappa_a"] for f in (1, 100)]
+emit(out)
+"""
+
+
+def test_keys_that_all_have_no_haze_make_no_haze_volume():
+    """κ_a = 0 at every key so far: κ is keyed (so a later hazy key cannot leak into the
+    earlier frames) but no haze box renders yet; the first key with κ_a > 0 brings it."""
+    out = run_bpy(NO_HAZE)
+    assert out["ops"] == [["FINISHED"], ["FINISHED"]]
+    assert not out["box_after_two_clear_keys"] and out["kappa_50"] == [0.0, 0.0, 0.0]
+    assert out["box_after_a_hazy_key"]
+    assert out["kappa_1_100"][0] == pytest.approx([0, 0, 0]) and out["kappa_1_100"][1] == pytest.approx([0, 0.02, 0])

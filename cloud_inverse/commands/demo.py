@@ -167,8 +167,13 @@ def _demo(args, bpy, shape, out, W, H, photo_path, analysis, timings, t_all, log
     scene, _, warns = common.applied_blender_scene(core_scene, best.params, pre.k_max, sky_frame, out,
                                                    haze=haze_effect(pre, best.params, sky_frame))
     into_photo = truth is None
+    hidden = None
     if into_photo:
         warns += composite.enable(scene, composite.images_for(analysis, (W, H)))
+        hidden = framing.hidden_share(pre.pixels, analysis.region, W, H)
+        warns += framing.hidden_warning(hidden)
+    for w in warns:
+        log(f"warning: {w}")
     img, timings["cycles_render_s"] = bl_render.render(scene, samples=args.samples, seed=args.seed + 2,
                                                        denoise=True, compositor=into_photo or None)
     timings["apply_render_s"] = time.perf_counter() - t
@@ -199,7 +204,7 @@ def _demo(args, bpy, shape, out, W, H, photo_path, analysis, timings, t_all, log
         "candidates": [{"rank": c.rank, "O": c.O, "params": c.params.to_dict()} for c in est.candidates],
         "model_vs_cycles_O": O_model_cycles, "composited": into_photo,
         "analysis": analysis.report(), "warnings": warns, "timings": timings,
-        "framing": None if framed is None else framed.to_dict(),
+        "framing": None if framed is None else framed.to_dict(), "hidden_share": hidden,
         "volume": list(shape), "image": [W, H], "k_max": pre.k_max, "cycles_samples": args.samples,
         "search": {"n_iterations": est.search.n_iterations, "n_evals": est.search.n_evals,
                    "stop_reason": est.search.stop_reason},

@@ -156,3 +156,28 @@ def frame_into_sky(scene: Scene, region: np.ndarray, seed: int = 0) -> tuple[Sce
     tx, ty = 0.5 * (window[0] + window[2]), 0.5 * (window[1] + window[3])
     out = _shift_by(out, tx - 0.5 * (b[0] + b[2]), ty - 0.5 * (b[1] + b[3]))
     return out, Framing(s, before, silhouette_box(out, pts), window)
+
+
+#: Composite into Photo warns when more than this share of the cloud lies over the ground
+HIDDEN_WARN = 0.25
+
+
+def hidden_share(pixels: np.ndarray, region: np.ndarray, width: int, height: int) -> float:
+    """The share of the cloud's pixels that the photograph's ground hides in a composite.
+
+    pixels: (P,) flat indices of the cloud's pixels in a height × width frame (the
+    precompute's ``pixels``); region: (h, w) bool sky region at any size of the same
+    aspect (resized to the frame, nearest). 0 when there are no cloud pixels."""
+    pixels = np.asarray(pixels)
+    if pixels.size == 0:
+        return 0.0
+    sky = cv2.resize(np.asarray(region, np.uint8), (int(width), int(height)), interpolation=cv2.INTER_NEAREST) > 0
+    return float(1.0 - sky.reshape(-1)[pixels].mean())
+
+
+def hidden_warning(share: float) -> list[str]:
+    """Composite into Photo's warning when the ground hides much of the cloud."""
+    if share <= HIDDEN_WARN:
+        return []
+    return [f"{share:.0%} of the cloud lies over the photograph's ground, which the composite keeps in front "
+            "of it: raise the cloud or tilt the camera up (demo --framing sky does it for its own scene)"]

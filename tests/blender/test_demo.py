@@ -41,6 +41,7 @@ def test_demo_on_the_shipped_photograph(tmp_path):
     assert not fr["note"] and fr["window"] is not None
     (x0, y0, x1, y1), (wx0, wy0, wx1, wy1) = fr["box_after"], fr["window"]
     assert wx0 - 1 <= x0 and x1 <= wx1 + 1 and wy0 - 1 <= y0 and y1 <= wy1 + 1
+    assert res["hidden_share"] <= 0.25, res["hidden_share"]   # little of it behind the ground
 
 
 def test_demo_synthetic_source(tmp_path):

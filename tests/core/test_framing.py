@@ -44,3 +44,14 @@ def test_a_sky_too_small_leaves_the_scene_as_it_was():
     region[:4, :8] = True
     out, fr = framing.frame_into_sky(sc, region)
     assert out is sc and fr.note and fr.scale == 1.0
+
+
+def test_hidden_share_counts_the_cloud_behind_the_ground():
+    region = np.zeros((240, 320), bool)
+    region[:120] = True                                   # the sky: the upper half
+    W, H = 160, 120
+    rows = np.arange(H)[:, None] * W + np.arange(40, 80)[None]   # a 40-px-wide column, all rows
+    assert framing.hidden_share(rows.ravel(), region, W, H) == 0.5
+    assert framing.hidden_share(rows[:60].ravel(), region, W, H) == 0.0
+    assert framing.hidden_warning(0.5) and not framing.hidden_warning(0.1)
+    assert framing.hidden_share(np.zeros(0, int), region, W, H) == 0.0

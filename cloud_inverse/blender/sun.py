@@ -70,3 +70,31 @@ def drive_emission_colour(mat, sun_obj) -> list[str]:
         return [f"the Emission Color of '{mat.name}' has your own driver on {'/'.join(user)}: left as it is, "
                 "so the cloud's ambient colour there need not follow the sun's Color (the model assumes it does)"]
     return []
+
+
+def direction_from_angles(azimuth_deg: float, elevation_deg: float):
+    """The unit vector towards the sun (world, Z up): azimuth clockwise from +Y (north)
+    towards +X (east), elevation above the XY plane, both in degrees."""
+    import math
+    from mathutils import Vector
+    az, el = math.radians(azimuth_deg), math.radians(elevation_deg)
+    return Vector((math.sin(az) * math.cos(el), math.cos(az) * math.cos(el), math.sin(el)))
+
+
+def key_direction(sun_obj, frame: int, azimuth_deg: float, elevation_deg: float) -> None:
+    """Point the sun lamp so that its light comes from (azimuth, elevation) and key its
+    rotation at ``frame`` (a sun lamp shines along its local −Z). The lamp keeps its
+    rotation mode; a quaternion or Euler key, whichever it uses."""
+    to_sun = direction_from_angles(azimuth_deg, elevation_deg)
+    q = (-to_sun).to_track_quat("-Z", "Y")
+    if sun_obj.rotation_mode == "QUATERNION":
+        sun_obj.rotation_quaternion = q
+        sun_obj.keyframe_insert("rotation_quaternion", frame=frame)
+    elif sun_obj.rotation_mode == "AXIS_ANGLE":
+        axis, angle = q.to_axis_angle()
+        sun_obj.rotation_axis_angle = (angle, *axis)
+        sun_obj.keyframe_insert("rotation_axis_angle", frame=frame)
+    else:
+        sun_obj.rotation_euler = q.to_euler(sun_obj.rotation_mode, sun_obj.rotation_euler)
+        sun_obj.keyframe_insert("rotation_euler", frame=frame)
+

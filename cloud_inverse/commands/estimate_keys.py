@@ -1,8 +1,11 @@
-"""``estimate --blend S.blend --key FRAME:PHOTO [--key …] --out DIR [--apply]``: a keyed
-sunset sequence (issue 14, paper §6 Figs. 13, 15).
+"""``estimate --blend S.blend --key FRAME:PHOTO[@AZ,EL] [--key …] --out DIR [--apply]``:
+a keyed sunset sequence (issue 14, paper §6 Figs. 13, 15).
 
-For each key, in frame order: the scene at that frame (the sun lamp's evaluated
-direction, the camera), its own precompute (cached by camera and sun, so a rerun re-uses
+A key's sun is the lamp's evaluated direction at its frame (the artist's animation), or
+given: ``@AZ,EL`` after the photo, degrees (blender/sun.py: azimuth clockwise from +Y
+towards +X, elevation above the XY plane, where the light comes from), which keys the
+lamp's rotation at that frame first. For each key, in frame order: the scene at that
+frame (the sun lamp's evaluated direction, the camera), its own precompute (cached by camera and sun, so a rerun re-uses
 every key already computed), its photograph's analysis and the search, keeping its
 candidates. Then the coherent choice between keys (core/search/sequence.py: the least
 variation of σ_t, β, g among each key's candidates within ``--margin`` of its best), and
@@ -36,10 +39,28 @@ OUTPUTS = ("result.json", "applied.blend")
 KEY_DIR = "key_{frame}"
 
 
-def parse_keys(specs) -> list[tuple[int, str]]:
-    """['FRAME:PHOTO', …] → [(frame, photo path)] sorted by frame; CloudInverseError for
-    a malformed key or two keys on one frame. The frame is what precedes the first ':'
-    (a photo path may hold colons)."""
+def _sun_suffix(photo: str):
+    """'PHOTO@AZ,EL' → ('PHOTO', (az, el) degrees); a photo without such a suffix → (photo,
+    None). Only two numbers after the last '@' make a suffix (a path may hold an '@')."""
+    head, sep, tail = photo.rpartition("@")
+    parts = tail.split(",")
+    if not sep or len(parts) != 2:
+        return photo, None
+    try:
+        az, el = (float(v) for v in parts)
+    except ValueError:
+        return photo, None
+    if not (np.isfinite(az) and np.isfinite(el) and -90.0 <= el <= 90.0):
+        raise CloudInverseError(f"a key's sun wants @AZIMUTH,ELEVATION in degrees, elevation in [-90, 90], "
+                                f"got '@{tail}'")
+    return head, (az, el)
+
+
+def parse_keys(specs) -> list[tuple[int, str, tuple | None]]:
+    """['FRAME:PHOTO[@AZ,EL]', …] → [(frame, photo path, sun (azimuth, elevation) degrees
+    or None)] sorted by frame; CloudInverseError for a malformed key or two keys on one
+    frame. The frame is what precedes the first ':' (a photo path may hold colons); the
+    sun is given by two numbers after a final '@' (blender/sun.py's azimuth and elevation)."""
     keys, seen = [], {}
     for s in specs:
         frame, sep, photo = str(s).partition(":")
@@ -47,13 +68,15 @@ def parse_keys(specs) -> list[tuple[int, str]]:
             f = int(frame.strip())
         except ValueError:
             f = None
+        photo, sun = _sun_suffix(photo)
         if not sep or f is None or not photo:
-            raise CloudInverseError(f"--key wants FRAME:PHOTO (a whole frame number, a colon, a photo), got '{s}'")
+            raise CloudInverseError("--key wants FRAME:PHOTO[@AZIMUTH,ELEVATION] (a whole frame number, a colon, "
+                                    f"a photo, optionally the sun in degrees), got '{s}'")
         if f in seen:
             raise CloudInverseError(f"two keys on frame {f} ({seen[f]} and {photo}): one photograph per frame")
         seen[f] = photo
-        keys.append((f, photo))
-    return sorted(keys)
+        keys.append((f, photo, sun))
+    return sorted(keys, key=lambda k: k[0])
 
 
 def run(args, model_size) -> int:
@@ -69,7 +92,7 @@ def run(args, model_size) -> int:
     keys = parse_keys(args.key)
     blend = common.require_file(args.blend, "scene")
     out = Path(args.out)
-    scene = common.open_scene_for_estimate(bpy, blend, out, _own_outputs, [blend, *(p for _, p in keys)],
+    scene = common.open_scene_for_estimate(bpy, blend, out, _own_outputs, [blend, *(p for _, p, _ in keys)],
                                            args.cache)
     # what every key needs, checked once (one error rather than one per key)
     scene_io.camera_from_scene(scene)
@@ -77,14 +100,22 @@ def run(args, model_size) -> int:
     vol_ob = scene_io.find_volume_object(scene, args.object)
     notes: list[str] = []
     lo, hi = scene.frame_start, scene.frame_end
-    outside = [f for f, _ in keys if not lo <= f <= hi]
+    outside = [f for f, _, _ in keys if not lo <= f <= hi]
     if outside:
         notes.append(f"key frame(s) {', '.join(map(str, outside))} outside the scene's frame range {lo}–{hi}: "
                      "keyed anyway")
 
+    given = [(f, sun) for f, _, sun in keys if sun is not None]
+    if given:   # keyed on the lamp first, so each frame below reads its own direction
+        from ..blender import sun as bl_sun
+        for f, (az, el) in given:
+            bl_sun.key_direction(sun_ob, f, az, el)
+        notes.append(f"the sun lamp '{sun_ob.name}' is keyed to the given direction at frame(s) "
+                     f"{', '.join(str(f) for f, _ in given)}")
     entries, frame0 = [], scene.frame_current   # put back after the keys (applied.blend keeps it)
-    for f, photo in keys:
-        e = {"frame": f, "photo": photo, "status": "ok", "reason": None, "timings": {}}
+    for f, photo, sun in keys:
+        e = {"frame": f, "photo": photo, "status": "ok", "reason": None, "timings": {},
+             "sun_given": None if sun is None else list(sun)}
         entries.append(e)
         t = time.perf_counter()
         try:
@@ -214,7 +245,7 @@ def _estimate_and_write(args, scene, vol_ob, sun_ob, entries, notes, sun_animate
 def _key_entry(e, kc, out: Path) -> dict:
     """One key of result.json (writing its candidate images into DIR/key_FRAME/)."""
     d = {"frame": e["frame"], "photo": e["photo"], "status": e["status"],
-         "sun_direction": e.get("sun_direction"), "timings": e["timings"]}
+         "sun_direction": e.get("sun_direction"), "sun_given": e["sun_given"], "timings": e["timings"]}
     if e["status"] != "ok":
         d["reason"] = e["reason"]
         if "analysis" in e:

@@ -150,3 +150,23 @@ def test_bad_keys(scenes, tmp_path):
     errs = [ln for ln in r.stderr.strip().splitlines() if not ln.startswith("warning: ")]
     assert r.returncode == 2 and len(errs) == 1 and "no key could be estimated" in errs[0], r.stderr
     assert not (tmp_path / "none").exists()
+
+
+@pytest.mark.blender
+def test_keys_with_a_given_sun(scenes, tmp_path):
+    """``--key FRAME:PHOTO@AZ,EL``: the lamp (not animated here) is keyed to that direction
+    at that frame first, so each key is estimated under its own sun."""
+    import math
+    photos = [shared_file(p) for p in PHOTOS[:2]]
+    out = tmp_path / "out"
+    r = _run("-m", "cloud_inverse", "estimate", "--blend", str(scenes["still"]), "--cache", str(tmp_path / "c"),
+             "--key", f"1:{photos[0]}@200,60", "--key", f"9:{photos[1]}@240,10", "--out", str(out), *FAST)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "keyed to the given direction at frame(s) 1, 9" in r.stderr and "not animated" not in r.stderr
+    res = json.loads((out / "result.json").read_text())
+    for k, (az, el) in zip(res["keys"], ((200, 60), (240, 10))):
+        assert k["sun_given"] == [az, el]
+        a, e = math.radians(az), math.radians(el)
+        to_sun = [math.sin(a) * math.cos(e), math.cos(a) * math.cos(e), math.sin(e)]
+        assert k["sun_direction"] == pytest.approx([-v for v in to_sun], abs=1e-5)   # the light travels away
+    assert res["sequence"]["sun_animated"] is True

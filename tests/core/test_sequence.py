@@ -115,10 +115,14 @@ def test_best_is_rank_one_and_a_lower_o_below_it_is_said():
 
 def test_parse_keys():
     from cloud_inverse.commands.estimate_keys import parse_keys
-    assert parse_keys(["21:b.jpg", "1:C:/photos/a.jpg"]) == [(1, "C:/photos/a.jpg"), (21, "b.jpg")]
-    assert parse_keys([" -5 :x.png"]) == [(-5, "x.png")]
+    assert parse_keys(["21:b.jpg", "1:C:/photos/a.jpg"]) == [(1, "C:/photos/a.jpg", None), (21, "b.jpg", None)]
+    assert parse_keys([" -5 :x.png"]) == [(-5, "x.png", None)]
+    # an explicit sun after a final '@': azimuth, elevation in degrees; other '@'s are the path's
+    assert parse_keys(["7:sunset.jpg@250,4.5"]) == [(7, "sunset.jpg", (250.0, 4.5))]
+    assert parse_keys(["7:me@home/a.jpg", "8:b@x,y.jpg"]) == [(7, "me@home/a.jpg", None), (8, "b@x,y.jpg", None)]
     for bad, needle in ((["1:a.jpg", "1:b.jpg"], "two keys on frame 1"), (["a.jpg"], "FRAME:PHOTO"),
-                        (["x:a.jpg"], "FRAME:PHOTO"), (["3:"], "FRAME:PHOTO")):
+                        (["x:a.jpg"], "FRAME:PHOTO"), (["3:"], "FRAME:PHOTO"), (["3:@10,20"], "FRAME:PHOTO"),
+                        (["3:a.jpg@10,95"], "elevation in")):
         with pytest.raises(CloudInverseError, match=needle):
             parse_keys(bad)
 

@@ -2,6 +2,7 @@
 
     .venv/bin/python scripts/shared_photos.py [--photos ../shared/data/photos] [--out DIR]
                                               [--only STEM …] [--seed S] [--samples N]
+                                              [--width W] [-- DEMO_ARGS …]
 
 For each photograph it runs ``python -m cloud_inverse demo --photo P`` (in its own
 process, as a user would): photo analysis with the default mask, a procedural cumulus
@@ -49,6 +50,9 @@ def main(argv=None) -> int:
     ap.add_argument("--only", nargs="*", default=None, metavar="STEM", help="only these photographs (file stems)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--samples", type=int, default=64, help="Cycles samples of each composite (default 64)")
+    ap.add_argument("--width", type=int, default=320, help="model and render width in px (default 320)")
+    ap.add_argument("demo_args", nargs="*", metavar="-- DEMO_ARGS",
+                    help="anything after -- goes to each demo unchanged (e.g. --framing centre)")
     a = ap.parse_args(argv)
     photos = sorted(p for p in Path(a.photos).glob("*") if p.suffix.lower() in SUFFIXES) \
         if Path(a.photos).is_dir() else []
@@ -64,7 +68,7 @@ def main(argv=None) -> int:
     for p in photos:
         t = time.perf_counter()
         cmd = [sys.executable, "-m", "cloud_inverse", "demo", "--photo", str(p), "--out", str(out / p.stem),
-               "--cache", str(out / "cache"), "--seed", str(a.seed), "--samples", str(a.samples)]
+               "--cache", str(out / "cache"), "--seed", str(a.seed), "--samples", str(a.samples), "--width", str(a.width), *a.demo_args]
         run = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
         row = {"rc": run.returncode, "wall_s": round(time.perf_counter() - t, 1)}
         if run.returncode == 0:
@@ -73,7 +77,8 @@ def main(argv=None) -> int:
             row.update(best_O=round(best["O"], 4), params=best["params"],
                        model_vs_cycles_O=r["model_vs_cycles_O"], warnings=r["warnings"],
                        cloud_fraction=r["analysis"].get("cloud_fraction"),
-                       c_in=r["analysis"].get("c_in"), mask=r["analysis"].get("classification", {}).get("method"))
+                       c_in=r["analysis"].get("c_in"), mask=r["analysis"].get("classification", {}).get("method"),
+                       framing=r.get("framing"), overcast=r["analysis"].get("overcast"))
         else:
             row["error"] = (run.stderr.strip().splitlines() or ["?"])[-1]
         result[p.stem] = row

@@ -108,9 +108,9 @@ def write_atmosphere(scene, kappa, force: bool = False) -> bool:
     cloud on every call).
     With κ = 0 (and κ not keyframed, and not ``force``) the box is removed: no volume,
     no slower render; ``force`` (a keyframe) builds the nodes to key, and the box comes
-    only once κ > 0 now or at some key. Nodes are kept, user nodes untouched: a user's own World Volume
-    link is unlinked while a κ_a renders, recorded (:data:`USER_VOLUME`) and relinked by
-    the κ = 0 Apply.
+    only once κ > 0 now or at some key. Nodes are kept, user nodes untouched: a user's
+    own World Volume link is unlinked while a κ_a renders, recorded
+    (:data:`USER_VOLUME`) and relinked by the κ = 0 Apply.
     """
     world = ensure_world(scene)
     nt = ensure_node_tree(world)
@@ -157,7 +157,7 @@ def write_atmosphere(scene, kappa, force: bool = False) -> bool:
     unlink(nt, cam.inputs[1])  # slot 1 (not camera) stays empty: no volume
     link(nt, add.outputs[0], cam.inputs[2])
     # the box carries the atmosphere (haze_box: the same image for a part of the cost); the
-    # World's own Volume stays free: a user's volume there is recorded and relinked at κ = 0
+    # World's own Volume is emptied: a user's volume there is recorded, relinked at κ = 0
     _remember_user_volume(world, out)
     unlink(nt, out.inputs["Volume"])
     if any(k > 0 for k in kappa) or _keyed_above_zero(nt, kn):

@@ -5,7 +5,9 @@ Built in Blender's compositor, so that any final render (F12, ``blender -b`` on 
 at any resolution) gives it:
 
 * Cycles renders the cloud alone with ``film_transparent``: premultiplied RGB and
-  alpha = 1 − transmittance through the cloud;
+  alpha = 1 − transmittance through the cloud (with κ_a > 0 the render stays opaque,
+  over the World's sky, which in the sky region is the plate: one alpha cannot carry
+  the haze's per-channel transmittance);
 * two packed images from core/photo/plate.py: the clean plate (linear float EXR) and
   the ground matte (Non-Color, 1 outside the photo's sky region), stored at the scene's
   render size (100 %; area-averaged from the photo once, or the photo's own pixels when
@@ -226,23 +228,32 @@ def enable(scene, source=None) -> list[str]:
         link(nt, ps.outputs["Image"], input_socket(hold, "Image_001"))
         result = hold.outputs["Image"]
     link(nt, result, out)
-    scene.render.film_transparent = True
+    # With haze the render stays opaque: a clear-sky ray through the haze box is partly
+    # absorbed per channel, and Alpha Over's one alpha would tint the sky (κ_a (0, 0.06, 0)
+    # turned a sunset's sky green). Opaque, eq. 3 gives exactly the World's sky there,
+    # which in the sky region is the plate (the fill where the photo had clouds, the
+    # photo elsewhere), and the matte still brings the photo's ground back over it.
+    scene.render.film_transparent = not _has_haze(scene)
     scene.render.use_compositing = True
     return _kappa_warning(scene)
 
 
-def _kappa_warning(scene) -> list[str]:
-    """κ_a > 0 is a camera-ray haze volume (world.write_atmosphere, haze_box): a clear-sky
-    camera ray crosses it too, so there the film-transparent render is partly opaque
-    (alpha 1 − e^{-κ·L} over the ray's length L in the box, the World's sky as its colour)
-    and the composite blends the photo's pixels with that sky."""
+def _has_haze(scene) -> bool:
+    """κ_a > 0 in the World's Kappa node (world.write_atmosphere)."""
     from . import world
     kn = world.kappa_node(scene)
-    if kn is None or not any(kn.inputs[i].default_value > 0 for i in world.KAPPA_SOCKETS):
+    return kn is not None and any(kn.inputs[i].default_value > 0 for i in world.KAPPA_SOCKETS)
+
+
+def _kappa_warning(scene) -> list[str]:
+    """κ_a > 0: the composite renders opaque (:func:`enable`), so the sky region is the
+    World's sky as Cycles renders it, through its pixel filter and the haze volume's
+    sampling noise, rather than the plate's exact pixels."""
+    if not _has_haze(scene):
         return []
-    return ["Composite into Photo with haze (κ_a > 0): the haze volume covers the clear sky too, so there "
-            "the render blends the photograph with the World's sky (the analysis' fill) by the haze's opacity; "
-            "a candidate with κ_a = 0 composites exactly"]
+    return ["Composite into Photo with haze (κ_a > 0): the sky region is rendered (the World's sky, which is the "
+            "photo's clear sky and the fill behind its clouds) through Cycles' pixel filter and sampling noise "
+            "rather than copied from the photo; a candidate with κ_a = 0 composites the photo's own pixels"]
 
 
 def _feed(scene, nt, out, loc):

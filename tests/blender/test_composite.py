@@ -321,5 +321,40 @@ def test_estimate_apply_composite_writes_composite_png(tmp_path):
     r = _cli("-c", CHECK_BLEND, str(out / "applied.blend"))
     line = next(ln for ln in r.stdout.splitlines() if ln.startswith("CHECK "))
     chk = json.loads(line[6:])
-    assert chk["enabled"] and chk["nodes"] >= 6 and chk["film_transparent"] and chk["packed"], chk
+    hazy = any(k > 0 for k in res["candidates"][0]["params"]["kappa_a"]) \
+        and not any("is not written" in w for w in res["applied"]["warnings"])   # as Apply wrote it
+    # transparent over the plate; opaque with haze (test_composite_with_chromatic_haze…)
+    assert chk["enabled"] and chk["nodes"] >= 6 and chk["film_transparent"] != hazy and chk["packed"], chk
     assert chk["plate"] == [64, 48], chk     # stored for the scene's own 64×48
+
+
+HAZE_RENDER = SCENE.replace("kappa_a=(0.0, 0.0, 0.0)", "kappa_a=(0.0, 0.15, 0.0)") + """
+w = composite.enable(sc, an)
+RES = (W, H)
+comp, wall = render.render(sc, samples=32, seed=1, resolution=RES, compositor=True, denoise=True)
+cloud_a = None
+got = linear_to_srgb8(comp[..., :3]).astype(int)
+size = core_plate.plate_size(an, (W, H))
+plate8 = linear_to_srgb8(core_plate.clean_plate(an, size)).astype(int)
+matte = core_plate.ground_matte(an, size)
+import cv2
+# clear sky far from our cloud (its box projects right of the centre): the columns left of it
+yy, xx = np.mgrid[0:H, 0:W]
+far = (matte <= 0.001) & (xx < W // 4)
+emit({{"film_transparent": sc.render.film_transparent, "warnings": w,
+      "sky_mean_diff": (got[far] - plate8[far]).mean(0).tolist(), "n": int(far.sum()),
+      "ground_max": int(np.abs(got - plate8)[matte >= 0.999].max())}})
+"""
+
+
+@pytest.mark.blender
+def test_composite_with_chromatic_haze_keeps_the_sky_colour():
+    """κ_a (0, 0.15, 0) /BU: the render stays opaque (one alpha cannot carry a green-only
+    transmittance: Alpha Over tinted a sunset sky green), so the sky away from our cloud
+    is the plate's colour, and the ground is still the photograph."""
+    from conftest import REPO
+    r = run_bpy(HAZE_RENDER.format(repo=str(REPO), W=64, H=48, PW=64, PH=48))
+    print(r)
+    assert not r["film_transparent"] and any("κ_a > 0" in x for x in r["warnings"]), r
+    assert r["n"] > 50 and max(abs(v) for v in r["sky_mean_diff"]) <= 3, r
+    assert r["ground_max"] <= 1, r

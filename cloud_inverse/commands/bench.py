@@ -21,6 +21,7 @@ import numpy as np
 from ..core import limits
 from ..core.errors import CloudInverseError
 from ..core.io.procedural import DEFAULT_SHAPE
+from ..core.model.objective import KappaObjective, StageClock
 from ..core.params import Params, default_ranges
 from . import common
 
@@ -48,6 +49,9 @@ def add_arguments(p):
     p.add_argument("--no-noise", action="store_true",
                    help="skip the second precompute (another seed) that measures the noise of f_m")
     common.add_option(p, "seed", help="seed of the cloud, the precompute and the search (default 0)")
+    p.add_argument("--profile", action="store_true",
+                   help="per-stage profile of the precompute and of a search iteration: a table on "
+                        "stderr and the JSON's \"profile\"")
 
 
 def ms_noise(pre_a, pre_b, params: Params, sky: np.ndarray) -> dict:
@@ -121,9 +125,14 @@ def run(args) -> int:
         del pre_b
     settings = pipeline.EstimateSettings(ranges=ranges, seed=args.seed)
     log("estimate (GA) …")
-    t0 = time.perf_counter()
-    est = pipeline.estimate(pre, settings, target_hist=target.hist, c_in=target.c_in, sky=target.sky)
-    out["estimate_s"] = time.perf_counter() - t0
+    clock = StageClock() if args.profile else None
+    KappaObjective.PROFILE = clock
+    try:
+        t0 = time.perf_counter()
+        est = pipeline.estimate(pre, settings, target_hist=target.hist, c_in=target.c_in, sky=target.sky)
+        out["estimate_s"] = time.perf_counter() - t0
+    finally:
+        KappaObjective.PROFILE = None
     out["ga_iteration_ms"] = est.timings.get("ga_iteration_ms")
     out["ga_iterations"] = est.timings.get("n_iterations")
     out["best_O"] = est.candidates[0].O if est.candidates else None
@@ -143,6 +152,11 @@ def run(args) -> int:
         per_candidate_s = out["ga_iteration_ms"] / 1000.0 / settings.ga.n_individuals
         out["speedup_per_candidate"] = out["cycles_render_s"] / per_candidate_s
         out["speedup_end_to_end"] = 1000 * out["cycles_render_s"] / (out["precompute_s"] + out["estimate_s"])
+    if args.profile:
+        out["profile"] = {"precompute": precompute_profile(pre),
+                          "estimate": estimate_profile(est, clock, settings.ga.n_individuals),
+                          "search_iteration": iteration_profile(pre, target, settings)}
+        print_profile(out["profile"], log)
     out["machine"] = {"python": platform.python_version(), "cpu_count": os.cpu_count()}
     if notes:
         out["notes"] = notes
@@ -171,3 +185,84 @@ def _cycles_figures(args, scene, pre, best, sky, log) -> dict:
         # noise-free model: the model's floor needs converged references (experiment cycles)
         out["cycles_vs_cycles_O"], out["cycles_vs_cycles_rmse"] = common.compare_images(renders[1][0], ref, mask)
     return out
+
+
+# -- bench --profile: where the time goes ---------------------------------------------
+def precompute_profile(pre) -> dict:
+    """Seconds per precompute stage (engine's meta["timings"]) and the cache write.
+
+    The random walk tallies every order 2..n_m and the tail along the same paths, so
+    "multiple scattering walk" is one stage for all of them; the filter is per order."""
+    import tempfile
+    from ..core.precompute.cache import PrecomputeCache
+    t = dict(pre.meta.get("timings", {}))
+    st = {"geometry + sun depth": t.get("geometry_s"), "visible rays + single scattering": t.get("primary_s"),
+          "multiple scattering walk (orders 2..n_m and tail)": t.get("multiple_s")}
+    st.update({f"filter order {k[len('filter_order_'):-2]}": v for k, v in t.items() if k.startswith("filter_order_")})
+    st["filter tail"] = t.get("filter_tail_s")
+    st["store float16"] = t.get("store_s")
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        PrecomputeCache(tmp).store("bench-profile", pre)
+        st["cache write"] = time.perf_counter() - t0
+    return {"stages_s": st, "total_s": t.get("total_s")}
+
+
+def estimate_profile(est, clock, n_individuals: int) -> dict:
+    """The estimate's search split into the objective's stages (clock, summed over the
+    run) and the rest (the optimiser, top-k and look bookkeeping), per iteration
+    (n_individuals evaluations)."""
+    n_it = max(est.timings.get("n_evals", 0), 1) / n_individuals
+    search = est.timings.get("search_s", 0.0)
+    st = {k: 1000 * v / n_it for k, v in clock.seconds.items()} if clock else {}
+    st["optimiser, top-k, looks (the rest)"] = 1000 * (search - sum(clock.seconds.values())) / n_it if clock else None
+    return {"iterations": n_it, "search_s": search, "stages_ms_per_iteration": st}
+
+
+def iteration_profile(pre, target, settings, iterations: int = 30) -> dict:
+    """One search iteration by stage, timed over ``iterations`` GA-like generations on
+    a fresh problem: decode (ga.decode of n random genomes), the objective's stages,
+    top-k bookkeeping (Problem.evaluate minus the objective). Milliseconds per
+    iteration: best (min) and median over the generations."""
+    from ..core import pipeline
+    from ..core.search import ga
+    n = settings.ga.n_individuals
+    prob, obj = pipeline.make_problem(pre, target.hist, target.c_in, target.sky, settings)
+    rng = np.random.default_rng(settings.seed)
+    rows = []
+    try:
+        for it in range(iterations + 1):
+            genomes = rng.integers(0, 2, size=(n, ga.BITS * ga.N_PARAMS), dtype=np.uint8)
+            obj.clock = StageClock()
+            t0 = time.perf_counter()
+            u = ga.decode(genomes, settings.ga.gray)
+            t1 = time.perf_counter()
+            prob.evaluate(u)
+            t2 = time.perf_counter()
+            r = {"decode": t1 - t0, **obj.clock.seconds}
+            r["top-k bookkeeping (evaluate − objective)"] = (t2 - t1) - sum(obj.clock.seconds.values())
+            r["total"] = t2 - t0
+            if it:                                     # the first is a warm-up
+                rows.append(r)
+    finally:
+        obj.close()
+    keys = list(rows[0])
+    return {"iterations": iterations, "backend": obj.backend,
+            "best_ms": {k: 1000 * min(r.get(k, 0.0) for r in rows) for k in keys},
+            "median_ms": {k: 1000 * float(np.median([r.get(k, 0.0) for r in rows])) for k in keys}}
+
+
+def print_profile(prof: dict, log) -> None:
+    """The profile as tables on stderr."""
+    pc = prof["precompute"]
+    log(f"profile: precompute {pc['total_s'] or 0:.2f} s")
+    for k, v in pc["stages_s"].items():
+        log(f"  {k:52s} {'-' if v is None else f'{v:8.3f} s'}")
+    es = prof["estimate"]
+    log(f"profile: estimate search {es['search_s']:.2f} s, {es['iterations']:.0f} iterations (ms per iteration)")
+    for k, v in es["stages_ms_per_iteration"].items():
+        log(f"  {k:52s} {'-' if v is None else f'{v:8.2f} ms'}")
+    it = prof["search_iteration"]
+    log(f"profile: one search iteration on {it['backend']} ({it['iterations']} generations; best / median ms)")
+    for k in it["best_ms"]:
+        log(f"  {k:52s} {it['best_ms'][k]:8.2f} {it['median_ms'][k]:8.2f}")

@@ -21,7 +21,9 @@ returns, per individual, the best κ for each channel and the resulting O.
 """
 from __future__ import annotations
 
+import time
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager, nullcontext
 
 import numpy as np
 
@@ -29,7 +31,7 @@ from . import compose as model
 from ..colour import display_levels, histograms, linear_to_srgb, rgb_histograms  # noqa: F401 (the histograms of eq. 2, re-exported)
 from ..errors import CloudInverseError
 from ..terms import Precomputed
-from .visible import visible
+from .visible import VISIBLE_DEPTH, visible
 
 METRICS = ("l1", "correlation", "chi2", "intersection", "bhattacharyya", "emd", "pixel")
 HIST_METRICS = METRICS[:-1]
@@ -44,6 +46,29 @@ def level_lut(n_levels: int) -> np.ndarray:
     m = 1 << LUT_BITS
     x = (np.arange(m + 1, dtype=np.float64) + 0.5) / m
     return display_levels(np.minimum(x, 1.0), n_levels).astype(np.intp)
+
+
+class StageClock:
+    """Wall time per named stage, accumulated over calls (``bench --profile``):
+    ``with clock("kernel"): …``; ``seconds`` {stage: s} and ``calls`` {stage: n}.
+    ``stage(clock, name)`` is a no-op context when clock is None (the normal run)."""
+
+    def __init__(self):
+        self.seconds, self.calls = {}, {}
+
+    @contextmanager
+    def __call__(self, name: str):
+        t = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t
+            self.calls[name] = self.calls.get(name, 0) + 1
+
+
+def stage(clock: StageClock | None, name: str):
+    """clock(name), or a context that does nothing when clock is None."""
+    return nullcontext() if clock is None else clock(name)
 
 
 # -- per-channel distances between normalised histograms --------------------------
@@ -122,11 +147,16 @@ class TermTable:
         parts = [pre.multiple.reshape(K * self.G * self.S, -1)] if K else []
         if B:
             parts.append(pre.tail.reshape(B * self.G * self.S, -1))
+        self._parts = parts
         self.table = (np.concatenate([np.asarray(x, np.float32) for x in parts])
                       if parts else np.zeros((0, pre.n_pixels), np.float32))
+        #: every part is float16, so ``table`` converts to float16 and back exactly
+        #: (the OpenCL kernel then reads half the bytes: table_half_bits)
+        self.half_exact = bool(parts) and all(x.dtype == np.float16 for x in parts)
         self.single = np.asarray(pre.single, np.float32)
         self.ambient = np.asarray(pre.ambient, np.float32)
         self.cos = pre.cos_theta.astype(np.float64)
+        self._cos32 = pre.cos_theta.astype(np.float32)
         self.depth = pre.depth.astype(np.float32)
         self._row_mean = self.table.mean(1, dtype=np.float64) if self.table.size else np.zeros(0)
         self._amb_mean = self.ambient.mean(1, dtype=np.float64)
@@ -135,19 +165,28 @@ class TermTable:
         self._single_sub = np.ascontiguousarray(self.single[:, ::stride])
         self._cos_sub = np.ascontiguousarray(self.cos[::stride].astype(np.float32))
 
+    def table_half_bits(self) -> np.ndarray:
+        """(J, P) uint16: ``table`` as float16 bit patterns (only when ``half_exact``)."""
+        if not self.half_exact:
+            raise ValueError("the term table is not float16-exact")
+        return np.concatenate(self._parts).view(np.uint16)
+
     def mean_terms(self, p5: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Pixel means of the two linear parts of the cloud's radiance: (A (N,), B (N,))
         such that mean_p(sun + amb) = L_in·A + L_amb·B (per unit c_in; L_in and L_amb of
         p5 are ignored). L_in·A and L_amb·B are what a histogram pins down hardest (the
         cloud's brightness), so the polish searches in them (search.memetic)."""
         p5 = np.array(np.atleast_2d(p5), np.float64)
-        return p5[:, 3] * self.single_mean(p5) + self.multiple_mean(p5), self.ambient_mean(p5)
+        st = model.sigma_stencil(self.pre.sigma, p5[:, 2])     # shared by the three means
+        return (p5[:, 3] * self.single_mean(p5, st) + self.multiple_mean(p5, st),
+                self.ambient_mean(p5, st))
 
-    def single_mean(self, p5: np.ndarray) -> np.ndarray:
+    def single_mean(self, p5: np.ndarray, stencil=None) -> np.ndarray:
         """(N,) pixel mean of single scattering per unit L_in·β: mean_p single·phase(g)
-        (over every ⌈P / MEAN_PIXELS⌉-th pixel)."""
+        (over every ⌈P / MEAN_PIXELS⌉-th pixel); stencil: model.sigma_stencil of p5's σ,
+        when at hand."""
         p5 = np.atleast_2d(np.asarray(p5, np.float64))
-        si, sw = model.sigma_stencil(self.pre.sigma, p5[:, 2])
+        si, sw = stencil or model.sigma_stencil(self.pre.sigma, p5[:, 2])
         # this runs once per generation of the memetic search, next to the histogram
         # kernel, so it has to be cheap: a fixed pixel subsample (exact up to
         # MEAN_PIXELS pixels), hg_phase in float32 with d·√d for d^1.5
@@ -157,57 +196,84 @@ class TermTable:
         a = np.einsum("nap,np->na", self._single_sub[si], phase, dtype=np.float64)
         return (sw * a).sum(1) / max(self._cos_sub.size, 1)
 
-    def multiple_mean(self, p5: np.ndarray) -> np.ndarray:
+    def multiple_mean(self, p5: np.ndarray, stencil=None) -> np.ndarray:
         """(N,) pixel mean of the multiple orders and tail per unit L_in (β^k included)."""
         p5 = np.array(np.atleast_2d(p5), np.float64)
         if not self.K:
             return np.zeros(p5.shape[0])
         p5[:, 0] = 1.0
-        c = self.coefficients(p5)
+        c = self.coefficients(p5, stencil)
         return (c["wts"].astype(np.float64) * self._row_mean[c["rows"]]).sum(1)
 
-    def ambient_mean(self, p5: np.ndarray) -> np.ndarray:
+    def ambient_mean(self, p5: np.ndarray, stencil=None) -> np.ndarray:
         """(N,) pixel mean of the ambient term per unit L_amb."""
         p5 = np.atleast_2d(np.asarray(p5, np.float64))
-        si, sw = model.sigma_stencil(self.pre.sigma, p5[:, 2])
+        si, sw = stencil or model.sigma_stencil(self.pre.sigma, p5[:, 2])
         return (sw * self._amb_mean[si]).sum(1)
 
-    def coefficients(self, p5: np.ndarray) -> dict:
+    def coefficients(self, p5: np.ndarray, stencil=None) -> dict:
         """Per-individual look-up indices and weights (shared by NumPy and OpenCL paths):
         si, sw (N, 4) the σ stencil's rows and weights (model.sigma_stencil), rows
         (N, R) table rows and wts (N, R) their weights (L_in included), L_in·β, g, σ,
-        L_amb (N,)."""
+        L_amb (N,); stencil: model.sigma_stencil of p5's σ, when at hand."""
         pre = self.pre
         p5 = np.atleast_2d(np.asarray(p5, np.float64))
         L_in, g, sig, beta, L_amb = (p5[:, i] for i in range(5))
-        si, sw = model.sigma_stencil(pre.sigma, sig)
+        si, sw = stencil or model.sigma_stencil(pre.sigma, sig)
         N = p5.shape[0]
         rows, wts = np.zeros((N, 0), np.intp), np.zeros((N, 0), np.float32)
         if self.K:
+            # 8 corners (g0, g1) × 4 σ nodes, corner c = 4·(g side) + σ node; slots: the
+            # orders (β^k), then the two tail nodes around β; rows slot-major, corners inside
             g0, wg = model._grid_weights(pre.g, g)
-            g1 = np.minimum(g0 + 1, self.G - 1)
-            corners = [(gi, si[:, a], wgi * sw[:, a]) for gi, wgi in ((g0, 1 - wg), (g1, wg)) for a in range(4)]
-            slots = [(np.full(g.shape, j, np.intp), beta ** int(k)) for j, k in enumerate(pre.orders)]
+            cg = np.repeat(np.stack([g0, np.minimum(g0 + 1, self.G - 1)], 1), 4, axis=1)      # (N, 8)
+            cs = np.tile(si, 2)
+            cw = np.repeat(np.stack([1 - wg, wg], 1), 4, axis=1) * np.tile(sw, 2)
+            slot = np.broadcast_to(np.arange(self.K), (N, self.K))
+            coef = beta[:, None] ** pre.orders[None, :].astype(np.int64)
             if self.B:
                 b0, wb = model._grid_weights_irregular(pre.tail_beta, beta)
-                b1 = np.minimum(b0 + 1, self.B - 1)
-                slots += [(self.K + b0, 1 - wb), (self.K + b1, wb)]
-            rows = np.stack([(j * self.G + gi) * self.S + s for j, _ in slots for gi, s, _ in corners], 1)
-            wts = np.stack([L_in * coef * w for _, coef in slots for _, _, w in corners], 1).astype(np.float32)
+                slot = np.concatenate([slot, np.stack([self.K + b0, self.K + np.minimum(b0 + 1, self.B - 1)], 1)], 1)
+                coef = np.concatenate([coef, np.stack([1 - wb, wb], 1)], 1)
+            rows = ((slot[:, :, None] * self.G + cg[:, None, :]) * self.S + cs[:, None, :]).reshape(N, -1)
+            wts = (L_in[:, None, None] * coef[:, :, None] * cw[:, None, :]).reshape(N, -1).astype(np.float32)
         return dict(si=si, sw=sw, rows=rows, wts=wts, Lb=L_in * beta, g=g, sig=sig, L_amb=L_amb)
+
+    def lit_one(self, c: dict, i: int, out: np.ndarray | None = None,
+                tmp: np.ndarray | None = None) -> np.ndarray:
+        """(P,) float32 sun + amb per unit c_in of individual i of ``coefficients`` c, in
+        the OpenCL kernel's order: Σ σ-weights·single · phase(g) · L_in·β + Σ σ-weights·
+        ambient · L_amb, then + Σ_r wts·table[rows]. Row by row on table views (no (R, P)
+        gather, no BLAS: its threads wake beside pocl's and the pool's); out, tmp: (P,)
+        float32 work buffers."""
+        P = self.cos.size
+        lit = np.empty(P, np.float32) if out is None else out
+        tmp = np.empty(P, np.float32) if tmp is None else tmp
+        si, sw = c["si"][i], c["sw"][i].astype(np.float32)
+        sg = np.multiply(self.single[si[0]], sw[0])
+        am = np.multiply(self.ambient[si[0]], sw[0])
+        for a in range(1, si.size):
+            sg += np.multiply(self.single[si[a]], sw[a], out=tmp)
+            am += np.multiply(self.ambient[si[a]], sw[a], out=tmp)
+        # hg_phase in float32, as the kernel: (1 − g²)/4π / (d·√d), d = max(1 + g² − 2g cos θ, 1e-12)
+        g = np.float32(c["g"][i])
+        d = np.maximum(np.float32(1.0) + g * g - np.float32(2.0) * g * self._cos32, np.float32(1e-12))
+        np.multiply(d, np.sqrt(d), out=tmp)
+        np.divide((np.float32(1.0) - g * g) * np.float32(model.INV_4PI), tmp, out=tmp)
+        np.multiply(sg, tmp, out=lit)
+        lit *= np.float32(c["Lb"][i])
+        lit += np.multiply(am, np.float32(c["L_amb"][i]), out=tmp)
+        for r, w in zip(c["rows"][i], c["wts"][i]):
+            lit += np.multiply(self.table[r], w, out=tmp)
+        return lit
 
     def __call__(self, p5: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """p5 (N, 5) → (lit = sun + amb (N, P), trans (N, P)) float32."""
         c = self.coefficients(p5)
-        si, swf = c["si"], c["sw"][:, None, :].astype(np.float32)
-        single = np.matmul(swf, self.single[si])[:, 0]
-        phase = model.hg_phase(self.cos[None, :], c["g"][:, None]).astype(np.float32)
-        lit = single * phase * c["Lb"][:, None].astype(np.float32)
-        if c["rows"].shape[1]:
-            # one gather (N, R, P) and a batched weighted sum: (N, 1, R) @ (N, R, P)
-            lit += np.matmul(c["wts"][:, None, :], self.table[c["rows"]])[:, 0]
-        amb = np.matmul(swf, self.ambient[si])[:, 0]
-        lit += amb * c["L_amb"][:, None].astype(np.float32)
+        N, P = c["sig"].size, self.cos.size
+        lit, tmp = np.empty((N, P), np.float32), np.empty(P, np.float32)
+        for i in range(N):
+            self.lit_one(c, i, lit[i], tmp)
         trans = np.exp(-c["sig"][:, None].astype(np.float32) * self.depth[None, :])
         return lit, trans
 
@@ -262,6 +328,11 @@ class KappaObjective:
         # per-pixel atmospheric transmittance for every κ: constant over the search
         self.att = np.exp(-self.kappas[:, None] * pre.t_c.astype(np.float64)[None]).astype(np.float32)  # (K, P)
         self.lut = level_lut(self.n_levels)
+        # the NumPy path's levels with each κ row's offset k·n_L added: one bincount per channel
+        small = np.uint16 if self.kappas.size * self.n_levels <= 65535 else np.int64
+        self._lut_small = self.lut.astype(small)
+        self._lut_offs = (np.arange(self.kappas.size) * self.n_levels).astype(small)
+        self.att_pk = np.ascontiguousarray(self.att.T)       # (P, K): one row per pixel
         self.disp_lut = (linear_to_srgb((np.arange((1 << LUT_BITS) + 1) + 0.5) / (1 << LUT_BITS))
                          .astype(np.float32)) if metric == "pixel" else None
         self.terms = TermTable(pre)
@@ -279,6 +350,12 @@ class KappaObjective:
         self.threads = max(1, int(threads))
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
         self.n_evals = 0
+        #: a StageClock to time the stages of each call (bench --profile), else None;
+        #: PROFILE (class-wide) gives every new objective one
+        self.clock = KappaObjective.PROFILE
+
+    #: a StageClock that every KappaObjective made while it is set times itself into
+    PROFILE: StageClock | None = None
 
     def mean_terms(self, p5: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """TermTable.mean_terms: pixel means of the sun-lit and ambient parts per unit
@@ -300,54 +377,86 @@ class KappaObjective:
         """(N, K, 3) per-channel distance for every individual, κ value and channel."""
         p5 = np.atleast_2d(np.asarray(p5, np.float64))
         N = p5.shape[0]
+        clock = self.clock
         if self.cl is not None:
+            self.cl.clock = clock
             if self.cl.fused:
-                h = self.cl.counts_fused(self.terms.coefficients(p5), self.c_in)
+                with stage(clock, "coefficients"):
+                    co = self.terms.coefficients(p5)
+                h = self.cl.counts_fused(co, self.c_in)
             else:
-                lit, trans = self.terms(p5)
+                with stage(clock, "terms (host)"):
+                    lit, trans = self.terms(p5)
                 h = self.cl.counts(lit, trans, visible(p5[:, 2], self.terms.depth), self.c_in)
-            return hist_distance(_normalised(h), self.target[None, None], self.metric)
-        if self._pool is None or N < 2:
-            return self._scores(p5)
-        parts = np.array_split(np.arange(N), self.threads)
-        futs = [self._pool.submit(self._scores, p5[idx]) for idx in parts if idx.size]
-        return np.concatenate([f.result() for f in futs], axis=0)
+            with stage(clock, "distances"):
+                return hist_distance(_normalised(h), self.target[None, None], self.metric)
+        with stage(clock, "numpy scores"):
+            if self._pool is None or N < 2:
+                return self._scores(p5)
+            parts = np.array_split(np.arange(N), self.threads)
+            futs = [self._pool.submit(self._scores, p5[idx]) for idx in parts if idx.size]
+            return np.concatenate([f.result() for f in futs], axis=0)
 
     def _scores(self, p5):
-        lit, trans = self.terms(p5)                        # (N, P) each: L_c = c_in·lit + trans·L_sky
+        """(N, K, 3) channel scores on the CPU, one individual at a time: its arrays
+        ((visible pixels, K) per channel) stay in cache, where (N, K, P) passes did not;
+        no BLAS call (its threads would wake beside the pool's)."""
+        c = self.terms.coefficients(p5)
         N, K, P = p5.shape[0], self.kappas.size, self.pre.n_pixels
-        out = np.empty((N, K, 3))
-        m = float(1 << LUT_BITS)
-        buf = np.empty((N, K, P), np.float32)
-        idx = np.empty((N, K, P), np.intp)
-        offs = (np.arange(N * K, dtype=np.intp) * self.n_levels).reshape(N, K, 1)
-        # (N, P): the pixels a histogram counts (the aligned pixel metric compares all)
-        vis = None if self.metric == "pixel" else visible(p5[:, 2], self.terms.depth)
+        lit, tmp = np.empty(P, np.float32), np.empty(P, np.float32)
+        if self.metric == "pixel":
+            out = np.empty((N, K, 3))
+            for i in range(N):
+                out[i] = self._pixel_scores(self.terms.lit_one(c, i, lit, tmp), float(c["sig"][i]))
+            return out
+        h = np.empty((N, K, 3, self.n_levels), np.int64)
+        for i in range(N):
+            h[i] = self._counts_one(self.terms.lit_one(c, i, lit, tmp), float(c["sig"][i]))
+        return hist_distance(_normalised(h), self.target[None, None], self.metric)
+
+    def _display_index(self, d: np.ndarray, s: np.ndarray, att: np.ndarray) -> np.ndarray:
+        """(n, K) int32 look-up index j = ⌊clamp(L_sky + (L_c − L_sky)·e^{−κ t_c}, 0, 1)·2^LUT_BITS⌋;
+        d (n,) L_c − L_sky, s (n,) L_sky, att (n, K). The scale 2^LUT_BITS is a power of two,
+        so applying it to d and s first (n values, not n·K) gives the same floats (values
+        small enough to lose bits map to index 0 either way)."""
+        m = np.float32(1 << LUT_BITS)
+        buf = np.multiply((d * m)[:, None], att)
+        buf += (s * m)[:, None]
+        np.clip(buf, 0.0, m, out=buf)
+        return buf.astype(np.int32)
+
+    def _counts_one(self, lit: np.ndarray, sig: float) -> np.ndarray:
+        """(K, 3, n_L) counts of one individual over its visible pixels: lit (P,) float32
+        sun + amb, sig its σ_t."""
+        K, L = self.kappas.size, self.n_levels
+        od = np.float32(sig) * self.terms.depth
+        vis = np.flatnonzero(od >= VISIBLE_DEPTH)               # visible.visible, per individual
+        trans = np.exp(-od[vis])
+        lv, att = lit[vis], np.take(self.att_pk, vis, axis=0)  # (n,), (n, K)
+        h = np.empty((K, 3, L), np.int64)
+        for c in range(3):
+            s = self.sky[c, vis]
+            d = lv * self.c_in[c] + (trans - 1.0) * s          # L_c − L_sky
+            idx = np.take(self._lut_small, self._display_index(d, s, att))
+            idx += self._lut_offs                              # (κ column k, level) → bin k·n_L + level
+            h[:, c] = np.bincount(idx.ravel(), minlength=K * L).reshape(K, L)
+        return h
+
+    def _pixel_scores(self, lit: np.ndarray, sig: float) -> np.ndarray:
+        """(K, 3) mean squared display difference over all cloud pixels (metric 'pixel')."""
+        trans = np.exp(-np.float32(sig) * self.terms.depth)
+        out = np.empty((self.kappas.size, 3))
         for c in range(3):
             s = self.sky[c]
-            d = lit * self.c_in[c] + (trans - 1.0) * s     # L_c − L_sky, (N, P)
-            np.multiply(d[:, None, :], self.att[None], out=buf)
-            buf += s                                       # L_cg = L_sky + (L_c − L_sky) e^{-κ t}
-            np.minimum(buf, 1.0, out=buf)
-            np.maximum(buf, 0.0, out=buf)
-            buf *= m
-            idx[...] = buf                                 # floor (values ≥ 0)
-            if self.metric == "pixel":
-                disp = np.take(self.disp_lut, idx)
-                out[:, :, c] = ((disp - self.target[c]) ** 2).mean(-1)
-                continue
-            lv = np.take(self.lut, idx)
-            lv += offs
-            # pixels not counted go to a level past the last one, dropped below
-            lv[~np.broadcast_to(vis[:, None, :], lv.shape)] = N * K * self.n_levels
-            h = np.bincount(lv.ravel(), minlength=N * K * self.n_levels + 1)[:-1]
-            h = _normalised(h.reshape(N, K, self.n_levels))
-            out[:, :, c] = hist_distance(h, self.target[c], self.metric)
+            d = lit * self.c_in[c] + (trans - 1.0) * s
+            disp = np.take(self.disp_lut, self._display_index(d, s, self.att_pk))
+            out[:, c] = ((disp - self.target[c][:, None]) ** 2).mean(0)
         return out
 
     def __call__(self, p5: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         sc = self.channel_scores(p5)                       # (N, K, 3)
-        best = sc.argmin(axis=1)                           # (N, 3) κ index per channel
-        o = np.take_along_axis(sc, best[:, None, :], axis=1)[:, 0, :].mean(-1)
+        with stage(self.clock, "kappa selection"):
+            best = sc.argmin(axis=1)                       # (N, 3) κ index per channel
+            o = np.take_along_axis(sc, best[:, None, :], axis=1)[:, 0, :].mean(-1)
         self.n_evals += sc.shape[0]
         return o, self.kappas[best]

@@ -150,14 +150,21 @@ def precompute(scene: Scene, config: PrecomputeConfig | None = None, backend="au
     wins = order_windows(cfg, orders)
     guide = prim["ambient"][:, cloud] if cfg.ms_filter == "ratio" else None
     for j in range(K):
+        tj = time.perf_counter()
         if wins[j] > 1:
             multiple[j] = filter_ms_g(multiple[j], guide, pixels, H, W, g_windows(cfg, wins[j], g))
+        timings[f"filter_order_{int(orders[j])}_s"] = time.perf_counter() - tj
     tail_win = tail_window(cfg)
+    tj = time.perf_counter()
     if tail is not None and tail_win > 1:
         tw = g_windows(cfg, tail_win, g)
         tail = np.stack([filter_ms_g(t, guide, pixels, H, W, tw) for t in tail])
+    timings["filter_tail_s"] = time.perf_counter() - tj
     timings["filter_s"] = time.perf_counter() - t
     ms_dtype = np.float16 if cfg.store_float16 else np.float32
+    t = time.perf_counter()
+    multiple, tail = multiple.astype(ms_dtype), None if tail is None else tail.astype(ms_dtype)
+    timings["store_s"] = time.perf_counter() - t
     timings["total_s"] = time.perf_counter() - t_start
 
     peak_bytes = _peak_bytes(rho, cfg, S, G, K, tail_beta, P, n_paths) + D_sun.nbytes
@@ -167,8 +174,7 @@ def precompute(scene: Scene, config: PrecomputeConfig | None = None, backend="au
         depth=prim["depth"][cloud], sigma=sigma, g=g,
         single=np.ascontiguousarray(prim["single"][:, cloud]),
         ambient=np.ascontiguousarray(prim["ambient"][:, cloud]),
-        multiple=multiple.astype(ms_dtype), orders=orders,
-        tail=None if tail is None else tail.astype(ms_dtype),
+        multiple=multiple, orders=orders, tail=tail,
         tail_beta=tail_beta,
         meta={"backend": getattr(be, "name", str(be)), "k_max": k_max, "code_version": CODE_VERSION,
               "config": cfg.to_dict(), "spp": spp, "spp_auto": cfg.spp is None,

@@ -10,6 +10,7 @@
 //   lobe about the sun (balance heuristic with the walk's own direction); 2: also
 //   the last two (strategy C), three strategies under the balance heuristic
 
+//   INLINE_BUILTINS 1: the simple builtins inline (pocl's CPU driver; see below)
 //   INTERLEAVE 1: per-ray sums stored element-major (stride = rays per launch) so a
 //   GPU's neighbouring work items touch neighbouring addresses; 0: ray-major (CPU)
 #if INTERLEAVE
@@ -28,6 +29,52 @@
 // Volumes are (nx, ny, nz) C-order float32, sampled in index space with trilinear
 // interpolation of voxel-centred values, zero outside. Distances t are in BU: a ray
 // is o + t*d with d the index-space image of a world unit vector.
+
+// ---- inline forms of the simple builtins -----------------------------------------
+// pocl's CPU driver calls even fmin/fmax/floor/mad/dot/fabs/clamp/sqrt/mul_hi out of
+// line (a function call per use, ~12 per march step, 4 per random number); these are
+// the same operations, bit for bit, inline (the walk −25 % on 2 cores): fmin/fmax as
+// IEEE minNum/maxNum (a NaN operand gives the other), floor and sqrt as IEEE, mad as
+// a product then a sum (pocl's mad is not fused: no contraction here), dot as the
+// three products summed left to right, mul_hi as the high word of the 64-bit product.
+// Forcing the walk's own helpers (trilinear, march) inline did not help (+8 %).
+#if INLINE_BUILTINS              /* -D by the host on pocl's CPU driver only */
+#define CI_F __attribute__((overloadable, always_inline)) inline
+CI_F float ci_fmin(float a, float b) { return __builtin_fminf(a, b); }
+CI_F float ci_fmax(float a, float b) { return __builtin_fmaxf(a, b); }
+CI_F float3 ci_fmin(float3 a, float3 b) {
+    return (float3)(__builtin_fminf(a.x, b.x), __builtin_fminf(a.y, b.y), __builtin_fminf(a.z, b.z));
+}
+CI_F float3 ci_fmax(float3 a, float3 b) {
+    return (float3)(__builtin_fmaxf(a.x, b.x), __builtin_fmaxf(a.y, b.y), __builtin_fmaxf(a.z, b.z));
+}
+CI_F float ci_floor(float x) { return __builtin_floorf(x); }
+CI_F float3 ci_floor(float3 x) { return (float3)(__builtin_floorf(x.x), __builtin_floorf(x.y), __builtin_floorf(x.z)); }
+CI_F float ci_fabs(float x) { return __builtin_fabsf(x); }
+CI_F float ci_sqrt(float x) { return __builtin_sqrtf(x); }
+CI_F float ci_clamp(float x, float lo, float hi) { return __builtin_fminf(__builtin_fmaxf(x, lo), hi); }
+CI_F float ci_mad(float a, float b, float c) {
+#pragma OPENCL FP_CONTRACT OFF
+    const float m = a * b;
+    return m + c;
+}
+CI_F float ci_dot(float3 a, float3 b) {
+#pragma OPENCL FP_CONTRACT OFF
+    const float3 m = a * b;
+    const float s = m.x + m.y;
+    return s + m.z;
+}
+CI_F uint ci_mul_hi(uint a, uint b) { return (uint)(((ulong)a * (ulong)b) >> 32); }
+#define fmin(a, b) ci_fmin(a, b)
+#define fmax(a, b) ci_fmax(a, b)
+#define floor(x) ci_floor(x)
+#define fabs(x) ci_fabs(x)
+#define sqrt(x) ci_sqrt(x)
+#define clamp(x, lo, hi) ci_clamp(x, lo, hi)
+#define mad(a, b, c) ci_mad(a, b, c)
+#define dot(a, b) ci_dot(a, b)
+#define mul_hi(a, b) ci_mul_hi(a, b)
+#endif
 
 #define INV_4PI 0.07957747154594767f
 #define TWO_PI 6.283185307179586f

@@ -102,6 +102,12 @@ def _macro_cells(density: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(out, dtype=np.uint8)
 
 
+def is_pocl_cpu(platform, device) -> bool:
+    """True on pocl's CPU driver, where the kernels' inline builtins are verified."""
+    import pyopencl as cl
+    return "portable computing language" in platform.name.lower() and bool(device.type & cl.device_type.CPU)
+
+
 class OpenCLBackend:
     """March primary rays and random-walk multiple scattering on an OpenCL device.
 
@@ -123,6 +129,9 @@ class OpenCLBackend:
         platform, dev = _pick_device(device)
         self.device_label = _label(platform, dev)
         self.is_gpu = bool(dev.type & cl.device_type.GPU)
+        # kernels.cl's inline builtins: checked bit for bit against pocl's own on its CPU
+        # driver (other compilers keep their builtins: their sqrt need not be IEEE)
+        self.inline_builtins = is_pocl_cpu(platform, dev)
         try:
             self.ctx = cl.Context([dev])
             self.queue = cl.CommandQueue(self.ctx)
@@ -143,6 +152,8 @@ class OpenCLBackend:
         key = tuple(sorted(defs.items()))
         if key not in self._programs:
             opts = [f"-D{k}={int(v)}" for k, v in sorted(defs.items())] + [f"-DMB={MACRO}"]
+            if self.inline_builtins:
+                opts.append("-DINLINE_BUILTINS=1")
             if self.fast_math:
                 opts.append("-cl-fast-relaxed-math")
             try:

@@ -65,14 +65,24 @@ CI_F float ci_dot(float3 a, float3 b) {
     return s + m.z;
 }
 CI_F uint ci_mul_hi(uint a, uint b) { return (uint)(((ulong)a * (ulong)b) >> 32); }
+// pocl declares these as macros too: undefined first, so the build log stays empty
+#undef fmin
 #define fmin(a, b) ci_fmin(a, b)
+#undef fmax
 #define fmax(a, b) ci_fmax(a, b)
+#undef floor
 #define floor(x) ci_floor(x)
+#undef fabs
 #define fabs(x) ci_fabs(x)
+#undef sqrt
 #define sqrt(x) ci_sqrt(x)
+#undef clamp
 #define clamp(x, lo, hi) ci_clamp(x, lo, hi)
+#undef mad
 #define mad(a, b, c) ci_mad(a, b, c)
+#undef dot
 #define dot(a, b) ci_dot(a, b)
+#undef mul_hi
 #define mul_hi(a, b) ci_mul_hi(a, b)
 #endif
 

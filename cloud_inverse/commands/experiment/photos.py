@@ -113,10 +113,11 @@ def _as_8bit(linear: np.ndarray) -> np.ndarray:
 def _render_saved(path, samples: int, seed: int = 1, haze=None) -> tuple[np.ndarray, float]:
     """Cycles on a .blend as saved (its resolution, World, bounces), denoised.
 
-    haze (pre, sky (H, W, 3) linear): a κ_a the file holds is taken out of Cycles (its
-    camera-ray World Volume makes a render 20–100× slower: one case took over 10 min)
-    and put back after, as eq. 3 with the precompute's t_c, exactly as the photograph's
-    haze was made; the World Volume itself is checked against eq. 3 by
+    haze (pre, sky (H, W, 3) linear): a κ_a the file holds is taken out of Cycles and
+    put back after, as eq. 3 with the precompute's t_c, exactly as the photograph's haze
+    was made (so the photo and the applied render differ in the cloud alone; when this
+    was written the haze's World Volume also made a render 20–100× slower); the haze
+    box Apply writes is checked against eq. 3 by
     tests/blender/test_apply.py::test_cycles_renders_kappa_a."""
     import bpy
     from ...blender import render, world

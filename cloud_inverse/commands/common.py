@@ -92,6 +92,14 @@ OPTIONS = {
     "no_plausible": dict(action="store_true",
                          help="match the histogram alone: no preference for cloud-like albedo and anisotropy "
                               "between near-ties, top-k not spread over distinct looks (core/search/plausible.py)"),
+    "structure": dict(type=float_in((0.0, 100.0), "the structure weight"), default=0.0, metavar="WEIGHT",
+                      help="score O + WEIGHT × the structure distance (local contrast, edge profile, lit/shadow "
+                           "spread against the photo's; core/model/structure.py); 0 = the histogram alone "
+                           "(default {default}). Every candidate reports its structure distance either way"),
+    "structure_search": dict(choices=("both", "band", "rank"), default="both",
+                             help="with --structure and Plausible Clouds, which of the two searches (the whole box, "
+                                  "the plausible band) score the structure term: both, band, or rank (neither: it "
+                                  "only ranks their merged candidates); default {default} (core/search/plausible.py)"),
 }
 
 
@@ -347,11 +355,12 @@ def precompute_and_search(args, core_scene, analysis, size, warn_prefix: str = "
     of a keyed sequence): the precompute (cached, ``args.spp`` / ``args.cache`` /
     ``args.no_cache``), the few-cloud-pixels warning (printed, led by ``warn_prefix``),
     the search with the command's settings (optimizer, GA stops, objective, seed, top-k,
-    Plausible Clouds). size (W, H) of the model's image. Returns (pre, settings, sky
-    (H, W, 3) linear, est, timings {precompute…, estimate_s})."""
+    Plausible Clouds, the structure weight ``args.structure`` where the command has it).
+    size (W, H) of the model's image. Returns (pre, settings, sky (H, W, 3) linear, est,
+    timings {precompute…, estimate_s})."""
     from ..core import limits
     from ..core.params import default_ranges
-    from ..core.pipeline import EstimateSettings, estimate
+    from ..core.pipeline import EstimateSettings, estimate, structure_target_of
     from ..core.precompute import PrecomputeConfig
     from ..core.search.ga import GASettings
     pre, timings = precompute_cached(core_scene, PrecomputeConfig(spp=args.spp), folder=args.cache,
@@ -367,24 +376,28 @@ def precompute_and_search(args, core_scene, analysis, size, warn_prefix: str = "
                                 optimizer=args.optimizer,
                                 ga=GASettings(n_max=args.generations, eps_O=eps, n_suc=args.n_suc),
                                 objective=args.objective, seed=args.seed, top_k=args.top_k,
-                                plausible=not args.no_plausible)
+                                plausible=not args.no_plausible, structure=getattr(args, "structure", 0.0) or 0.0,
+                                structure_search=getattr(args, "structure_search", "both"))
     W, H = size
     sky = analysis.sky_for_frame(H, W)
     t = time.perf_counter()
-    est = estimate(pre, settings, target_hist=analysis.histogram, c_in=analysis.c_in, sky=sky)
+    est = estimate(pre, settings, target_hist=analysis.histogram, c_in=analysis.c_in, sky=sky,
+                   structure_target=structure_target_of(analysis))
     timings["estimate_s"] = time.perf_counter() - t
     return pre, settings, sky, est, timings
 
 
 def write_candidates(out: Path, candidates, folder: str = "") -> list[dict]:
     """Each candidate's model image as ``out/folder/candidate_NN.png`` → its result.json
-    entry (rank, O, prior, image path relative to ``out``, the parameters)."""
+    entry (rank, O, prior, structure (the structure distance; None without the photo's
+    descriptors), image path relative to ``out``, the parameters)."""
     rows = []
     for c in candidates:
         name = f"{folder}/candidate_{c.rank:02d}.png" if folder else f"candidate_{c.rank:02d}.png"
         write_png(out / name, c.image)
         p = c.params.to_dict()
-        rows.append({"rank": c.rank, "O": c.O, "prior": c.prior, "image": name,
+        rows.append({"rank": c.rank, "O": c.O, "prior": c.prior, "structure": getattr(c, "structure", None),
+                     "image": name,
                      "params": {k: p[k] for k in ("L_in", "g", "sigma_t", "beta", "L_amb", "kappa_a", "c_in")}})
     return rows
 

@@ -8,6 +8,11 @@ precomputed terms + photo analysis (h_usr, c_in, L_sky) + settings
 With ``EstimateSettings.plausible`` (the default) the search prefers cloud-like β and
 g between near-ties and the top-k are distinct looks (search.plausible, model.looks);
 off, the search is the histogram's alone, as before the preference existed.
+
+With the photograph's structure descriptors (model.structure, issue #17; from the
+analysis' image and cloud mask) every candidate reports its structure distance D beside
+O; with ``EstimateSettings.structure`` > 0 the search also scores O + w_s·D (off by
+default: an option under measurement, notes in the issue).
 """
 from __future__ import annotations
 
@@ -18,7 +23,7 @@ import numpy as np
 
 from .model import compose as model
 from .errors import CloudInverseError
-from .model import looks
+from .model import looks, structure
 from .model.objective import METRICS, KappaObjective
 from .params import Params, Ranges
 from .search import Problem, SearchResult, kappa_grid, optimizers, plausible as plaus
@@ -45,6 +50,12 @@ class EstimateSettings:
     # search.plausible.WEIGHT) cloud-like β ≥ 0.97 and g 0.6–0.9 win, a search inside
     # that band supplies them, and the top-k are distinct looks (model.looks)
     plausible: bool = True
+    # w_s of the structure term (model.structure): the search scores O + w_s·D, D the
+    # distance of the candidate's structure descriptors to the photograph's; 0 = off
+    structure: float = 0.0
+    # with ``plausible``: which of its two searches run on O + w_s·D (both | band |
+    # rank: neither, D only ranks their merged candidates; search.plausible.search)
+    structure_search: str = "both"
 
     def eval_budget(self) -> int:
         return self.budget or self.ga.n_individuals + (self.ga.n_individuals - 1) * self.ga.n_max
@@ -70,6 +81,7 @@ class Candidate:
     params: Params
     image: np.ndarray                # (H, W, 3) linear, the model's prediction
     prior: float = 0.0               # plausibility penalty P in [0, 1) (0 when off); rank by O + λ·P
+    structure: float | None = None   # structure distance D of ``image`` to the photo's (None: no photo descriptors)
 
 
 @dataclass
@@ -89,6 +101,16 @@ def resize_sky(sky: np.ndarray, height: int, width: int) -> np.ndarray:
     import cv2
     shrink = sky.shape[0] > height or sky.shape[1] > width
     return cv2.resize(sky, (width, height), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+
+
+def structure_target_of(analysis) -> np.ndarray | None:
+    """The photograph's structure descriptors (structure.N_DESC,) from a PhotoAnalysis
+    (its working linear image and cloud mask); None when it has neither."""
+    photo, mask = _first(analysis, ("photo",)), _first(analysis, ("mask",))
+    linear = _first(photo, ("linear",)) if photo is not None else None
+    if linear is None or mask is None or not np.asarray(mask).any():
+        return None
+    return structure.photo_descriptors(linear, mask)
 
 
 def analysis_inputs(analysis=None, target_hist=None, c_in=None, sky=None):
@@ -111,32 +133,47 @@ def _first(obj, names):
 
 
 def make_problem(pre: Precomputed, target, c_in, sky_image, settings: EstimateSettings,
-                 progress=None, cancel=None, budget=None):
+                 progress=None, cancel=None, budget=None, structure_target=None):
     """(Problem, objective) for the search; sky_image already at (pre.height, pre.width).
     With settings.plausible the candidates are distinct looks: images at least one
-    histogram level (1/n_L) apart on average (model.looks)."""
+    histogram level (1/n_L) apart on average (model.looks). With settings.structure > 0
+    the Problem scores the structure distance to ``structure_target`` (N_DESC,) too."""
     if settings.objective not in METRICS:
         raise CloudInverseError(f"unknown objective '{settings.objective}' (choose from {', '.join(METRICS)})")
     sky_px = model.sky_at_pixels(pre, sky_image)
     obj = KappaObjective(pre, target, c_in, sky_px, kappa_grid(settings.ranges),
                          metric=settings.objective, threads=settings.threads)
     look = looks.Looks(pre, sky_px, c_in) if settings.plausible else None
+    st = None
+    if settings.structure_search not in plaus.STRUCTURE_SCORED:
+        raise CloudInverseError(f"unknown structure search '{settings.structure_search}' "
+                                f"(choose from {', '.join(plaus.STRUCTURE_SCORED)})")
+    if settings.structure > 0:
+        if structure_target is None:
+            raise CloudInverseError("the structure term needs the photograph's structure descriptors "
+                                    "(its image and cloud mask)")
+        st = structure.ModelStructure(pre, sky_px, c_in, structure_target, seed=settings.seed)
     prob = Problem(obj, settings.ranges, c_in, budget=budget, top_k=settings.top_k,
                    top_tol=settings.top_tol, progress=progress, cancel=cancel, look=look,
-                   look_d=1.0 / obj.n_levels)
+                   look_d=1.0 / obj.n_levels, structure=st, structure_weight=settings.structure)
     return prob, obj
 
 
 def estimate(pre: Precomputed, settings: EstimateSettings | None = None, analysis=None, *,
-             target_hist=None, c_in=None, sky=None, target_pixels=None,
+             target_hist=None, c_in=None, sky=None, target_pixels=None, structure_target=None,
              progress=None, cancel=None) -> Estimate:
     """Run the search; returns the top-k candidates with their predicted images.
 
     target_pixels: (P, 3) linear aligned source at ``pre.pixels`` (objective 'pixel' only).
+    structure_target: (structure.N_DESC,) the photograph's structure descriptors (default:
+    from ``analysis`` when given); each candidate's distance to them is reported, and the
+    search scores it with settings.structure > 0.
     """
     s = settings or EstimateSettings()
     t0 = time.perf_counter()
     hist, c_in, sky = analysis_inputs(analysis, target_hist, c_in, sky)
+    if structure_target is None and analysis is not None:
+        structure_target = structure_target_of(analysis)
     sky = resize_sky(sky, pre.height, pre.width)
     target = target_pixels if s.objective == "pixel" else hist
     if target is None:
@@ -145,7 +182,7 @@ def estimate(pre: Precomputed, settings: EstimateSettings | None = None, analysi
     if s.optimizer not in runs:
         raise CloudInverseError(f"unknown optimizer '{s.optimizer}' (choose from {', '.join(runs)})")
     budget = None if s.optimizer == "ga" else s.eval_budget()
-    prob, obj = make_problem(pre, target, c_in, sky, s, progress, cancel, budget)
+    prob, obj = make_problem(pre, target, c_in, sky, s, progress, cancel, budget, structure_target)
     t1 = time.perf_counter()
 
     def run(problem):
@@ -154,13 +191,19 @@ def estimate(pre: Precomputed, settings: EstimateSettings | None = None, analysi
         return runs[s.optimizer](problem, seed=s.seed, **({"settings": s.ga} if s.optimizer == "memetic" else {}))
 
     try:
-        res = plaus.search(run, prob) if s.plausible else run(prob)
+        res = plaus.search(run, prob, scored=s.structure_search) if s.plausible else run(prob)
     finally:
         obj.close()
     t2 = time.perf_counter()
     priors = res.prior or [0.0] * len(res.top)
     cands = [Candidate(i + 1, o, p, model.compose_image(pre, p, sky), float(q))
              for i, ((o, p), q) in enumerate(zip(res.top, priors))]
+    if structure_target is not None:
+        # on the full image and its visible pixels, as the photograph's: what the artist
+        # compares (the search scored a pixel sample of it)
+        for c in cands:
+            c.structure = structure.candidate_distance(pre, c.image, c.params.sigma_t, structure_target,
+                                                       seed=s.seed)
     t3 = time.perf_counter()
     return Estimate(cands, res, {"setup_s": t1 - t0, "search_s": t2 - t1, "images_s": t3 - t2,
                                  "n_evals": res.n_evals, "n_iterations": res.n_iterations,

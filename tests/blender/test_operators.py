@@ -72,7 +72,7 @@ s = bpy.context.scene.cloud_inverse
 # ('EXEC_DEFAULT', True): push undo steps as the panel's buttons do (bpy.ops from a
 # script pushes none); two steps make bpy.ops.ed.undo() work in the bpy module
 r_est = run_op(bpy.ops.cloud_inverse.estimate, "EXEC_DEFAULT", True)
-cands = [(c.rank, c.O, c.sigma_t, c.beta, c.g, c.L_in, c.L_amb, c.prior) for c in s.candidates]
+cands = [(c.rank, c.O, c.sigma_t, c.beta, c.g, c.L_in, c.L_amb, c.prior, c.structure) for c in s.candidates]
 from cloud_inverse.blender.ui import previews
 thumb = previews.get(bpy.context.scene, 1)
 thumb_px = np.array(thumb.image_pixels_float[:]) if thumb is not None else np.zeros(0)
@@ -114,6 +114,7 @@ def test_estimate_apply_render_on_a_saved_blend():
     from cloud_inverse.core.search.plausible import WEIGHT
     score = [c[1] + WEIGHT * c[7] for c in r["candidates"]]
     assert score == sorted(score) and all(0 <= c[7] < 1 for c in r["candidates"])
+    assert all(c[8] >= 0 for c in r["candidates"])    # the panel's structure column is measured
     assert r["thumb"][0] > 0 and r["thumb"][1] > 0.01, "the thumbnail has pixels (icon_id is 0 headless)"
     assert r["apply"] == [["FINISHED"], None] and r["changed"]
     # the Cycles render of the applied best candidate against the model's image of it,

@@ -178,7 +178,7 @@ def work_precompute(inp: JobInputs, lo: float = 0.0, hi: float = 1.0):
 def work_estimate(inp: JobInputs):
     """Analysis, precompute (a cache hit when nothing changed), search."""
     def fn(progress, cancel):
-        from ...core.pipeline import estimate
+        from ...core.pipeline import estimate, structure_target_of
         a = _analyze(inp, progress)
         if cancel():
             raise Cancelled("estimate cancelled")
@@ -186,7 +186,8 @@ def work_estimate(inp: JobInputs):
         cam = inp.scene.camera
         sky = a.sky_for_frame(cam.height, cam.width)
         sub = lambda f, stg: progress(0.7 + 0.3 * f, stg or "search")
-        est = estimate(pre, inp.search, target_hist=a.histogram, c_in=a.c_in, sky=sky, progress=sub, cancel=cancel)
+        est = estimate(pre, inp.search, target_hist=a.histogram, c_in=a.c_in, sky=sky, progress=sub, cancel=cancel,
+                       structure_target=structure_target_of(a))   # each candidate's structure distance
         return {"analysis": a, "pre": pre, "estimate": est, "sky": sky}
     return fn
 
@@ -213,6 +214,7 @@ def store_result(context, res: dict) -> None:
             item = s.candidates.add()
             item.rank, item.O, item.k_max = c.rank, float(c.O), int(pre.k_max)
             item.prior = float(getattr(c, "prior", 0.0))
+            item.structure = -1.0 if getattr(c, "structure", None) is None else float(c.structure)
             item.set_params(c.params)
         s.active_candidate = 0
         previews.set_thumbnails(scene, [(c.rank, c.image) for c in est.candidates])

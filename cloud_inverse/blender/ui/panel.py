@@ -13,7 +13,9 @@ class CLOUDINVERSE_UL_candidates(bpy.types.UIList):
         row = layout.row(align=True)
         if ic:
             row.label(text="", icon_value=ic)
-        row.label(text=f"#{item.rank}  difference {item.O:.3f}")
+        # the histogram's O and the structure distance side by side: they can disagree
+        row.label(text=f"#{item.rank}  difference {item.O:.3f}"
+                       + (f"  structure {item.structure:.3f}" if item.structure >= 0 else ""))
         row.label(text=f"{LABELS['sigma_t']} {item.sigma_t:.3g}  {LABELS['beta']} {item.beta:.2f}  "
                        f"{LABELS['g']} {item.g:.2f}")
 
@@ -94,7 +96,9 @@ class CLOUDINVERSE_PT_candidates(_Panel, bpy.types.Panel):
         if ic:
             col.template_icon(icon_value=ic, scale=6.0)
         box = col.box()
-        box.label(text=f"Difference from the photo: {c.O:.4f}")
+        box.label(text=f"Difference from the photo: {c.O:.4f} (colours)")
+        if c.structure >= 0:
+            box.label(text=f"Structure difference: {c.structure:.3f} (contrast, edges, light and shade)")
         if c.prior > 0:
             box.label(text=f"Unlike a real cloud: {c.prior:.2f} (albedo, anisotropy)")
         for k in ("L_in", "g", "sigma_t", "beta", "L_amb", "kappa_a", "c_in"):

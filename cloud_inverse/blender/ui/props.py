@@ -67,6 +67,11 @@ class CLOUDINVERSE_PG_candidate(bpy.types.PropertyGroup):
                          description="P: how far Albedo and Anisotropy are from a real water cloud's (0: albedo "
                                      "≥ 0.97, anisotropy 0.6–0.9; towards 1: absorbing or isotropic). With Plausible "
                                      "Clouds the list is ranked by Difference + 0.02 × this")
+    structure: FloatProperty(name="Structure Difference", precision=3, default=-1.0, min=-1.0,
+                             description="D: how far the candidate's structure is from the photograph's cloud "
+                                         "(local contrast, edge-to-interior brightness, lit against shadowed "
+                                         "parts; core/model/structure.py), which the histogram Difference "
+                                         "ignores; lower is better; −1: not measured")
 
     def params(self) -> Params:
         return Params(L_in=self.L_in, g=self.g, sigma_t=self.sigma_t, beta=self.beta, L_amb=self.L_amb,

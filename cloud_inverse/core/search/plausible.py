@@ -24,7 +24,14 @@ wrong once the sun or the camera moves (paper Figs. 10, 15). The rule, in two pa
 Candidates keep their raw O (the histogram difference); P is reported beside it.
 Every optimiser works unchanged: both searches are plain runs on raw O, and S only
 ranks their merged candidates (a Problem given ``prior`` would search on S itself:
-the "penalty alone" alternative of the design notes).
+the "penalty alone" alternative of the design notes). With the structure term
+(Problem's ``structure``, issue #17) the merge ranks by O + λ·P + w_s·D, and ``scored``
+says which searches run on O + w_s·D: "both", "band" (the box search matches the
+histogram alone, as without the term) or "rank" (neither: D only ranks the merged
+candidates). With "band" the first candidate's score is never above the box search's
+best's, with "rank" never above the histogram-only search's first (same seed); on the
+render-back cases a search on O + w_s·D sometimes ended in a worse basin than the
+histogram's (notes: issue #17).
 """
 from __future__ import annotations
 
@@ -77,7 +84,12 @@ def band_ranges(ranges: Ranges) -> Ranges | None:
     return dataclasses.replace(ranges, **out)
 
 
-def search(run, problem: Problem, weight: float | None = None, share: float | None = None) -> SearchResult:
+#: which searches score the structure term (search's ``scored``)
+STRUCTURE_SCORED = ("both", "band", "rank")
+
+
+def search(run, problem: Problem, weight: float | None = None, share: float | None = None,
+           scored: str = "both") -> SearchResult:
     """Run optimiser ``run(problem) -> SearchResult`` with the preference.
 
     1. ``run(problem)`` exactly as without the preference (the box, raw O, the
@@ -90,21 +102,30 @@ def search(run, problem: Problem, weight: float | None = None, share: float | No
     Since step 1's best is in the merged list with P < 1, the first candidate's raw O is
     at most λ above what the search would have returned without the preference (same
     seed). Returns step 1's result with the merged top list, both steps' evaluations,
-    iterations and history (best raw O so far) counted; ``problem`` then scores S."""
+    iterations and history (best raw O so far) counted; ``problem`` then scores S.
+    ``scored`` (STRUCTURE_SCORED): the steps that run with the problem's structure term
+    ("band": step 2 only; "rank": neither); it ranks the merge in any case."""
     weight = WEIGHT if weight is None else float(weight)
     share = BAND_SHARE if share is None else float(share)
     progress = problem.progress
     whole = 1.0 + max(share, 0.0)
     if progress is not None:
         problem.progress = lambda f, st: progress(f / whole, st)
+    if scored not in STRUCTURE_SCORED:
+        raise ValueError(f"scored must be one of {STRUCTURE_SCORED}, not {scored!r}")
+    structure = problem.structure
+    if scored != "both":
+        problem.structure = None
     res = run(problem)
-    problem.progress = progress
+    problem.progress, problem.structure = progress, structure
     band = band_ranges(problem.ranges)
     runs = [(problem, res)]
     if band is not None and share > 0:
         budget = None if problem.budget is None else max(1, int(round(share * problem.n_evals)))
         sub = Problem(problem.objective, band, problem.c_in, budget=budget, top_k=problem.top.k,
                       top_tol=problem.top.tol, cancel=problem.cancel, look=problem.look, look_d=problem.look_d,
+                      structure=None if scored == "rank" else problem.structure,
+                      structure_weight=problem.structure_weight,
                       progress=None if progress is None else (lambda f, st: progress((1 + share * f) / whole, st)))
         runs.append((sub, run(sub)))
     # re-score both candidate lists by S in the box's coordinates (the box's first, so of

@@ -9,6 +9,9 @@ offers them to the top-k list and polls cancel().
 With a ``prior`` (search.plausible), what the optimisers see and the top-k list ranks
 is the score S = O + weight·prior(values); the raw O and the prior are kept beside it,
 so candidates still report the histogram difference. Without one, S is O. With a
+``structure`` term (model.structure.ModelStructure, issue #17) S gains
+structure_weight·D(values, kappa), D the distance between the candidate's and the
+photograph's structure descriptors, kept beside O as well. With a
 ``look`` the candidates come from a second list, distinct by their predicted images
 (topk.TopK's look); the optimisers' own list (``top``, which the memetic search reads)
 stays as without it.
@@ -47,14 +50,18 @@ class SearchResult:
     stop_reason: str = ""
     prior: list = field(default_factory=list)  # the prior P of each top entry (0 without one)
     weight: float = 0.0                        # λ of S = O + λ·P (0: no prior)
+    structure: list = field(default_factory=list)  # the structure distance D of each top entry
+    structure_weight: float = 0.0                  # w_s of S = O + λ·P + w_s·D (0: off)
 
     def to_dict(self) -> dict:
         return {"optimizer": self.optimizer, "O": self.O, "params": self.best.to_dict(),
                 "n_evals": self.n_evals, "n_iterations": self.n_iterations,
                 "history": [float(h) for h in self.history], "seed": self.seed,
                 "stop_reason": self.stop_reason, "weight": self.weight,
-                "top": [{"O": o, "prior": float(q), "params": p.to_dict()}
-                        for (o, p), q in zip(self.top, self.prior)]}
+                "structure_weight": self.structure_weight,
+                "top": [{"O": o, "prior": float(q), "structure": float(d), "params": p.to_dict()}
+                        for (o, p), q, d in zip(self.top, self.prior,
+                                                self.structure or [0.0] * len(self.top))]}
 
 
 #: the look-distinct candidate list holds this many × top_k sets and shows the first
@@ -72,11 +79,14 @@ class Problem:
     objective.KappaObjective; ranges: the search box; c_in: goes into every Params;
     prior: None or p5 (N, 5) → (N,) ≥ 0, added to O times ``weight``; look: None or
     (p5 (N, 5), kappa (N, 3)) → (N, D) display values of the images (model.looks.Looks),
-    with look_d the mean difference under which two sets are one candidate."""
+    with look_d the mean difference under which two sets are one candidate; structure:
+    None or (p5 (N, 5), kappa (N, 3)) → (N,) ≥ 0 structure distance, added to O times
+    ``structure_weight`` (model.structure.ModelStructure)."""
 
     def __init__(self, objective, ranges: Ranges, c_in=(1.0, 1.0, 1.0), budget: int | None = None,
                  top_k: int = 5, top_tol: float = 0.05, progress=None, cancel=None,
-                 prior=None, weight: float = 0.0, look=None, look_d: float = 0.0):
+                 prior=None, weight: float = 0.0, look=None, look_d: float = 0.0,
+                 structure=None, structure_weight: float = 0.0):
         self.objective, self.ranges = objective, ranges
         self.c_in = tuple(float(x) for x in np.asarray(c_in).reshape(3))
         self.lo, self.hi = ranges.lo_hi()
@@ -90,6 +100,7 @@ class Problem:
         self.best_o, self.best_u, self.best_kappa = np.inf, None, None   # best_o: lowest S
         self.progress, self.cancel = progress, cancel
         self.prior, self.weight = prior, float(weight)
+        self.structure, self.structure_weight = structure, float(structure_weight)
 
     def to_params(self, u: np.ndarray) -> np.ndarray:
         """(N, 5) normalised → (N, 5) parameter values."""
@@ -136,18 +147,27 @@ class Problem:
         values = self.to_params(u[:m])
         o[:m], kappa[:m] = self.objective(values)
         self.n_evals += m
-        if self.prior is None:
+        if self.prior is None and self.structure is None:
             self.top.add(u[:m], o[:m], kappa[:m])
             if self.shown is not None:
                 self.shown.add(u[:m], o[:m], kappa[:m])
         else:
-            raw, pen = o[:m].copy(), np.asarray(self.prior(values), np.float64)
-            o[:m] = raw + self.weight * pen
+            raw = o[:m].copy()
+            o[:m], pen, st = self.score(values, kappa[:m], raw)
             for t in (self.top, self.shown):
                 if t is not None:
-                    t.add(u[:m], o[:m], kappa[:m], raw=raw, prior=pen)
+                    t.add(u[:m], o[:m], kappa[:m], raw=raw, prior=pen, structure=st)
         self._keep_best(u, o, kappa)
         return o, kappa
+
+    def score(self, values: np.ndarray, kappa: np.ndarray, raw: np.ndarray):
+        """(S, prior, structure) (N,) each for parameter rows values (N, 5), their kappa
+        (N, 3) and raw O (N,): S = O + weight·prior + structure_weight·structure."""
+        raw = np.asarray(raw, np.float64)
+        zero = np.zeros_like(raw)
+        pen = zero if self.prior is None else np.asarray(self.prior(values), np.float64)
+        st = zero if self.structure is None else np.asarray(self.structure(values, kappa), np.float64)
+        return raw + self.weight * pen + self.structure_weight * st, pen, st
 
     def offer(self, values: np.ndarray, kappa: np.ndarray, raw: np.ndarray) -> None:
         """Take parameter sets found elsewhere (values (N, 5), kappa (N, 3), their raw O
@@ -157,11 +177,10 @@ class Problem:
             return
         u = self.to_u(values)
         raw = np.asarray(raw, np.float64)
-        pen = np.zeros_like(raw) if self.prior is None else np.asarray(self.prior(values), np.float64)
-        s = raw + self.weight * pen
+        s, pen, st = self.score(values, np.atleast_2d(kappa), raw)
         for t in (self.top, self.shown):
             if t is not None:
-                t.add(u, s, np.atleast_2d(kappa), raw=raw, prior=pen)
+                t.add(u, s, np.atleast_2d(kappa), raw=raw, prior=pen, structure=st)
         self._keep_best(u, s, np.atleast_2d(kappa))
 
     def _keep_best(self, u, o, kappa):
@@ -181,7 +200,10 @@ class Problem:
         top = [(float(o), self.params(u, k)) for u, o, k in zip(t.u[:n], t.raw[:n], t.kappa[:n])]
         # the raw O of the best: a list's first entry is the best S ever seen (an entry
         # leaves only for a better one), so its raw O is the best's
-        best_o = float(t.raw[0]) if self.prior is not None and len(t) else self.best_o
+        scored = self.prior is not None or self.structure is not None
+        best_o = float(t.raw[0]) if scored and len(t) else self.best_o
         return SearchResult(name, self.params(self.best_u, self.best_kappa), best_o,
                             list(map(float, history)), self.n_evals, n_iterations, top, seed, stop_reason,
-                            [float(q) for q in t.prior[:n]], self.weight if self.prior is not None else 0.0)
+                            [float(q) for q in t.prior[:n]], self.weight if self.prior is not None else 0.0,
+                            [float(d) for d in t.structure[:n]],
+                            self.structure_weight if self.structure is not None else 0.0)

@@ -7,8 +7,9 @@ the elite. With a ``look`` (model.looks, the plausibility preference) two sets a
 the same candidate when their predicted images differ by less than ``d_min`` in mean
 absolute display value instead: along the histogram's near-degenerate valleys sets far
 apart in the box give the same picture. The ranking value ``o`` is the search's score
-(O, or O + λ·P with the plausibility preference); ``raw`` and ``prior`` ride along
-(raw = o, prior = 0 when none is given).
+(O, or O + λ·P with the plausibility preference, + w_s·D with the structure term);
+``raw``, ``prior`` and ``structure`` ride along (raw = o, prior = structure = 0 when
+none is given).
 """
 from __future__ import annotations
 
@@ -27,7 +28,7 @@ class TopK:
         self.u = np.zeros((0, 5))        # normalised parameters, best first
         self.o = np.zeros(0)
         self.kappa = np.zeros((0, 3))
-        self.extra = np.zeros((0, 2))    # (raw O, prior) of each entry
+        self.extra = np.zeros((0, 3))    # (raw O, prior, structure distance) of each entry
         self.desc = None                 # (len, D) the entries' looks (with ``look``)
 
     @property
@@ -38,12 +39,20 @@ class TopK:
     def prior(self) -> np.ndarray:
         return self.extra[:, 1]
 
-    def add(self, u: np.ndarray, o: np.ndarray, kappa: np.ndarray, raw=None, prior=None) -> None:
+    @property
+    def structure(self) -> np.ndarray:
+        return self.extra[:, 2]
+
+    def add(self, u: np.ndarray, o: np.ndarray, kappa: np.ndarray, raw=None, prior=None,
+            structure=None) -> None:
         """Offer N sets: u (N, 5) in [0, 1], o (N,) the ranking score, kappa (N, 3);
-        raw (N,) their O (default o), prior (N,) their prior (default 0)."""
+        raw (N,) their O (default o), prior (N,) their prior and structure (N,) their
+        structure distance (default 0)."""
         u, o, kappa = np.atleast_2d(u), np.atleast_1d(o), np.atleast_2d(kappa)
+        zero = np.zeros(o.shape)
         extra = np.stack([o if raw is None else np.atleast_1d(raw),
-                          np.zeros(o.shape) if prior is None else np.atleast_1d(prior)], 1)
+                          zero if prior is None else np.atleast_1d(prior),
+                          zero if structure is None else np.atleast_1d(structure)], 1)
         worst = self.o[-1] if self.o.size >= self.k else np.inf
         order = np.argsort(o, kind="stable")
         desc = None

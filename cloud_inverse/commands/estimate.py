@@ -21,9 +21,10 @@ from . import common
 def add_arguments(p):
     p.add_argument("--blend", required=True, help="the .blend with a Volume object, a camera and a sun")
     common.add_option(p, "photo", help="photograph of real clouds (or --key for a keyed sequence)")
-    p.add_argument("--key", action="append", metavar="FRAME:PHOTO",
+    p.add_argument("--key", action="append", metavar="FRAME:PHOTO[@AZ,EL]",
                    help="a key of a sunset sequence instead of --photo: estimate at scene frame FRAME (the sun "
-                        "and camera as animated there) from PHOTO; repeat for each key (commands/estimate_keys.py)")
+                        "and camera as animated there, or the sun given by @AZIMUTH,ELEVATION in degrees, which "
+                        "keys the lamp there) from PHOTO; repeat for each key (commands/estimate_keys.py)")
     p.add_argument("--margin", type=common.float_in((0.0, 2.0), "the O margin"), default=0.02,
                    help="with --key: the O each key may give up against its own best for a coherent sequence "
                         "(default 0.02)")
@@ -169,8 +170,12 @@ def _search_and_write(args, core_scene, scene, analysis, out, blend, size, timin
         warns = bl_apply.apply_candidate(scene, vol_ob, sun_ob, best_p, pre.k_max, sky_image=sky,
                                          haze=haze_effect(pre, best_p, sky))
         if args.composite:   # before the save: applied.blend keeps the compositor set up
+            from ..core import framing
             result["composite"] = _composite(args, scene, analysis, out, timings)
             warns += result["composite"].pop("warnings")
+            hidden = framing.hidden_share(pre.pixels, analysis.region, W, H)
+            result["composite"]["hidden_share"] = hidden
+            warns += framing.hidden_warning(hidden)
         path = out / "applied.blend"
         with common.quiet_stdout():      # Blender's "Info: Saved copy as …": the line below says it
             bpy.ops.wm.save_as_mainfile(filepath=str(path.resolve()), copy=True)

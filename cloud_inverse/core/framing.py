@@ -180,4 +180,4 @@ def hidden_warning(share: float) -> list[str]:
     if share <= HIDDEN_WARN:
         return []
     return [f"{share:.0%} of the cloud lies over the photograph's ground, which the composite keeps in front "
-            "of it: raise the cloud or tilt the camera up (demo --framing sky does it for its own scene)"]
+            "of it: raise the cloud or shift the camera's lens up (demo --framing sky does it for its own scene)"]

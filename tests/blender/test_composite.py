@@ -308,7 +308,10 @@ def test_estimate_apply_composite_writes_composite_png(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     assert "photo's aspect 2048:2048" in r.stderr and "stretched" in r.stderr, r.stderr
     res = json.loads((out / "result.json").read_text())
+    hidden = res["composite"].pop("hidden_share")
     assert res["composite"] == {"image": "composite.png", "width": 64, "height": 48, "samples": 4}, res["composite"]
+    assert 0.0 <= hidden <= 1.0 and (hidden <= 0.25 or any("lies over the photograph's ground" in w
+                                                           for w in res["applied"]["warnings"])), hidden
     assert res["timings"]["composite_s"] >= res["timings"]["composite_render_s"] > 0
     png = cv2.imread(str(out / "composite.png"), cv2.IMREAD_UNCHANGED)
     assert png.dtype == np.uint8 and png.shape == (48, 64, 3), png.shape

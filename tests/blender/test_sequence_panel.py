@@ -81,3 +81,35 @@ def test_panel_sequence_add_estimate_apply():
     assert out["keyed"] and all(v == [1.0, 20.0] for v in out["keyed"].values()), out["keyed"]
     assert out["remove"] == [["FINISHED"], None] and out["left"] == 2
     print(out["keys"])
+
+
+GIVEN_SUN = """
+import math, cv2
+from cloud_inverse.blender import scene_io
+from cloud_inverse.blender.ui import sequence_ops
+from cloud_inverse.core.io import procedural
+sc_core = procedural.default_scene(shape=(16, 10, 16), width=32, height=24)
+obs = scene_io.build_scene(sc_core, TMP, density=1.0)
+sc = bpy.context.scene
+s = sc.cloud_inverse
+photo = np.zeros((24, 32, 3), np.uint8); photo[...] = (200, 140, 60); photo[8:16, 10:22] = 230
+path = os.path.join(TMP, "p.png"); cv2.imwrite(path, photo)
+img = bpy.data.images.load(path)
+for f, az, el, use in ((1, 200.0, 60.0, True), (9, 0.0, 0.0, False)):
+    k = s.keys.add(); k.frame, k.photo, k.use_sun, k.sun_azimuth, k.sun_elevation = f, img, use, az, el
+dirs = {f: [float(x) for x in inp.scene.sun.direction] for f, inp, _ in sequence_ops.read_key_inputs(bpy.context)}
+emit({"dirs": dirs, "start": [float(x) for x in sc_core.sun.direction]})
+"""
+
+
+@needs_openvdb
+def test_a_key_with_a_given_sun_keys_the_lamp():
+    """Given Sun on a key: the lamp's rotation is keyed to (azimuth, elevation) at its
+    frame before the keys are read; a key without it reads the lamp as it is there."""
+    import math
+    out = run_bpy(GIVEN_SUN)
+    a, e = math.radians(200), math.radians(60)
+    to_sun = [math.sin(a) * math.cos(e), math.cos(a) * math.cos(e), math.sin(e)]
+    assert out["dirs"]["1"] == pytest.approx([-v for v in to_sun], abs=1e-5), out
+    # one key on the lamp: constant extrapolation holds it at frame 9 too
+    assert out["dirs"]["9"] == pytest.approx(out["dirs"]["1"], abs=1e-5), out

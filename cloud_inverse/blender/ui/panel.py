@@ -134,6 +134,12 @@ class CLOUDINVERSE_PT_sequence(_Panel, bpy.types.Panel):
         if 0 <= s.active_key < len(s.keys):
             k = s.keys[s.active_key]
             col.prop(k, "photo")
+            row = col.row(align=True)
+            row.prop(k, "use_sun")
+            sub = row.row(align=True)
+            sub.active = k.use_sun
+            sub.prop(k, "sun_azimuth")
+            sub.prop(k, "sun_elevation")
             if k.reason:
                 col.label(text=k.reason)
         col.prop(s, "margin")

@@ -88,6 +88,13 @@ class CLOUDINVERSE_PG_key(bpy.types.PropertyGroup):
     Sequence, the set chosen for it (ui/sequence_ops.py)."""
     frame: IntProperty(name="Frame", description="The scene frame of this key (the sun as animated there)")
     photo: PointerProperty(name="Photo", type=bpy.types.Image, description="The photograph of this key")
+    use_sun: BoolProperty(name="Given Sun", default=False,
+                          description="Give this key's sun direction: Estimate Sequence keys the sun lamp's "
+                                      "rotation to it at the key's frame (off: the lamp as animated)")
+    sun_azimuth: FloatProperty(name="Azimuth", default=180.0, min=-360.0, max=360.0, precision=1,
+                               description="Where the light comes from: degrees clockwise from +Y towards +X")
+    sun_elevation: FloatProperty(name="Elevation", default=30.0, min=-90.0, max=90.0, precision=1,
+                                 description="Where the light comes from: degrees above the XY plane")
     status: StringProperty(name="Status", description="'' (not estimated), 'ok' or 'failed'")
     reason: StringProperty(name="Reason", description="Why this set was chosen, or why the key failed")
     best_O: FloatProperty(name="Own Best", precision=4, description="O of this key's own best candidate")

@@ -69,11 +69,17 @@ class CLOUDINVERSE_OT_key_remove(bpy.types.Operator):
 
 def read_key_inputs(context) -> list:
     """[(frame, JobInputs or None, reason)] for every key, read at its frame on the main
-    thread (the scene's frame is put back). A key whose photo cannot be read gets None
+    thread (the scene's frame is put back; a key with a given sun keys the lamp first). A key whose photo cannot be read gets None
     and the reason; a scene that cannot be read at all raises."""
     scene, s = context.scene, context.scene.cloud_inverse
     if not len(s.keys):
         raise CloudInverseError("no keys: add one per photograph (Add Key at its frame)")
+    given = [k for k in s.keys if k.use_sun]
+    if given:   # keyed on the lamp first (as estimate --key F:P@AZ,EL), so each frame reads its own
+        from .. import scene_io, sun
+        lamp = s.sun_object or scene_io.find_sun_object(scene)
+        for k in given:
+            sun.key_direction(lamp, k.frame, k.sun_azimuth, k.sun_elevation)
     frame0, out = scene.frame_current, []
     try:
         for k in s.keys:

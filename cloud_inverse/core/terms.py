@@ -29,6 +29,8 @@ meta       dict       provenance (backend, samples per pixel, timings, cache key
 """
 from __future__ import annotations
 
+import dataclasses
+
 import io
 import json
 from dataclasses import dataclass, field
@@ -78,6 +80,15 @@ class Precomputed:
         m = np.zeros(self.height * self.width, dtype=bool)
         m[self.pixels] = True
         return m.reshape(self.height, self.width)
+
+    def at_pixels(self, cols: np.ndarray) -> "Precomputed":
+        """The terms at pixel columns ``cols`` (indices into ``pixels``, any order): a
+        smaller Precomputed over the same grids (model.looks, model.structure)."""
+        cut = {name: getattr(self, name)[..., cols] for name in
+               ("pixels", "t_c", "cos_theta", "depth", "single", "ambient", "multiple")}
+        if self.tail is not None:
+            cut["tail"] = self.tail[..., cols]
+        return dataclasses.replace(self, **cut)
 
     def nbytes(self) -> int:
         return sum(getattr(self, k).nbytes for k in self.ARRAYS if getattr(self, k) is not None)

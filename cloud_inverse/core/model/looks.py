@@ -10,7 +10,6 @@ histogram level (1/n_L) on average over the cloud pixels (pipeline.estimate).
 """
 from __future__ import annotations
 
-import dataclasses
 
 import numpy as np
 
@@ -30,11 +29,7 @@ def subsample(pre: Precomputed, max_pixels: int = MAX_PIXELS) -> tuple[Precomput
     idx = np.arange(0, pre.n_pixels, stride)
     if stride == 1:
         return pre, idx
-    cut = {name: getattr(pre, name)[..., idx] for name in
-           ("pixels", "t_c", "cos_theta", "depth", "single", "ambient", "multiple")}
-    if pre.tail is not None:
-        cut["tail"] = pre.tail[..., idx]
-    return dataclasses.replace(pre, **cut), idx
+    return pre.at_pixels(idx), idx
 
 
 class Looks:

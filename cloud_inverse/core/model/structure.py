@@ -225,7 +225,7 @@ class ModelStructure:
             cols = np.concatenate([col[smp.centre], col[np.maximum(smp.nx, 0)], col[np.maximum(smp.ny, 0)]])
             # compose each pixel once: centres and neighbours overlap
             cols, where = np.unique(cols, return_inverse=True)
-            sub = _cut(pre, cols)
+            sub = pre.at_pixels(cols)
             sky = np.asarray(sky_px, np.float32)[cols]
             self.plans[d] = (smp, TermTable(sub), sky, where.reshape(3, -1))
         # per node: the centres' normalised distance (M,)
@@ -265,15 +265,6 @@ class ModelStructure:
         if self.target is None:
             raise ValueError("ModelStructure has no target descriptors to compare with")
         return distance(self.describe(p5, kappa), self.target[None])
-
-
-def _cut(pre: Precomputed, cols: np.ndarray) -> Precomputed:
-    """The precomputed terms at pixel columns ``cols`` (indices into pre.pixels)."""
-    cut = {name: getattr(pre, name)[..., cols] for name in
-           ("pixels", "t_c", "cos_theta", "depth", "single", "ambient", "multiple")}
-    if pre.tail is not None:
-        cut["tail"] = pre.tail[..., cols]
-    return dataclasses.replace(pre, **cut)
 
 
 def candidate_distance(pre: Precomputed, image: np.ndarray, sigma_t: float, target: np.ndarray,

@@ -23,7 +23,7 @@ from __future__ import annotations
 import bpy
 from mathutils import Vector
 
-from .nodes import PREFIX, TAG, ensure_node_tree, fcurves
+from .nodes import PREFIX, TAG, copy_driver, ensure_node_tree, fcurves
 
 #: name of the box's object, mesh and material, and its TAG role
 NAME = PREFIX + "Haze"
@@ -146,18 +146,7 @@ def _drive(dst_nt, node, i, world, src_path) -> None:
     n = len(sock.default_value) if hasattr(sock.default_value, "__len__") else 0
     for idx in range(max(n, 1)):
         fc = sock.driver_add("default_value", idx) if n else sock.driver_add("default_value")
-        for m in list(fc.modifiers):
-            fc.modifiers.remove(m)
-        fc.keyframe_points.clear()     # driver_add's (0,0),(1,1) keys would not be a copy
-        d = fc.driver
-        d.type = "AVERAGE"
-        for v in list(d.variables):
-            d.variables.remove(v)
-        v = d.variables.new()
-        v.name, v.type = VAR, "SINGLE_PROP"
-        t = v.targets[0]
-        t.id_type, t.id = "WORLD", world
-        t.data_path = "node_tree." + src_path + ("[%d]" % idx if n else "")
+        copy_driver(fc, VAR, "WORLD", world, "node_tree." + src_path + ("[%d]" % idx if n else ""))
 
 
 def write(scene) -> bool:

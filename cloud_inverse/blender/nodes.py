@@ -120,3 +120,23 @@ def is_animated(nt, node) -> bool:
         return False
     prefix = 'nodes["%s"]' % node.name
     return any(f.data_path.startswith(prefix) for f in fcurves(nt))
+
+
+def copy_driver(fc, var_name: str, id_type: str, id_block, data_path: str) -> None:
+    """Make driver F-curve ``fc`` a plain copy of one property: AVERAGE of a single
+    SINGLE_PROP variable ``var_name`` reading ``data_path`` of ``id_block`` (no Python
+    expression, so no auto-run needed); its modifiers and keys go (driver_add gives
+    (0,0),(1,1) Bezier keys, which would map the value instead of copying it)."""
+    for m in list(fc.modifiers):
+        fc.modifiers.remove(m)
+    fc.keyframe_points.clear()
+    d = fc.driver
+    d.type = "AVERAGE"
+    for v in list(d.variables)[1:]:
+        d.variables.remove(v)
+    v = d.variables[0] if len(d.variables) else d.variables.new()
+    v.name, v.type = var_name, "SINGLE_PROP"
+    t = v.targets[0]
+    t.id_type, t.id = id_type, id_block
+    t.data_path = data_path
+

@@ -8,8 +8,12 @@ glow too.
 """
 from __future__ import annotations
 
+import math
+
+from mathutils import Vector
+
 from .material import PRINCIPLED
-from .nodes import TAG, applied_node, input_socket
+from .nodes import TAG, applied_node, copy_driver, input_socket
 
 #: name of the one variable of the drivers Apply puts on the Emission Color: it marks
 #: them as ours (an F-curve has no custom properties), so a re-apply reuses them and a
@@ -55,17 +59,7 @@ def drive_emission_colour(mat, sun_obj) -> list[str]:
             fc = sock.driver_add("default_value", i)
             for v in list(fc.driver.variables):
                 fc.driver.variables.remove(v)
-        for m in list(fc.modifiers):  # a plain copy: no mapping curve, no generator
-            fc.modifiers.remove(m)
-        fc.keyframe_points.clear()    # driver_add gives (0,0),(1,1) Bezier keys: not exact
-        d = fc.driver
-        d.type = "AVERAGE"
-        v = d.variables[0] if len(d.variables) else d.variables.new()
-        v.name, v.type = SUN_VAR, "SINGLE_PROP"
-        t = v.targets[0]
-        t.id_type = "LIGHT"
-        t.id = sun_obj.data
-        t.data_path = "color[%d]" % i
+        copy_driver(fc, SUN_VAR, "LIGHT", sun_obj.data, "color[%d]" % i)
     if user:
         return [f"the Emission Color of '{mat.name}' has your own driver on {'/'.join(user)}: left as it is, "
                 "so the cloud's ambient colour there need not follow the sun's Color (the model assumes it does)"]
@@ -75,8 +69,6 @@ def drive_emission_colour(mat, sun_obj) -> list[str]:
 def direction_from_angles(azimuth_deg: float, elevation_deg: float):
     """The unit vector towards the sun (world, Z up): azimuth clockwise from +Y (north)
     towards +X (east), elevation above the XY plane, both in degrees."""
-    import math
-    from mathutils import Vector
     az, el = math.radians(azimuth_deg), math.radians(elevation_deg)
     return Vector((math.sin(az) * math.cos(el), math.cos(az) * math.cos(el), math.sin(el)))
 

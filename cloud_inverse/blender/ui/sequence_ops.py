@@ -69,8 +69,9 @@ class CLOUDINVERSE_OT_key_remove(bpy.types.Operator):
 
 def read_key_inputs(context) -> list:
     """[(frame, JobInputs or None, reason)] for every key, read at its frame on the main
-    thread (the scene's frame is put back; a key with a given sun keys the lamp first). A key whose photo cannot be read gets None
-    and the reason; a scene that cannot be read at all raises."""
+    thread (the scene's frame is put back; a key with a given sun keys the lamp first).
+    A key whose photo cannot be read gets None and the reason; a scene that cannot be
+    read at all raises."""
     scene, s = context.scene, context.scene.cloud_inverse
     if not len(s.keys):
         raise CloudInverseError("no keys: add one per photograph (Add Key at its frame)")

@@ -53,3 +53,24 @@ if [ ! -f "$STAMP" ] || [ "$(cat "$STAMP")" != "$WANT" ]; then
   echo "$WANT" > "$STAMP"
 fi
 "$VENV/bin/python" -c "import bpy, numpy, cv2, pyopencl; print('setup.sh: ok, Blender', bpy.app.version_string, 'in $VENV')"
+
+# pocl 3.0 (the PyPI wheel, bundled in the extension) lists the CPU but builds no kernel
+# where its LLVM does not know the CPU (AMD Zen 5: "unknown target CPU 'generic'"); the
+# code then uses NumPy and the OpenCL tests skip. Debian's pocl builds for a fixed
+# kernel-library CPU and works there, so install it where we can.
+ocl_reason() {
+  "$VENV/bin/python" -c "import sys; from cloud_inverse.core.precompute.backends import opencl_backend as o
+sys.exit(0) if o.devices() else print(o.no_device_reason())" 2>&1 | tail -1
+}
+WHY="$(ocl_reason)"
+if [ -n "$WHY" ]; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+    echo "setup.sh: $WHY; installing Debian's pocl-opencl-icd"
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq pocl-opencl-icd >/dev/null
+    WHY="$(ocl_reason)"
+  fi
+  [ -z "$WHY" ] || echo "setup.sh: warning: $WHY; the NumPy backend is used and the OpenCL tests skip" \
+                        "(on Debian/Ubuntu 'apt-get install pocl-opencl-icd' gives a CPU device)" >&2
+fi
+"$VENV/bin/python" -c "from cloud_inverse.core.precompute.backends import opencl_backend as o
+print('setup.sh: OpenCL:', ', '.join(o.devices()) or 'none (NumPy)')"

@@ -60,9 +60,10 @@ class KappaHistCL:
                  terms=None):
         import pyopencl as cl
         self.cl = cl
-        devs = [d for p in cl.get_platforms() for d in p.get_devices()]
+        from ..precompute.backends import opencl_backend
+        devs = [d for _, d in opencl_backend.usable_devices()]
         if not devs:
-            raise RuntimeError("no OpenCL device")
+            raise RuntimeError(opencl_backend.no_device_reason())
         self.ctx = cl.Context([devs[0]])
         self.queue = cl.CommandQueue(self.ctx)
         # pixel chunks per individual: enough work-items to balance the cores (the

@@ -32,8 +32,35 @@ _NO_OPENCL = ("OpenCL backend unavailable: {why}. Install a GPU's OpenCL driver 
               "'pocl-binary-distribution' package, or use the NumPy backend")
 
 
+#: a kernel every OpenCL C compiler builds: a device whose compiler fails on it is
+#: listed by its platform but cannot run anything (pocl 3.0's LLVM does not know AMD's
+#: Zen 5: "unknown target CPU 'generic'")
+_PROBE = "__kernel void probe(__global float *a) { a[get_global_id(0)] = sqrt(2.0f); }"
+
+#: devices that failed the probe: label → the compiler's first line (for messages)
+UNUSABLE: dict[str, str] = {}
+_probed: dict[tuple, bool] = {}
+
+
+def _builds(platform, device) -> bool:
+    """True when ``device``'s compiler builds _PROBE (once per process and device)."""
+    key = (platform.int_ptr, device.int_ptr)
+    if key not in _probed:
+        import pyopencl as cl
+        try:
+            cl.Program(cl.Context([device]), _PROBE).build()
+            _probed[key] = True
+        except Exception as e:
+            _probed[key] = False
+            lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()] or [type(e).__name__]
+            # the build log's own error line says why; the exception's first line only "failed"
+            UNUSABLE[_label(platform, device)] = next((ln for ln in lines if ln.startswith("error")), lines[0])
+    return _probed[key]
+
+
 def _platform_devices():
-    """[(platform, device)] for every OpenCL device here, GPUs first; [] without OpenCL."""
+    """[(platform, device)] for every OpenCL device here whose compiler works, GPUs
+    first; [] without OpenCL (the ones whose compiler fails: ``UNUSABLE``)."""
     try:
         import pyopencl as cl
         plats = cl.get_platforms()
@@ -45,9 +72,23 @@ def _platform_devices():
             out += [(p, d) for d in p.get_devices()]
         except Exception:
             continue
-    import pyopencl as cl
+    out = [(p, d) for p, d in out if _builds(p, d)]
     out.sort(key=lambda pd: 0 if pd[1].type & cl.device_type.GPU else 1)
     return out
+
+
+def usable_devices():
+    """[(platform, device)] of the usable OpenCL devices, best first (the search's
+    objective takes the first, as the precompute's 'auto' does)."""
+    return _platform_devices()
+
+
+def no_device_reason() -> str:
+    """Why no OpenCL device is usable, for messages."""
+    if not UNUSABLE:
+        return "no OpenCL platform or device found"
+    return "no OpenCL device whose compiler works: " + "; ".join(
+        f"{label}: {why}" for label, why in UNUSABLE.items())
 
 
 def _label(platform, device) -> str:
@@ -64,7 +105,7 @@ def devices() -> list[str]:
 def _pick_device(device):
     found = _platform_devices()
     if not found:
-        raise CloudInverseError(_NO_OPENCL.format(why="no OpenCL platform or device found"))
+        raise CloudInverseError(_NO_OPENCL.format(why=no_device_reason()))
     if device is None or device == "" or device == "auto":
         return found[0]
     if isinstance(device, (int, np.integer)):

@@ -138,6 +138,8 @@ def run(args) -> int:
     out["best_O"] = est.candidates[0].O if est.candidates else None
     log(f"  {out['estimate_s']:.2f} s, {out['ga_iterations']} iterations, best O {out['best_O']}")
 
+    out["first_candidates"] = first_candidates_figures(scene, cfg, names[0], pre, target, settings, est, log)
+
     if args.no_cycles:
         notes["cycles"] = "skipped (--no-cycles)"
     else:
@@ -184,6 +186,37 @@ def _cycles_figures(args, scene, pre, best, sky, log) -> dict:
         # two equally noisy renders agree far better than either agrees with the
         # noise-free model: the model's floor needs converged references (experiment cycles)
         out["cycles_vs_cycles_O"], out["cycles_vs_cycles_rmse"] = common.compare_images(renders[1][0], ref, mask)
+    return out
+
+
+def first_candidates_figures(scene, cfg, backend, pre, target, settings, est, log) -> dict:
+    """What the panel shows first when the precompute is not cached (core.first_candidates):
+    seconds from Estimate to the quick pass's candidates (its precompute and search; the
+    photo analysis is not counted), their best's O on the quick terms and re-scored on the
+    full ones, beside the full search's best O."""
+    from ..core import first_candidates as fc
+    from ..core import pipeline
+    from ..core import precompute as pc
+    from ..core.model import compose as model
+    from ..core.precompute import backends
+    be = backends.get(backend)
+    qs, qcfg = fc.quick_inputs(scene, cfg, be)
+    t0 = time.perf_counter()
+    q = pc.precompute(qs, qcfg, backend=be)
+    t1 = time.perf_counter()
+    qest = pipeline.estimate(q, settings, target_hist=target.hist, c_in=target.c_in, sky=target.sky)
+    t2 = time.perf_counter()
+    obj = KappaObjective(pre, target.hist, target.c_in, model.sky_at_pixels(pre, target.sky),
+                         pipeline.kappa_grid(settings.ranges))
+    try:
+        on_full = float(obj(qest.candidates[0].params.vector()[None])[0][0])
+    finally:
+        obj.close()
+    out = {"seconds": t2 - t0, "precompute_s": t1 - t0, "search_s": t2 - t1, "size": [q.width, q.height],
+           "spp": qcfg.spp, "best_O_quick": qest.candidates[0].O, "best_O_on_full_terms": on_full,
+           "full_best_O": est.candidates[0].O}
+    log(f"  first candidates in {out['seconds']:.1f} s ({q.width}×{q.height}, {qcfg.spp} spp): best O "
+        f"{out['best_O_quick']:.4f}, {on_full:.4f} on the full terms (full search {out['full_best_O']:.4f})")
     return out
 
 

@@ -8,7 +8,9 @@ written on the main thread only. The UI path (a modal operator's timer) and the
 headless path (:meth:`Job.pump`, a blocking loop in ``execute``) both call ``poll``:
 one code path.
 
-The callable receives ``progress(fraction, stage)`` and ``cancel() -> bool``; core
+The callable receives ``progress(fraction, stage)`` and ``cancel() -> bool``, and a
+third argument ``publish(result)`` when it takes three: a partial result (the first
+candidates of a quick pass) that poll() hands to the main thread as ``partial``; core
 functions (precompute, pipeline.estimate) check ``cancel`` often and raise
 ``errors.Cancelled``, so a cancel request ends the worker within a fraction of a
 second. ``progress`` also raises Cancelled when cancel was requested, so any
@@ -16,6 +18,7 @@ callable that reports progress is cancellable even if it never asks.
 """
 from __future__ import annotations
 
+import inspect
 import queue
 import threading
 import time
@@ -34,8 +37,10 @@ class Job:
     After :meth:`start`, call :meth:`poll` on the main thread (it never blocks): it
     drains the queue, updates ``fraction``/``stage``/``state`` and returns True once the
     job has finished (``state`` in DONE, FAILED, CANCELLED). ``result`` holds the
-    return value after DONE, ``error`` the message after FAILED/CANCELLED.
-    ``on_progress(fraction, stage)`` (optional) is called from poll, on the main thread.
+    return value after DONE, ``error`` the message after FAILED/CANCELLED; ``partial``
+    the last result the worker published (``partials`` counts them), which the caller
+    may show until the job ends. ``on_progress(fraction, stage)`` (optional) is called
+    from poll, on the main thread.
     """
 
     def __init__(self, fn: Callable[[Callable, Callable], Any], name: str = "job",
@@ -47,6 +52,8 @@ class Job:
         self.stage = "queued"
         self.state = RUNNING
         self.result = None
+        self.partial = None
+        self.partials = 0
         self.error: str | None = None
         self.traceback: str | None = None
         self._queue: queue.Queue = queue.Queue()
@@ -64,9 +71,19 @@ class Job:
     def _cancelled(self) -> bool:
         return self._cancel.is_set()
 
+    def _publish(self, result) -> None:
+        self._queue.put(("partial", result, None))
+        if self._cancel.is_set():
+            raise Cancelled(f"{self.name} cancelled")
+
     def _run(self) -> None:
         try:
-            out = self.fn(self._progress, self._cancelled)
+            try:
+                takes = len(inspect.signature(self.fn).parameters)
+            except (TypeError, ValueError):
+                takes = 2
+            args = (self._progress, self._cancelled) + ((self._publish,) if takes >= 3 else ())
+            out = self.fn(*args)
         except Cancelled as e:
             self._queue.put(("cancelled", str(e) or f"{self.name} cancelled", None))
         except CloudInverseError as e:
@@ -106,6 +123,8 @@ class Job:
                 self.fraction, self.stage = a, b
                 if self.on_progress is not None:
                     self.on_progress(a, b)
+            elif kind == "partial":
+                self.partial, self.partials = a, self.partials + 1
             elif kind == "done":
                 self.result, self.state, self.fraction, self.stage = a, DONE, 1.0, "done"
             elif kind == "cancelled":

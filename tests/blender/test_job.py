@@ -190,3 +190,80 @@ def test_cancelled_estimate_leaves_every_datablock_as_it_was():
         assert r["result"] == ["CANCELLED"], r
         assert "cancelled" in r["message"], r
         assert r["same"], f"cancel mid-{name} changed the scene"
+
+
+_FIRST_LOOK_SCRIPT = r"""
+import os, sys, tempfile, threading, time, json
+sys.path.insert(0, {repo!r})
+tmp = tempfile.mkdtemp(); os.environ["CLOUD_INVERSE_CACHE"] = os.path.join(tmp, "cache")
+import numpy as np, bpy, cv2
+from cloud_inverse import blender as B
+from cloud_inverse.blender import scene_io
+from cloud_inverse.blender.ui import jobs, session
+from cloud_inverse.core.io import procedural
+B.register()
+bpy.ops.wm.read_homefile(use_empty=True, use_factory_startup=True)
+scene = bpy.context.scene
+scene_io.build_scene(procedural.default_scene(shape=(40, 26, 40), width=160, height=120), tmp, density=1.0)
+yy, xx = np.mgrid[0:120, 0:160]
+photo = np.zeros((120, 160, 3), np.uint8); photo[...] = (200, 140, 60)
+photo[((xx - 80) ** 2 / 1600 + (yy - 60) ** 2 / 600) < 1] = (235, 235, 235)
+cv2.imwrite(os.path.join(tmp, "photo.png"), photo)
+s = scene.cloud_inverse
+s.photo = bpy.data.images.load(os.path.join(tmp, "photo.png"))
+s.backend, s.n_m, s.k_max, s.samples = "numpy", 2, 8, {spp}
+s.ga_iterations, s.ga_size, s.top_k = 3, 8, 3
+
+stored = []
+real_store = jobs.store_result
+def spy(context, res):
+    stored.append((bool(res.get("first")), len(context.scene.cloud_inverse.candidates)))
+    real_store(context, res)
+jobs.store_result = spy
+
+def listing():
+    return [(c.rank, round(c.O, 6), round(c.sigma_t, 6)) for c in s.candidates]
+
+def cancel_at(pred):
+    ses = session.for_scene(scene)
+    def watch():
+        while True:
+            job = ses.job
+            if job is not None and not job.finished and pred(job):
+                job.cancel(); return
+            time.sleep(0.005)
+    threading.Thread(target=watch, daemon=True).start()
+
+out = {{}}
+r = bpy.ops.cloud_inverse.estimate()                 # first run: a quick pass, then the full one
+out["first_run"] = {{"result": sorted(r), "stored": list(stored), "listing": listing()}}
+before, stored[:] = listing(), []
+s.seed = 1                                           # another precompute: not cached
+cancel_at(lambda j: j.partials >= 1 and j.stage == "multiple scattering")
+r = bpy.ops.cloud_inverse.estimate()
+ses = session.for_scene(scene)
+out["cancelled"] = {{"result": sorted(r), "stored": list(stored), "listing": listing(), "before": before,
+                    "message": ses.message, "first_look": ses.first_look}}
+print("RESULT " + json.dumps(out))
+"""
+
+
+@pytest.mark.blender
+@needs_openvdb
+def test_first_candidates_show_and_a_cancel_restores_the_previous_ones():
+    import json
+    code = _FIRST_LOOK_SCRIPT.format(repo=str(REPO), spp=64)
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    line = [l for l in p.stdout.splitlines() if l.startswith("RESULT ")]
+    assert line, p.stdout[-2000:] + p.stderr[-2000:]
+    out = json.loads(line[0][7:])
+    print(out)
+    first = out["first_run"]
+    assert first["result"] == ["FINISHED"]
+    # the quick pass's candidates were stored first, then the full pass's replaced them
+    assert [f for f, _ in first["stored"]] == [True, False] and len(first["listing"]) >= 1
+    c = out["cancelled"]
+    assert c["result"] == ["CANCELLED"] and "cancelled" in c["message"]
+    assert [f for f, _ in c["stored"]] == [True], "the quick pass was not shown before the cancel"
+    assert c["listing"] == c["before"], "a cancel after the first look did not restore the candidates"
+    assert not c["first_look"]

@@ -45,6 +45,7 @@ class JobInputs:
     region: RegionSpec | None = None           # where the sky is in the photo
     mask_method: str | None = None             # the cloud mask's classifier (None: the core's default)
     search: EstimateSettings | None = None
+    first_look: bool = True                    # Estimate: quick first candidates (core.first_candidates)
 
 
 # -- reading inputs (main thread) ---------------------------------------------------------
@@ -141,6 +142,7 @@ def read_job_inputs(context, photo: bool = True, scene: bool = True, search: boo
                   cache_dir=(p.cache_dir if p and p.cache_dir else None))
         if search:
             kw["search"] = search_settings(s, ranges)
+            kw["first_look"] = bool(s.first_look)
     if photo:
         img = s.photo
         kw.update(photo=photo_input(img),
@@ -176,19 +178,19 @@ def work_precompute(inp: JobInputs, lo: float = 0.0, hi: float = 1.0):
 
 
 def work_estimate(inp: JobInputs):
-    """Analysis, precompute (a cache hit when nothing changed), search."""
-    def fn(progress, cancel):
-        from ...core.pipeline import estimate, structure_target_of
+    """Analysis, precompute (a cache hit when nothing changed), search; when the full
+    terms are not cached, a quick pass first whose candidates are published while the
+    full precompute runs (core.first_candidates)."""
+    def fn(progress, cancel, publish):
+        from ...core import first_candidates
         a = _analyze(inp, progress)
         if cancel():
             raise Cancelled("estimate cancelled")
-        pre = work_precompute(inp, 0.05, 0.7)(progress, cancel)["pre"]
-        cam = inp.scene.camera
-        sky = a.sky_for_frame(cam.height, cam.width)
-        sub = lambda f, stg: progress(0.7 + 0.3 * f, stg or "search")
-        est = estimate(pre, inp.search, target_hist=a.histogram, c_in=a.c_in, sky=sky, progress=sub, cancel=cancel,
-                       structure_target=structure_target_of(a))   # each candidate's structure distance
-        return {"analysis": a, "pre": pre, "estimate": est, "sky": sky}
+        res = first_candidates.estimate(inp.scene, inp.precompute, inp.search, a, backend=inp.backend,
+                                        folder=inp.cache_dir, progress=progress, cancel=cancel,
+                                        publish=lambda r: publish({"analysis": a, **r}),
+                                        quick=inp.first_look)
+        return {"analysis": a, **res}
     return fn
 
 
@@ -220,6 +222,36 @@ def store_result(context, res: dict) -> None:
         previews.set_thumbnails(scene, [(c.rank, c.image) for c in est.candidates])
 
 
+def snapshot(context) -> dict:
+    """What store_result overwrites, as plain data, so that a job that showed first
+    candidates and then was cancelled or failed leaves the scene as it was."""
+    scene = context.scene
+    s, ses = scene.cloud_inverse, session.for_scene(scene)
+
+    def props(item):
+        return {p.identifier: (tuple(getattr(item, p.identifier)) if getattr(p, "is_array", False)
+                               else getattr(item, p.identifier))
+                for p in item.bl_rna.properties if not p.is_readonly and p.identifier != "name"}
+    return {"candidates": [props(c) for c in s.candidates], "active": s.active_candidate,
+            "c_in": tuple(s.c_in), "cloud_fraction": s.cloud_fraction,
+            "session": (ses.analysis, ses.pre, ses.sky, dict(ses.images))}
+
+
+def restore(context, snap: dict) -> None:
+    """Undo store_result back to ``snapshot``'s state (thumbnails included)."""
+    scene = context.scene
+    s, ses = scene.cloud_inverse, session.for_scene(scene)
+    s.candidates.clear()
+    for d in snap["candidates"]:
+        item = s.candidates.add()
+        for k, v in d.items():
+            setattr(item, k, v)
+    s.active_candidate = snap["active"]
+    s.c_in, s.cloud_fraction = snap["c_in"], snap["cloud_fraction"]
+    ses.analysis, ses.pre, ses.sky, ses.images = snap["session"]
+    previews.set_thumbnails(scene, sorted(ses.images.items()))
+
+
 # -- the job-running operator base -------------------------------------------------------------
 
 class JobOperator:
@@ -231,6 +263,8 @@ class JobOperator:
     bl_options = {"REGISTER", "UNDO"}
     _timer = None
     _job = None
+    _snap = None        # the scene before a partial result was shown (snapshot)
+    _partials = 0
 
     @classmethod
     def poll(cls, context):
@@ -252,14 +286,23 @@ class JobOperator:
             self.report({"ERROR"}, str(e))
             return False
         ses = session.for_scene(context.scene)
-        ses.job, ses.message = Job(fn, name=name).start(), ""
-        self._job = ses.job
+        ses.job, ses.message, ses.first_look = Job(fn, name=name).start(), "", False
+        self._job, self._snap, self._partials = ses.job, None, 0
         return True
 
     def _update(self, context) -> bool:
-        """poll() the job (its progress is what the panel shows); True when finished."""
+        """poll() the job (its progress is what the panel shows); True when finished.
+        A partial result (first candidates) is shown at once; the scene as it was is
+        kept to restore if the job does not finish."""
         job = self._job
         done = job.poll()
+        if job.partials != self._partials:
+            self._partials = job.partials
+            ses = session.for_scene(context.scene)
+            if self._snap is None:
+                self._snap = snapshot(context)
+            store_result(context, job.partial)
+            ses.first_look = True
         if context.workspace is not None:
             try:
                 context.workspace.status_text_set(f"Cloud Inverse: {job.stage} {100 * job.fraction:.0f}%"
@@ -270,10 +313,15 @@ class JobOperator:
 
     def _end(self, context):
         job, ses = self._job, session.for_scene(context.scene)
+        ses.first_look = False
+        if job.state != DONE and self._snap is not None:
+            restore(context, self._snap)
         if job.state == DONE:
             try:
                 self.finish(context, job.result)
             except CloudInverseError as e:
+                if self._snap is not None:
+                    restore(context, self._snap)
                 ses.message = str(e)
                 self.report({"ERROR"}, str(e))
                 return {"CANCELLED"}

@@ -75,7 +75,7 @@ class CLOUDINVERSE_PT_settings(_Panel, bpy.types.Panel):
             row.enabled = not (s.auto_ranges and k in ("range_sigma_t", "range_kappa_a"))
             row.prop(s, k)
         col.separator()
-        for k in ("ga_size", "ga_iterations", "seed", "top_k", "plausible", "backend", "resolution_percent",
+        for k in ("ga_size", "ga_iterations", "seed", "top_k", "plausible", "first_look", "backend", "resolution_percent",
                   "samples", "n_m", "k_max"):
             col.prop(s, k)
 
@@ -88,6 +88,8 @@ class CLOUDINVERSE_PT_candidates(_Panel, bpy.types.Panel):
         if not len(s.candidates):
             col.label(text="Run Estimate to get candidates")
             return
+        if session.for_scene(context.scene).first_look:
+            col.label(text="First look (quick precompute): refining…", icon="TIME")
         col.template_list("CLOUDINVERSE_UL_candidates", "", s, "candidates", s, "active_candidate", rows=3)
         c = s.active()
         if c is None:

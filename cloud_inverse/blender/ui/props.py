@@ -146,6 +146,11 @@ class CLOUDINVERSE_PG_settings(bpy.types.PropertyGroup):
                     "albedo near 1 and forward scattering (Anisotropy 0.6–0.9), as real water clouds have, "
                     "so the cloud still looks right when the sun or camera moves; also spreads the candidates "
                     "over distinct looks. Gives up at most 0.02 of the Difference. Off: the histogram alone")
+    first_look: BoolProperty(
+        name="Quick First Candidates", default=True,
+        description="When the scene's precompute is not cached yet, show first candidates from a quick, "
+                    "coarser precompute within seconds; they are replaced when the full one is done. "
+                    "Cancel then leaves the scene as it was")
     backend: EnumProperty(name="Backend", items=backend_items,
                           description="Where the precompute runs (Auto: as the add-on preferences say)")
     resolution_percent: IntProperty(name="Resolution %", default=100, min=limits.RESOLUTION_PERCENT[0],

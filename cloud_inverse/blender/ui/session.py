@@ -28,6 +28,7 @@ class SceneSession:
     sequence: dict = field(default_factory=dict)  # key frame → {"sky", "pre"} of Estimate Sequence
     job: Job | None = None        # the last job started from this scene
     message: str = ""             # how the last job ended
+    first_look: bool = False      # the candidates shown are the running job's quick pass
 
     @property
     def running(self) -> bool:

@@ -144,3 +144,27 @@ def test_stage_clock_times_the_objective_stages(backend):
     assert want <= set(clock.seconds) and "kappa selection" in clock.seconds
     assert all(v >= 0 for v in clock.seconds.values()) and all(n == 1 for n in clock.calls.values())
     assert _objective(pre, sky, px, backend=backend).clock is None
+
+
+def test_batched_looks_are_the_model_s_display_values():
+    """model.looks in float32 from the term table (one gather per call) against the
+    float64 model (compose.cloud_radiance + apply_atmosphere): the same display values
+    to float32 rounding, and lit_batch is lit_one for every individual."""
+    from cloud_inverse.core.colour import linear_to_srgb
+    from cloud_inverse.core.model import looks
+    pre, sky, _ = _half_case()
+    p5 = _individuals()
+    kappa = np.random.default_rng(5).random((p5.shape[0], 3)) * 0.3
+    lk = looks.Looks(pre, sky, TRUE.c_in, max_pixels=200)
+    got = lk(p5, kappa)
+    sub, idx = looks.subsample(pre, 200)
+    L_c = model.cloud_radiance(sub, p5, TRUE.c_in, np.asarray(sky, np.float64)[idx])
+    ref = linear_to_srgb(np.clip(model.apply_atmosphere(L_c, sub.t_c, kappa, np.asarray(sky, np.float64)[idx]),
+                                 0.0, 1.0)).reshape(p5.shape[0], -1)
+    assert got.dtype == np.float32 and got.shape == ref.shape
+    np.testing.assert_allclose(got, ref, atol=2e-5)
+    tt = objective.TermTable(pre)
+    c = tt.coefficients(p5)
+    batch = tt.lit_batch(c)
+    for i in range(p5.shape[0]):
+        np.testing.assert_allclose(batch[i], tt.lit_one(c, i), rtol=2e-6, atol=1e-7)

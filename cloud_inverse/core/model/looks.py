@@ -15,7 +15,7 @@ import numpy as np
 
 from ..colour import linear_to_srgb
 from ..terms import Precomputed
-from . import compose as model
+from .objective import TermTable
 
 #: looks are compared on every ⌈P / MAX_PIXELS⌉-th cloud pixel: a mean over 1024
 #: pixels is exact to ~1/1000 of a level, and the search computes one look per set
@@ -35,15 +35,28 @@ def subsample(pre: Precomputed, max_pixels: int = MAX_PIXELS) -> tuple[Precomput
 class Looks:
     """``looks(p5 (N, 5), kappa (N, 3)) -> (N, P'·3)`` display values (sRGB in [0, 1],
     the objective's space, before quantising) of N parameter sets at the cloud-pixel
-    subsample; sky_px (P, 3): L_sky at pre.pixels; c_in (3,): the light's colour."""
+    subsample; sky_px (P, 3): L_sky at pre.pixels; c_in (3,): the light's colour.
+
+    In float32 from the objective's term table (objective.TermTable, converted from
+    float16 once) with one batched gather per call: the search computes a look for
+    nearly every set that enters its candidate list, and model.cloud_radiance's float64
+    look-ups (a float16 conversion per order and call) made the looks a fifth of a
+    search iteration. Same values to float32 rounding (~1e-7 of the display range)."""
 
     def __init__(self, pre: Precomputed, sky_px: np.ndarray, c_in, max_pixels: int = MAX_PIXELS):
         self.pre, idx = subsample(pre, max_pixels)
-        self.sky = np.asarray(sky_px, np.float64)[idx]
-        self.c_in = np.asarray(c_in, np.float64).reshape(3)
+        self.terms = TermTable(self.pre)
+        self.sky = np.asarray(sky_px, np.float32)[idx]
+        self.c_in = np.asarray(c_in, np.float32).reshape(3)
+        self.t_c = self.pre.t_c.astype(np.float32)
 
     def __call__(self, p5: np.ndarray, kappa: np.ndarray) -> np.ndarray:
         p5 = np.atleast_2d(np.asarray(p5, np.float64))
-        L_c = model.cloud_radiance(self.pre, p5, self.c_in, self.sky)
-        L_cg = model.apply_atmosphere(L_c, self.pre.t_c, np.atleast_2d(kappa), self.sky)
+        c = self.terms.coefficients(p5)
+        lit = self.terms.lit_batch(c)
+        trans = np.exp(-c["sig"].astype(np.float32)[:, None] * self.terms.depth[None])
+        L_c = lit[..., None] * self.c_in + trans[..., None] * self.sky
+        # eq. 3 in float32 (model.apply_atmosphere's formula)
+        a = np.exp(-np.atleast_2d(np.asarray(kappa, np.float32))[:, None, :] * self.t_c[None, :, None])
+        L_cg = L_c * a + (np.float32(1.0) - a) * self.sky
         return linear_to_srgb(np.clip(L_cg, 0.0, 1.0)).reshape(p5.shape[0], -1)

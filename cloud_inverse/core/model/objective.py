@@ -267,6 +267,21 @@ class TermTable:
             lit += np.multiply(self.table[r], w, out=tmp)
         return lit
 
+    def lit_batch(self, c: dict) -> np.ndarray:
+        """(N, P) float32 sun + amb per unit c_in of every individual of ``coefficients``
+        c at once (gathers of (N, R, P): for small P, the candidate looks of
+        model.looks; the same values as lit_one to float32 rounding, not its order)."""
+        sw = c["sw"].astype(np.float32)
+        sg = np.einsum("na,nap->np", sw, self.single[c["si"]])
+        am = np.einsum("na,nap->np", sw, self.ambient[c["si"]])
+        g = c["g"].astype(np.float32)[:, None]
+        d = np.maximum(np.float32(1.0) + g * g - np.float32(2.0) * g * self._cos32[None], np.float32(1e-12))
+        phase = (np.float32(1.0) - g * g) * np.float32(model.INV_4PI) / (d * np.sqrt(d))
+        lit = sg * phase * c["Lb"].astype(np.float32)[:, None] + am * c["L_amb"].astype(np.float32)[:, None]
+        if c["rows"].shape[1]:
+            lit += np.einsum("nr,nrp->np", c["wts"], self.table[c["rows"]])
+        return lit
+
     def __call__(self, p5: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """p5 (N, 5) → (lit = sun + amb (N, P), trans (N, P)) float32."""
         c = self.coefficients(p5)

@@ -61,8 +61,9 @@ class TopK:
             may = order[o[order] < worst] if self.o.size >= self.k else order
             desc = np.zeros((o.size, 0))
             if may.size:
-                d = np.asarray(self.look(u[may], kappa[may]), np.float64).reshape(may.size, -1)
-                desc = np.zeros((o.size, d.shape[1]))
+                # in the look's own dtype (float32: half the bytes for look_distance)
+                d = np.asarray(self.look(u[may], kappa[may])).reshape(may.size, -1)
+                desc = np.zeros((o.size, d.shape[1]), d.dtype)
                 desc[may] = d
         for i in order:
             if o[i] >= worst and self.o.size >= self.k:
@@ -90,7 +91,7 @@ class TopK:
         self.kappa = np.insert(self.kappa, pos, kappa, axis=0)[: self.k]
         self.extra = np.insert(self.extra, pos, extra, axis=0)[: self.k]
         if desc is not None:
-            base = np.zeros((0, desc.size)) if self.desc is None else self.desc
+            base = np.zeros((0, desc.size), desc.dtype) if self.desc is None else self.desc
             self.desc = np.insert(base, pos, desc, axis=0)[: self.k]
 
     def __len__(self) -> int:

@@ -9,8 +9,8 @@ search on it gives a first ranked set (``publish``), shown while the full precom
 runs; the search on the full terms then replaces it. The quick terms are noisier and
 coarser, so their candidates are a preview of the look, not the answer: on the bench
 case (320×240, synthetic source) the quick best re-scored on the full terms was O
-0.055 against the full search's 0.014, in 9 s instead of about 55 s under load
-(``bench --json`` reports both as ``first_candidates``).
+0.055 against the full search's 0.014, shown after 8.3 s where the full precompute and
+search took 43 s (2 cores under load; ``bench --json`` reports ``first_candidates``).
 """
 from __future__ import annotations
 

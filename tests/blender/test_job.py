@@ -116,25 +116,41 @@ def test_cancel_mid_search_within_a_second():
 
 # -- the operator path: cancelling leaves the scene as it was ---------------------------------
 
-_OPERATOR_SCRIPT = r"""
+#: a subprocess's start: the operators on a procedural scene of w × h with a photo of a
+#: white cloud on a blue sky; cancel_at(pred) cancels the scene's job when pred(job) holds
+_SCENE_HEAD = r"""
 import os, sys, tempfile, threading, time, json
 sys.path.insert(0, {repo!r})
 tmp = tempfile.mkdtemp(); os.environ["CLOUD_INVERSE_CACHE"] = os.path.join(tmp, "cache")
 import numpy as np, bpy, cv2
 from cloud_inverse import blender as B
 from cloud_inverse.blender import scene_io
-from cloud_inverse.blender.ui import session
+from cloud_inverse.blender.ui import jobs, session
 from cloud_inverse.core.io import procedural
 B.register()
 bpy.ops.wm.read_homefile(use_empty=True, use_factory_startup=True)
 scene = bpy.context.scene
-scene_io.build_scene(procedural.default_scene(shape=(40, 26, 40), width=64, height=48), tmp, density=1.0)
-yy, xx = np.mgrid[0:48, 0:64]
-photo = np.zeros((48, 64, 3), np.uint8); photo[...] = (200, 140, 60)        # BGR: blue sky
-photo[((xx - 32) ** 2 / 400 + (yy - 24) ** 2 / 150) < 1] = (235, 235, 235)  # a white cloud
+W, H = {w}, {h}
+scene_io.build_scene(procedural.default_scene(shape=(40, 26, 40), width=W, height=H), tmp, density=1.0)
+yy, xx = np.mgrid[0:H, 0:W]
+photo = np.zeros((H, W, 3), np.uint8); photo[...] = (200, 140, 60)               # BGR: blue sky
+photo[((xx - W / 2) / (0.3125 * W)) ** 2 + ((yy - H / 2) / (0.255 * H)) ** 2 < 1] = (235, 235, 235)  # a cloud
 cv2.imwrite(os.path.join(tmp, "photo.png"), photo)
 s = scene.cloud_inverse
 s.photo = bpy.data.images.load(os.path.join(tmp, "photo.png"))
+
+def cancel_at(pred):
+    ses = session.for_scene(scene)    # here, on the main thread: the watcher reads no bpy data
+    def watch():
+        while True:
+            job = ses.job                 # read only: poll() is the main thread's
+            if job is not None and not job.finished and pred(job):
+                job.cancel(); return
+            time.sleep(0.005)
+    threading.Thread(target=watch, daemon=True).start()
+"""
+
+_OPERATOR_SCRIPT = _SCENE_HEAD + r"""
 s.backend, s.n_m, s.k_max, s.samples = "numpy", 2, 16, {spp}
 s.ga_iterations, s.ga_size = 100000, 20
 
@@ -149,16 +165,6 @@ def snapshot():
     d["cycles"] = (scene.render.engine, scene.cycles.volume_bounces, scene.view_settings.view_transform)
     d["candidates"] = len(s.candidates)
     return d
-
-def cancel_at(pred):
-    ses = session.for_scene(scene)    # here, on the main thread: the watcher reads no bpy data
-    def watch():
-        while True:
-            job = ses.job                 # read only: poll() is the main thread's
-            if job is not None and not job.finished and pred(job):
-                job.cancel(); return
-            time.sleep(0.005)
-    threading.Thread(target=watch, daemon=True).start()
 
 out = {{}}
 before = snapshot()
@@ -179,7 +185,7 @@ print("RESULT " + json.dumps(out))
 def test_cancelled_estimate_leaves_every_datablock_as_it_was():
     import json
     # separate process: the operators register classes and load files (global state)
-    code = _OPERATOR_SCRIPT.format(repo=str(REPO), spp=256)
+    code = _OPERATOR_SCRIPT.format(repo=str(REPO), spp=256, w=64, h=48)
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
     line = [l for l in p.stdout.splitlines() if l.startswith("RESULT ")]
     assert line, p.stdout[-2000:] + p.stderr[-2000:]
@@ -192,25 +198,7 @@ def test_cancelled_estimate_leaves_every_datablock_as_it_was():
         assert r["same"], f"cancel mid-{name} changed the scene"
 
 
-_FIRST_LOOK_SCRIPT = r"""
-import os, sys, tempfile, threading, time, json
-sys.path.insert(0, {repo!r})
-tmp = tempfile.mkdtemp(); os.environ["CLOUD_INVERSE_CACHE"] = os.path.join(tmp, "cache")
-import numpy as np, bpy, cv2
-from cloud_inverse import blender as B
-from cloud_inverse.blender import scene_io
-from cloud_inverse.blender.ui import jobs, session
-from cloud_inverse.core.io import procedural
-B.register()
-bpy.ops.wm.read_homefile(use_empty=True, use_factory_startup=True)
-scene = bpy.context.scene
-scene_io.build_scene(procedural.default_scene(shape=(40, 26, 40), width=160, height=120), tmp, density=1.0)
-yy, xx = np.mgrid[0:120, 0:160]
-photo = np.zeros((120, 160, 3), np.uint8); photo[...] = (200, 140, 60)
-photo[((xx - 80) ** 2 / 1600 + (yy - 60) ** 2 / 600) < 1] = (235, 235, 235)
-cv2.imwrite(os.path.join(tmp, "photo.png"), photo)
-s = scene.cloud_inverse
-s.photo = bpy.data.images.load(os.path.join(tmp, "photo.png"))
+_FIRST_LOOK_SCRIPT = _SCENE_HEAD + r"""
 s.backend, s.n_m, s.k_max, s.samples = "numpy", 2, 8, {spp}
 s.ga_iterations, s.ga_size, s.top_k = 3, 8, 3
 
@@ -223,16 +211,6 @@ jobs.store_result = spy
 
 def listing():
     return [(c.rank, round(c.O, 6), round(c.sigma_t, 6)) for c in s.candidates]
-
-def cancel_at(pred):
-    ses = session.for_scene(scene)
-    def watch():
-        while True:
-            job = ses.job
-            if job is not None and not job.finished and pred(job):
-                job.cancel(); return
-            time.sleep(0.005)
-    threading.Thread(target=watch, daemon=True).start()
 
 out = {{}}
 r = bpy.ops.cloud_inverse.estimate()                 # first run: a quick pass, then the full one
@@ -252,7 +230,7 @@ print("RESULT " + json.dumps(out))
 @needs_openvdb
 def test_first_candidates_show_and_a_cancel_restores_the_previous_ones():
     import json
-    code = _FIRST_LOOK_SCRIPT.format(repo=str(REPO), spp=64)
+    code = _FIRST_LOOK_SCRIPT.format(repo=str(REPO), spp=64, w=160, h=120)
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
     line = [l for l in p.stdout.splitlines() if l.startswith("RESULT ")]
     assert line, p.stdout[-2000:] + p.stderr[-2000:]

@@ -150,6 +150,19 @@ def cancel_at(pred):
     threading.Thread(target=watch, daemon=True).start()
 """
 
+def _run_script(script: str, **fmt) -> dict:
+    """Run ``script`` (formatted with the repo and fmt) in a separate process: the
+    operators register classes and load files (global state). Its RESULT line as a dict."""
+    import json
+    code = script.format(repo=str(REPO), **fmt)
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    line = [l for l in p.stdout.splitlines() if l.startswith("RESULT ")]
+    assert line, p.stdout[-2000:] + p.stderr[-2000:]
+    out = json.loads(line[0][7:])
+    print(out)
+    return out
+
+
 _OPERATOR_SCRIPT = _SCENE_HEAD + r"""
 s.backend, s.n_m, s.k_max, s.samples = "numpy", 2, 16, {spp}
 s.ga_iterations, s.ga_size = 100000, 20
@@ -183,14 +196,7 @@ print("RESULT " + json.dumps(out))
 @pytest.mark.blender
 @needs_openvdb
 def test_cancelled_estimate_leaves_every_datablock_as_it_was():
-    import json
-    # separate process: the operators register classes and load files (global state)
-    code = _OPERATOR_SCRIPT.format(repo=str(REPO), spp=256, w=64, h=48)
-    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
-    line = [l for l in p.stdout.splitlines() if l.startswith("RESULT ")]
-    assert line, p.stdout[-2000:] + p.stderr[-2000:]
-    out = json.loads(line[0][7:])
-    print(out)
+    out = _run_script(_OPERATOR_SCRIPT, spp=256, w=64, h=48)
     for name in ("precompute", "search"):
         r = out[name]
         assert r["result"] == ["CANCELLED"], r
@@ -229,13 +235,7 @@ print("RESULT " + json.dumps(out))
 @pytest.mark.blender
 @needs_openvdb
 def test_first_candidates_show_and_a_cancel_restores_the_previous_ones():
-    import json
-    code = _FIRST_LOOK_SCRIPT.format(repo=str(REPO), spp=64, w=160, h=120)
-    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
-    line = [l for l in p.stdout.splitlines() if l.startswith("RESULT ")]
-    assert line, p.stdout[-2000:] + p.stderr[-2000:]
-    out = json.loads(line[0][7:])
-    print(out)
+    out = _run_script(_FIRST_LOOK_SCRIPT, spp=64, w=160, h=120)
     first = out["first_run"]
     assert first["result"] == ["FINISHED"]
     # the quick pass's candidates were stored first, then the full pass's replaced them

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 
+from .errors import Cancelled, CloudInverseError
 from .precompute import PrecomputeConfig, backends
 from .precompute.cache import PrecomputeCache, cache_key, cached_precompute
 from .scene import Scene
@@ -81,9 +82,18 @@ def estimate(scene: Scene, config: PrecomputeConfig, search, analysis, *, backen
     lo = 0.05
     if quick and publish is not None and wants_quick(scene, config, be, folder):
         qs, qcfg = quick_inputs(scene, config, be)
-        qpre = cached_precompute(qs, qcfg, backend=be, folder=folder, cancel=cancel,
-                                 progress=lambda f, s: report(0.05 + 0.1 * f, f"first look: {s}"))
-        publish({**search_on(qpre, 0.15, 0.2), "first": True})
+        try:
+            qpre = cached_precompute(qs, qcfg, backend=be, folder=folder, cancel=cancel,
+                                     progress=lambda f, s: report(0.05 + 0.1 * f, f"first look: {s}"))
+            first = search_on(qpre, 0.15, 0.2)
+        except Cancelled:
+            raise
+        except CloudInverseError:
+            # a preview only: what fails at a quarter of the pixels (a cloud too small to
+            # match there) is the full pass's to judge
+            first = None
+        if first is not None:
+            publish({**first, "first": True})
         lo = 0.2
     pre = cached_precompute(scene, config, backend=be, folder=folder, cancel=cancel,
                             progress=lambda f, s: report(lo + (0.7 - lo) * f, s))

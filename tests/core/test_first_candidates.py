@@ -90,3 +90,25 @@ def test_job_hands_a_partial_result_over_and_cancel_stops_after_it():
         j = Job(slow).start()
         j.cancel()
         j.wait_result(interval=0.01)
+
+
+def test_a_failing_quick_pass_leaves_the_full_pass_to_judge(inputs, tmp_path, monkeypatch):
+    """The preview is optional: an error in it (here forced) publishes nothing and the full
+    pass still runs; a cancel in it is a cancel."""
+    scene, cfg, search, analysis, _ = inputs
+    real = fc.cached_precompute
+
+    def fails_small(sc, *a, **kw):
+        if sc.camera.width < scene.camera.width:
+            raise fc.CloudInverseError("the cloud covers too few pixels")
+        return real(sc, *a, **kw)
+    monkeypatch.setattr(fc, "cached_precompute", fails_small)
+    got = []
+    res = fc.estimate(scene, cfg, search, analysis, backend="numpy", folder=tmp_path, publish=got.append)
+    assert got == [] and res["pre"].width == 160
+
+    def cancels(sc, *a, **kw):
+        raise Cancelled("estimate cancelled")
+    monkeypatch.setattr(fc, "cached_precompute", cancels)
+    with pytest.raises(Cancelled):
+        fc.estimate(scene, cfg, search, analysis, backend="numpy", folder=tmp_path / "b", publish=got.append)

@@ -91,6 +91,24 @@ def split_budget(run, problem, weight=None, share=None):
     return res
 
 
+SUFFIXES = (".jpg", ".jpeg", ".png", ".exr", ".hdr")
+
+
+def analysed_photos(folder, only=None):
+    """(path, photo, analysis) of every photograph in ``folder`` (``only``: a set of
+    stems), in name order; one whose analysis fails is said and skipped."""
+    for f in sorted(Path(folder).iterdir()):
+        if f.suffix.lower() not in SUFFIXES or (only and f.stem not in only):
+            continue
+        try:
+            photo = ph.load_photo(f)
+            analysis = ph.analyze_photo(photo)
+        except CloudInverseError as e:
+            print(f"{f.stem}: {e}", flush=True)
+            continue
+        yield f, photo, analysis
+
+
 def run_variant(pre, ranges, analysis, sky, variant: str, seed: int):
     """One estimate → (Estimate, seconds); the variants' knobs set and restored here."""
     s = pipeline.EstimateSettings(ranges=ranges, seed=seed, plausible=not variant.startswith("off"))
@@ -222,15 +240,7 @@ def main(argv=None) -> int:
     to_render = [x for x in a.render.split(",") if x]
     store = out / f"plausibility_{tag}.json"
     results, names = (json.loads(store.read_text()) if store.is_file() else {}), []
-    for f in sorted(Path(a.photos).iterdir()):
-        if f.suffix.lower() not in (".jpg", ".jpeg", ".png", ".exr", ".hdr") or (only and f.stem not in only):
-            continue
-        try:
-            photo = ph.load_photo(f)
-            analysis = ph.analyze_photo(photo)
-        except CloudInverseError as e:
-            print(f"{f.stem}: {e}", flush=True)
-            continue
+    for f, photo, analysis in analysed_photos(a.photos, only):
         names.append(f.stem)
         sky = analysis.sky_for_frame(pre.height, pre.width)
         results.setdefault(f.stem, {})

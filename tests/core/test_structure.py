@@ -149,3 +149,60 @@ def test_split_never_ranks_first_a_worse_score_than_the_histogram_only_search(ca
     s_split = split.candidates[0].O + 5.0 * split.search.structure[0]
     # the plausibility penalty (λ·P < λ) may reorder near-ties either way
     assert s_split <= s_plain + 0.02 + 1e-9
+
+
+def test_quantiles_interpolate_between_order_statistics():
+    x = np.array([[3.0, 0.0, 1.0, 2.0, np.inf]])
+    q = st._quantiles(x, np.array([4]), np.array([0.0, 0.5, 1.0]))
+    np.testing.assert_allclose(q, [[0.0, 1.5, 3.0]])
+    assert np.isnan(st._quantiles(np.full((1, 3), np.inf), np.array([0]), np.array([0.5]))).all()
+
+
+def test_smoothing_keeps_the_sky_out_and_flat_clouds_flat():
+    _, mask = _blob(60)
+    img = np.where(mask[..., None], 0.7, 0.05).astype(np.float32) * np.ones(3, np.float32)
+    out = st.smooth_in_mask(img, mask, 2)
+    np.testing.assert_allclose(out[mask], 0.7, rtol=1e-6)
+    np.testing.assert_array_equal(out[~mask], img[~mask])
+    assert st.smooth_in_mask(img, mask, 0) is img
+    # the box grows with the cloud's size: the same share of it at any resolution
+    assert st.smooth_px(20.0) == 1 and st.smooth_px(50.0) == 2
+
+
+def test_grain_moves_the_smoothed_descriptors_less():
+    """Pixel-scale noise (the model's Monte-Carlo grain) raises the local contrast of
+    an otherwise smooth cloud; the descriptors of photo_descriptors (smoothed at a share
+    of the cloud's size) see less of it than those of the raw brightness."""
+    from cloud_inverse.core.colour import linear_to_srgb, srgb_to_linear
+    disp, mask = _blob(240)
+    lin = srgb_to_linear(disp)
+    noisy = np.clip(lin * (1 + 0.15 * np.random.default_rng(1).standard_normal(lin.shape[:2]))[..., None], 0, 1)
+    raw = float(st.distance(st.image_descriptors(linear_to_srgb(noisy), mask, st.FULL_SAMPLES),
+                            st.image_descriptors(linear_to_srgb(lin), mask, st.FULL_SAMPLES)))
+    smooth = float(st.distance(st.photo_descriptors(noisy, mask), st.photo_descriptors(lin, mask)))
+    assert smooth < 0.6 * raw
+
+
+def test_smoothed_terms_compose_the_smoothed_image(case):
+    """The model's radiance is linear in the terms: composing the box-averaged terms
+    gives the box average of the composed sun and ambient light (g = 0: the phase is
+    the same for every pixel)."""
+    pre = case[0]
+    p5 = TRUE.vector()[None].copy()
+    p5[0, 1] = 0.0
+    lit = objective.TermTable(pre)(p5)[0][0]
+    img = np.zeros(pre.height * pre.width, np.float32)
+    img[pre.pixels] = lit
+    want = st.smooth_in_mask(img.reshape(pre.height, pre.width), pre.mask(), 1).ravel()[pre.pixels]
+    cols = np.arange(0, pre.n_pixels, 3)
+    got = objective.TermTable(st.smoothed_terms(pre, cols, 1))(p5)[0][0]
+    np.testing.assert_allclose(got, want[cols], rtol=2e-3, atol=1e-6)
+    assert st.smoothed_terms(pre, cols, 0).single.shape == (pre.sigma.size, cols.size)
+
+
+def test_visibility_nodes_are_finer_than_the_sigma_grid(case):
+    pre, sky, _, _, target = case
+    ms = st.ModelStructure(pre, model.sky_at_pixels(pre, sky), TRUE.c_in, target)
+    assert set(np.round(pre.sigma, 12)) <= set(np.round(ms.sigma, 12))
+    assert ms.sigma.size > pre.sigma.size and np.all(np.diff(ms.sigma) > 0)
+    assert ms.node(np.array([ms.sigma[3] + 1e-9, ms.sigma[3] - 1e-9])).tolist() == [3, 2]

@@ -19,10 +19,17 @@ Size and resolution drop out: s is the mean distance of a cloud pixel to the sil
 them), the pair offset is d = max(1, round(STEP·s)) px and the profile's distances are
 ÷ s. Every descriptor is a ratio of brightnesses, so an overall gain drops out too.
 
-The photograph's descriptors come from a seeded sample of its cloud pixels; the search's
-model side (:class:`ModelStructure`) from a fixed sample of the precompute's pixels, so
-a candidate costs one composed image at ~3·MAX_SAMPLES pixels and one κ (the objective's
-costs P pixels × every κ of its linear search).
+Before the descriptors the brightness is smoothed over a box of SMOOTH·s (normalised over
+the cloud's pixels, so the sky stays out): the model's images carry pixel-scale
+Monte-Carlo grain from the precompute that photographs have not, and grain reads as local
+contrast. The search's model side smooths its precomputed terms instead (the radiance is
+linear in them: :func:`smoothed_terms`), once, when it is built.
+
+The photograph's and a reported candidate's descriptors use (nearly) all their cloud
+pixels (FULL_SAMPLES); the search's model side (:class:`ModelStructure`) a fixed sample
+of the precompute's pixels, so a candidate costs one composed image at ~3·MAX_SAMPLES
+pixels and one κ (the objective's costs P pixels × every κ of its linear search).
+Figures and what was tried: docs/design-notes.md §7 and scripts/structure_check.py.
 """
 from __future__ import annotations
 
@@ -45,8 +52,20 @@ CONTRAST_FLOOR = 0.05
 STEP = 0.25
 #: band edges of the silhouette profile, in units of s (the last band is open)
 PROFILE_EDGES = (0.0, 0.35, 0.75, 1.5, 3.0)
-#: pixels sampled for one descriptor set (each with its x and y neighbour)
+#: pixels sampled for one descriptor set of the search's model side (each with its x and
+#: y neighbour); the photograph and a reported candidate use FULL_SAMPLES
 MAX_SAMPLES = 512
+#: pixels of the photograph's and a reported candidate's descriptors: (nearly) all of the
+#: cloud's (sampling noise in D was 0.002–0.004 at 2048, as large as what the term moves)
+FULL_SAMPLES = 1 << 18
+#: half-width of the box that smooths the brightness before the descriptors, as a share of
+#: the cloud's size s (px): the model's images carry pixel-scale Monte-Carlo grain from
+#: the precompute that a photograph has not, and it raised the model's local contrast;
+#: in units of s, the same smoothing at any resolution (0: none)
+SMOOTH = 0.04
+#: visibility nodes of the search's model side: σ values at these quantiles of the
+#: σ at which each pixel turns visible (VISIBLE_DEPTH / depth), beside pre.sigma
+VIS_NODES = np.linspace(0.0, 1.0, 33)
 #: descriptor layout: (name, slice) into the (D,) vector
 GROUPS = (("contrast", slice(0, CONTRAST_LEVELS.size)),
           ("profile", slice(CONTRAST_LEVELS.size, CONTRAST_LEVELS.size + len(PROFILE_EDGES))),
@@ -70,6 +89,28 @@ def silhouette_distance(mask: np.ndarray) -> tuple[np.ndarray, float]:
 def step_px(s: float) -> int:
     """The contrast pairs' offset (px) for a cloud of size s (px)."""
     return max(1, int(round(STEP * s)))
+
+
+def smooth_px(s: float) -> int:
+    """Half-width (px) of the smoothing box for a cloud of size s (px); 0: none."""
+    return max(0, int(round(SMOOTH * s)))
+
+
+def smooth_in_mask(img: np.ndarray, mask: np.ndarray, k: int) -> np.ndarray:
+    """img (H, W[, C]) averaged over the (2k+1)² box around each pixel, counting only the
+    mask's pixels (a normalised box filter: the sky beside the silhouette stays out);
+    unchanged for k = 0 and outside the mask."""
+    if k <= 0:
+        return img
+    import cv2
+    m = np.asarray(mask, np.float32)
+    x = np.asarray(img, np.float32)
+    mm = m if x.ndim == 2 else m[..., None]
+    box = (2 * k + 1, 2 * k + 1)
+    num = cv2.boxFilter(x * mm, -1, box, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    den = cv2.boxFilter(m, -1, box, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    den = den if x.ndim == 2 else den[..., None]
+    return np.where(mm > 0, num / np.maximum(den, 1e-6), x).astype(np.float32)
 
 
 @dataclasses.dataclass
@@ -145,11 +186,17 @@ def describe(v0, vx, vy, r, ok0, okx, oky) -> np.ndarray:
 
 
 def _quantiles(x: np.ndarray, n: np.ndarray, levels: np.ndarray) -> np.ndarray:
-    """Row quantiles (lower, no interpolation) of x (N, M) whose first n (N,) sorted values
-    count (the rest +inf) → (N, L); NaN for a row with none."""
+    """Row quantiles (linear between order statistics, so they move smoothly with the
+    image) of x (N, M) whose first n (N,) sorted values count (the rest +inf) → (N, L);
+    NaN for a row with none."""
     xs = np.sort(x, 1)
-    i = np.clip(np.floor(levels[None, :] * (n[:, None] - 1)).astype(np.intp), 0, x.shape[1] - 1)
-    q = np.take_along_axis(xs, i, 1)
+    pos = levels[None, :] * np.maximum(n[:, None] - 1, 0)
+    i = np.clip(np.floor(pos).astype(np.intp), 0, x.shape[1] - 1)
+    j = np.clip(np.minimum(i + 1, n[:, None] - 1), 0, x.shape[1] - 1)
+    f = pos - i
+    lo, hi = np.take_along_axis(xs, i, 1), np.take_along_axis(xs, j, 1)
+    with np.errstate(invalid="ignore"):             # rows with none: inf − inf, masked below
+        q = lo + f * (np.where(np.isfinite(hi), hi, lo) - lo)
     return np.where(n[:, None] > 0, q, np.nan)
 
 
@@ -157,7 +204,7 @@ def image_descriptors(display_rgb: np.ndarray, mask: np.ndarray, max_samples: in
                       seed: int = 0) -> np.ndarray:
     """Descriptors (N_DESC,) of one image: display_rgb (H, W, 3) in [0, 1] (sRGB display
     values), mask (H, W) bool its cloud pixels. The photograph's and a candidate's full
-    image go through this same function."""
+    image go through this same function (after :func:`smoothed_display`)."""
     v = luma(display_rgb).ravel()
     smp = sample(mask, max_samples, seed)
     ok0 = np.ones((1, smp.centre.size), bool)
@@ -165,11 +212,21 @@ def image_descriptors(display_rgb: np.ndarray, mask: np.ndarray, max_samples: in
                     smp.r, ok0, (smp.nx >= 0)[None], (smp.ny >= 0)[None])[0]
 
 
-def photo_descriptors(linear: np.ndarray, mask: np.ndarray, max_samples: int = 4 * MAX_SAMPLES,
+def smoothed_display(linear: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """linear (H, W, 3) → display values (H, W, 3) after the grain smoothing
+    (:func:`smooth_in_mask` over the mask at :func:`smooth_px` of its size), as the
+    search's model side smooths its terms."""
+    mask = np.asarray(mask, bool)
+    _, s = silhouette_distance(mask)
+    lin = smooth_in_mask(np.clip(np.asarray(linear, np.float32)[..., :3], 0.0, 1.0), mask, smooth_px(s))
+    return linear_to_srgb(lin)
+
+
+def photo_descriptors(linear: np.ndarray, mask: np.ndarray, max_samples: int = FULL_SAMPLES,
                       seed: int = 0) -> np.ndarray:
     """A photograph's descriptors (N_DESC,): linear (H, W, 3) its working-resolution linear
     RGB (PhotoAnalysis.photo.linear), mask (H, W) bool its cloud pixels (analysis.mask)."""
-    return image_descriptors(linear_to_srgb(linear), mask, max_samples, seed)
+    return image_descriptors(smoothed_display(linear, mask), mask, max_samples, seed)
 
 
 def distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -186,17 +243,59 @@ def distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.mean(parts, axis=0)
 
 
+def smoothed_terms(pre: Precomputed, cols: np.ndarray, k: int) -> Precomputed:
+    """pre.at_pixels(cols) with its light terms (single, ambient, multiple, tail) averaged
+    over the (2k+1)² box of cloud pixels around each: the cloud's radiance is linear in
+    them, so a candidate composed from these is its image smoothed as
+    :func:`smooth_in_mask` smooths the photograph (the geometry, depth, t_c and cos θ stay
+    the pixel's own); pre.at_pixels(cols) itself for k = 0."""
+    sub = pre.at_pixels(cols)
+    if k <= 0:
+        return sub
+    H, W = pre.height, pre.width
+    col = np.full(H * W, -1, np.intp)
+    col[pre.pixels] = np.arange(pre.n_pixels)
+    y, x = np.divmod(pre.pixels[cols].astype(np.intp), W)
+    names = [n for n in ("single", "ambient", "multiple", "tail") if getattr(pre, n) is not None]
+    flat = {n: getattr(pre, n).reshape(-1, pre.n_pixels) for n in names}
+    own = np.asarray(cols, np.intp)
+    acc = {n: flat[n][:, own].astype(np.float32) for n in names}
+    count = np.ones(cols.size, np.float32)
+    missing = np.zeros(cols.size, np.float32)
+    for dy in range(-k, k + 1):
+        for dx in range(-k, k + 1):
+            if dy == 0 and dx == 0:
+                continue
+            yy, xx = y + dy, x + dx
+            ok = (yy >= 0) & (yy < H) & (xx >= 0) & (xx < W)
+            j = col[np.where(ok, yy * W + xx, 0)]
+            ok &= j >= 0
+            # a neighbour outside the cloud adds the pixel's own terms, taken off below
+            j = np.where(ok, j, own)
+            for n in names:
+                acc[n] += flat[n][:, j]
+            count += ok
+            missing += ~ok
+    for n in names:
+        acc[n] -= flat[n][:, own].astype(np.float32) * missing
+        acc[n] = (acc[n] / count).reshape(getattr(pre, n).shape[:-1] + (cols.size,))
+    return dataclasses.replace(sub, **acc)
+
+
 class ModelStructure:
     """The model side for the search: ``(p5 (N, 5), kappa (N, 3)) -> (N, N_DESC)``
     descriptors of N parameter sets' images (:meth:`describe`), or their distance (N,) to
     ``target`` (N_DESC,) when called.
 
     The candidate's visible pixels (model.visible) are its cloud; their silhouette
-    distance is precomputed at every σ node (pre.sigma) and a candidate takes the node's
-    at or below its σ_t. The pixel sample is fixed (a seeded lattice of about ``max_samples``
-    centres of the precompute's pixels with one pair offset per distinct step_px of the
-    nodes), so one candidate composes ~3·max_samples pixels at its own κ.
-    sky_px (P, 3): L_sky at pre.pixels; c_in (3,)."""
+    distance is precomputed at visibility nodes (pre.sigma and the VIS_NODES quantiles of
+    the σ at which the pixels turn visible, so that one node differs from the next by a
+    few per cent of the pixels) and a candidate takes the node's at or below its σ_t.
+    The pixel sample is fixed (a seeded lattice of about ``max_samples`` centres of the
+    precompute's pixels with one pair offset per distinct step_px of the nodes), its
+    terms smoothed as the photograph's brightness is (:func:`smoothed_terms`, the box of
+    the cloud's size at the top node), so one candidate composes ~3·max_samples pixels
+    at its own κ. sky_px (P, 3): L_sky at pre.pixels; c_in (3,)."""
 
     def __init__(self, pre: Precomputed, sky_px: np.ndarray, c_in, target=None,
                  max_samples: int = MAX_SAMPLES, seed: int = 0):
@@ -207,7 +306,10 @@ class ModelStructure:
         col[pre.pixels] = np.arange(pre.n_pixels)
         geo = pre.mask()
         depth = pre.depth.astype(np.float32)
-        self.sigma = np.asarray(pre.sigma, np.float64)
+        top = float(np.max(pre.sigma))
+        turn = VISIBLE_DEPTH / depth[depth > 0]
+        turn = np.quantile(turn[turn <= top], VIS_NODES) if np.any(turn <= top) else np.zeros(0)
+        self.sigma = np.unique(np.concatenate([np.asarray(pre.sigma, np.float64), turn]))
         self.dists, steps = [], []
         for s_node in self.sigma:
             vis = np.zeros(H * W, bool)
@@ -216,18 +318,25 @@ class ModelStructure:
             self.dists.append((d.ravel(), s))
             steps.append(step_px(s) if s > 0 else 1)
         self.node_step = np.asarray(steps)
+        self.smooth = smooth_px(max(s for _, s in self.dists))
         self.plans = {}
         no_dist = (np.zeros(geo.shape, np.float32), 1.0)     # r comes per node, below
         # the centres depend on the mask, max_samples and seed only: the same at every offset
         base = sample(geo, max_samples, seed, d=1, dist=no_dist).centre
+        samples, wanted = {}, []
         for d in sorted(set(steps)):
             smp = sample(geo, max_samples, seed, d=d, dist=no_dist)
-            cols = np.concatenate([col[smp.centre], col[np.maximum(smp.nx, 0)], col[np.maximum(smp.ny, 0)]])
+            samples[d] = smp
+            wanted.append(np.concatenate([col[smp.centre], col[np.maximum(smp.nx, 0)], col[np.maximum(smp.ny, 0)]]))
+        # every pixel any plan composes, smoothed once
+        union = np.unique(np.concatenate(wanted))
+        terms = smoothed_terms(pre, union, self.smooth)
+        sky_all = np.asarray(sky_px, np.float32)
+        for (d, smp), cols in zip(samples.items(), wanted):
             # compose each pixel once: centres and neighbours overlap
             cols, where = np.unique(cols, return_inverse=True)
-            sub = pre.at_pixels(cols)
-            sky = np.asarray(sky_px, np.float32)[cols]
-            self.plans[d] = (smp, TermTable(sub), sky, where.reshape(3, -1))
+            sub = terms.at_pixels(np.searchsorted(union, cols))
+            self.plans[d] = (smp, TermTable(sub), sky_all[cols], where.reshape(3, -1))
         # per node: the centres' normalised distance (M,)
         self.node_r = np.stack([dd[base] / max(s, 1e-6) for dd, s in self.dists])
 
@@ -248,8 +357,12 @@ class ModelStructure:
             sel = np.flatnonzero(steps == d)
             if not sel.size:
                 continue
-            # the objective's float32 term table (same answers as compose.cloud_radiance)
-            lit, trans = terms(p5[sel])                                 # (n, 3M) each
+            # the objective's float32 term table (same answers as compose.cloud_radiance),
+            # all sets in one gather (TermTable.lit_batch: ~half the time of the per-set
+            # loop at these few thousand pixels)
+            c = terms.coefficients(p5[sel])
+            lit = terms.lit_batch(c)                                    # (n, 3M)
+            trans = np.exp(-c["sig"][:, None].astype(np.float32) * terms.depth[None, :])
             L_c = lit[..., None] * self.c_in.astype(np.float32) + trans[..., None] * sky[None]
             L_cg = model.apply_atmosphere(L_c, terms.pre.t_c, kappa[sel], sky)
             v = luma(linear_to_srgb(np.clip(L_cg, 0.0, 1.0)))          # (n, P') at the distinct pixels
@@ -268,15 +381,16 @@ class ModelStructure:
 
 
 def candidate_distance(pre: Precomputed, image: np.ndarray, sigma_t: float, target: np.ndarray,
-                       max_samples: int = 4 * MAX_SAMPLES, seed: int = 0) -> float:
+                       max_samples: int = FULL_SAMPLES, seed: int = 0) -> float:
     """The structure distance of one candidate's full model image (H, W, 3) linear to
     ``target`` (N_DESC,): :func:`image_descriptors` over its visible pixels (what a
     cloud mask would see, as the photograph's mask does), on as many samples as the
-    photograph's (the search's MAX_SAMPLES differ from it by a few 0.001)."""
+    photograph's (all of them up to FULL_SAMPLES; the search's MAX_SAMPLES differ from it
+    by a few 0.001)."""
     vis = np.zeros(pre.height * pre.width, bool)
     vis[pre.pixels] = np.float32(sigma_t) * pre.depth.astype(np.float32) >= VISIBLE_DEPTH
     vis = vis.reshape(pre.height, pre.width)
     if not vis.any():
         return 1.0
-    desc = image_descriptors(linear_to_srgb(np.clip(image, 0.0, 1.0)), vis, max_samples, seed)
+    desc = image_descriptors(smoothed_display(image, vis), vis, max_samples, seed)
     return float(distance(desc, target))

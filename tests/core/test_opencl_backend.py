@@ -241,6 +241,24 @@ def test_random_walk_cancel_and_progress():
 
 
 @needs_cl
+def test_quadratic_sigma_grid_fast_path_is_the_exp_path(be, monkeypatch):
+    """σ_s = σ_1 s² (the default grid): the sun transmittances e^{-σ_s D} of the σ weights
+    as powers of one exp (QUAD_SIGMA) give what NS exps give, to float rounding (the
+    random stream and so the paths are the same)."""
+    rho, sd, to_sun = _blob(12)
+    o, d, t0, t1 = _rays(12, 6, seed=3)
+    sigma = 0.2 * np.arange(6) ** 2
+    assert ob._quadratic(sigma) and not ob._quadratic(WALK["sigma"]) and not ob._quadratic(sigma[1:])
+    args = (rho, sd, o, d, t0, t1, to_sun, sigma, WALK["g"], WALK["orders"], 64, 5)
+    fast, fast_t = be.random_walk(*args, sun_mis=2, **WALK_KW)
+    monkeypatch.setattr(ob, "_quadratic", lambda s: False)
+    plain, plain_t = be.random_walk(*args, sun_mis=2, **WALK_KW)
+    assert fast.max() > 0 and fast_t.max() > 0
+    np.testing.assert_allclose(fast, plain, rtol=2e-4, atol=1e-7 * fast.max())
+    np.testing.assert_allclose(fast_t, plain_t, rtol=2e-4, atol=1e-7 * fast_t.max())
+
+
+@needs_cl
 def test_precompute_end_to_end_agrees_with_numpy(be):
     from cloud_inverse.core.precompute import PrecomputeConfig, precompute
     from cloud_inverse.core.io.procedural import default_scene

@@ -241,3 +241,62 @@ def test_a_firefly_does_not_become_a_square():
     finally:
         ms_filter.FIREFLY_CAP = monkey
     assert plain[7:14, 7:14].max() / np.median(plain) > 1.9
+
+
+def test_tail_window_and_guide():
+    """The tail's window: the orders' unless tail_window (odd, never below the orders');
+    its ratio filter follows ∫ρτ by default, or the filtered order 2 of the same (g, σ)
+    node (tail_guide='order2'): the held orders unchanged, each (g, σ) image's total kept."""
+    from cloud_inverse.core.precompute import tail_window
+    from cloud_inverse.core.errors import CloudInverseError
+    assert tail_window(PrecomputeConfig(ms_scale=3)) == 3
+    assert tail_window(PrecomputeConfig(ms_scale=1, tail_window=5)) == 1
+    assert tail_window(PrecomputeConfig(ms_scale=3, tail_window=5)) == 5
+    assert tail_window(PrecomputeConfig(ms_scale=5, tail_window=3)) == 5
+    assert PrecomputeConfig().tail_guide == "ambient"
+    with pytest.raises(CloudInverseError):
+        PrecomputeConfig(tail_guide="sky").validate()
+    sc = sphere_scene(width=12, height=12)
+    base = dict(sigma_max=2.0, n_sigma=3, n_g=2, n_m=2, k_max=4, tail_beta=(0.5, 1.0), spp=36, ms_scale=3,
+                seed=2, store_float16=False)
+    new = precompute(sc, PrecomputeConfig(tail_guide="order2", tail_window=5, **base))
+    old = precompute(sc, PrecomputeConfig(**base))
+    assert new.meta["tail_window"] == 5 and new.meta["tail_guide"] == "order2"
+    assert old.meta["tail_window"] == 3 and old.meta["tail_guide"] == "ambient"
+    np.testing.assert_array_equal(new.multiple, old.multiple)       # the held orders unchanged
+    np.testing.assert_allclose(new.tail.sum(-1), old.tail.sum(-1), rtol=1e-4, atol=1e-9)
+    assert not np.allclose(new.tail, old.tail)
+
+
+def test_filter_takes_a_guide_per_g_node():
+    """ms_filter.filter_ms: a (G, S, P) guide that repeats one (S, P) guide filters as it;
+    a per-g guide filters each g node relative to its own guide."""
+    from cloud_inverse.core.precompute import ms_filter
+    rng = np.random.default_rng(4)
+    H, W, G_, S_ = 9, 11, 3, 2
+    pixels = np.flatnonzero(rng.random(H * W) < 0.8)
+    P = pixels.size
+    ms = rng.random((G_, S_, P)).astype(np.float32)
+    guide = (0.5 + rng.random((S_, P))).astype(np.float32)
+    one = ms_filter.filter_ms(ms, guide, pixels, H, W, 3)
+    rep = ms_filter.filter_ms(ms, np.broadcast_to(guide, (G_, S_, P)).copy(), pixels, H, W, 3)
+    np.testing.assert_allclose(rep, one, rtol=1e-6)
+    per_g = (0.5 + rng.random((G_, S_, P))).astype(np.float32)
+    out = ms_filter.filter_ms_g(ms, per_g, pixels, H, W, [3, 5, 3])
+    for j, w in enumerate([3, 5, 3]):
+        np.testing.assert_allclose(out[j], ms_filter.filter_ms(ms[j:j + 1], per_g[j], pixels, H, W, w)[0], rtol=1e-6)
+
+
+def test_filter_of_a_stack_is_the_filter_of_each_table():
+    """filter_ms_g of (B, G, S, P) (the tail's albedo nodes at once) equals it per table."""
+    from cloud_inverse.core.precompute import ms_filter
+    rng = np.random.default_rng(5)
+    H, W = 8, 10
+    pixels = np.flatnonzero(rng.random(H * W) < 0.85)
+    P = pixels.size
+    ms = rng.random((4, 3, 2, P)).astype(np.float32)
+    ms[1, 2, 1, 3] = 40.0                               # a firefly: the cap acts too
+    for guide in ((0.5 + rng.random((2, P))).astype(np.float32), (0.5 + rng.random((3, 2, P))).astype(np.float32)):
+        out = ms_filter.filter_ms_g(ms, guide, pixels, H, W, [3, 5, 3])
+        for b in range(4):
+            np.testing.assert_array_equal(out[b], ms_filter.filter_ms_g(ms[b], guide, pixels, H, W, [3, 5, 3]))

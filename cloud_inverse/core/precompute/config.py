@@ -13,7 +13,8 @@ THE CLOUD, so by default (``ms_scale`` None) the window follows the cloud's pixe
 (``auto_ms_scale``): MS_WINDOW_REF pixels for a cloud of MS_REF_PIXELS pixels, scaled
 with the cloud's linear size, so the bias and the cost (P·spp/w² paths) stay about the
 same at any resolution. Every order and the tail share that window by default
-(``ms_window_growth`` 0, ``tail_window`` None); both stay settable.
+(``ms_window_growth`` 0, ``tail_window`` None); both stay settable, and so does what
+the tail's ratio filter follows (``tail_guide``).
 """
 from __future__ import annotations
 
@@ -26,13 +27,17 @@ from ..errors import CloudInverseError
 from ..params import Ranges, default_ranges
 
 #: bump when the algorithm or its defaults change meaning (invalidates caches)
-CODE_VERSION = 12
+CODE_VERSION = 13
 
 #: effective multiple-scattering paths per pixel when ``spp`` is None ('auto'), by
 #: backend: what keeps the paper-sized case (194×122×194 procedural cloud, 320×240,
 #: 16×11 (σ, g) nodes, k_max 32, sun_mis 2, the 3 px MS window) within 60 s on a 2-core
 #: machine (numpy single-threaded); the GPU count is a guess scaled from the CPU
-#: one, not measured here.
+#: one, not measured here. The paths per pixel, spp/w², are best a multiple of the
+#: G·M joint (g, σ) components (11·15 = 165 here; 3000/9 = 333 ≈ 2·165): a ray's
+#: paths take consecutive components, so a remainder samples some components twice
+#: as often as others (bench case, 2000/9 = 222 paths: image noise 0.033 against
+#: 0.024 at 167), and below G·M a pixel misses whole σ nodes (docs/design-notes.md §6.6).
 AUTO_SPP = {"numpy": 500, "opencl": 3000, "opencl-gpu": 12000}
 
 #: 'box': mean of MS over the window; 'ratio': the window's MS/guide ratio times the
@@ -45,6 +50,12 @@ MS_FILTERS = ("box", "ratio")
 #: 5 px at 2.8× the paths per pixel for the same spp (docs/design-notes.md)
 MS_WINDOW_REF = 3
 MS_REF_PIXELS = 13_800
+
+#: what the tail's ratio filter follows (``ms_filter.filter_ms``): 'ambient' ∫ρτ, as the
+#: held orders (the default); 'order2' the filtered order 2 at the same (g, σ) node
+#: (multiple scattering itself, whose fall-off at the silhouette is closer to the
+#: tail's: less light moved onto the edge by a wide tail window, a little more noise)
+TAIL_GUIDES = ("ambient", "order2")
 
 #: the tail's albedo nodes β_b (increasing, in [0, 1])
 DEFAULT_TAIL_BETA = (0.0, 0.3, 0.45, 0.55, 0.65, 0.73, 0.8, 0.86, 0.91, 0.95, 0.98, 1.0)
@@ -62,7 +73,8 @@ class PrecomputeConfig:
     window (ms_scale; None: ``auto_ms_scale`` of the cloud's pixel count); higher
     orders and the tail may average wider windows (ms_window_growth, tail_window;
     None = the same window), and strongly forward-scattering g nodes wider still
-    (high_g_growth: ``g_windows``); spp None = 'auto', the backend's
+    (high_g_growth: ``g_windows``); the tail is filtered relative to ``tail_guide``
+    (TAIL_GUIDES; without order 2 held: ambient); spp None = 'auto', the backend's
     count (``AUTO_SPP``: more paths where the walk is faster), recorded in
     meta["spp"]. sun_mis: 0 plain walk, 1 sun-lobe MIS at the last vertex, 2 at
     the last two (``backends/numpy_walk.py``). k_max None or == n_m → paper mode (no tail).
@@ -82,6 +94,7 @@ class PrecomputeConfig:
     sun_mis: int = 2
     ms_window_growth: int = 0
     tail_window: int | None = None
+    tail_guide: str = "ambient"
     high_g_growth: int = 4
     step: float | None = None
     ms_step: float | None = None
@@ -109,6 +122,8 @@ class PrecomputeConfig:
             raise CloudInverseError("precompute needs at least one sigma_t and one g node")
         if self.ms_filter not in MS_FILTERS:
             raise CloudInverseError(f"ms_filter must be one of {', '.join(MS_FILTERS)}, got '{self.ms_filter}'")
+        if self.tail_guide not in TAIL_GUIDES:
+            raise CloudInverseError(f"tail_guide must be one of {', '.join(TAIL_GUIDES)}, got '{self.tail_guide}'")
         if int(self.sun_mis) not in (0, 1, 2):
             raise CloudInverseError(f"sun_mis must be 0, 1 or 2, got {self.sun_mis}")
         if self.n_m < 1:

@@ -6,7 +6,10 @@ cloud mask, so there are no holes at the silhouette (window sizes:
 ``config.order_windows``, ``config.tail_window``). ``ms_filter='ratio'`` (the default)
 filters MS relative to the ambient term ∫ρτ (``filter_ms``): a plain box filter
 ('box') blurs the cloud's structure into MS and so into the histogram, which the
-ratio filter does not (docs/design-notes.md).
+ratio filter does not (docs/design-notes.md). The tail is filtered relative to the
+filtered order 2 of the same (g, σ) node by default (``config.tail_guide``): ∫ρτ falls
+off more slowly than multiple scattering towards the silhouette, so a window averaged
+relative to it moves light onto the edge; order 2 falls off nearly as the tail does.
 """
 from __future__ import annotations
 
@@ -66,44 +69,67 @@ def box_filter_masked(vals: np.ndarray, pixels: np.ndarray, H: int, W: int, s: i
     return out
 
 
-def filter_ms(ms: np.ndarray, guide: np.ndarray | None, pixels, H: int, W: int, s: int) -> np.ndarray:
-    """Filter one (G, S, P) multiple-scattering table over s×s cloud pixels.
+def filter_ms(ms: np.ndarray, guide: np.ndarray | None, pixels, H: int, W: int, s: int, dtype=None) -> np.ndarray:
+    """Filter one (G, S, P) multiple-scattering table over s×s cloud pixels (or a stack
+    of them, (..., G, S, P): the tail's albedo nodes share one guide's filtering).
 
     guide None: the window mean (a plain box filter: it blurs the cloud's structure
     into the MS image, and since MS is a large share of a thick cloud's light that
-    shows in the histogram). guide (S, P), the ambient term ∫ρτ dt at each σ node:
+    shows in the histogram). guide (S, P), the ambient term ∫ρτ dt at each σ node, or
+    (G, S, P), one guide per (g, σ) node (the tail's: the filtered order 2):
     ratio filter MS_f = guide · box(MS) / box(guide), i.e. the window's ratio of MS
     to the visible density times the pixel's own — MS/guide is far smoother than MS
     (MS follows how much cloud the pixel sees), so the filter averages noise without
     moving the silhouette's and the thin parts' light onto their neighbours; each
     (g, σ) image is then rescaled to its unfiltered total (no light created or lost).
+    dtype: of the result (None: ms's), e.g. the float16 the precompute stores.
     """
-    G, S, P = ms.shape
-    box = box_filter_masked(ms.reshape(-1, P), pixels, H, W, s).reshape(G, S, P)
+    dtype = ms.dtype if dtype is None else np.dtype(dtype)
+    shape = ms.shape
+    P = shape[-1]
     if guide is None:
-        return box
-    gb = box_filter_masked(guide.astype(np.float32), pixels, H, W, s)
+        return box_filter_masked(ms.reshape(-1, P), pixels, H, W, s).reshape(shape).astype(dtype, copy=False)
+    guide = np.asarray(guide, np.float32)
+    gb = box_filter_masked(guide.reshape(-1, P), pixels, H, W, s).reshape(guide.shape)
     with np.errstate(divide="ignore", invalid="ignore"):
-        f = np.where(gb > 0, guide / np.where(gb > 0, gb, 1.0), 1.0)
+        f = np.where(gb > 0, guide / np.where(gb > 0, gb, 1.0), 1.0)   # broadcasts over G
+    if ms.ndim > 3:                             # a stack: one table at a time (cache, memory)
+        out = np.empty(shape, dtype)
+        for i in np.ndindex(*shape[:-3]):
+            out[i] = _ratio(ms[i], f, pixels, H, W, s, dtype)
+        return out
+    return _ratio(ms, f, pixels, H, W, s, dtype)
+
+
+def _ratio(ms: np.ndarray, f: np.ndarray, pixels, H: int, W: int, s: int, dtype) -> np.ndarray:
+    """filter_ms of one (G, S, P) table given the guide's pixel/window ratio f."""
+    shape = ms.shape
+    P = shape[-1]
+    box = box_filter_masked(ms.reshape(-1, P), pixels, H, W, s).reshape(shape)
     if FIREFLY_CAP > 0:
         # a rare long path (a firefly) would spread into an s×s square of brighter MS:
         # cap each pixel at FIREFLY_CAP × its window's ratio mean, then filter again
-        capped = np.minimum(ms, FIREFLY_CAP * box * f[None])
-        box = box_filter_masked(capped.reshape(-1, P), pixels, H, W, s).reshape(G, S, P)
-    out = box * f[None]
+        capped = np.minimum(ms, FIREFLY_CAP * box * f)
+        box = box_filter_masked(capped.reshape(-1, P), pixels, H, W, s).reshape(shape)
+    out = box * f
     # the ratio moves light between pixels but must not create any: keep each (g, σ)
     # image's total over the cloud (the unfiltered sum is an unbiased estimate of it)
     tot, tot_f = ms.sum(-1, dtype=np.float64), out.sum(-1, dtype=np.float64)
     with np.errstate(divide="ignore", invalid="ignore"):
         out *= np.where(tot_f > 0, tot / np.where(tot_f > 0, tot_f, 1.0), 1.0)[..., None]
-    return out.astype(ms.dtype)
+    return out.astype(dtype, copy=False)
 
 
-def filter_ms_g(ms: np.ndarray, guide: np.ndarray | None, pixels, H: int, W: int, windows) -> np.ndarray:
-    """:func:`filter_ms` of a (G, S, P) table with its own window per g node
-    (``windows``, G odd widths; ≤ 1 leaves that g node unfiltered)."""
-    out = np.empty_like(ms)
+def filter_ms_g(ms: np.ndarray, guide: np.ndarray | None, pixels, H: int, W: int, windows,
+                dtype=None) -> np.ndarray:
+    """:func:`filter_ms` of a (..., G, S, P) table with its own window per g node
+    (``windows``, G odd widths; ≤ 1 leaves that g node unfiltered); guide (S, P) or
+    (G, S, P) as there; dtype: of the result (None: ms's)."""
+    out = np.empty(ms.shape, ms.dtype if dtype is None else dtype)
+    per_g = guide is not None and np.ndim(guide) == 3
     for s in sorted(set(int(w) for w in windows)):
         idx = [i for i, w in enumerate(windows) if int(w) == s]
-        out[idx] = filter_ms(ms[idx], guide, pixels, H, W, s) if s > 1 else ms[idx]
+        gd = guide[idx] if per_g else guide
+        part = ms[..., idx, :, :]
+        out[..., idx, :, :] = filter_ms(part, gd, pixels, H, W, s, out.dtype) if s > 1 else part
     return out

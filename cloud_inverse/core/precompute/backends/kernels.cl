@@ -6,6 +6,7 @@
 //   KMAX highest order walked           NM  highest order held per order (max(orders))
 //   MB   macro-cell size in voxels (empty-space skipping)
 //   REG_SIGMA 1 when sigma is a regular grid (march_primary's fast exponentials)
+//   QUAD_SIGMA 1 when sigma_s = sigma_1 s^2 (the default grid; random_walk's sun transmittance)
 //   SUN_MIS 1: random_walk also draws the last direction of each order from the HG
 //   lobe about the sun (balance heuristic with the walk's own direction); 2: also
 //   the last two (strategy C), three strategies under the balance heuristic
@@ -395,16 +396,35 @@ inline float march_depth(__global const float *density, __global const uchar *ma
 // summed over paths (the host divides by n_paths).
 // σ-node weights of a vertex of order k at optical depth U (per unit σ) whose sun
 // depth is ds: sv[s] = σ_s^k e^{-σ_s (U + ds)} / ((1/M) Σ_m σ_m^k e^{-σ_m U} / q_m),
-// in logs (σ^k under/overflows float at high k); 0 at σ = 0.
-inline void sigma_weights(__constant float *sigma, const float *lsig, const float *lq, int M,
-                          int k, float U, float ds, float *sv) {
+// as a_s q_s e^{-σ_s ds} M / Σ_m a_m with a_s = e^{k log σ_s - σ_s U - log q_s - max}
+// (logs: σ^k under/overflows float at high k; q: the ray's q_s); 0 at σ = 0. With
+// QUAD_SIGMA (σ_s = σ_1 s², the default grid) e^{-σ_s ds} = r^{s²}, r = e^{-σ_1 ds}, by
+// products: one exp instead of NS (sigma_weights was a fifth of the walk).
+inline void sigma_weights(__constant float *sigma, const float *lsig, const float *lq, const float *q,
+                          int M, int k, float U, float ds, float *sv) {
+    float a[NS];
     float lmax = -INFINITY;
-    for (int s = 0; s < NS; ++s) if (sigma[s] > 0.0f) lmax = fmax(lmax, k * lsig[s] - sigma[s] * U - lq[s]);
+    for (int s = 0; s < NS; ++s) {
+        a[s] = k * lsig[s] - sigma[s] * U - lq[s];
+        if (sigma[s] > 0.0f) lmax = fmax(lmax, a[s]);
+    }
     float mean = 0.0f;
-    for (int s = 0; s < NS; ++s) if (sigma[s] > 0.0f) mean += exp(k * lsig[s] - sigma[s] * U - lq[s] - lmax);
-    float lden = lmax + log(mean / M);
-    for (int s = 0; s < NS; ++s)
-        sv[s] = sigma[s] > 0.0f ? exp(k * lsig[s] - sigma[s] * (U + ds) - lden) : 0.0f;
+    for (int s = 0; s < NS; ++s) {
+        a[s] = sigma[s] > 0.0f ? exp(a[s] - lmax) : 0.0f;
+        mean += a[s];
+    }
+    const float c = (float)M / mean;
+#if QUAD_SIGMA
+    const float r = exp(-sigma[1] * ds), r2 = r * r;
+    float rs = 1.0f, rstep = r;  // r^{s²}, r^{2s+1}
+    for (int s = 0; s < NS; ++s) {
+        sv[s] = a[s] * q[s] * rs * c;
+        rs *= rstep;
+        rstep *= r2;
+    }
+#else
+    for (int s = 0; s < NS; ++s) sv[s] = a[s] * q[s] * exp(-sigma[s] * ds) * c;
+#endif
 }
 
 // A direction drawn from HG(g) about the sun (ts, world; *v) and a distance u ~ Exp(sig)
@@ -466,12 +486,13 @@ __kernel void random_walk(__global const float *density, __global const float *s
     float3 ts = to_sun.xyz;
 
     int M = 0;
-    float lsig[NS], lq[NS];
+    float lsig[NS], lq[NS], qv[NS];
     float3 p0 = o + d0 * t0;
     float Dv = march_depth(density, macro, G, p0, d0, t1 - t0, view_step);
     for (int s = 0; s < NS; ++s) {
         lsig[s] = sigma[s] > 0.0f ? log(sigma[s]) : -INFINITY;
-        lq[s] = sigma[s] > 0.0f ? log(-expm1(-sigma[s] * Dv)) : 0.0f;  // log q_s
+        qv[s] = sigma[s] > 0.0f ? -expm1(-sigma[s] * Dv) : 0.0f;        // q_s
+        lq[s] = sigma[s] > 0.0f ? log(qv[s]) : 0.0f;                   // log q_s
         if (sigma[s] > 0.0f) ++M;
     }
     if (M > 0 && t1 > t0 && Dv > 0.0f) {
@@ -521,7 +542,7 @@ __kernel void random_walk(__global const float *density, __global const float *s
                                                 philox((uint4)(r, path, (uint)k, 0x5A11u), key), &wb, &db, &ub);
                     if (tb >= 0.0f && wanted) {  // B's own sample of order k
                         float3 xb = p + db * tb;
-                        sigma_weights(sigma, lsig, lq, M, k, U + ub, SUN_D(xb), sv);
+                        sigma_weights(sigma, lsig, lq, qv, M, k, U + ub, SUN_D(xb), sv);
                         float ct = dot(dwp, wb), cs = dot(wb, ts), den = 0.0f;
 #if SUN_MIS >= 2
                         float cps = dot(dwp, ts);
@@ -548,7 +569,7 @@ __kernel void random_walk(__global const float *density, __global const float *s
                                                     philox((uint4)(r, path, (uint)k, 0xC2C2u), key), &v2, &d2, &u2);
                         if (t2 >= 0.0f) {
                             float3 y2 = y1 + d2 * t2;
-                            sigma_weights(sigma, lsig, lq, M, k + 1, U + ub + u2, SUN_D(y2), sv);
+                            sigma_weights(sigma, lsig, lq, qv, M, k + 1, U + ub + u2, SUN_D(y2), sv);
                             float c1 = dot(dwp, wb), c12 = dot(wb, v2), cs2 = dot(v2, ts), cs1 = dot(wb, ts);
                             float den = 0.0f;
                             for (int j = 0; j < NG; ++j) {
@@ -576,7 +597,7 @@ __kernel void random_walk(__global const float *density, __global const float *s
                 U += u;
                 if (wanted) {
                     // strategy A: sun connection at the walk's own vertex x_k
-                    sigma_weights(sigma, lsig, lq, M, k, U, SUN_D(p), sv);
+                    sigma_weights(sigma, lsig, lq, qv, M, k, U, SUN_D(p), sv);
                     float cs = dot(dw, ts), den = 0.0f;
 #if SUN_MIS >= 2
                     float cps = dot(dwp, ts);

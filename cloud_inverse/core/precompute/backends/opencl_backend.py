@@ -143,6 +143,15 @@ def _macro_cells(density: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(out, dtype=np.uint8)
 
 
+def _quadratic(sigma: np.ndarray) -> bool:
+    """True when σ_s = σ_1 s² (config.sigma_grid's default spacing 2), within float32:
+    random_walk then takes the sun transmittances e^{-σ_s D} as powers of one exp."""
+    s = np.asarray(sigma, np.float64)
+    if s.size < 3 or s[0] != 0.0 or not s[1] > 0:
+        return False
+    return bool(np.allclose(s, s[1] * np.arange(s.size) ** 2, rtol=1e-6, atol=0))
+
+
 def is_pocl_cpu(platform, device) -> bool:
     """True on pocl's CPU driver, where the kernels' inline builtins are verified."""
     import pyopencl as cl
@@ -296,7 +305,7 @@ class OpenCLBackend:
         bo = {k: cl.Buffer(self.ctx, mf.WRITE_ONLY, size=v.nbytes) for k, v in out.items()}
         bsig = self._const(sigma)
         reg = S < 3 or np.allclose(np.diff(sigma), sigma[1] - sigma[0], rtol=1e-6, atol=0)
-        knl = self._program(NS=S, NG=1, NK=0, NB=0, KMAX=1, NM=1, REG_SIGMA=int(reg),
+        knl = self._program(NS=S, NG=1, NK=0, NB=0, KMAX=1, NM=1, REG_SIGMA=int(reg), QUAD_SIGMA=0,
                             INTERLEAVE=0, SUN_MIS=0)["march_primary"]
 
         def launch(r0, n, local):
@@ -382,6 +391,7 @@ class OpenCLBackend:
         base = component_bases(R, N, C, seed, strata, windows).astype(np.int32)
         args.append(self._const(base, np.int32))
         knl = self._program(NS=S, NG=G, NK=K, NB=B, KMAX=k_max, NM=n_m, REG_SIGMA=0,
+                            QUAD_SIGMA=int(_quadratic(sigma)),
                             INTERLEAVE=int(self.interleave), SUN_MIS=min(int(sun_mis), 2))["random_walk"]
         nacc, nscr = (K + B) * G * S, (k_max - 1) * G * S
         acc_host = np.zeros((R, K + B, G, S), np.float32)

@@ -94,6 +94,25 @@ def split_budget(run, problem, weight=None, share=None):
 SUFFIXES = (".jpg", ".jpeg", ".png", ".exr", ".hdr")
 
 
+def photo_licences(folder) -> dict:
+    """{file name: licence} of the photographs in ``folder`` from the shared data's
+    MANIFEST.json beside it ({} without one)."""
+    manifest = Path(folder).parent / "MANIFEST.json"
+    if not manifest.is_file():
+        return {}
+    return {Path(x["file"]).name: x.get("license") for x in json.loads(manifest.read_text()).get("photos", [])}
+
+
+def grey_unless_cc0(img: np.ndarray, name: str, licences: dict):
+    """(tile, note): the photo itself when its licence is CC0, else a grey tile of its
+    size and the licence, for sheets that may go into the repository (the shared
+    photographs other than CC0 stay in shared/)."""
+    lic = str(licences.get(name) or "licence unknown")
+    if lic.startswith("CC0"):
+        return img, None
+    return np.full(img.shape, 200, np.uint8), f"photo not copied ({lic})"
+
+
 def analysed_photos(folder, only=None):
     """(path, photo, analysis) of every photograph in ``folder`` (``only``: a set of
     stems), in name order; one whose analysis fails is said and skipped."""

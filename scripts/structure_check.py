@@ -51,7 +51,7 @@ from cloud_inverse.core import pipeline  # noqa: E402
 from cloud_inverse.core.model import compose as model, structure  # noqa: E402
 from cloud_inverse.core.params import Params, default_ranges  # noqa: E402
 from cloud_inverse.core.precompute import PrecomputeConfig  # noqa: E402
-from plausibility_check import DATA, analysed_photos  # noqa: E402
+from plausibility_check import DATA, analysed_photos, grey_unless_cc0, photo_licences  # noqa: E402
 
 #: the issue's allowance of histogram O given up for structure
 O_ALLOWANCE = 0.05
@@ -228,9 +228,7 @@ def main(argv=None) -> int:
         print("\n".join(lines))
         (out / f"structure_cost_{tag}.md").write_text("\n".join(lines) + "\n")
         return 0
-    manifest = Path(a.photos).parent / "MANIFEST.json"
-    licences = ({Path(x["file"]).name: x.get("license") for x in json.loads(manifest.read_text()).get("photos", [])}
-                if manifest.is_file() else {})
+    licences = photo_licences(a.photos)
     store = out / f"structure_{tag}.json"
     results = json.loads(store.read_text()) if store.is_file() else {}
     version = descriptor_version()
@@ -267,10 +265,9 @@ def main(argv=None) -> int:
             # the sheet's setting from an earlier run
             r1["D"], images[show] = measured(pre, sky, target, r1, seeds[0])
         shown = (common.srgb8(photo.linear), f.stem[:30], None)
-        if a.cc0_only and not str(licences.get(f.name, "")).startswith("CC0"):
-            # a sheet for the repository: third-party photos other than CC0 stay in shared/
-            grey = np.full(shown[0].shape, 200, np.uint8)
-            shown = (grey, f.stem[:30], f"photo not copied ({licences.get(f.name, 'licence unknown')})")
+        if a.cc0_only:
+            tile, note = grey_unless_cc0(shown[0], f.name, licences)
+            shown = (tile, f.stem[:30], note)
         tiles = [shown,
                  (common.srgb8(images["w0"]), "histogram only", f"O {r0['O']:.3f}  D {r0['D']:.4f}")]
         if r1 is not None and show in images:

@@ -92,11 +92,20 @@ def main(argv=None) -> int:
     p.add_argument("--skip-single", action="store_true")
     p.add_argument("--spp", default=None, help="precompute paths per pixel (default: automatic)")
     p.add_argument("--no-render", action="store_true", help="the timings only: no Cycles frames, no strip")
+    p.add_argument("--cc0-only", action="store_true",
+                   help="the strip shows only CC0 key photographs (MANIFEST.json), the others as grey tiles: "
+                        "a strip that may go into the repository")
+    p.add_argument("--strip-only", action="store_true",
+                   help="only rebuild OUT/strip.png from an earlier run's frames and result.json in OUT")
     a = p.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     w, h = (int(x) for x in a.size.split("x"))
     frames = [int(x) for x in a.frames.split(",")]
+    if a.strip_only:
+        _strip(out, frames, json.loads((out / "estimate" / "result.json").read_text()), a.cc0_only)
+        print(json.dumps({"strip": str(out / "strip.png")}))
+        return 0
     keys = a.keys.split(",")
     key_frames = [int(k.split(":", 1)[0]) for k in keys]
     blend = out / "scene.blend"
@@ -120,7 +129,7 @@ def main(argv=None) -> int:
                                                                  "frames": frames, "samples": a.samples,
                                                                  "out": str(out)})], "renders")
         walls = json.loads([ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")][-1][7:])
-        _strip(out, frames, res)
+        _strip(out, frames, res, a.cc0_only)
     summary = {"keyed_s": t_keys, "single_s": t_single, "ratio": t_keys / t_single if t_single else None,
                "per_key": [{"frame": k["frame"], "status": k["status"], "best_O": k.get("best_O"),
                             "chosen_O": k.get("chosen_O"), "reason": k.get("reason"),
@@ -132,11 +141,14 @@ def main(argv=None) -> int:
     return 0
 
 
-def _strip(out: Path, frames, res) -> None:
-    """OUT/strip.png: the key photos (top row) over the Cycles frames (bottom row)."""
+def _strip(out: Path, frames, res, cc0_only: bool = False) -> None:
+    """OUT/strip.png: the key photos (top row; with ``cc0_only`` grey tiles for those not
+    CC0) over the Cycles frames (bottom row)."""
     import cv2
     import numpy as np
     from cloud_inverse.commands.common import contact_sheet
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from plausibility_check import grey_unless_cc0, photo_licences
     tiles = []
     for f in frames:
         img = cv2.cvtColor(cv2.imread(str(out / f"frame_{f:04d}.png")), cv2.COLOR_BGR2RGB)
@@ -148,7 +160,11 @@ def _strip(out: Path, frames, res) -> None:
     photos = []
     for k in res["keys"]:
         img = cv2.cvtColor(cv2.imread(k["photo"]), cv2.COLOR_BGR2RGB)
-        photos.append((img, f"key {k['frame']}: photo", Path(k["photo"]).stem[:34]))
+        note = Path(k["photo"]).stem[:34]
+        if cc0_only:
+            img, why = grey_unless_cc0(img, Path(k["photo"]).name, photo_licences(Path(k["photo"]).parent))
+            note = f"{note}: {why}" if why else note
+        photos.append((img, f"key {k['frame']}: photo", note))
     photo_row = contact_sheet(photos, height=h)
     wmax = max(frames_row.shape[1], photo_row.shape[1])
     pad = lambda r: np.pad(r, ((0, 0), (0, wmax - r.shape[1]), (0, 0)), constant_values=255)

@@ -52,10 +52,7 @@ class Looks:
 
     def __call__(self, p5: np.ndarray, kappa: np.ndarray) -> np.ndarray:
         p5 = np.atleast_2d(np.asarray(p5, np.float64))
-        c = self.terms.coefficients(p5)
-        lit = self.terms.lit_batch(c)
-        trans = np.exp(-c["sig"].astype(np.float32)[:, None] * self.terms.depth[None])
-        L_c = lit[..., None] * self.c_in + trans[..., None] * self.sky
+        L_c = self.terms.radiance(p5, self.c_in, self.sky)
         # eq. 3 in float32 (model.apply_atmosphere's formula)
         a = np.exp(-np.atleast_2d(np.asarray(kappa, np.float32))[:, None, :] * self.t_c[None, :, None])
         L_cg = L_c * a + (np.float32(1.0) - a) * self.sky

@@ -190,9 +190,7 @@ class TermTable:
         # this runs once per generation of the memetic search, next to the histogram
         # kernel, so it has to be cheap: a fixed pixel subsample (exact up to
         # MEAN_PIXELS pixels), hg_phase in float32 with d·√d for d^1.5
-        g = p5[:, 1:2].astype(np.float32)
-        d = np.maximum(1.0 + g * g - 2.0 * g * self._cos_sub[None, :], 1e-12)
-        phase = (1.0 - g * g) * np.float32(model.INV_4PI) / (d * np.sqrt(d))
+        phase = _hg32(p5[:, 1], self._cos_sub)
         a = np.einsum("nap,np->na", self._single_sub[si], phase, dtype=np.float64)
         return (sw * a).sum(1) / max(self._cos_sub.size, 1)
 
@@ -274,13 +272,22 @@ class TermTable:
         sw = c["sw"].astype(np.float32)
         sg = np.einsum("na,nap->np", sw, self.single[c["si"]])
         am = np.einsum("na,nap->np", sw, self.ambient[c["si"]])
-        g = c["g"].astype(np.float32)[:, None]
-        d = np.maximum(np.float32(1.0) + g * g - np.float32(2.0) * g * self._cos32[None], np.float32(1e-12))
-        phase = (np.float32(1.0) - g * g) * np.float32(model.INV_4PI) / (d * np.sqrt(d))
+        phase = _hg32(c["g"], self._cos32)
         lit = sg * phase * c["Lb"].astype(np.float32)[:, None] + am * c["L_amb"].astype(np.float32)[:, None]
         if c["rows"].shape[1]:
             lit += np.einsum("nr,nrp->np", c["wts"], self.table[c["rows"]])
         return lit
+
+    def transmittance(self, c: dict) -> np.ndarray:
+        """(N, P) float32 τ_b = e^{−σ_t·depth} of the individuals of ``coefficients`` c."""
+        return np.exp(-c["sig"][:, None].astype(np.float32) * self.depth[None, :])
+
+    def radiance(self, p5: np.ndarray, c_in: np.ndarray, sky: np.ndarray) -> np.ndarray:
+        """(N, P, 3) float32 L_c = c_in·(sun + amb) + τ_b·L_sky of parameter rows p5 (N, 5)
+        (model.cloud_radiance in float32, all sets in one gather: lit_batch); c_in (3,),
+        sky (P, 3) float32."""
+        c = self.coefficients(p5)
+        return self.lit_batch(c)[..., None] * c_in + self.transmittance(c)[..., None] * sky
 
     def __call__(self, p5: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """p5 (N, 5) → (lit = sun + amb (N, P), trans (N, P)) float32."""
@@ -289,8 +296,15 @@ class TermTable:
         lit, tmp = np.empty((N, P), np.float32), np.empty(P, np.float32)
         for i in range(N):
             self.lit_one(c, i, lit[i], tmp)
-        trans = np.exp(-c["sig"][:, None].astype(np.float32) * self.depth[None, :])
-        return lit, trans
+        return lit, self.transmittance(c)
+
+
+def _hg32(g: np.ndarray, cos: np.ndarray) -> np.ndarray:
+    """Henyey–Greenstein phase (N, P) float32 of asymmetries g (N,) at cos θ (P,) float32,
+    as the kernel computes it: (1 − g²)/4π / (d·√d), d = max(1 + g² − 2g cos θ, 1e-12)."""
+    g = np.asarray(g).astype(np.float32)[:, None]
+    d = np.maximum(np.float32(1.0) + g * g - np.float32(2.0) * g * cos[None, :], np.float32(1e-12))
+    return (np.float32(1.0) - g * g) * np.float32(model.INV_4PI) / (d * np.sqrt(d))
 
 
 def _normalised(h: np.ndarray) -> np.ndarray:

@@ -358,12 +358,9 @@ class ModelStructure:
             if not sel.size:
                 continue
             # the objective's float32 term table (same answers as compose.cloud_radiance),
-            # all sets in one gather (TermTable.lit_batch: ~half the time of the per-set
+            # all sets in one gather (TermTable.radiance: ~half the time of the per-set
             # loop at these few thousand pixels)
-            c = terms.coefficients(p5[sel])
-            lit = terms.lit_batch(c)                                    # (n, 3M)
-            trans = np.exp(-c["sig"][:, None].astype(np.float32) * terms.depth[None, :])
-            L_c = lit[..., None] * self.c_in.astype(np.float32) + trans[..., None] * sky[None]
+            L_c = terms.radiance(p5[sel], self.c_in.astype(np.float32), sky)   # (n, 3M, 3)
             L_cg = model.apply_atmosphere(L_c, terms.pre.t_c, kappa[sel], sky)
             v = luma(linear_to_srgb(np.clip(L_cg, 0.0, 1.0)))          # (n, P') at the distinct pixels
             vis = visible(p5[sel, 2], terms.depth)

@@ -18,7 +18,7 @@
    every path of a ray, so its midpoint-rule error does not average out, while later
    segments start at random points;
 4. the MS filter (``ms_filter.filter_ms``) per order (relative to ∫ρτ) and for the
-   tail (wider, ``config.tail_window``; relative to the filtered order 2 by default,
+   tail (``config.tail_window``; relative to ∫ρτ by default, or to the filtered order 2:
    ``config.tail_guide``), wider at high g (``config.g_windows``).
 
 The step sizes, the windows, the path counts and the timings are recorded in meta.
@@ -156,13 +156,14 @@ def precompute(scene: Scene, config: PrecomputeConfig | None = None, backend="au
             multiple[j] = filter_ms_g(multiple[j], guide, pixels, H, W, g_windows(cfg, wins[j], g))
         timings[f"filter_order_{int(orders[j])}_s"] = time.perf_counter() - tj
     tail_win = tail_window(cfg)
+    # what the tail's ratio filter follows (None: a box filter); order 2 only where it is held
+    tail_guide = (None if guide is None else
+                  "order2" if cfg.tail_guide == "order2" and K > 0 and int(orders[0]) == 2 else "ambient")
     ms_dtype = np.float16 if cfg.store_float16 else np.float32
     tj = time.perf_counter()
     if tail is not None and tail_win > 1:
         tw = g_windows(cfg, tail_win, g)
-        tguide = guide
-        if guide is not None and cfg.tail_guide == "order2" and K > 0 and int(orders[0]) == 2:
-            tguide = multiple[0]                    # filtered above: (G, S, P)
+        tguide = multiple[0] if tail_guide == "order2" else guide   # order 2 filtered above: (G, S, P)
         tail = filter_ms_g(tail, tguide, pixels, H, W, tw, ms_dtype)   # every albedo node at once, stored type
     timings["filter_tail_s"] = time.perf_counter() - tj
     timings["filter_s"] = time.perf_counter() - t
@@ -187,8 +188,7 @@ def precompute(scene: Scene, config: PrecomputeConfig | None = None, backend="au
               "ms_window": win, "order_windows": order_windows(cfg, orders),
               "tail_window": tail_window(cfg),
               "tail_g_windows": g_windows(cfg, tail_window(cfg), g),
-              "tail_guide": (cfg.tail_guide if cfg.ms_filter == "ratio" and K > 0 else
-                             "ambient" if cfg.ms_filter == "ratio" else None),
+              "tail_guide": tail_guide,
               "step_bu": step, "ms_step_bu": ms_step, "view_step_bu": step, "volume_shape": list(vol.shape),
               "cropped_shape": list(rho.shape), "timings": timings,
               "peak_memory_mb_estimate": peak_bytes / 2 ** 20,

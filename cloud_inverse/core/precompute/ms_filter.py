@@ -6,10 +6,11 @@ cloud mask, so there are no holes at the silhouette (window sizes:
 ``config.order_windows``, ``config.tail_window``). ``ms_filter='ratio'`` (the default)
 filters MS relative to the ambient term ∫ρτ (``filter_ms``): a plain box filter
 ('box') blurs the cloud's structure into MS and so into the histogram, which the
-ratio filter does not (docs/design-notes.md). The tail is filtered relative to the
-filtered order 2 of the same (g, σ) node by default (``config.tail_guide``): ∫ρτ falls
-off more slowly than multiple scattering towards the silhouette, so a window averaged
-relative to it moves light onto the edge; order 2 falls off nearly as the tail does.
+ratio filter does not (docs/design-notes.md). The tail may instead be filtered relative
+to the filtered order 2 of the same (g, σ) node (``config.tail_guide='order2'``; the
+default is ∫ρτ): ∫ρτ falls off more slowly than multiple scattering towards the
+silhouette, so a wide window averaged relative to it moves light onto the edge, while
+order 2 falls off nearly as the tail does (docs/design-notes.md §6.6).
 """
 from __future__ import annotations
 

@@ -224,6 +224,46 @@ def test_ground_speckled_object_and_enclosed_snow_are_ground():
     assert not G._enclosed_islands(cand & (np.arange(80)[None, :] > 44), obj, np.zeros_like(obj)).any()
 
 
+def test_a_towers_lit_tip_is_ground_and_a_cloud_behind_it_is_not():
+    """_capping_islands: a small candidate within a tall, narrow object's columns, just
+    above it (across a dark 2-px gap), is its tip; a wide cloud touching the object's
+    top, or one lying beside it, stays cloud."""
+    from cloud_inverse.core.photo import ground as G
+    obj = np.zeros((100, 100), bool)
+    obj[40:100, 60:72] = True                                            # a tower 12 px wide, 60 tall
+    tip = np.zeros_like(obj)
+    tip[30:38, 61:71] = True                                             # its tip, 2 px above it
+    behind = np.zeros_like(obj)
+    behind[10:41, 30:95] = True                                          # a cloud behind the tower's top
+    behind &= ~obj
+    beside = np.zeros_like(obj)
+    beside[50:70, 20:59] = True                                          # a cloud beside the tower
+    assert G._capping_islands(tip, obj).sum() == tip.sum()
+    assert not G._capping_islands(behind, obj).any()
+    assert not G._capping_islands(beside, obj).any()
+    wide = np.zeros_like(obj)
+    wide[60:100, 0:100] = True                                           # roofs: wide, not tall
+    roof_cloud = np.zeros_like(obj)
+    roof_cloud[50:58, 40:50] = True
+    assert not G._capping_islands(roof_cloud, wide).any()
+
+
+def test_a_skylit_shadow_reaching_the_horizon_gives_no_seeds():
+    """consistent_seeds keeps the haze band's seeds within TREND_EDGE_PX of the region's
+    lower edge, but not those under a rejected (too bright) blob in their column."""
+    from cloud_inverse.core.photo import sky_seeds as S
+    h, w = 60, 80
+    lin = np.zeros((h, w, 3), np.float32)
+    lin[:] = (0.05, 0.10, 0.25)                                          # blue sky
+    lin[30:50, 50:70] = (0.12, 0.22, 0.50)                               # a skylit shadow, twice as bright …
+    region = np.zeros((h, w), bool)
+    region[:50] = True                                                   # … reaching the region's edge
+    seeds = region.copy()
+    keep = S.consistent_seeds(lin, seeds, region)
+    assert not keep[30:50, 52:68].any()                                  # none in the shadow, the edge rows too
+    assert keep[46:50, 5:40].all()                                       # the haze band elsewhere stays
+
+
 def test_cloud_base_cut_off_by_the_border_is_given_back():
     """extend_below_border grows a cloud's smooth base below an automatic border and stops
     at the step in colour where the real horizon is."""

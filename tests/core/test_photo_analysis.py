@@ -145,6 +145,16 @@ def test_tiny_20x20_photo_is_handled_with_a_warning(method):
     assert any("only 20×20" in w for w in a.warnings)
 
 
+def test_a_photo_that_is_almost_all_ground_says_so():
+    img = sky_photo(240, 320)
+    # 10 rows of cloudy sky over 230 of ground: the sky region is 4 % of the photo
+    low = np.concatenate([img[80:90], np.tile(img[200:240], (6, 1, 1))[:230]], axis=0)
+    for region in (None, RegionSpec(horizon=10)):
+        a = analyze_photo(low, region=region)
+        assert a.mask.any() and any("almost all ground" in w for w in a.warnings)
+    assert not any("almost all ground" in w for w in analyze_photo(img).warnings)
+
+
 def test_rgba_transparent_part_is_never_cloud():
     img = sky_photo(120, 160)
     rgba = np.dstack([img, np.full((120, 160), 255, np.uint8)])

@@ -27,6 +27,7 @@ from .sky_region import RegionSpec, find_sky_region, mask_image
 OVERCAST_SKY_FRACTION = 0.05   # below this share of clear sky in the region: overcast
 # (the shared photographs: 1.8 % on the overcast one, 22–63 % on the cloudy ones)
 MIN_CLOUD_SHARE = 0.002        # fewer cloud pixels than this share of the region (and < 4): clear sky
+SMALL_SKY_SHARE = 0.05         # a sky region under this share of the photo: almost all ground (a warning)
 CLIPPED = 0.999                # linear value treated as clipped (8-bit 255)
 C_IN_SHARE = 0.03              # c_in: the brightest share of the cloud pixels (the sunlit tops) …
 C_IN_MIN_PIXELS = 50           # … and at least this many pixels (or all of them)
@@ -294,6 +295,10 @@ def analyze_photo(photo, region: RegionSpec | None = None, n_levels: int = 64,
     spec = region or RegionSpec()
     sr = find_sky_region(lin, ph.full_size, spec, valid=ph.valid)
     timings["sky_region_s"] = time.perf_counter() - t
+    if sr.info["fraction"] < SMALL_SKY_SHARE:
+        warnings.append(f"the sky region is only {sr.info['fraction']:.1%} of the photo ({sr.info['source']}): "
+                        "the photo is almost all ground, so the histogram has few cloud pixels; "
+                        "check the horizon or the crop")
 
     t = time.perf_counter()
     if cloud_mask is not None:

@@ -49,6 +49,11 @@ ENCLOSED_MAX_SHARE = 0.5       # never an island larger than this share of the o
 ROUGH_TEXTURE = 0.035          # "sky" this rough (``roughness``) is no sky: a snow field's shadowed parts keep the sky's colour …
 ROUGH_WINDOW_PX = 7            # … judged over a window this wide …
 ROUGH_SHARE = 0.3              # … where at least this share is that rough
+CAP_TALL = 1.5                 # an object this many times taller than wide (a tower, a spire) …
+CAP_GAP_PX = 3                 # … touched (across a gap of at most this) by candidates …
+CAP_SPAN_PX = 2                # … capped by candidates lying within its columns (± this) …
+CAP_COVER = 1 / 1.5            # … that cover at least this share of its width …
+CAP_MAX_SHARE = 0.5            # … and are at most this share of its area: its lit tip, not a cloud behind it
 
 
 def _warm_term(lin: np.ndarray) -> np.ndarray:
@@ -206,9 +211,43 @@ def exclude_ground(cloud: np.ndarray, region: np.ndarray, lin: np.ndarray, resid
     if ground.any():
         ground |= _textured_neighbours(cloud & ~ground, ground, texture)
         ground |= _enclosed_islands(cloud & ~ground, ground, ~region)
+        ground |= _capping_islands(cloud & ~ground, ground)
     if rough_sky:
         ground |= _rough_islands(cloud & ~ground, region, roughness(lin, texture_linear), ground)
     return cloud & ~ground, ground
+
+
+def _capping_islands(cand: np.ndarray, obj: np.ndarray) -> np.ndarray:
+    """The lit tip of a tower (h, w) bool: candidate components touching a tall, narrow
+    object (height ≥ CAP_TALL × width; across a gap of ≤ CAP_GAP_PX, the tip's dark
+    edge) and lying within its columns (± CAP_SPAN_PX),
+    which together cover ≥ CAP_COVER of its width with at most CAP_MAX_SHARE of its
+    area. A tower's white tip is as smooth and as bright as cloud, so colour and
+    texture cannot tell; its shape can: a cloud behind a tower is wider than the tower,
+    and a cloud behind a wide object (roofs, a ridge) does not cap a narrow one."""
+    n_o, lab_o, st_o, _ = cv2.connectedComponentsWithStats(obj.astype(np.uint8), connectivity=8)
+    n_c, lab_c, st_c, _ = cv2.connectedComponentsWithStats(cand.astype(np.uint8), connectivity=8)
+    out = np.zeros_like(cand)
+    if n_o <= 1 or n_c <= 1:
+        return out
+    k = np.ones((2 * CAP_GAP_PX + 1,) * 2, np.uint8)
+    for i in range(1, n_o):
+        x, w, h = st_o[i, cv2.CC_STAT_LEFT], st_o[i, cv2.CC_STAT_WIDTH], st_o[i, cv2.CC_STAT_HEIGHT]
+        if h < CAP_TALL * w:
+            continue
+        near = cv2.dilate((lab_o == i).astype(np.uint8), k).astype(bool)
+        touching = np.unique(lab_c[near & cand])
+        caps = [j for j in touching[touching > 0]
+                if st_c[j, cv2.CC_STAT_LEFT] >= x - CAP_SPAN_PX
+                and st_c[j, cv2.CC_STAT_LEFT] + st_c[j, cv2.CC_STAT_WIDTH] <= x + w + CAP_SPAN_PX]
+        if not caps:
+            continue
+        x0 = min(st_c[j, cv2.CC_STAT_LEFT] for j in caps)
+        x1 = max(st_c[j, cv2.CC_STAT_LEFT] + st_c[j, cv2.CC_STAT_WIDTH] for j in caps)
+        area = sum(int(st_c[j, cv2.CC_STAT_AREA]) for j in caps)
+        if x1 - x0 >= CAP_COVER * w and area <= CAP_MAX_SHARE * st_o[i, cv2.CC_STAT_AREA]:
+            out |= np.isin(lab_c, caps)
+    return out
 
 
 def _rough_islands(cand: np.ndarray, region: np.ndarray, texture: np.ndarray, ground: np.ndarray) -> np.ndarray:

@@ -76,7 +76,9 @@ def consistent_seeds(lin: np.ndarray, seeds: np.ndarray, region: np.ndarray | No
     and ``TREND_SIGMA_Y`` up, shares of the longest side), refitted without the rejected ones ``TREND_PASSES`` times (the
     first trend is pulled towards a contaminating shadow; the refits are not). Darker
     seeds are kept (vignetted corners; a cloud shadow on a bright sky is grey, no seed);
-    so are those within ``TREND_EDGE_PX`` above the lower edge of ``region`` (h, w) bool."""
+    so are those within ``TREND_EDGE_PX`` above the lower edge of ``region`` (h, w) bool
+    (the haze band), unless the nearest seed above them in their column was rejected
+    (a skylit shadow that reaches the horizon)."""
     if seeds.sum() < MIN_SEEDS:
         return seeds
     side = max(lin.shape[:2])
@@ -98,6 +100,10 @@ def consistent_seeds(lin: np.ndarray, seeds: np.ndarray, region: np.ndarray | No
         if new.sum() < MIN_SEEDS or np.array_equal(new, keep):
             break
         keep = new
+    if (seeds & ~keep & ~near_edge).any() and (keep & near_edge).any():
+        # a skylit shadow reaching down to the horizon: its lowest rows are near the edge,
+        # but the nearest decided seed above them in their column is a rejected one
+        keep = keep & ~(near_edge & _below_rejected(seeds & ~near_edge, keep & ~near_edge))
     if (seeds & ~keep).any():
         # the rejected blob's fringe fades into the sky's brightness: drop it too
         k = 2 * TREND_FRINGE_PX + 1
@@ -105,6 +111,15 @@ def consistent_seeds(lin: np.ndarray, seeds: np.ndarray, region: np.ndarray | No
         if (keep & ~fringe).sum() >= MIN_SEEDS:
             keep = keep & ~fringe
     return keep
+
+
+def _below_rejected(decided: np.ndarray, kept: np.ndarray) -> np.ndarray:
+    """(h, w) bool: pixels whose nearest ``decided`` seed above them in their column
+    (itself included) is not ``kept`` (both (h, w) bool)."""
+    rows = np.arange(decided.shape[0])[:, None]
+    last_rej = np.maximum.accumulate(np.where(decided & ~kept, rows, -1), axis=0)
+    last_kept = np.maximum.accumulate(np.where(kept, rows, -1), axis=0)
+    return last_rej > last_kept
 
 
 def extend_seeds(lin: np.ndarray, region: np.ndarray, seeds: np.ndarray) -> np.ndarray:

@@ -31,6 +31,8 @@ TREND_LUM = 0.30       # a seed within this |log Y| of the trend (a factor 1.35;
 TREND_CHROMA = 0.10    # … and within this chromaticity distance (a skylit shadow is paler)
 TREND_EDGE_PX = 5      # seeds this close above the region's lower edge are kept (the haze band over
                        # the horizon brightens faster than any trend follows)
+TREND_UNDER_PX = 15    # … unless a seed rejected at most this far above them in their column (a skylit
+                       # shadow reaching the horizon), with no kept seed between
 TREND_FRINGE_PX = 3    # seeds this close to a rejected one are dropped too (its faint fringe)
 TREND_PASSES = 3       # trend refitted without the rejected seeds this often
 MIN_SEEDS = 20         # fewer seeds than this: none are dropped (nothing left to fit)
@@ -102,8 +104,10 @@ def consistent_seeds(lin: np.ndarray, seeds: np.ndarray, region: np.ndarray | No
         keep = new
     if (seeds & ~keep & ~near_edge).any() and (keep & near_edge).any():
         # a skylit shadow reaching down to the horizon: its lowest rows are near the edge,
-        # but the nearest decided seed above them in their column is a rejected one
-        keep = keep & ~(near_edge & _below_rejected(seeds & ~near_edge, keep & ~near_edge))
+        # but the nearest decided seed above them in their column, just above the band, is
+        # a rejected one (not further up: the bright sky around a sun high in the frame)
+        keep = keep & ~(near_edge & _below_rejected(seeds & ~near_edge, keep & ~near_edge,
+                                                         TREND_UNDER_PX))
     if (seeds & ~keep).any():
         # the rejected blob's fringe fades into the sky's brightness: drop it too
         k = 2 * TREND_FRINGE_PX + 1
@@ -113,13 +117,13 @@ def consistent_seeds(lin: np.ndarray, seeds: np.ndarray, region: np.ndarray | No
     return keep
 
 
-def _below_rejected(decided: np.ndarray, kept: np.ndarray) -> np.ndarray:
+def _below_rejected(decided: np.ndarray, kept: np.ndarray, max_gap: int) -> np.ndarray:
     """(h, w) bool: pixels whose nearest ``decided`` seed above them in their column
-    (itself included) is not ``kept`` (both (h, w) bool)."""
+    (itself included) is not ``kept`` and at most ``max_gap`` rows up (both (h, w) bool)."""
     rows = np.arange(decided.shape[0])[:, None]
     last_rej = np.maximum.accumulate(np.where(decided & ~kept, rows, -1), axis=0)
     last_kept = np.maximum.accumulate(np.where(kept, rows, -1), axis=0)
-    return last_rej > last_kept
+    return (last_rej > last_kept) & (last_rej >= rows - max_gap)
 
 
 def extend_seeds(lin: np.ndarray, region: np.ndarray, seeds: np.ndarray) -> np.ndarray:

@@ -3,7 +3,7 @@
     .venv/bin/python scripts/sunset_demo.py [--out /tmp/sunset] [--shape 194,122,194]
         [--size 320x240] [--samples 64] [--frames 1,25,50,75,100] [--turn 40]
         [--keys 1:PHOTO,50:PHOTO,100:PHOTO] [--method sky_model] [--skip-single] [--spp N]
-        [--no-render]
+        [--no-render] [--check-samples N [--check-between-samples M]]
 
 Builds the procedural cumulus of ``--shape`` voxels (the bench's by default) framed at
 ``--size``, with its sun animated from high (frame 1) to low (the last frame: turned
@@ -13,6 +13,14 @@ a fresh cache: every key precomputes), and one plain ``estimate --photo`` of the
 key without the cache for comparison. Renders ``applied.blend`` in Cycles at the
 ``--frames`` (``--samples`` spp, denoised) and writes OUT/strip.png: the key photos over
 the frames, each captioned. Prints one JSON line: the timings and per-key O.
+
+``--check-samples N`` adds issue 14's point-5 check at this size (OUT/check.json): at each
+key, Cycles at N spp (not denoised, the experiments' 0.01 px filter) against that key's
+chosen candidate image (the model's image the panel shows: its own sun, parameters and
+sky) over its cloud pixels — O, O after a 3×3 box on both, the mean ratio; and at the
+frame halfway between two adjacent keys (``--check-between-samples``, 128 spp: only
+means are asked of it), the cloud's and the sky's mean colour per channel between the
+two keys' renders.
 """
 from __future__ import annotations
 
@@ -71,6 +79,66 @@ print("RESULT " + json.dumps(out))
 """
 
 
+CHECK = r"""
+import sys, json, bpy
+sys.path.insert(0, sys.argv[1])
+import numpy as np, cv2
+from cloud_inverse.blender import render, scene_io
+from cloud_inverse.commands import common
+from cloud_inverse.core.colour import srgb_to_linear
+from cloud_inverse.core.precompute import PrecomputeConfig
+a = json.loads(sys.argv[2])
+res = json.load(open(a["result"]))
+bpy.ops.wm.open_mainfile(filepath=a["blend"])
+sc = bpy.context.scene
+keys = [k for k in res["keys"] if k["status"] == "ok"]
+out = {"samples": a["samples"], "between_samples": a["between_samples"], "keys": [], "between": []}
+means = {}
+def frame_means(img, mask):
+    return {"cloud": [float(x) for x in img[mask].mean(0)], "sky": [float(x) for x in img[~mask].mean(0)]}
+for k in keys:
+    f = k["frame"]
+    sc.frame_set(f)
+    pre, t = common.precompute_cached(scene_io.read_scene(sc), PrecomputeConfig(spp=a["spp"]), folder=a["cache"])
+    mask = pre.mask()
+    bgr = cv2.imread(str(a["est"] + "/" + k["chosen"]["image"]), cv2.IMREAD_UNCHANGED)
+    pred = srgb_to_linear(bgr[..., 2::-1].astype(np.float32) / 255.0)
+    img, wall = render.render(sc, samples=a["samples"], filter_size=common.CYCLES_FILTER_PX, seed=1)
+    img = img[..., :3]
+    common.write_png(f"{a['out']}/check_{f:04d}.png", img)
+    row = {"frame": f, "render_s": wall, "precompute_cached": t["precompute_cached"], "cloud_pixels": int(mask.sum()),
+           **common.model_vs_render(pred, img, mask)}
+    means[f] = (frame_means(img, mask), mask)
+    out["keys"].append(row)
+    print(f"key {f}: O {row['O']:.4f} O_blur {row['O_blur']:.4f} mean ratio {row['mean_ratio']:.4f} ({wall:.0f} s)",
+          file=sys.stderr, flush=True)
+for k0, k1 in zip(keys, keys[1:]):
+    f0, f1 = k0["frame"], k1["frame"]
+    fm = (f0 + f1) // 2
+    if fm in (f0, f1):
+        continue
+    sc.frame_set(fm)
+    img, wall = render.render(sc, samples=a["between_samples"], filter_size=common.CYCLES_FILTER_PX, seed=1)
+    img = img[..., :3]
+    common.write_png(f"{a['out']}/check_{fm:04d}.png", img)
+    # the camera does not move, so the cloud's pixels are the keys' (the sun changes only the light)
+    mask = means[f0][1]
+    row = {"frame": fm, "between": [f0, f1], "render_s": wall, "same_pixels": bool(np.array_equal(mask, means[f1][1])),
+           **frame_means(img, mask)}
+    ok = True
+    for what in ("cloud", "sky"):
+        a0, a1 = means[f0][0][what], means[f1][0][what]
+        for c in range(3):
+            lo, hi = sorted((a0[c], a1[c]))
+            ok &= lo - 0.005 <= row[what][c] <= hi + 0.005
+    row["between_ok"] = bool(ok)
+    out["between"].append(row)
+    print(f"frame {fm} between {f0} and {f1}: {'yes' if ok else 'NO'} ({wall:.0f} s)", file=sys.stderr, flush=True)
+out["key_means"] = {str(f): m for f, (m, _) in means.items()}
+print("RESULT " + json.dumps(out))
+"""
+
+
 def _run(args, what):
     t = time.perf_counter()
     r = subprocess.run([sys.executable, *args], cwd=REPO, capture_output=True, text=True)
@@ -95,6 +163,11 @@ def main(argv=None) -> int:
     p.add_argument("--cc0-only", action="store_true",
                    help="the strip shows only CC0 key photographs (MANIFEST.json), the others as grey tiles: "
                         "a strip that may go into the repository")
+    p.add_argument("--check-samples", type=int, default=0,
+                   help="also run the render check at each key (Cycles at this many spp against the key's model "
+                        "image) and between keys: OUT/check.json (0: off)")
+    p.add_argument("--check-between-samples", type=int, default=128,
+                   help="Cycles spp of the frames between keys in the check (only their means are compared)")
     p.add_argument("--strip-only", action="store_true",
                    help="only rebuild OUT/strip.png from an earlier run's frames and result.json in OUT")
     a = p.parse_args(argv)
@@ -130,13 +203,24 @@ def main(argv=None) -> int:
                                                                  "out": str(out)})], "renders")
         walls = json.loads([ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")][-1][7:])
         _strip(out, frames, res, a.cc0_only)
+    check = None
+    if a.check_samples > 0:
+        r, _ = _run(["-c", CHECK, str(REPO), json.dumps({
+            "blend": str(est / "applied.blend"), "result": str(est / "result.json"), "est": str(est),
+            "cache": str(out / "cache"), "spp": int(a.spp) if a.spp else None, "out": str(out),
+            "samples": a.check_samples, "between_samples": a.check_between_samples})], "render check")
+        check = json.loads([ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")][-1][7:])
+        (out / "check.json").write_text(json.dumps(check, indent=1))
     summary = {"keyed_s": t_keys, "single_s": t_single, "ratio": t_keys / t_single if t_single else None,
                "per_key": [{"frame": k["frame"], "status": k["status"], "best_O": k.get("best_O"),
                             "chosen_O": k.get("chosen_O"), "reason": k.get("reason"),
                             "precompute_s": k["timings"].get("precompute_s"),
                             "estimate_s": k["timings"].get("estimate_s")} for k in res["keys"]],
                "renders_s": walls, "render_total_s": t_render,
-               "strip": None if a.no_render else str(out / "strip.png")}
+               "strip": None if a.no_render else str(out / "strip.png"),
+               "check": None if check is None else {
+                   "keys": [{k: r[k] for k in ("frame", "O", "O_blur", "mean_ratio", "render_s")} for r in check["keys"]],
+                   "between_ok": [r["between_ok"] for r in check["between"]]}}
     print(json.dumps(summary))
     return 0
 

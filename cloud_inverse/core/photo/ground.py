@@ -15,7 +15,9 @@ apart, at the decision size (h, w):
 - their bright parts (snow patches between rocks, a lit wall) are explained by cloud +
   sky, but they are enclosed by the object: a candidate island whose surroundings are
   mostly object (or ground below the region) is object. A cloud behind the ground only
-  touches it along its base; its top borders the sky.
+  touches it along its base; its top borders the sky;
+- a tower's lit tip is explained by cloud + sky and borders the sky, but it caps a tall,
+  narrow object within its columns: a cloud behind the tower is wider than it.
 
 All NumPy / OpenCV; masks (h, w) bool.
 """
@@ -218,13 +220,13 @@ def exclude_ground(cloud: np.ndarray, region: np.ndarray, lin: np.ndarray, resid
 
 
 def _capping_islands(cand: np.ndarray, obj: np.ndarray) -> np.ndarray:
-    """The lit tip of a tower (h, w) bool: candidate components touching a tall, narrow
-    object (height ≥ CAP_TALL × width; across a gap of ≤ CAP_GAP_PX, the tip's dark
-    edge) and lying within its columns (± CAP_SPAN_PX),
-    which together cover ≥ CAP_COVER of its width with at most CAP_MAX_SHARE of its
-    area. A tower's white tip is as smooth and as bright as cloud, so colour and
-    texture cannot tell; its shape can: a cloud behind a tower is wider than the tower,
-    and a cloud behind a wide object (roofs, a ridge) does not cap a narrow one."""
+    """The lit tip of a tower (h, w) bool: the components of ``cand`` (h, w) bool that
+    touch a tall, narrow component of ``obj`` (h, w) bool (height ≥ CAP_TALL × width;
+    across a gap of ≤ CAP_GAP_PX, the tip's dark edge) and lie within its columns
+    (± CAP_SPAN_PX), when together they cover ≥ CAP_COVER of its width with at most
+    CAP_MAX_SHARE of its area. A tower's white tip is as smooth and as bright as cloud,
+    so colour and texture cannot tell; its shape can: a cloud behind a tower is wider
+    than the tower, and a cloud behind a wide object (roofs, a ridge) caps no narrow one."""
     n_o, lab_o, st_o, _ = cv2.connectedComponentsWithStats(obj.astype(np.uint8), connectivity=8)
     n_c, lab_c, st_c, _ = cv2.connectedComponentsWithStats(cand.astype(np.uint8), connectivity=8)
     out = np.zeros_like(cand)

@@ -79,8 +79,8 @@ def consistent_seeds(lin: np.ndarray, seeds: np.ndarray, region: np.ndarray | No
     first trend is pulled towards a contaminating shadow; the refits are not). Darker
     seeds are kept (vignetted corners; a cloud shadow on a bright sky is grey, no seed);
     so are those within ``TREND_EDGE_PX`` above the lower edge of ``region`` (h, w) bool
-    (the haze band), unless the nearest seed above them in their column was rejected
-    (a skylit shadow that reaches the horizon)."""
+    (the haze band), unless the nearest seed above them in their column was rejected, at
+    most ``TREND_UNDER_PX`` up (a skylit shadow that reaches the horizon)."""
     if seeds.sum() < MIN_SEEDS:
         return seeds
     side = max(lin.shape[:2])

@@ -119,13 +119,13 @@ WALK_KW = dict(k_max=6, tail_beta=[0.5, 0.9], step=0.5, linear=np.eye(3), view_s
 
 
 def _walk_batches(backend, n_batches, n_paths, rho, sd, to_sun, o, d, t0, t1, strata=None,
-                  sun_mis=False, windows=None):
+                  sun_mis=False, windows=None, stratify=False):
     """(n_batches, K+B, G, S, R): independent runs (different seeds)."""
     out = []
     for s in range(n_batches):
         m, t = backend.random_walk(rho, sd, o, d, t0, t1, to_sun, WALK["sigma"], WALK["g"],
                                    WALK["orders"], n_paths, 1000 + s, strata=strata,
-                                   sun_mis=sun_mis, windows=windows, **WALK_KW)
+                                   sun_mis=sun_mis, windows=windows, stratify=stratify, **WALK_KW)
         out.append(np.concatenate([m, t]))
     return np.array(out, np.float64)
 
@@ -158,6 +158,23 @@ def test_random_walk_matches_numpy_within_noise(be, nb, stratified, sun_mis):
     assert np.abs(z).max() < 5.0, f"worst z {np.abs(z).max():.1f}"
     # and in aggregate (every order and node pooled) within 5 %
     assert abs(mb.sum() / ma.sum() - 1) < 0.05
+
+
+@needs_cl
+def test_stratified_random_numbers_same_expectation(be, nb):
+    """stratify: both backends agree within noise with the plain walk's mean (500 paths
+    over 9 components is not a multiple: the per-component weights too)."""
+    rho, sd, to_sun = _blob(16)
+    o, d, t0, t1 = _rays(16, 4, seed=3)
+    n = 12
+    plain = _walk_batches(be, n, 500, rho, sd, to_sun, o, d, t0, t1, sun_mis=2)
+    for x in (nb, be):
+        a = _walk_batches(x, n, 500, rho, sd, to_sun, o, d, t0, t1, sun_mis=2, stratify=True)
+        ma, mb = plain.mean(0)[:, :, 1:], a.mean(0)[:, :, 1:]
+        se = np.sqrt(plain.var(0, ddof=1) / n + a.var(0, ddof=1) / n)[:, :, 1:]
+        z = (mb - ma) / np.maximum(se, 1e-12)
+        assert np.abs(z).max() < 5.0, f"worst z {np.abs(z).max():.1f}"
+        assert abs(mb.sum() / ma.sum() - 1) < 0.05
 
 
 @needs_cl
@@ -241,17 +258,14 @@ def test_random_walk_cancel_and_progress():
 
 
 @needs_cl
-def test_quadratic_sigma_grid_fast_path_is_the_exp_path(be, monkeypatch):
-    """σ_s = σ_1 s² (the default grid): the sun transmittances e^{-σ_s D} of the σ weights
-    as powers of one exp (QUAD_SIGMA) give what NS exps give, to float rounding (the
-    random stream and so the paths are the same)."""
+def test_fast_exp_is_the_builtin_exp_path(be, monkeypatch):
+    """The σ weights' inline exp (kernels.cl exp_nonpos, FAST_EXP) gives what the builtin
+    exp gives, to float rounding (the random stream and so the paths are the same)."""
     rho, sd, to_sun = _blob(12)
     o, d, t0, t1 = _rays(12, 6, seed=3)
-    sigma = 0.2 * np.arange(6) ** 2
-    assert ob._quadratic(sigma) and not ob._quadratic(WALK["sigma"]) and not ob._quadratic(sigma[1:])
-    args = (rho, sd, o, d, t0, t1, to_sun, sigma, WALK["g"], WALK["orders"], 64, 5)
+    args = (rho, sd, o, d, t0, t1, to_sun, WALK["sigma"], WALK["g"], WALK["orders"], 64, 5)
     fast, fast_t = be.random_walk(*args, sun_mis=2, **WALK_KW)
-    monkeypatch.setattr(ob, "_quadratic", lambda s: False)
+    monkeypatch.setattr(ob, "FAST_EXP", False)
     plain, plain_t = be.random_walk(*args, sun_mis=2, **WALK_KW)
     assert fast.max() > 0 and fast_t.max() > 0
     np.testing.assert_allclose(fast, plain, rtol=2e-4, atol=1e-7 * fast.max())

@@ -187,6 +187,52 @@ def test_component_bases_stratify_windows_and_decorrelate_them():
     assert np.unique(solo).size == C
 
 
+def test_path_strata_weight_every_component_evenly():
+    """Any N ≥ C paths per ray: the weights N/(C·n_c) give each component the same total
+    weight N/C, and the weights average 1 (the plain mean when C divides N)."""
+    from cloud_inverse.core.precompute.backends.components import path_strata
+    for N, C in ((333, 165), (200, 165), (330, 165), (64, 9), (7, 7)):
+        c, j, extra, pw = path_strata(N, C)
+        tot = np.bincount(c, weights=pw, minlength=C)
+        np.testing.assert_allclose(tot, N / C)
+        assert np.isclose(pw.mean(), 1.0)
+        nc = np.bincount(c, minlength=C)
+        assert np.array_equal(nc[c], N // C + extra) and np.array_equal(j, np.arange(N) // C)
+        if N % C == 0:
+            np.testing.assert_allclose(pw, 1.0)
+    c, j, extra, pw = path_strata(100, 165)            # N < C: unweighted (the offsets average)
+    np.testing.assert_allclose(pw, 1.0)
+
+
+def test_stratified_uniforms_are_uniform_and_spread_a_components_paths():
+    """Each path's numbers are uniform over rays (the random shift), the two paths of a
+    component lie 1/2 apart in every dimension, and n_c paths form a lattice of n_c
+    distinct strata."""
+    from cloud_inverse.core.precompute.backends.components import (path_strata, strat_table,
+                                                                   stratified_uniforms)
+    rng = np.random.default_rng(0)
+    R, C = 4000, 165
+    for N in (333, 330, 1000, 7 * 165):
+        c, j, extra, _ = path_strata(N, C)
+        tab = strat_table(6, N, C)
+        for k, st, lane in ((1, 0, 0), (1, 0, 2), (4, 1, 1), (6, 2, 2)):
+            shift = rng.integers(0, 1 << 32, size=R, dtype=np.uint64)
+            a, steps = int(tab[k, st, 0, lane]), np.where(extra, tab[k, st, 2, lane], tab[k, st, 1, lane])
+            u = stratified_uniforms(np.repeat(shift, N), np.tile(c, R), np.tile(j, R), a,
+                                    np.tile(steps, R)).reshape(R, N)
+            assert u.min() > 0 and u.max() <= 1
+            # every path: uniform over the rays (deciles within 5 sigma of R/10)
+            for p in (0, 1, N - 1):
+                counts = np.bincount(np.minimum((u[:, p] * 10).astype(int), 9), minlength=10)
+                assert np.all(np.abs(counts - R / 10) < 5 * np.sqrt(R / 10)), (N, k, p, counts)
+            # the paths of one component: n_c distinct strata of 1/n_c
+            for comp in (0, C - 1):
+                cols = np.flatnonzero(c == comp)
+                frac = np.sort((u[:, cols] - u[:, cols[:1]]) % 1.0, axis=1)
+                want = np.arange(cols.size) / cols.size
+                np.testing.assert_allclose(frac, np.broadcast_to(want, frac.shape), atol=1e-6)
+
+
 def _image_mean_noise(backend, sc, geo, n_seeds, **kw):
     """(relative std over seeds of the image mean, the same expected if the pixels
     were independent: sqrt(Σ_p var_p)/P), pooled over g and σ > 0, per order."""

@@ -27,17 +27,19 @@ from ..errors import CloudInverseError
 from ..params import Ranges, default_ranges
 
 #: bump when the algorithm or its defaults change meaning (invalidates caches)
-CODE_VERSION = 13
+CODE_VERSION = 14
 
 #: effective multiple-scattering paths per pixel when ``spp`` is None ('auto'), by
 #: backend: what keeps the paper-sized case (194×122×194 procedural cloud, 320×240,
 #: 16×11 (σ, g) nodes, k_max 32, sun_mis 2, the 3 px MS window) within 60 s on a 2-core
 #: machine (numpy single-threaded); the GPU count is a guess scaled from the CPU
-#: one, not measured here. The paths per pixel, spp/w², are best a multiple of the
-#: G·M joint (g, σ) components (11·15 = 165 here; 3000/9 = 333 ≈ 2·165): a ray's
-#: paths take consecutive components, so a remainder samples some components twice
-#: as often as others (bench case, 2000/9 = 222 paths: image noise 0.033 against
-#: 0.024 at 167), and below G·M a pixel misses whole σ nodes (docs/design-notes.md §6.6).
+#: one, not measured here. The paths per pixel, spp/w², are best at least 2·G·M, twice
+#: the joint (g, σ) components (11·15 = 165 here; 3000/9 = 333 ≈ 2·165): a ray's paths
+#: take consecutive components, each component's paths are weighted so that it counts
+#: 1/(G·M) whatever N mod G·M, and with ``stratify`` the paths of one component
+#: stratify their random numbers (``backends/components.py``), which needs two of them:
+#: at 300 paths (30 components with one path) the bench's image noise rises more than
+#: 1/√N (0.0245 against 0.0226 at 333), and below G·M a pixel misses whole σ nodes.
 AUTO_SPP = {"numpy": 500, "opencl": 3000, "opencl-gpu": 12000}
 
 #: 'box': mean of MS over the window; 'ratio': the window's MS/guide ratio times the
@@ -77,7 +79,12 @@ class PrecomputeConfig:
     (TAIL_GUIDES; without order 2 held: ambient); spp None = 'auto', the backend's
     count (``AUTO_SPP``: more paths where the walk is faster), recorded in
     meta["spp"]. sun_mis: 0 plain walk, 1 sun-lobe MIS at the last vertex, 2 at
-    the last two (``backends/numpy_walk.py``). k_max None or == n_m → paper mode (no tail).
+    the last two (``backends/numpy_walk.py``). stratify: the paths of one (g, σ)
+    component stratify their random numbers (``backends/components.py``; unbiased:
+    bench case image noise 0.0226 against 0.0243, RMSE against Cycles 3.37 % against
+    3.50 %, but O_blur 0.048 ± 0.007 over 9 model seeds against 0.044 ± 0.006 (3 seeds:
+    0.054 against 0.042), so off by default). k_max None
+    or == n_m → paper mode (no tail).
     """
 
     n_sigma: int = 16
@@ -95,6 +102,7 @@ class PrecomputeConfig:
     ms_window_growth: int = 0
     tail_window: int | None = None
     tail_guide: str = "ambient"
+    stratify: bool = False
     high_g_growth: int = 4
     step: float | None = None
     ms_step: float | None = None

@@ -129,7 +129,8 @@ def precompute(scene: Scene, config: PrecomputeConfig | None = None, backend="au
         b = min(P, a + ms_chunk)
         r = rays[a:b]
         # optional refinements, passed to backends that implement them
-        extra = {k: v for k, v in (("strata", strata[a:b]), ("sun_mis", cfg.sun_mis), ("view_step", step))
+        extra = {k: v for k, v in (("strata", strata[a:b]), ("sun_mis", cfg.sun_mis), ("view_step", step),
+                                    ("stratify", cfg.stratify))
                  if k in accepts}
 
         def sub(f, a=a, b=b):

@@ -21,6 +21,55 @@ import numpy as np
 FIREFLY_CAP = 3.0
 
 
+def _box_sum(img: np.ndarray, s: int) -> np.ndarray:
+    """(h, w, X) float32 → the s×s window sums of each channel, zero outside."""
+    try:
+        import cv2
+    except ImportError:                         # the NumPy path below is the fallback
+        cv2 = None
+    if cv2 is not None:                         # one call per ≤ 512 channels (cv2's limit)
+        out = np.empty_like(img)
+        for c in range(0, img.shape[2], 512):
+            part = np.ascontiguousarray(img[:, :, c:c + 512])
+            res = cv2.boxFilter(part, -1, (s, s), normalize=False, borderType=cv2.BORDER_CONSTANT)
+            out[:, :, c:c + 512] = res.reshape(part.shape)
+        return out
+    r = s // 2
+    c = np.cumsum(np.pad(img, [(r + 1, r), (r + 1, r), (0, 0)]), axis=0, dtype=np.float64)
+    c = c[s:] - c[:-s]
+    c = np.cumsum(c, axis=1)
+    return (c[:, s:] - c[:, :-s]).astype(np.float32)
+
+
+class _Layout:
+    """The cloud pixels' bounding box, pixel-major (h·w, X): scatter into it and
+    gather out of it move whole rows of channels; inv_cnt (P,): 1 / the number of
+    cloud pixels in each cloud pixel's s×s window."""
+
+    def __init__(self, pixels: np.ndarray, H: int, W: int, s: int):
+        rows, cols = pixels // W, pixels % W
+        y0, x0 = int(rows.min()), int(cols.min())
+        self.h, self.w, self.s = int(rows.max()) - y0 + 1, int(cols.max()) - x0 + 1, int(s)
+        self.local = (rows - y0) * self.w + (cols - x0)
+        m = np.zeros((self.h * self.w, 1), np.float32)
+        m[self.local] = 1.0
+        self.inv_cnt = (1.0 / self.box(m)[self.local, 0]).astype(np.float32)
+
+    def scatter(self, vals: np.ndarray) -> np.ndarray:
+        """(X, P) → (h·w, X) float32, zero off the cloud."""
+        img = np.zeros((self.h * self.w, vals.shape[0]), np.float32)
+        img[self.local] = vals.T
+        return img
+
+    def box(self, img: np.ndarray) -> np.ndarray:
+        """(h·w, X) → its s×s window sums, the same layout."""
+        return _box_sum(img.reshape(self.h, self.w, -1), self.s).reshape(img.shape)
+
+    def mean(self, img: np.ndarray) -> np.ndarray:
+        """(h·w, X) → (X, P): the window mean over cloud pixels at each cloud pixel."""
+        return (self.box(img)[self.local] * self.inv_cnt[:, None]).T
+
+
 def box_filter_masked(vals: np.ndarray, pixels: np.ndarray, H: int, W: int, s: int) -> np.ndarray:
     """Mean of vals (X, P) over the s×s window of cloud pixels around each pixel.
 
@@ -31,42 +80,12 @@ def box_filter_masked(vals: np.ndarray, pixels: np.ndarray, H: int, W: int, s: i
         return vals
     if s % 2 == 0:
         raise ValueError("the MS filter window must be odd (centred)")
-    r0 = r1 = s // 2                            # window [-r, r]: no half-pixel shift
-
-    try:
-        import cv2
-    except ImportError:                         # the NumPy path below is the fallback
-        cv2 = None
-
-    def box(img):                               # (..., H, W) window sums, zero outside
-        if cv2 is not None:
-            flat = img.reshape(-1, *img.shape[-2:]).astype(np.float32, copy=False)
-            out = np.empty_like(flat)
-            for i in range(flat.shape[0]):
-                out[i] = cv2.boxFilter(flat[i], -1, (s, s), normalize=False,
-                                       borderType=cv2.BORDER_CONSTANT)
-            return out.reshape(img.shape)
-        c = np.cumsum(np.pad(img, [(0, 0)] * (img.ndim - 2) + [(r0 + 1, r1), (r0 + 1, r1)]),
-                      axis=-2, dtype=np.float64)
-        c = c[..., s:, :] - c[..., :-s, :]
-        c = np.cumsum(c, axis=-1)
-        return c[..., :, s:] - c[..., :, :-s]
-
-    # work on the bounding box of the cloud pixels only
-    rows, cols = pixels // W, pixels % W
-    y0, x0 = int(rows.min()), int(cols.min())
-    h, w = int(rows.max()) - y0 + 1, int(cols.max()) - x0 + 1
-    local = (rows - y0) * w + (cols - x0)
-    m = np.zeros(h * w, np.float32)
-    m[local] = 1.0
-    cnt = box(m.reshape(h, w)).reshape(-1)[local]
+    lay = _Layout(pixels, H, W, s)
     out = np.empty_like(vals)
-    step = max(1, int(1e7 // (h * w)))          # bound the temporary images
+    step = max(1, int(1e7 // (lay.h * lay.w)))  # bound the temporary images
     for a in range(0, vals.shape[0], step):
         b = min(vals.shape[0], a + step)
-        img = np.zeros((b - a, h * w), np.float32)
-        img[:, local] = vals[a:b]
-        out[a:b] = box(img.reshape(b - a, h, w)).reshape(b - a, -1)[:, local] / cnt
+        out[a:b] = lay.mean(lay.scatter(vals[a:b]))
     return out
 
 
@@ -94,25 +113,36 @@ def filter_ms(ms: np.ndarray, guide: np.ndarray | None, pixels, H: int, W: int, 
     gb = box_filter_masked(guide.reshape(-1, P), pixels, H, W, s).reshape(guide.shape)
     with np.errstate(divide="ignore", invalid="ignore"):
         f = np.where(gb > 0, guide / np.where(gb > 0, gb, 1.0), 1.0)   # broadcasts over G
+    if s <= 1:
+        return ms.astype(dtype, copy=False)
+    if s % 2 == 0:
+        raise ValueError("the MS filter window must be odd (centred)")
+    lay = _Layout(pixels, H, W, s)
+    fx = np.ascontiguousarray(np.broadcast_to(f, shape[-3:]), np.float32).reshape(-1, P)   # (G·S, P)
+    f_img = lay.scatter(fx) if FIREFLY_CAP > 0 else None
     if ms.ndim > 3:                             # a stack: one table at a time (cache, memory)
         out = np.empty(shape, dtype)
         for i in np.ndindex(*shape[:-3]):
-            out[i] = _ratio(ms[i], f, pixels, H, W, s, dtype)
+            out[i] = _ratio(ms[i], fx, f_img, lay, dtype)
         return out
-    return _ratio(ms, f, pixels, H, W, s, dtype)
+    return _ratio(ms, fx, f_img, lay, dtype)
 
 
-def _ratio(ms: np.ndarray, f: np.ndarray, pixels, H: int, W: int, s: int, dtype) -> np.ndarray:
-    """filter_ms of one (G, S, P) table given the guide's pixel/window ratio f."""
+def _ratio(ms: np.ndarray, fx: np.ndarray, f_img, lay: _Layout, dtype) -> np.ndarray:
+    """filter_ms of one (G, S, P) table given the guide's pixel/window ratio fx (G·S, P),
+    scattered (f_img) for the firefly cap."""
     shape = ms.shape
     P = shape[-1]
-    box = box_filter_masked(ms.reshape(-1, P), pixels, H, W, s).reshape(shape)
+    m_img = lay.scatter(ms.reshape(-1, P))
     if FIREFLY_CAP > 0:
         # a rare long path (a firefly) would spread into an s×s square of brighter MS:
         # cap each pixel at FIREFLY_CAP × its window's ratio mean, then filter again
-        capped = np.minimum(ms, FIREFLY_CAP * box * f)
-        box = box_filter_masked(capped.reshape(-1, P), pixels, H, W, s).reshape(shape)
-    out = box * f
+        # (off the cloud m_img is 0, and so is the capped value)
+        b_img = lay.box(m_img)
+        b_img[lay.local] *= lay.inv_cnt[:, None]
+        m_img = np.minimum(m_img, FIREFLY_CAP * b_img * f_img)
+    out = lay.mean(m_img) * fx
+    out = out.reshape(shape)
     # the ratio moves light between pixels but must not create any: keep each (g, σ)
     # image's total over the cloud (the unfiltered sum is an unbiased estimate of it)
     tot, tot_f = ms.sum(-1, dtype=np.float64), out.sum(-1, dtype=np.float64)

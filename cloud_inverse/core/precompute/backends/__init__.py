@@ -29,7 +29,8 @@ march_primary(density, sun_depth, origins, dirs, t0, t1, step, sigma, cancel=Non
 
 random_walk(density, sun_depth, origins, dirs, t0, t1, to_sun, sigma, g, orders,
             n_paths, seed, cancel=None, progress=None, *, k_max=None, tail_beta=None,
-            step=None, linear=None, strata=None, sun_mis=False, windows=None, view_step=None)
+            step=None, linear=None, strata=None, sun_mis=False, windows=None, view_step=None,
+            stratify=False)
     -> multiple (K, G, S, R) float32, or the tuple (multiple, tail (B, G, S, R))
        when tail_beta is given
     multiple[k] = f_m^(k) of eq. 7 for k in orders (all ≥ 2), for every (g, σ)
@@ -48,6 +49,9 @@ random_walk(density, sun_depth, origins, dirs, t0, t1, to_sun, sigma, g, orders,
       windows    (R,) int: window id of each ray; rays of one window share the
                  offset, windows draw independent ones from (seed, id) (None: one
                  window per ray; components.component_bases, both backends)
+      stratify   the paths of one (g, σ) component stratify their random numbers
+                 (components.strat_table: a rank-1 lattice on a random shift per ray
+                 and dimension; unbiased, less per-pixel noise; default False)
       view_step  BU step of the first segment, on the view ray, and of its optical
                  depth Dv (default: step). That segment's step lattice starts at the box
                  face for every path of a ray, so a coarse step there biases x_1

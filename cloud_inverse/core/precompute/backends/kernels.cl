@@ -6,7 +6,9 @@
 //   KMAX highest order walked           NM  highest order held per order (max(orders))
 //   MB   macro-cell size in voxels (empty-space skipping)
 //   REG_SIGMA 1 when sigma is a regular grid (march_primary's fast exponentials)
-//   QUAD_SIGMA 1 when sigma_s = sigma_1 s^2 (the default grid; random_walk's sun transmittance)
+//   STRAT 1: random_walk's paths of one component stratify their random numbers (strat_rnd)
+//   FAST_EXP 1: random_walk's σ-node weights take their exps from exp_nonpos (inline,
+//   vectorised; within 2 ulp), 0: from the builtin exp
 //   SUN_MIS 1: random_walk also draws the last direction of each order from the HG
 //   lobe about the sun (balance heuristic with the walk's own direction); 2: also
 //   the last two (strategy C), three strategies under the balance heuristic
@@ -307,6 +309,56 @@ inline uint4 philox(uint4 c, uint2 k) {
 // uniform in (0, 1]
 inline float u01(uint x) { return ((x >> 8) + 1) * (1.0f / 16777216.0f); }
 
+// -log(u01(x)), an Exp(1) distance: Cephes' logf inline (within 1e-7 relative;
+// pocl's log is an out-of-line call, three per vertex)
+inline float neg_log_u01(uint x) {
+    const float v = u01(x);
+    int e = (as_int(v) >> 23) - 126;                      // v = m 2^e, m in [0.5, 1)
+    float m = as_float((as_int(v) & 0x007FFFFF) | 0x3F000000);
+    const int lo = m < 0.70710678f;
+    e -= lo;
+    m = lo ? m + m - 1.0f : m - 1.0f;
+    const float z = m * m;
+    float y = 7.0376836292e-2f;
+    y = y * m - 1.1514610310e-1f;
+    y = y * m + 1.1676998740e-1f;
+    y = y * m - 1.2420140846e-1f;
+    y = y * m + 1.4249322787e-1f;
+    y = y * m - 1.6668057665e-1f;
+    y = y * m + 2.0000714765e-1f;
+    y = y * m - 2.4999993993e-1f;
+    y = y * m + 3.3333331174e-1f;
+    y = y * m * z;
+    const float fe = (float)e;
+    y += -2.12194440e-4f * fe;
+    y += -0.5f * z;
+    return -((m + y) + 0.693359375f * fe);
+}
+
+// ---- stratified random numbers of the walk (components.py, strat_table) -------------
+// A ray's path p = j·C + c (C = G·M joint components, c = p mod C, j < n_c, n_c =
+// ⌊N/C⌋ + [c < N mod C]: the paths that share component c) takes, in every dimension
+// (order k, stream, lane), the 32-bit number  s + c·α + j·B  (mod 2^32): s a random
+// shift per ray and dimension (Philox at path index STRAT_PATH, drawn once per ray),
+// α an odd multiplier per dimension (a rank-1 lattice over the components) and B a
+// rank-1 lattice step over the n_c paths of a component (at n_c = 2 they lie 1/2 apart
+// in every dimension), both from the host's table stab (KMAX+1, 3 streams, [α, B for
+// ⌊N/C⌋ paths, B for ⌊N/C⌋+1], 4 lanes). Every path's numbers are still independent
+// uniforms (s is), so the estimator is unchanged in expectation, with less variance.
+// STRAT 0 (the default, config.stratify): Philox at (ray, path, order, stream) instead,
+// independent numbers per path.
+#define STRAT_PATH 0xFFFFFFFFu
+#define STREAM_A 0
+#define STREAM_B 1
+#define STREAM_C 2
+__constant uint STREAM_TAG[3] = {0xD1EC7u, 0x5A11u, 0xC2C2u};
+inline uint4 strat_rnd(const uint4 *shift, __constant uint *stab, int k, int st, uint cpos, uint j, int extra) {
+    __constant uint *t = stab + (size_t)(k * 3 + st) * 12;
+    const uint4 a = (uint4)(t[0], t[1], t[2], t[3]);
+    __constant uint *b = t + 4 + 4 * extra;
+    return shift[k * 3 + st] + cpos * a + j * (uint4)(b[0], b[1], b[2], b[3]);
+}
+
 inline float hg(float c, float g) {
     float den = 1.0f + g * g - 2.0f * g * c;
     den = fmax(den, 1e-12f);
@@ -319,13 +371,38 @@ inline float hg_sample_cos(float g, float xi) {
     return clamp((1.0f + g * g - s * s) / (2.0f * g), -1.0f, 1.0f);
 }
 
-// Unit vector at angle acos(c) from w, azimuth phi.
-inline float3 rotate_dir(float3 w, float c, float phi) {
+// (cos 2πx, sin 2πx) for x in [0, 1]: the quadrant, then Cephes' sinf/cosf polynomials on
+// [-π/4, π/4] (within ~2e-7; inline: pocl's sin and cos each reduce the argument out of line)
+inline float2 cossin_2pi(float x) {
+    const float q = floor(4.0f * x + 0.5f);
+    const float r = (x - 0.25f * q) * TWO_PI;
+    const float r2 = r * r;
+    const float sn = ((-1.9515295891e-4f * r2 + 8.3321608736e-3f) * r2 - 1.6666654611e-1f) * r2 * r + r;
+    const float cs = ((2.443315711809948e-5f * r2 - 1.388731625493765e-3f) * r2 + 4.166664568298827e-2f) * r2 * r2
+                     - 0.5f * r2 + 1.0f;
+    const int iq = (int)q & 3;
+    return (float2)(iq == 0 ? cs : iq == 1 ? -sn : iq == 2 ? -cs : sn,
+                    iq == 0 ? sn : iq == 1 ? cs : iq == 2 ? -sn : -cs);
+}
+
+// The frame (u, v) about the unit vector w that rotate_dir turns in.
+inline void dir_frame(float3 w, float3 *u, float3 *v) {
     float3 a = fabs(w.x) > 0.9f ? (float3)(0.0f, 1.0f, 0.0f) : (float3)(1.0f, 0.0f, 0.0f);
-    float3 u = normalize(cross(a, w));
-    float3 v = cross(w, u);
+    *u = normalize(cross(a, w));
+    *v = cross(w, *u);
+}
+
+// Unit vector at angle acos(c) from w, azimuth 2π·xi in w's frame (u, v).
+inline float3 rotate_in_frame(float3 w, float3 u, float3 v, float c, float xi) {
     float s = sqrt(fmax(0.0f, 1.0f - c * c));
-    return normalize(u * (s * cos(phi)) + v * (s * sin(phi)) + w * c);
+    float2 cp = cossin_2pi(xi);
+    return normalize(u * (s * cp.x) + v * (s * cp.y) + w * c);
+}
+
+inline float3 rotate_dir(float3 w, float c, float xi) {
+    float3 u, v;
+    dir_frame(w, &u, &v);
+    return rotate_in_frame(w, u, v, c, xi);
 }
 
 // March p + t d (index space, BU) over [0, tmax]: steps of `step` from 0, the last one
@@ -334,10 +411,9 @@ inline float3 rotate_dir(float3 w, float c, float phi) {
 // reaches u, or -1 when the ray leaves [0, tmax] first; find 0: the optical depth over
 // [0, tmax] (the same lattice and sums, so a u below it is always reached there).
 inline float march(__global const float *density, __global const uchar *macro, grid_t G,
-                   float3 p, float3 d, float tmax, float step, int find, float u) {
+                   float3 p, float3 d, float3 inv_d, float tmax, float step, int find, float u) {
     if (tmax <= 0.0f) return find ? -1.0f : 0.0f;
     int n = (int)ceil(tmax / step);
-    float3 inv_d = safe_inv(d);
     float D = 0.0f;
     int i = 0;
     while (i < n) {
@@ -365,13 +441,33 @@ inline float march(__global const float *density, __global const uchar *macro, g
 }
 
 inline float march_to_depth(__global const float *density, __global const uchar *macro,
-                            grid_t G, float3 p, float3 d, float tmax, float step, float u) {
-    return march(density, macro, G, p, d, tmax, step, 1, u);
+                            grid_t G, float3 p, float3 d, float3 inv_d, float tmax, float step, float u) {
+    return march(density, macro, G, p, d, inv_d, tmax, step, 1, u);
 }
 
 inline float march_depth(__global const float *density, __global const uchar *macro,
                          grid_t G, float3 p, float3 d, float tmax, float step) {
-    return march(density, macro, G, p, d, tmax, step, 0, 0.0f);
+    return march(density, macro, G, p, d, safe_inv(d), tmax, step, 0, 0.0f);
+}
+
+// e^x for x <= 0 (NaN: NaN), inline and branch-free: Cephes' expf (2^n times a degree-7
+// polynomial on |r| <= ln2/2, within 2 ulp of e^x); 0 below -87.3 (no denormals). The
+// σ-node weights take NS of these per sample, as one vectorised loop (pocl's exp is an
+// out-of-line call per element)
+inline float exp_nonpos(float x) {
+    const float xc = fmax(x, -87.3f);
+    const float n = floor(xc * 1.44269504088896341f + 0.5f);
+    float r = xc - n * 0.693359375f;
+    r = r + n * 2.12194440e-4f;
+    float p = 1.9875691500e-4f;
+    p = p * r + 1.3981999507e-3f;
+    p = p * r + 8.3334519073e-3f;
+    p = p * r + 4.1665795894e-2f;
+    p = p * r + 1.6666665459e-1f;
+    p = p * r + 5.0000001201e-1f;
+    p = p * (r * r) + r + 1.0f;
+    const float e = p * as_float(((int)n + 127) << 23);
+    return x < -87.3f ? 0.0f : e;
 }
 
 // ---- multiple scattering --------------------------------------------------------
@@ -389,42 +485,42 @@ inline float march_depth(__global const float *density, __global const uchar *ma
 // own x_k); both strategies are weighted by the balance heuristic: the g-node n
 // factor becomes Π_{i<k-1} p_i(g_n) p(cos_turn, g_n) p(cos_sun, g_n) / ((1/G) Σ_j
 // Π_{i<k-1} p_i(g_j) [p(cos_turn, g_j) + p(cos_sun, g_j)]), as numpy_walk.py.
-// One work item per ray, looping over its paths (no atomics; the RNG counter is
-// (ray, path, vertex), so results do not depend on the launch layout). Per ray a
+// Each path's sum is weighted N/(C·n_c) (n_c: the ray's paths of its component), so
+// every component's mean counts 1/C whatever N mod C; its random numbers are the
+// stratified ones above (strat_rnd). One work item per ray, looping over its paths
+// (no atomics; the random shifts' Philox counter is (ray, STRAT_PATH, order, stream),
+// so results do not depend on the launch layout). Per ray a
 // scratch of the sums for every order 2..KMAX (KMAX-1, NG, NS); at the end
 // out (NK+NB, NG, NS) gets the held orders and the tail Σ_{k>NM} β_b^k F_k, still
 // summed over paths (the host divides by n_paths).
 // σ-node weights of a vertex of order k at optical depth U (per unit σ) whose sun
 // depth is ds: sv[s] = σ_s^k e^{-σ_s (U + ds)} / ((1/M) Σ_m σ_m^k e^{-σ_m U} / q_m),
 // as a_s q_s e^{-σ_s ds} M / Σ_m a_m with a_s = e^{k log σ_s - σ_s U - log q_s - max}
-// (logs: σ^k under/overflows float at high k; q: the ray's q_s); 0 at σ = 0. With
-// QUAD_SIGMA (σ_s = σ_1 s², the default grid) e^{-σ_s ds} = r^{s²}, r = e^{-σ_1 ds}, by
-// products: one exp instead of NS (sigma_weights was a fifth of the walk).
+// (a_s q_s e^{-σ_s ds} = e^{k log σ_s - σ_s (U + ds) - max})
+// (logs: σ^k under/overflows float at high k; q: the ray's q_s); 0 at σ = 0. Every
+// loop over the nodes vectorises: the exps are exp_nonpos (FAST_EXP 0: the builtin
+// exp, for the tests), the max and the sum go by 8 lanes (sigma_weights was a fifth of
+// the walk with NS scalar exps and in-order sums).
+#if FAST_EXP
+#define EXPN(x) exp_nonpos(x)
+#else
+#define EXPN(x) exp(x)
+#endif
 inline void sigma_weights(__constant float *sigma, const float *lsig, const float *lq, const float *q,
                           int M, int k, float U, float ds, float *sv) {
-    float a[NS];
-    float lmax = -INFINITY;
-    for (int s = 0; s < NS; ++s) {
-        a[s] = k * lsig[s] - sigma[s] * U - lq[s];
-        if (sigma[s] > 0.0f) lmax = fmax(lmax, a[s]);
-    }
-    float mean = 0.0f;
-    for (int s = 0; s < NS; ++s) {
-        a[s] = sigma[s] > 0.0f ? exp(a[s] - lmax) : 0.0f;
-        mean += a[s];
-    }
+    float a[NS], m8[8], s8[8];
+    for (int s = 0; s < NS; ++s) a[s] = sigma[s] > 0.0f ? k * lsig[s] - sigma[s] * U - lq[s] : -INFINITY;
+    for (int i = 0; i < 8; ++i) m8[i] = -INFINITY;
+    for (int s = 0; s < NS; ++s) m8[s & 7] = fmax(m8[s & 7], a[s]);
+    const float lmax = fmax(fmax(fmax(m8[0], m8[4]), fmax(m8[2], m8[6])), fmax(fmax(m8[1], m8[5]), fmax(m8[3], m8[7])));
+    for (int s = 0; s < NS; ++s) a[s] = sigma[s] > 0.0f ? EXPN(a[s] - lmax) : 0.0f;
+    for (int i = 0; i < 8; ++i) s8[i] = 0.0f;
+    for (int s = 0; s < NS; ++s) s8[s & 7] += a[s];
+    const float mean = ((s8[0] + s8[4]) + (s8[2] + s8[6])) + ((s8[1] + s8[5]) + (s8[3] + s8[7]));
     const float c = (float)M / mean;
-#if QUAD_SIGMA
-    const float r = exp(-sigma[1] * ds), r2 = r * r;
-    float rs = 1.0f, rstep = r;  // r^{s²}, r^{2s+1}
-    for (int s = 0; s < NS; ++s) {
-        sv[s] = a[s] * q[s] * rs * c;
-        rs *= rstep;
-        rstep *= r2;
-    }
-#else
-    for (int s = 0; s < NS; ++s) sv[s] = a[s] * q[s] * exp(-sigma[s] * ds) * c;
-#endif
+    // a_s q_s e^{-σ_s ds} as one exp (≤ 0: log q_s ≤ 0)
+    for (int s = 0; s < NS; ++s)
+        sv[s] = sigma[s] > 0.0f ? EXPN(k * lsig[s] - sigma[s] * (U + ds) - lmax) * c : 0.0f;
 }
 
 // A direction drawn from HG(g) about the sun (ts, world; *v) and a distance u ~ Exp(sig)
@@ -432,12 +528,13 @@ inline void sigma_weights(__constant float *sigma, const float *lsig, const floa
 // along *d (the index-space image of *v): the BU distance to the vertex, or -1 when the
 // ray leaves the box first. Strategies B and C.
 inline float sun_lobe_segment(__global const float *density, __global const uchar *macro, grid_t G,
-                              __constant float *w2i, float3 ts, float step, float3 p, float g,
-                              float sig, uint4 rnd, float3 *v, float3 *d, float *u) {
-    *v = rotate_dir(ts, hg_sample_cos(g, u01(rnd.x)), TWO_PI * u01(rnd.y));
-    *u = -log(u01(rnd.z)) / sig;
+                              __constant float *w2i, float3 ts, float3 tsu, float3 tsv, float step,
+                              float3 p, float g, float sig, uint4 rnd, float3 *v, float3 *d, float *u) {
+    *v = rotate_in_frame(ts, tsu, tsv, hg_sample_cos(g, u01(rnd.x)), u01(rnd.y));
+    *u = neg_log_u01(rnd.z) / sig;
     *d = mat3_mul(w2i, *v);
-    return march_to_depth(density, macro, G, p, *d, box_exit(G, p, safe_inv(*d)), step, *u);
+    const float3 inv_d = safe_inv(*d);
+    return march_to_depth(density, macro, G, p, *d, inv_d, box_exit(G, p, inv_d), step, *u);
 }
 
 // F[a + j NS + s] += gv[j] * id * sv[s]: one sample's outer(g weights, σ weights),
@@ -460,9 +557,10 @@ __kernel void random_walk(__global const float *density, __global const float *s
                           float4 to_sun,                 // world unit vector (xyz)
                           float step, float view_step,  // BU; view_step: the first segment's
                           __constant float *sigma, __constant float *gnode,
-                          __constant float *beta,        // (max(NB,1),) tail albedo nodes
+                          __constant float *beta,        // (max(NB,1), KMAX+1) beta_b^k of the tail nodes
                           __constant int *slot,          // (KMAX+1,) order -> slot or -1
                           __global const int *comp_base, // (R,) first component of the ray's paths
+                          __constant uint *stab,         // (KMAX+1, 3, 3, 4) stratification table
                           int n_paths, uint2 key, int R, int r0,
                           __global float *scratch,       // (chunk, NO, NG, NS)
                           __global float *acc,           // (chunk, NK+NB, NG, NS)
@@ -484,6 +582,8 @@ __kernel void random_walk(__global const float *density, __global const float *s
     load_ray(ray, r, &o, &d0, &t0, &t1);
     float3 w0 = normalize(mat3_mul(i2w, d0));
     float3 ts = to_sun.xyz;
+    float3 tsu, tsv;  // the sun direction's frame (strategies B and C turn about it)
+    dir_frame(ts, &tsu, &tsv);
 
     int M = 0;
     float lsig[NS], lq[NS], qv[NS];
@@ -496,8 +596,21 @@ __kernel void random_walk(__global const float *density, __global const float *s
         if (sigma[s] > 0.0f) ++M;
     }
     if (M > 0 && t1 > t0 && Dv > 0.0f) {
+#if STRAT
+        uint4 shift[(KMAX + 1) * 3];  // the ray's random shift per (order, stream)
+        for (int k = 1; k <= KMAX; ++k)
+            for (int st = 0; st < 3; ++st)
+                shift[k * 3 + st] = philox((uint4)(r, STRAT_PATH, (uint)k, STREAM_TAG[st]), key);
+#define RND(st) strat_rnd(shift, stab, k, st, cpos, jrep, extra)
+#else
+#define RND(st) philox((uint4)(r, path, (uint)k, STREAM_TAG[st]), key)
+#endif
         float wg[NG], gv[NG], sv[NS];
+        // hg(dw·sun, g_j) of the current walk direction dw, and of the one before it
+        // (dwp): each is evaluated once per direction and reused by A, B and C
+        float hsn[NG], hsp[NG], hv[NG];
 #if SUN_MIS
+        float hbt[NG], hbs[NG];  // B's turn at x_{k-1} and its sun connection (C reuses them)
         float wgp[NG];  // Π p(cos_i, g_j) BEFORE the last turn, in wg's normalisation
 #endif
 #if SUN_MIS >= 2
@@ -508,9 +621,20 @@ __kernel void random_walk(__global const float *density, __global const float *s
             int comp = (int)(((uint)comp_base[r] + (uint)path) % (uint)(NG * M));
             int m = comp / NG, jl = comp % NG;
             float sig_m = 0.0f;
-            for (int s = 0, c = 0; s < NS; ++s) if (sigma[s] > 0.0f) { if (c == m) sig_m = sigma[s]; ++c; }
+            float q_m = 0.0f;  // the ray's q at σ_m
+            for (int s = 0, c = 0; s < NS; ++s) if (sigma[s] > 0.0f) { if (c == m) { sig_m = sigma[s]; q_m = qv[s]; } ++c; }
             float g_l = gnode[jl];
+            // the path's place among those of its component (strat_rnd) and its weight
+            // N/(C·n_c): each component's mean counts 1/C whatever its n_c (N ≥ C)
+            const uint NC = (uint)(NG * M), cpos = (uint)path % NC, jrep = (uint)path / NC;
+            const int extra = cpos < (uint)n_paths % NC;
+            const uint ncnt = (uint)n_paths / NC + (uint)extra;
+            const float pw = n_paths >= (int)NC ? (float)n_paths / (float)(NC * ncnt) : 1.0f;
             for (int j = 0; j < NG; ++j) wg[j] = 1.0f;   // Π p(cos_i, g_j), renormalised
+            {
+                const float cs0 = dot(w0, ts);
+                for (int j = 0; j < NG; ++j) { hsn[j] = hg(cs0, gnode[j]); hsp[j] = hsn[j]; }
+            }
 #if SUN_MIS
             for (int j = 0; j < NG; ++j) wgp[j] = 1.0f;
             float3 dwp = w0;  // direction arriving at the current vertex x_{k-1}
@@ -518,10 +642,10 @@ __kernel void random_walk(__global const float *density, __global const float *s
 #if SUN_MIS >= 2
             for (int j = 0; j < NG; ++j) wgpp[j] = 1.0f;
 #endif
-            float3 p = p0, di = d0, dw = w0;
+            float3 p = p0, di = d0, dw = w0, inv_di = safe_inv(d0);
             float tmax = t1 - t0, U = 0.0f;
             for (int k = 1; k <= KMAX; ++k) {
-                uint4 rnd = philox((uint4)(r, path, (uint)k, 0xD1EC7u), key);
+                uint4 rnd = RND(STREAM_A);
                 const int wanted = WANTED(k);
 #if SUN_MIS >= 2
                 // strategy C of order k+1 continues B's branch of order k
@@ -538,25 +662,26 @@ __kernel void random_walk(__global const float *density, __global const float *s
                     // branch); balance heuristic with strategy A below
                     float3 wb, db;
                     float ub;
-                    float tb = sun_lobe_segment(density, macro, G, w2i, ts, step, p, g_l, sig_m,
-                                                philox((uint4)(r, path, (uint)k, 0x5A11u), key), &wb, &db, &ub);
+                    float tb = sun_lobe_segment(density, macro, G, w2i, ts, tsu, tsv, step, p, g_l, sig_m,
+                                                RND(STREAM_B), &wb, &db, &ub);
+                    if (tb >= 0.0f) {
+                        const float ct = dot(dwp, wb), cs = dot(wb, ts);
+                        for (int j = 0; j < NG; ++j) { hbt[j] = hg(ct, gnode[j]); hbs[j] = hg(cs, gnode[j]); }
+                    }
                     if (tb >= 0.0f && wanted) {  // B's own sample of order k
                         float3 xb = p + db * tb;
                         sigma_weights(sigma, lsig, lq, qv, M, k, U + ub, SUN_D(xb), sv);
-                        float ct = dot(dwp, wb), cs = dot(wb, ts), den = 0.0f;
-#if SUN_MIS >= 2
-                        float cps = dot(dwp, ts);
-#endif
+                        float den = 0.0f;
                         for (int j = 0; j < NG; ++j) {
-                            float pa = wgp[j] * hg(ct, gnode[j]);
-                            float hs = hg(cs, gnode[j]);
+                            float pa = wgp[j] * hbt[j];
+                            float hs = hbs[j];
                             den += pa + wgp[j] * hs;
 #if SUN_MIS >= 2
-                            if (k >= 3) den += wgpp[j] * hg(cps, gnode[j]) * hs;  // C's density
+                            if (k >= 3) den += wgpp[j] * hsp[j] * hs;  // C's density
 #endif
                             gv[j] = pa * hs;
                         }
-                        tally(F, (k - 2) * NGS, gv, NG / den, sv, chunk_stride);
+                        tally(F, (k - 2) * NGS, gv, (NG * pw) / den, sv, chunk_stride);
                     }
 #if SUN_MIS >= 2
                     if (tb >= 0.0f && c_next) {
@@ -565,20 +690,22 @@ __kernel void random_walk(__global const float *density, __global const float *s
                         float3 y1 = p + db * tb;
                         float3 v2, d2;
                         float u2;
-                        float t2 = sun_lobe_segment(density, macro, G, w2i, ts, step, y1, g_l, sig_m,
-                                                    philox((uint4)(r, path, (uint)k, 0xC2C2u), key), &v2, &d2, &u2);
+                        float t2 = sun_lobe_segment(density, macro, G, w2i, ts, tsu, tsv, step, y1, g_l, sig_m,
+                                                    RND(STREAM_C), &v2, &d2, &u2);
                         if (t2 >= 0.0f) {
                             float3 y2 = y1 + d2 * t2;
                             sigma_weights(sigma, lsig, lq, qv, M, k + 1, U + ub + u2, SUN_D(y2), sv);
-                            float c1 = dot(dwp, wb), c12 = dot(wb, v2), cs2 = dot(v2, ts), cs1 = dot(wb, ts);
+                            const float c12 = dot(wb, v2), cs2 = dot(v2, ts);
+                            float h12[NG];
+                            for (int j = 0; j < NG; ++j) { h12[j] = hg(c12, gnode[j]); hv[j] = hg(cs2, gnode[j]); }
                             float den = 0.0f;
                             for (int j = 0; j < NG; ++j) {
-                                float gj = gnode[j];
-                                float h1 = hg(c1, gj), h12 = hg(c12, gj), hs2 = hg(cs2, gj);
-                                den += wgp[j] * (h1 * h12 + h1 * hs2 + hg(cs1, gj) * hs2);
-                                gv[j] = wgp[j] * h1 * h12 * hs2;
+                                // hbt: the turn at x_{k-1} (w_prev·v1), hbs: v1 about the sun
+                                float h1 = hbt[j], hs2 = hv[j];
+                                den += wgp[j] * (h1 * h12[j] + h1 * hs2 + hbs[j] * hs2);
+                                gv[j] = wgp[j] * h1 * h12[j] * hs2;
                             }
-                            tally(F, (k - 1) * NGS, gv, NG / den, sv, chunk_stride);
+                            tally(F, (k - 1) * NGS, gv, (NG * pw) / den, sv, chunk_stride);
                         }
                     }
 #endif
@@ -586,38 +713,34 @@ __kernel void random_walk(__global const float *density, __global const float *s
 #endif
                 float u;
                 if (k == 1) {  // Exp(σ_m) truncated to [0, Dv]
-                    float q = -expm1(-sig_m * Dv);
-                    u = fmin(-log1p(-(1.0f - u01(rnd.x)) * q) / sig_m, Dv * (1.0f - 1e-6f));
+                    u = fmin(-log1p(-(1.0f - u01(rnd.x)) * q_m) / sig_m, Dv * (1.0f - 1e-6f));
                 } else {
-                    u = -log(u01(rnd.x)) / sig_m;
+                    u = neg_log_u01(rnd.x) / sig_m;
                 }
-                float t = march_to_depth(density, macro, G, p, di, tmax, k == 1 ? view_step : step, u);
+                float t = march_to_depth(density, macro, G, p, di, inv_di, tmax, k == 1 ? view_step : step, u);
                 if (t < 0.0f) break;  // escaped
                 p = p + di * t;
                 U += u;
                 if (wanted) {
                     // strategy A: sun connection at the walk's own vertex x_k
                     sigma_weights(sigma, lsig, lq, qv, M, k, U, SUN_D(p), sv);
-                    float cs = dot(dw, ts), den = 0.0f;
-#if SUN_MIS >= 2
-                    float cps = dot(dwp, ts);
-#endif
+                    float den = 0.0f;
                     for (int j = 0; j < NG; ++j) {
-                        float hs = hg(cs, gnode[j]);
+                        float hs = hsn[j];  // hg(dw·sun)
                         den += wg[j];
 #if SUN_MIS
                         den += wgp[j] * hs;
 #endif
 #if SUN_MIS >= 2
-                        if (k >= 3) den += wgpp[j] * hg(cps, gnode[j]) * hs;
+                        if (k >= 3) den += wgpp[j] * hsp[j] * hs;  // hsp: hg(dwp·sun)
 #endif
                         gv[j] = wg[j] * hs;
                     }
-                    tally(F, (k - 2) * NGS, gv, NG / den, sv, chunk_stride);
+                    tally(F, (k - 2) * NGS, gv, (NG * pw) / den, sv, chunk_stride);
                 }
                 if (k == KMAX) break;
                 float c = hg_sample_cos(g_l, u01(rnd.y));
-                float3 nw = rotate_dir(dw, c, TWO_PI * u01(rnd.z));
+                float3 nw = rotate_dir(dw, c, u01(rnd.z));
                 float mx = 0.0f;
 #if SUN_MIS >= 2
                 for (int j = 0; j < NG; ++j) wgpp[j] = wgp[j];
@@ -626,7 +749,8 @@ __kernel void random_walk(__global const float *density, __global const float *s
                 for (int j = 0; j < NG; ++j) wgp[j] = wg[j];
                 dwp = dw;
 #endif
-                for (int j = 0; j < NG; ++j) { wg[j] *= hg(c, gnode[j]); mx = fmax(mx, wg[j]); }
+                for (int j = 0; j < NG; ++j) hv[j] = hg(c, gnode[j]);
+                for (int j = 0; j < NG; ++j) { wg[j] *= hv[j]; mx = fmax(mx, wg[j]); }
                 float im = 1.0f / mx;
                 for (int j = 0; j < NG; ++j) wg[j] *= im;
 #if SUN_MIS
@@ -636,8 +760,13 @@ __kernel void random_walk(__global const float *density, __global const float *s
                 for (int j = 0; j < NG; ++j) wgpp[j] *= im;
 #endif
                 dw = nw;
+                {
+                    const float csn = dot(nw, ts);
+                    for (int j = 0; j < NG; ++j) { hsp[j] = hsn[j]; hsn[j] = hg(csn, gnode[j]); }
+                }
                 di = mat3_mul(w2i, nw);
-                tmax = box_exit(G, p, safe_inv(di));
+                inv_di = safe_inv(di);
+                tmax = box_exit(G, p, inv_di);
             }
         }
     }
@@ -651,7 +780,7 @@ __kernel void random_walk(__global const float *density, __global const float *s
         }
         if (NB > 0 && k > NM) {
             for (int bb = 0; bb < NB; ++bb) {
-                float bk = pown(beta[bb], k);
+                float bk = beta[bb * (KMAX + 1) + k];
                 const int b = (NK + bb) * NGS;
                 for (int i = 0; i < NGS; ++i) AT(out, b + i) += bk * AT(F, a + i);
             }

@@ -106,7 +106,8 @@ class NumpyBackend:
     # ------------------------------------------------------------------ kernel 2
     def random_walk(self, density, sun_depth, origins, dirs, t0, t1, to_sun, sigma, g, orders,
                     n_paths, seed, cancel=None, progress=None, *, k_max=None, tail_beta=None,
-                    step=None, linear=None, strata=None, sun_mis=False, windows=None, view_step=None):
+                    step=None, linear=None, strata=None, sun_mis=False, windows=None, view_step=None,
+                    stratify=False):
         """backends/__init__.py's random_walk (all keywords); ``numpy_walk.random_walk``,
         in chunks of ``chunk_paths`` paths. Returns multiple (K, G, S, R) float32, or
         (multiple, tail (B, G, S, R)) when tail_beta is given."""
@@ -114,4 +115,4 @@ class NumpyBackend:
             self._grid(density), self._sun(sun_depth), density.shape, origins, dirs, t0, t1, to_sun,
             sigma, g, orders, n_paths, seed, cancel, progress, k_max=k_max, tail_beta=tail_beta, step=step,
             linear=linear, strata=strata, sun_mis=sun_mis, windows=windows, view_step=view_step,
-            chunk_paths=self.chunk_paths)
+            stratify=stratify, chunk_paths=self.chunk_paths)

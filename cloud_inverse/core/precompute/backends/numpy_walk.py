@@ -22,7 +22,12 @@ so the weight for node σ_s is σ_s^k e^{-σ_s U}/pdf_u and for node g_n is
 Π p(cos_i, g_n)/pdf_ω — both bounded by M and G respectively AT EVERY ORDER (a
 per-vertex mixture, by contrast, has weights bounded by M^k, whose variance blows
 up at the high orders a thick cloud needs). Per path and order the contribution is
-outer(g-vector, σ-vector); per pixel f^(k) = mean over paths (``numpy_tally``). The first
+outer(g-vector, σ-vector); per pixel f^(k) = mean over paths (``numpy_tally``), each
+path weighted N/(C·n_c) (n_c of the ray's N paths share its component: every
+component's mean counts 1/C whatever N mod C, ``components.path_strata``). The paths
+of one component stratify their random numbers (a rank-1 lattice on a random shift per
+ray and dimension, ``components.stratified_uniforms``; each path's numbers are still
+independent uniforms, so this changes the noise, not the expectation). The first
 vertex is forced onto the view segment (u_1 drawn from Exp(σ_m) truncated to the
 segment's optical depth D_v, a factor 1/(1 − e^{−σ_m D_v}) in the mixture density), so
 no path is wasted on thin pixels; later segments end the path when the sampled u
@@ -55,7 +60,8 @@ import numpy as np
 from ...errors import Cancelled
 from ...phase import INV_4PI, hg_phase, sample_hg_cos
 from ..box import box_exit
-from .components import component_bases
+from .components import (STREAM_A, STREAM_B, STREAM_C, component_bases, path_strata, strat_table,
+                         stratified_uniforms)
 from .numpy_march import PaddedGrid, march_depth, march_to_depth
 from .numpy_tally import Tally
 from .sun_lattice import SunLattice
@@ -97,10 +103,27 @@ class _Walk:
     sun_mis: int
     rng: np.random.Generator
     cancel: object
+    n_rays: int = 0             # rays of the chunk being walked (the random shifts per ray)
+    strat: np.ndarray | None = None  # components.strat_table of the call
 
     @property
     def mis2(self) -> bool:     # strategy C too
         return int(self.sun_mis) >= 2
+
+    def uniforms(self, p: "_Paths", k: int, stream: int, lane: int, sel=None) -> np.ndarray:
+        """One lane of the stratified random numbers (``components.stratified_uniforms``)
+        of dimension (order k, stream) for the paths p (sel: a subset of them, an index
+        or mask): uniforms in (0, 1], a fresh random shift per ray of the chunk; without
+        ``strat`` (stratify False) independent uniforms."""
+        n = p.ray.size if sel is None else int(np.count_nonzero(sel) if np.asarray(sel).dtype == bool
+                                                else np.size(sel))
+        if self.strat is None:                  # not stratified: independent uniforms in (0, 1]
+            return 1.0 - self.rng.random(n)
+        shift = self.rng.integers(0, 1 << 32, size=self.n_rays, dtype=np.uint64)
+        ray, cpos, j, extra = ((p.ray, p.cpos, p.j, p.extra) if sel is None
+                               else (p.ray[sel], p.cpos[sel], p.j[sel], p.extra[sel]))
+        tab = self.strat[k, stream, :, lane]
+        return stratified_uniforms(shift[ray], cpos, j, int(tab[0]), np.where(extra, tab[2], tab[1]))
 
     def sun_depth(self, x: np.ndarray) -> np.ndarray:
         """D_sun (n,) float64 at index points x (n, 3)."""
@@ -133,6 +156,10 @@ class _Paths:
     seg_end: np.ndarray         # (n,) BU to the end of the current segment
     Dv: np.ndarray              # (n,) optical depth of the view segment
     log_q: np.ndarray           # (n, M) log(1 − e^{−σ_m Dv}): the truncation of u_1
+    cpos: np.ndarray            # (n,) uint32 place of the path's component (components.path_strata)
+    j: np.ndarray               # (n,) uint32 its index among the paths of that component
+    extra: np.ndarray           # (n,) bool: that component has ⌊N/C⌋ + 1 paths
+    pw: np.ndarray              # (n,) its weight N/(C·n_c)
 
     def keep(self, mask) -> None:
         for f in fields(self):
@@ -146,6 +173,7 @@ def _start_paths(W: _Walk, A, origins, dirs, t0, t1, base, N: int, C: int) -> _P
     ray = np.repeat(np.arange(r), N)                    # path → local ray (stays sorted)
     P = ray.size
     comp = (base[ray] + np.tile(np.arange(N), r)) % C
+    cpos, jrep, extra, pw = (np.tile(a, r) for a in path_strata(N, C))
     comp_g, comp_s = comp % G, comp // G
     w = dirs @ A.T
     w /= np.linalg.norm(w, axis=1, keepdims=True)
@@ -154,7 +182,8 @@ def _start_paths(W: _Walk, A, origins, dirs, t0, t1, base, N: int, C: int) -> _P
     return _Paths(ray=ray, rate=W.sig_mix[comp_s], gs=W.g[comp_g], w=w,
                   pos=origins[ray] + t0[ray, None] * dirs[ray], U=np.zeros(P), log_vg=np.zeros((P, G)),
                   log_vg_prev=np.zeros((P, G)), w_prev=w.copy(), cos_last=np.ones(P), cos_last2=np.ones(P),
-                  d_idx=dirs[ray], seg_end=(t1 - t0)[ray], Dv=Dv_ray[ray], log_q=np.zeros((P, W.sig_mix.size)))
+                  d_idx=dirs[ray], seg_end=(t1 - t0)[ray], Dv=Dv_ray[ray], log_q=np.zeros((P, W.sig_mix.size)),
+                  cpos=cpos, j=jrep, extra=extra, pw=pw)
 
 
 def _mis_density(W: _Walk, k: int, vprev, hg_turn, hg_sun, cos_last2, w_prev) -> np.ndarray:
@@ -172,13 +201,14 @@ def _mis_density(W: _Walk, k: int, vprev, hg_turn, hg_sun, cos_last2, w_prev) ->
     return den
 
 
-def _sun_lobe_segment(W: _Walk, start, gs, rate):
+def _sun_lobe_segment(W: _Walk, start, gs, rate, p: _Paths, k: int, stream: int, sel=None):
     """A direction drawn from HG(gs) about the sun and a distance u ~ Exp(rate), marched
-    from start (n, 3): (direction (n, 3) world, u (n,), end points, hit (n,) bool)."""
+    from start (n, 3), with the random numbers of (order k, stream) of the paths p[sel]:
+    (direction (n, 3) world, u (n,), end points, hit (n,) bool)."""
     n = start.shape[0]
-    v = rotate_dirs(np.broadcast_to(W.sun_w, (n, 3)), sample_hg_cos(gs, W.rng.random(n)),
-                    W.rng.random(n) * (2.0 * np.pi))
-    u = W.rng.exponential(1.0, n) / rate
+    v = rotate_dirs(np.broadcast_to(W.sun_w, (n, 3)), sample_hg_cos(gs, W.uniforms(p, k, stream, 0, sel)),
+                    W.uniforms(p, k, stream, 1, sel) * (2.0 * np.pi))
+    u = -np.log(W.uniforms(p, k, stream, 2, sel)) / rate
     end, hit = W.march(start, v @ W.Ainv.T, u)
     return v, u, end, hit
 
@@ -200,7 +230,7 @@ def _strategy_b(W: _Walk, p: _Paths, k: int, tally: Tally | None) -> _Branch | N
     """Strategy B: the direction leaving x_{k-1} drawn from the path's HG lobe about the
     sun; adds its order-k sample to tally (None: only the branch, for C). None when no
     branch stays in the box."""
-    wb, ub, xb, hb = _sun_lobe_segment(W, p.pos, p.gs, p.rate)
+    wb, ub, xb, hb = _sun_lobe_segment(W, p.pos, p.gs, p.rate, p, k, STREAM_B)
     if not hb.any():
         return None
     g = W.g[None]
@@ -209,7 +239,8 @@ def _strategy_b(W: _Walk, p: _Paths, k: int, tally: Tally | None) -> _Branch | N
     hg_sun = hg_phase((wb[hb] @ W.sun_w)[:, None], g)
     if tally is not None:
         den = _mis_density(W, k, vprev, hg_turn, hg_sun, p.cos_last2[hb], p.w_prev[hb])
-        tally.add(k, p.ray[hb], vprev * hg_turn * hg_sun / den, p.U[hb] + ub[hb], W.sun_depth(xb), p.log_q[hb])
+        tally.add(k, p.ray[hb], vprev * hg_turn * hg_sun * (p.pw[hb] / den[:, 0])[:, None], p.U[hb] + ub[hb],
+                  W.sun_depth(xb), p.log_q[hb])
     return _Branch(hit=hb, y1=xb, v1=wb[hb], u1=ub, vprev=vprev, hg_turn=hg_turn, hg_sun=hg_sun)
 
 
@@ -217,7 +248,7 @@ def _strategy_c(W: _Walk, p: _Paths, k: int, tally: Tally, b: _Branch) -> None:
     """Strategy C for order k+1: B's branch continues from y1 with a second direction
     about the sun (x_{k-1} → y1 → y2 → sun), under the three strategies' balance heuristic."""
     hb = b.hit
-    v2, u2, y2, h2 = _sun_lobe_segment(W, b.y1, p.gs[hb], p.rate[hb])
+    v2, u2, y2, h2 = _sun_lobe_segment(W, b.y1, p.gs[hb], p.rate[hb], p, k, STREAM_C, hb)
     if not h2.any():
         return
     g = W.g[None]
@@ -229,7 +260,7 @@ def _strategy_c(W: _Walk, p: _Paths, k: int, tally: Tally, b: _Branch) -> None:
     den2 = ((vp * h1 * h12).mean(axis=1, keepdims=True)
             + (vp * h1 * hs2).mean(axis=1, keepdims=True)
             + (vp * hs1 * hs2).mean(axis=1, keepdims=True))
-    tally.add(k + 1, p.ray[hb][h2], vp * h1 * h12 * hs2 / den2,
+    tally.add(k + 1, p.ray[hb][h2], vp * h1 * h12 * hs2 * (p.pw[hb][h2] / den2[:, 0])[:, None],
               p.U[hb][h2] + b.u1[hb][h2] + u2[h2], W.sun_depth(y2), p.log_q[hb][h2])
 
 
@@ -240,7 +271,7 @@ def _advance(W: _Walk, p: _Paths, k: int) -> bool:
     if k == 1:
         rate_, Dv_ = p.rate, p.Dv
         q = -np.expm1(-rate_ * Dv_)
-        u = -np.log1p(-W.rng.random(rate_.size) * q) / np.where(rate_ > 0, rate_, 1.0)
+        u = -np.log1p(-(1.0 - W.uniforms(p, 1, STREAM_A, 0)) * q) / np.where(rate_ > 0, rate_, 1.0)
         u = np.minimum(u, Dv_ * (1 - 1e-6))
         ok = Dv_ > 0
         if not ok.all():
@@ -248,7 +279,7 @@ def _advance(W: _Walk, p: _Paths, k: int) -> bool:
             u = u[ok]
         p.log_q = np.log(-np.expm1(-W.sig_mix[None] * p.Dv[:, None]))       # (n, M)
     else:
-        u = W.rng.exponential(1.0, p.ray.size) / p.rate
+        u = -np.log(W.uniforms(p, k, STREAM_A, 0)) / p.rate
         p.d_idx = p.w @ W.Ainv.T
         p.seg_end = box_exit(p.pos, p.d_idx, W.shape)
     th, hit = march_to_depth(W.rho_g, p.pos, p.d_idx, p.seg_end, u, W.hv if k == 1 else W.h, W.cancel)
@@ -269,15 +300,14 @@ def _strategy_a(W: _Walk, p: _Paths, k: int, tally: Tally) -> None:
     hg_turn = hg_phase(p.cos_last[:, None], g)
     hg_sun = hg_phase((p.w @ W.sun_w)[:, None], g)       # dot(sun dir, -w_in)
     den = _mis_density(W, k, vprev, hg_turn, hg_sun, p.cos_last2, p.w_prev)
-    tally.add(k, p.ray, vprev * hg_turn * hg_sun / den, p.U, W.sun_depth(p.pos), p.log_q)
+    tally.add(k, p.ray, vprev * hg_turn * hg_sun * (p.pw / den[:, 0])[:, None], p.U, W.sun_depth(p.pos), p.log_q)
 
 
-def _scatter(W: _Walk, p: _Paths) -> None:
-    """The next direction from the path's own HG lobe about the walk direction."""
-    n = p.ray.size
-    cos_t = sample_hg_cos(p.gs, W.rng.random(n))
+def _scatter(W: _Walk, p: _Paths, k: int) -> None:
+    """The next direction (leaving x_k) from the path's own HG lobe about the walk direction."""
+    cos_t = sample_hg_cos(p.gs, W.uniforms(p, k, STREAM_A, 1))
     p.w_prev = p.w
-    p.w = rotate_dirs(p.w, cos_t, W.rng.random(n) * (2.0 * np.pi))
+    p.w = rotate_dirs(p.w, cos_t, W.uniforms(p, k, STREAM_A, 2) * (2.0 * np.pi))
     p.cos_last2 = p.cos_last
     p.cos_last = cos_t
     p.log_vg_prev = p.log_vg
@@ -307,12 +337,13 @@ def _walk_chunk(W: _Walk, p: _Paths, tally: Tally, k_top: int, want) -> None:
             _strategy_a(W, p, k, tally)
         if k == k_top:
             break
-        _scatter(W, p)
+        _scatter(W, p, k)
 
 
 def random_walk(rho_g: PaddedGrid, sun_l: SunLattice, shape, origins, dirs, t0, t1, to_sun, sigma, g,
                 orders, n_paths, seed, cancel=None, progress=None, *, k_max=None, tail_beta=None,
                 step=None, linear=None, strata=None, sun_mis=False, windows=None, view_step=None,
+                stratify=False,
                 chunk_paths: int = 1 << 17):
     """``backends/__init__.py``'s random_walk (arguments and keywords as there) on the
     density sampler rho_g of a grid of ``shape`` and its sun lattice sun_l, in chunks of
@@ -362,12 +393,14 @@ def random_walk(rho_g: PaddedGrid, sun_l: SunLattice, shape, origins, dirs, t0, 
     # window, so component errors neither correlate across the image nor depend
     # on the chunking; uniform marginal, so the mixture weights stay exact
     bases = component_bases(R, N, C, seed, strata, windows)
+    W.strat = strat_table(k_top, N, C) if stratify else None
 
     def want(k):
         return k >= 2 and (k in order_slot or (tb is not None and k > n_m))
 
     for c0 in range(0, R, rays_per):
         c1 = min(R, c0 + rays_per)
+        W.n_rays = c1 - c0
         p = _start_paths(W, A, origins[c0:c1], dirs[c0:c1], t0[c0:c1], t1[c0:c1], bases[c0:c1], N, C)
         tally = Tally(W, multiple, c0, c1, order_slot, N, tb)
         _walk_chunk(W, p, tally, k_top, want)

@@ -3,8 +3,9 @@
 Runs on any OpenCL device: pocl's CPU device where nothing else exists, a GPU where
 one does. Kernels live in ``kernels.cl`` beside this module. Work is enqueued in
 chunks of rays sized to take ~0.25 s each, so ``progress`` is reported and ``cancel``
-honoured between chunks. Random numbers are Philox4x32-10 keyed by the seed with
-counter (ray, path, vertex): results do not depend on the chunking or the device's
+honoured between chunks. Random numbers are the stratified ones of
+``components.strat_table`` on shifts from Philox4x32-10 keyed by the seed with counter
+(ray, order, stream): results do not depend on the chunking or the device's
 work-group layout. The estimator, step lattice and keywords follow the NumPy
 reference (numpy_backend.py; estimator described in numpy_walk.py) exactly, so the
 two agree to float rounding on the primary terms and within Monte Carlo noise on
@@ -21,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from ...errors import Cancelled, CloudInverseError
-from .components import component_bases
+from .components import component_bases, strat_table
 from .sun_lattice import SunLattice
 
 KERNEL_FILE = Path(__file__).with_name("kernels.cl")
@@ -143,13 +144,9 @@ def _macro_cells(density: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(out, dtype=np.uint8)
 
 
-def _quadratic(sigma: np.ndarray) -> bool:
-    """True when σ_s = σ_1 s² (config.sigma_grid's default spacing 2), within float32:
-    random_walk then takes the sun transmittances e^{-σ_s D} as powers of one exp."""
-    s = np.asarray(sigma, np.float64)
-    if s.size < 3 or s[0] != 0.0 or not s[1] > 0:
-        return False
-    return bool(np.allclose(s, s[1] * np.arange(s.size) ** 2, rtol=1e-6, atol=0))
+#: random_walk's σ-node weights by the kernels' inline exp (kernels.cl FAST_EXP); False:
+#: the builtin exp (the tests compare the two)
+FAST_EXP = True
 
 
 def is_pocl_cpu(platform, device) -> bool:
@@ -305,7 +302,7 @@ class OpenCLBackend:
         bo = {k: cl.Buffer(self.ctx, mf.WRITE_ONLY, size=v.nbytes) for k, v in out.items()}
         bsig = self._const(sigma)
         reg = S < 3 or np.allclose(np.diff(sigma), sigma[1] - sigma[0], rtol=1e-6, atol=0)
-        knl = self._program(NS=S, NG=1, NK=0, NB=0, KMAX=1, NM=1, REG_SIGMA=int(reg), QUAD_SIGMA=0,
+        knl = self._program(NS=S, NG=1, NK=0, NB=0, KMAX=1, NM=1, REG_SIGMA=int(reg), FAST_EXP=0, STRAT=0,
                             INTERLEAVE=0, SUN_MIS=0)["march_primary"]
 
         def launch(r0, n, local):
@@ -321,7 +318,8 @@ class OpenCLBackend:
 
     def random_walk(self, density, sun_depth, origins, dirs, t0, t1, to_sun, sigma, g, orders,
                     n_paths, seed, cancel=None, progress=None, *, k_max=None, tail_beta=None,
-                    step=None, linear=None, strata=None, sun_mis=False, windows=None, view_step=None):
+                    step=None, linear=None, strata=None, sun_mis=False, windows=None, view_step=None,
+                    stratify=False):
         """f_m^(k) for k in ``orders`` and, with ``tail_beta``, the tail table.
 
         Same keywords and estimator as the NumPy reference: k_max (highest order
@@ -333,7 +331,9 @@ class OpenCLBackend:
         None: a random start per ray); windows (R,) int: each ray's MS filter window,
         rays of one window share the offset (None: one window per ray; the same
         ``components.component_bases`` as the reference); view_step (BU): the first
-        segment's step, on the view ray (default: step; as the reference); sun_mis: 1/True also draws the last direction of
+        segment's step, on the view ray (default: step; as the reference); stratify: the
+        paths of one component stratify their random numbers (components.strat_table;
+        as the reference); sun_mis: 1/True also draws the last direction of
         every order from the path's HG lobe about the sun, 2 the last two (the
         NumPy reference's strategies B and C under the balance heuristic; far less
         noise at high g). to_sun: (3,) WORLD vector. seed: int or int sequence.
@@ -381,7 +381,9 @@ class OpenCLBackend:
         args = [self._const(w2i.reshape(-1)), self._const(i2w.reshape(-1)),
                 np.array(list(to_sun) + [0.0], np.float32).view(cl.cltypes.float4)[0],
                 np.float32(step), np.float32(view_step), self._const(sigma), self._const(g),
-                self._const(tail_beta if B else [0.0]), self._const(slot, np.int32)]
+                # β_b^k of the tail's nodes (B, k_max + 1), in float64 then rounded
+                self._const(np.asarray(tail_beta, np.float64).reshape(-1, 1) ** np.arange(k_max + 1)
+                            if B else [0.0]), self._const(slot, np.int32)]
         ss = np.random.SeedSequence(np.atleast_1d(np.asarray(seed, dtype=np.int64)).tolist()
                                     if np.ndim(seed) else int(seed))
         key = ss.generate_state(2, np.uint32).view(cl.cltypes.uint2)[0]
@@ -390,8 +392,9 @@ class OpenCLBackend:
         C = G * int(np.count_nonzero(sigma > 0))
         base = component_bases(R, N, C, seed, strata, windows).astype(np.int32)
         args.append(self._const(base, np.int32))
+        args.append(self._const(strat_table(k_max, N, C).reshape(-1), np.uint32))
         knl = self._program(NS=S, NG=G, NK=K, NB=B, KMAX=k_max, NM=n_m, REG_SIGMA=0,
-                            QUAD_SIGMA=int(_quadratic(sigma)),
+                            FAST_EXP=int(FAST_EXP), STRAT=int(bool(stratify)),
                             INTERLEAVE=int(self.interleave), SUN_MIS=min(int(sun_mis), 2))["random_walk"]
         nacc, nscr = (K + B) * G * S, (k_max - 1) * G * S
         acc_host = np.zeros((R, K + B, G, S), np.float32)

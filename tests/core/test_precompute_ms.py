@@ -346,3 +346,41 @@ def test_filter_of_a_stack_is_the_filter_of_each_table():
         out = ms_filter.filter_ms_g(ms, guide, pixels, H, W, [3, 5, 3])
         for b in range(4):
             np.testing.assert_array_equal(out[b], ms_filter.filter_ms_g(ms[b], guide, pixels, H, W, [3, 5, 3]))
+
+
+def test_to_dtype_is_astype_bit_for_bit():
+    """ms_filter.to_dtype (cv2's float16 conversion where cv2 is there) gives NumPy's bits:
+    half subnormals, ties to even, overflow, inf, NaN and signed zeros included."""
+    from cloud_inverse.core.precompute import ms_filter
+    rng = np.random.default_rng(3)
+    edge = np.array([0.0, -0.0, 2.0 ** -24, 2.0 ** -25, 3 * 2.0 ** -26, 2.0 ** -14, 65504.0, 65520.0, 1e6,
+                     -1e6, np.inf, -np.inf, np.nan, 1.0 + 2.0 ** -11, 1.0 + 3 * 2.0 ** -11], np.float32)
+    a = np.concatenate([edge, (rng.standard_normal(5000) * 1e-5).astype(np.float32),
+                        (rng.standard_normal(5000) * 1e3).astype(np.float32), rng.gamma(0.3, 1e-3, 5000).astype(np.float32)])
+    for x in (a, a.reshape(3, -1)[:, 1:], a[:15008].reshape(4, 2, -1)):
+        with np.errstate(over="ignore"):
+            want = x.astype(np.float16)
+        got = ms_filter.to_dtype(x, np.float16)
+        assert got.shape == want.shape and got.dtype == np.float16
+        np.testing.assert_array_equal(got.view(np.uint16), want.view(np.uint16))
+    assert ms_filter.to_dtype(a, np.float32) is a
+
+
+def test_filter_blocks_and_threads_do_not_change_the_result(monkeypatch):
+    """The ratio filter's channel blocks and the stack's threads leave every bit alone."""
+    from cloud_inverse.core.precompute import ms_filter
+    rng = np.random.default_rng(6)
+    H, W = 9, 11
+    pixels = np.flatnonzero(rng.random(H * W) < 0.8)
+    P = pixels.size
+    ms = rng.gamma(0.5, 1e-3, (3, 4, 5, P)).astype(np.float32)
+    ms[2, 1, 3, 4] = 2.0                                # a firefly
+    guide = (0.5 + rng.random((5, P))).astype(np.float32)
+    monkeypatch.setattr(ms_filter, "RATIO_BLOCK", 10 ** 6)
+    monkeypatch.setattr(ms_filter, "STACK_THREADS", 1)
+    want = ms_filter.filter_ms_g(ms, guide, pixels, H, W, [3, 3, 5, 3], np.float16)
+    for block, threads in ((3, 1), (7, 4), (1, 2)):
+        monkeypatch.setattr(ms_filter, "RATIO_BLOCK", block)
+        monkeypatch.setattr(ms_filter, "STACK_THREADS", threads)
+        got = ms_filter.filter_ms_g(ms, guide, pixels, H, W, [3, 3, 5, 3], np.float16)
+        np.testing.assert_array_equal(got.view(np.uint16), want.view(np.uint16))

@@ -38,7 +38,7 @@ from ..terms import Precomputed
 from .config import (CODE_VERSION, PrecomputeConfig, auto_ms_scale, auto_spp, g_grid, ms_window,
                      g_windows, order_windows, sigma_grid, tail_window)
 from .geometry import prepare_geometry
-from .ms_filter import filter_ms_g
+from .ms_filter import filter_ms_g, to_dtype
 
 
 def precompute(scene: Scene, config: PrecomputeConfig | None = None, backend="auto",
@@ -169,7 +169,7 @@ def precompute(scene: Scene, config: PrecomputeConfig | None = None, backend="au
     timings["filter_tail_s"] = time.perf_counter() - tj
     timings["filter_s"] = time.perf_counter() - t
     t = time.perf_counter()
-    multiple, tail = multiple.astype(ms_dtype), None if tail is None else tail.astype(ms_dtype, copy=False)
+    multiple, tail = to_dtype(multiple, ms_dtype), None if tail is None else to_dtype(tail, ms_dtype)
     timings["store_s"] = time.perf_counter() - t
     timings["total_s"] = time.perf_counter() - t_start
 

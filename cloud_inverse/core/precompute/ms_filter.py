@@ -14,7 +14,16 @@ order 2 falls off nearly as the tail does (docs/design-notes.md §6.6).
 """
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
+
+#: threads that filter a stack's tables (the tail's albedo nodes) at once; each table's
+#: result does not depend on it
+STACK_THREADS = 4
+#: channels ((g, σ) nodes) of a table filtered together (the results do not depend on it)
+RATIO_BLOCK = 16
 
 #: MS of a pixel above this multiple of its window's mean (relative to ∫ρτ) is a firefly,
 #: capped there before the window mean (0: no cap); the total is kept by the rescale
@@ -39,6 +48,25 @@ def _box_sum(img: np.ndarray, s: int) -> np.ndarray:
     c = c[s:] - c[:-s]
     c = np.cumsum(c, axis=1)
     return (c[:, s:] - c[:, :-s]).astype(np.float32)
+
+
+def to_dtype(a: np.ndarray, dtype) -> np.ndarray:
+    """a.astype(dtype, copy=False), the same bits. float32 → float16 goes through cv2
+    when it is there (the hardware conversion, round to nearest even as NumPy's:
+    NumPy's is a scalar loop, ~20 ns an element for the half-subnormal values that
+    make up about half the tail: 0.6 s of the bench case's precompute, cv2 ~0.01 s)."""
+    dtype = np.dtype(dtype)
+    if dtype != np.float16 or a.dtype != np.float32 or a.size == 0:
+        return a.astype(dtype, copy=False)
+    try:
+        import cv2
+    except ImportError:
+        return a.astype(dtype)
+    src = np.ascontiguousarray(a).reshape(-1, a.shape[-1] if a.ndim else 1)
+    out = cv2.multiply(src, 1.0, dtype=cv2.CV_16F)      # x·1 is exact: only the conversion rounds
+    if out is None or out.dtype != np.float16 or out.shape != src.shape:
+        return a.astype(dtype)
+    return out.reshape(a.shape)
 
 
 class _Layout:
@@ -108,47 +136,63 @@ def filter_ms(ms: np.ndarray, guide: np.ndarray | None, pixels, H: int, W: int, 
     shape = ms.shape
     P = shape[-1]
     if guide is None:
-        return box_filter_masked(ms.reshape(-1, P), pixels, H, W, s).reshape(shape).astype(dtype, copy=False)
+        return to_dtype(box_filter_masked(ms.reshape(-1, P), pixels, H, W, s).reshape(shape), dtype)
     guide = np.asarray(guide, np.float32)
     gb = box_filter_masked(guide.reshape(-1, P), pixels, H, W, s).reshape(guide.shape)
     with np.errstate(divide="ignore", invalid="ignore"):
         f = np.where(gb > 0, guide / np.where(gb > 0, gb, 1.0), 1.0)   # broadcasts over G
     if s <= 1:
-        return ms.astype(dtype, copy=False)
+        return to_dtype(ms, dtype)
     if s % 2 == 0:
         raise ValueError("the MS filter window must be odd (centred)")
     lay = _Layout(pixels, H, W, s)
     fx = np.ascontiguousarray(np.broadcast_to(f, shape[-3:]), np.float32).reshape(-1, P)   # (G·S, P)
-    f_img = lay.scatter(fx) if FIREFLY_CAP > 0 else None
-    if ms.ndim > 3:                             # a stack: one table at a time (cache, memory)
+    f_img = [lay.scatter(fx[a:a + RATIO_BLOCK]) if FIREFLY_CAP > 0 else None
+             for a in range(0, fx.shape[0], RATIO_BLOCK)]
+    if ms.ndim > 3:                             # a stack: one table at a time per thread (cache, memory)
         out = np.empty(shape, dtype)
-        for i in np.ndindex(*shape[:-3]):
+        idx = list(np.ndindex(*shape[:-3]))
+
+        def one(i):
             out[i] = _ratio(ms[i], fx, f_img, lay, dtype)
+
+        workers = min(len(idx), STACK_THREADS, os.cpu_count() or 1)
+        if workers > 1:                         # NumPy and cv2 release the GIL: the tables in parallel
+            with ThreadPoolExecutor(workers) as ex:
+                list(ex.map(one, idx))
+        else:
+            for i in idx:
+                one(i)
         return out
     return _ratio(ms, fx, f_img, lay, dtype)
 
 
-def _ratio(ms: np.ndarray, fx: np.ndarray, f_img, lay: _Layout, dtype) -> np.ndarray:
+def _ratio(ms: np.ndarray, fx: np.ndarray, f_imgs, lay: _Layout, dtype) -> np.ndarray:
     """filter_ms of one (G, S, P) table given the guide's pixel/window ratio fx (G·S, P),
-    scattered (f_img) for the firefly cap."""
+    scattered by blocks of RATIO_BLOCK channels (f_imgs) for the firefly cap. Every step
+    is per channel, so the table goes by blocks of channels (the images stay in cache)."""
     shape = ms.shape
     P = shape[-1]
-    m_img = lay.scatter(ms.reshape(-1, P))
-    if FIREFLY_CAP > 0:
-        # a rare long path (a firefly) would spread into an s×s square of brighter MS:
-        # cap each pixel at FIREFLY_CAP × its window's ratio mean, then filter again
-        # (off the cloud m_img is 0, and so is the capped value)
-        b_img = lay.box(m_img)
-        b_img[lay.local] *= lay.inv_cnt[:, None]
-        m_img = np.minimum(m_img, FIREFLY_CAP * b_img * f_img)
-    out = lay.mean(m_img) * fx
+    flat = ms.reshape(-1, P)
+    out = np.empty(flat.shape, np.float32)
+    for j, a in enumerate(range(0, flat.shape[0], RATIO_BLOCK)):
+        b = min(flat.shape[0], a + RATIO_BLOCK)
+        m_img = lay.scatter(flat[a:b])
+        if FIREFLY_CAP > 0:
+            # a rare long path (a firefly) would spread into an s×s square of brighter MS:
+            # cap each pixel at FIREFLY_CAP × its window's ratio mean, then filter again
+            # (off the cloud m_img is 0, and so is the capped value)
+            b_img = lay.box(m_img)
+            b_img[lay.local] *= lay.inv_cnt[:, None]
+            m_img = np.minimum(m_img, FIREFLY_CAP * b_img * f_imgs[j])
+        out[a:b] = lay.mean(m_img) * fx[a:b]
     out = out.reshape(shape)
     # the ratio moves light between pixels but must not create any: keep each (g, σ)
     # image's total over the cloud (the unfiltered sum is an unbiased estimate of it)
     tot, tot_f = ms.sum(-1, dtype=np.float64), out.sum(-1, dtype=np.float64)
     with np.errstate(divide="ignore", invalid="ignore"):
         out *= np.where(tot_f > 0, tot / np.where(tot_f > 0, tot_f, 1.0), 1.0)[..., None]
-    return out.astype(dtype, copy=False)
+    return to_dtype(out, dtype)
 
 
 def filter_ms_g(ms: np.ndarray, guide: np.ndarray | None, pixels, H: int, W: int, windows,
@@ -162,5 +206,5 @@ def filter_ms_g(ms: np.ndarray, guide: np.ndarray | None, pixels, H: int, W: int
         idx = [i for i, w in enumerate(windows) if int(w) == s]
         gd = guide[idx] if per_g else guide
         part = ms[..., idx, :, :]
-        out[..., idx, :, :] = filter_ms(part, gd, pixels, H, W, s, out.dtype) if s > 1 else part
+        out[..., idx, :, :] = filter_ms(part, gd, pixels, H, W, s, out.dtype) if s > 1 else to_dtype(part, out.dtype)
     return out

@@ -89,6 +89,16 @@ CI_F uint ci_mul_hi(uint a, uint b) { return (uint)(((ulong)a * (ulong)b) >> 32)
 #define mul_hi(a, b) ci_mul_hi(a, b)
 #endif
 
+// trilinear's hot path inline and its grid-edge path out of line on pocl's CPU driver
+// (the walk −5 %); other compilers choose
+#if INLINE_BUILTINS
+#define CI_HOT inline __attribute__((always_inline))
+#define CI_COLD __attribute__((noinline))
+#else
+#define CI_HOT inline
+#define CI_COLD inline
+#endif
+
 #define INV_4PI 0.07957747154594767f
 #define TWO_PI 6.283185307179586f
 
@@ -100,25 +110,33 @@ inline float fetch(__global const float *v, grid_t G, int i, int j, int k) {
     return v[((size_t)i * G.ny + j) * G.nz + k];
 }
 
-inline float trilinear(__global const float *v, grid_t G, float3 p) {
+// the look-up of a cell that touches the grid's edge (out of line: rare)
+CI_COLD float trilinear_edge(__global const float *v, grid_t G, int i, int j, int k, float3 a) {
+    if (i < -1 || j < -1 || k < -1 || i >= G.nx || j >= G.ny || k >= G.nz) return 0.0f;
+    float c000 = fetch(v, G, i, j, k),         c001 = fetch(v, G, i, j, k + 1);
+    float c010 = fetch(v, G, i, j + 1, k),     c011 = fetch(v, G, i, j + 1, k + 1);
+    float c100 = fetch(v, G, i + 1, j, k),     c101 = fetch(v, G, i + 1, j, k + 1);
+    float c110 = fetch(v, G, i + 1, j + 1, k), c111 = fetch(v, G, i + 1, j + 1, k + 1);
+    float c00 = mad(a.z, c001 - c000, c000), c01 = mad(a.z, c011 - c010, c010);
+    float c10 = mad(a.z, c101 - c100, c100), c11 = mad(a.z, c111 - c110, c110);
+    float c0 = mad(a.y, c01 - c00, c00), c1 = mad(a.y, c11 - c10, c10);
+    return mad(a.x, c1 - c0, c0);
+}
+
+// inline: the interior cell's eight loads and the interpolation (the same operations in
+// the same order as trilinear_edge's)
+CI_HOT float trilinear(__global const float *v, grid_t G, float3 p) {
     float3 f = floor(p);
     float3 a = p - f;
     int i = (int)f.x, j = (int)f.y, k = (int)f.z;
-    float c000, c001, c010, c011, c100, c101, c110, c111;
-    if (i >= 0 && j >= 0 && k >= 0 && i < G.nx - 1 && j < G.ny - 1 && k < G.nz - 1) {
-        size_t b = ((size_t)i * G.ny + j) * G.nz + k;
-        size_t sy = G.nz, sx = (size_t)G.ny * G.nz;
-        c000 = v[b];           c001 = v[b + 1];
-        c010 = v[b + sy];      c011 = v[b + sy + 1];
-        c100 = v[b + sx];      c101 = v[b + sx + 1];
-        c110 = v[b + sx + sy]; c111 = v[b + sx + sy + 1];
-    } else {
-        if (i < -1 || j < -1 || k < -1 || i >= G.nx || j >= G.ny || k >= G.nz) return 0.0f;
-        c000 = fetch(v, G, i, j, k);         c001 = fetch(v, G, i, j, k + 1);
-        c010 = fetch(v, G, i, j + 1, k);     c011 = fetch(v, G, i, j + 1, k + 1);
-        c100 = fetch(v, G, i + 1, j, k);     c101 = fetch(v, G, i + 1, j, k + 1);
-        c110 = fetch(v, G, i + 1, j + 1, k); c111 = fetch(v, G, i + 1, j + 1, k + 1);
-    }
+    if (!(i >= 0 && j >= 0 && k >= 0 && i < G.nx - 1 && j < G.ny - 1 && k < G.nz - 1))
+        return trilinear_edge(v, G, i, j, k, a);
+    size_t b = ((size_t)i * G.ny + j) * G.nz + k;
+    size_t sy = G.nz, sx = (size_t)G.ny * G.nz;
+    float c000 = v[b],           c001 = v[b + 1];
+    float c010 = v[b + sy],      c011 = v[b + sy + 1];
+    float c100 = v[b + sx],      c101 = v[b + sx + 1];
+    float c110 = v[b + sx + sy], c111 = v[b + sx + sy + 1];
     float c00 = mad(a.z, c001 - c000, c000), c01 = mad(a.z, c011 - c010, c010);
     float c10 = mad(a.z, c101 - c100, c100), c11 = mad(a.z, c111 - c110, c110);
     float c0 = mad(a.y, c01 - c00, c00), c1 = mad(a.y, c11 - c10, c10);
@@ -296,14 +314,30 @@ __kernel void march_primary(__global const float *density, __global const float 
 }
 
 // ---- counter-based RNG: Philox4x32-10 -------------------------------------------
-inline uint4 philox(uint4 c, uint2 k) {
-    for (int i = 0; i < 10; ++i) {
-        uint lo0 = 0xD2511F53u * c.x, hi0 = mul_hi(0xD2511F53u, c.x);
-        uint lo1 = 0xCD9E8D57u * c.z, hi1 = mul_hi(0xCD9E8D57u, c.z);
-        c = (uint4)(hi1 ^ c.y ^ k.x, lo1, hi0 ^ c.w ^ k.y, lo0);
-        k += (uint2)(0x9E3779B9u, 0xBB67AE85u);
+// rounds from..9 of Philox4x32-10 from the state (x, y, z, w) and the round-0 key k;
+// scalar lanes and one 64-bit product per multiplier (lo and hi words at once): the
+// same bits as a uint4 form, without the vector lane inserts that compiled to
+inline uint4 philox_from(int from, uint x, uint y, uint z, uint w, uint2 k) {
+    uint k0 = k.x + (uint)from * 0x9E3779B9u, k1 = k.y + (uint)from * 0xBB67AE85u;
+    for (int i = from; i < 10; ++i) {
+        const ulong p0 = (ulong)0xD2511F53u * (ulong)x, p1 = (ulong)0xCD9E8D57u * (ulong)z;
+        const uint nx = (uint)(p1 >> 32) ^ y ^ k0, nz = (uint)(p0 >> 32) ^ w ^ k1;
+        y = (uint)p1;
+        w = (uint)p0;
+        x = nx;
+        z = nz;
+        k0 += 0x9E3779B9u;
+        k1 += 0xBB67AE85u;
     }
-    return c;
+    return (uint4)(x, y, z, w);
+}
+
+inline uint4 philox(uint4 c, uint2 k) { return philox_from(0, c.x, c.y, c.z, c.w, k); }
+
+// philox((ray, path, k, tag), key) with round 0's products of ray (pr) and of k (pk)
+// given: the walk's counters keep ray for a ray and k for an order (the same bits)
+inline uint4 philox_rk(ulong pr, ulong pk, uint path, uint tag, uint2 key) {
+    return philox_from(1, (uint)(pk >> 32) ^ path ^ key.x, (uint)pk, (uint)(pr >> 32) ^ tag ^ key.y, (uint)pr, key);
 }
 
 // uniform in (0, 1]
@@ -603,7 +637,10 @@ __kernel void random_walk(__global const float *density, __global const float *s
                 shift[k * 3 + st] = philox((uint4)(r, STRAT_PATH, (uint)k, STREAM_TAG[st]), key);
 #define RND(st) strat_rnd(shift, stab, k, st, cpos, jrep, extra)
 #else
-#define RND(st) philox((uint4)(r, path, (uint)k, STREAM_TAG[st]), key)
+#define RND(st) philox_rk(pr1, pk1, (uint)path, STREAM_TAG[st], key)
+#endif
+#if !STRAT
+        const ulong pr1 = (ulong)0xD2511F53u * (ulong)(uint)r;  // philox_rk's round 0
 #endif
         float wg[NG], gv[NG], sv[NS];
         // hg(dw·sun, g_j) of the current walk direction dw, and of the one before it
@@ -645,8 +682,23 @@ __kernel void random_walk(__global const float *density, __global const float *s
             float3 p = p0, di = d0, dw = w0, inv_di = safe_inv(d0);
             float tmax = t1 - t0, U = 0.0f;
             for (int k = 1; k <= KMAX; ++k) {
+#if !STRAT
+                const ulong pk1 = (ulong)0xCD9E8D57u * (ulong)(uint)k;  // philox_rk's round 0
+#endif
                 uint4 rnd = RND(STREAM_A);
                 const int wanted = WANTED(k);
+                // strategy A's segment first: its vertex x_k and sun depth do not depend
+                // on B or C, and their memory look-ups then overlap B's and C's work (the
+                // same operations; the tallies keep their order)
+                float u;
+                if (k == 1) {  // Exp(σ_m) truncated to [0, Dv]
+                    u = fmin(-log1p(-(1.0f - u01(rnd.x)) * q_m) / sig_m, Dv * (1.0f - 1e-6f));
+                } else {
+                    u = neg_log_u01(rnd.x) / sig_m;
+                }
+                const float t = march_to_depth(density, macro, G, p, di, inv_di, tmax, k == 1 ? view_step : step, u);
+                const float3 pa = p + di * t;
+                const float ds_a = t >= 0.0f && wanted ? SUN_D(pa) : 0.0f;
 #if SUN_MIS >= 2
                 // strategy C of order k+1 continues B's branch of order k
                 const int c_next = k >= 2 && k < KMAX && WANTED(k + 1);
@@ -711,19 +763,12 @@ __kernel void random_walk(__global const float *density, __global const float *s
 #endif
                 }
 #endif
-                float u;
-                if (k == 1) {  // Exp(σ_m) truncated to [0, Dv]
-                    u = fmin(-log1p(-(1.0f - u01(rnd.x)) * q_m) / sig_m, Dv * (1.0f - 1e-6f));
-                } else {
-                    u = neg_log_u01(rnd.x) / sig_m;
-                }
-                float t = march_to_depth(density, macro, G, p, di, inv_di, tmax, k == 1 ? view_step : step, u);
                 if (t < 0.0f) break;  // escaped
-                p = p + di * t;
+                p = pa;
                 U += u;
                 if (wanted) {
                     // strategy A: sun connection at the walk's own vertex x_k
-                    sigma_weights(sigma, lsig, lq, qv, M, k, U, SUN_D(p), sv);
+                    sigma_weights(sigma, lsig, lq, qv, M, k, U, ds_a, sv);
                     float den = 0.0f;
                     for (int j = 0; j < NG; ++j) {
                         float hs = hsn[j];  // hg(dw·sun)

@@ -348,6 +348,19 @@ def test_filter_of_a_stack_is_the_filter_of_each_table():
             np.testing.assert_array_equal(out[b], ms_filter.filter_ms_g(ms[b], guide, pixels, H, W, [3, 5, 3]))
 
 
+def test_box_filter_of_many_channels_is_that_of_each_channel():
+    """More channels than one cv2 call takes (ms_filter='box' filters all G·S at once):
+    each channel as if filtered alone, bit for bit."""
+    from cloud_inverse.core.precompute.ms_filter import CV_CHANNELS, box_filter_masked
+    rng = np.random.default_rng(5)
+    H, W = 30, 40
+    pixels = np.flatnonzero(rng.random((H, W)) < 0.7)
+    vals = rng.random((2 * CV_CHANNELS + 7, pixels.size)).astype(np.float32)
+    out = box_filter_masked(vals, pixels, H, W, 3)
+    for c in (0, CV_CHANNELS - 1, CV_CHANNELS, 2 * CV_CHANNELS + 6):
+        assert np.array_equal(out[c], box_filter_masked(vals[c:c + 1], pixels, H, W, 3)[0])
+
+
 def test_to_dtype_is_astype_bit_for_bit():
     """ms_filter.to_dtype (cv2's float16 conversion where cv2 is there) gives NumPy's bits:
     half subnormals, ties to even, overflow, inf, NaN and signed zeros included."""

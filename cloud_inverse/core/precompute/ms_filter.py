@@ -25,6 +25,9 @@ STACK_THREADS = 4
 #: channels ((g, σ) nodes) of a table filtered together (the results do not depend on it)
 RATIO_BLOCK = 16
 
+#: channels of one cv2.boxFilter call: OpenCV 5 takes at most 128 (4.x 512)
+CV_CHANNELS = 128
+
 #: MS of a pixel above this multiple of its window's mean (relative to ∫ρτ) is a firefly,
 #: capped there before the window mean (0: no cap); the total is kept by the rescale
 FIREFLY_CAP = 3.0
@@ -36,12 +39,12 @@ def _box_sum(img: np.ndarray, s: int) -> np.ndarray:
         import cv2
     except ImportError:                         # the NumPy path below is the fallback
         cv2 = None
-    if cv2 is not None:                         # one call per ≤ 512 channels (cv2's limit)
+    if cv2 is not None:                         # one call per ≤ CV_CHANNELS channels
         out = np.empty_like(img)
-        for c in range(0, img.shape[2], 512):
-            part = np.ascontiguousarray(img[:, :, c:c + 512])
+        for c in range(0, img.shape[2], CV_CHANNELS):
+            part = np.ascontiguousarray(img[:, :, c:c + CV_CHANNELS])
             res = cv2.boxFilter(part, -1, (s, s), normalize=False, borderType=cv2.BORDER_CONSTANT)
-            out[:, :, c:c + 512] = res.reshape(part.shape)
+            out[:, :, c:c + CV_CHANNELS] = res.reshape(part.shape)
         return out
     r = s // 2
     c = np.cumsum(np.pad(img, [(r + 1, r), (r + 1, r), (0, 0)]), axis=0, dtype=np.float64)

@@ -82,10 +82,10 @@ print("RESULT " + json.dumps(out))
 CHECK = r"""
 import sys, json, bpy
 sys.path.insert(0, sys.argv[1])
-import numpy as np, cv2
+import numpy as np
 from cloud_inverse.blender import render, scene_io
 from cloud_inverse.commands import common
-from cloud_inverse.core.colour import srgb_to_linear
+from cloud_inverse.core.photo.load import load_photo
 from cloud_inverse.core.precompute import PrecomputeConfig
 a = json.loads(sys.argv[2])
 res = json.load(open(a["result"]))
@@ -101,8 +101,7 @@ for k in keys:
     sc.frame_set(f)
     pre, t = common.precompute_cached(scene_io.read_scene(sc), PrecomputeConfig(spp=a["spp"]), folder=a["cache"])
     mask = pre.mask()
-    bgr = cv2.imread(str(a["est"] + "/" + k["chosen"]["image"]), cv2.IMREAD_UNCHANGED)
-    pred = srgb_to_linear(bgr[..., 2::-1].astype(np.float32) / 255.0)
+    pred = load_photo(a["est"] + "/" + k["chosen"]["image"]).linear      # the candidate PNG, linear
     img, wall = render.render(sc, samples=a["samples"], filter_size=common.CYCLES_FILTER_PX, seed=1)
     img = img[..., :3]
     common.write_png(f"{a['out']}/check_{f:04d}.png", img)

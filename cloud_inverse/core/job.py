@@ -113,8 +113,10 @@ class Job:
         return self.state != RUNNING
 
     def poll(self) -> bool:
-        """Drain the queue (non-blocking); True when the job has finished."""
-        while True:
+        """Drain the queue (non-blocking); True when the job has finished. Only what is
+        queued on entry: a worker reporting progress faster than this drains it would
+        otherwise keep it here for ever (the rest waits for the next poll)."""
+        for _ in range(max(1, self._queue.qsize())):
             try:
                 kind, a, b = self._queue.get_nowait()
             except queue.Empty:

@@ -3,7 +3,7 @@
     .venv/bin/python scripts/sunset_demo.py [--out /tmp/sunset] [--shape 194,122,194]
         [--size 320x240] [--samples 64] [--frames 1,25,50,75,100] [--turn 40]
         [--keys 1:PHOTO,50:PHOTO,100:PHOTO] [--method sky_model] [--skip-single] [--spp N]
-        [--no-render] [--check-samples N [--check-between-samples M]]
+        [--no-render] [--check-samples N [--check-between-samples M] [--check-denoise]]
 
 Builds the procedural cumulus of ``--shape`` voxels (the bench's by default) framed at
 ``--size``, with its sun animated from high (frame 1) to low (the last frame: turned
@@ -15,7 +15,8 @@ key without the cache for comparison. Renders ``applied.blend`` in Cycles at the
 the frames, each captioned. Prints one JSON line: the timings and per-key O.
 
 ``--check-samples N`` adds issue 14's point-5 check at this size (OUT/check.json): at each
-key, Cycles at N spp (not denoised, the experiments' 0.01 px filter) against that key's
+key, Cycles at N spp (the experiments' 0.01 px filter; denoised with ``--check-denoise``,
+as an artist renders, else raw) against that key's
 chosen candidate image (the model's image the panel shows: its own sun, parameters and
 sky) over its cloud pixels — O, O after a 3×3 box on both, the mean ratio; and at the
 frame halfway between two adjacent keys (``--check-between-samples``, 128 spp: only
@@ -92,7 +93,8 @@ res = json.load(open(a["result"]))
 bpy.ops.wm.open_mainfile(filepath=a["blend"])
 sc = bpy.context.scene
 keys = [k for k in res["keys"] if k["status"] == "ok"]
-out = {"samples": a["samples"], "between_samples": a["between_samples"], "keys": [], "between": []}
+out = {"samples": a["samples"], "between_samples": a["between_samples"], "denoise": a["denoise"], "keys": [],
+       "between": []}
 means = {}
 def frame_means(img, mask):
     return {"cloud": [float(x) for x in img[mask].mean(0)], "sky": [float(x) for x in img[~mask].mean(0)]}
@@ -102,7 +104,8 @@ for k in keys:
     pre, t = common.precompute_cached(scene_io.read_scene(sc), PrecomputeConfig(spp=a["spp"]), folder=a["cache"])
     mask = pre.mask()
     pred = load_photo(a["est"] + "/" + k["chosen"]["image"]).linear      # the candidate PNG, linear
-    img, wall = render.render(sc, samples=a["samples"], filter_size=common.CYCLES_FILTER_PX, seed=1)
+    img, wall = render.render(sc, samples=a["samples"], filter_size=common.CYCLES_FILTER_PX, seed=1,
+                              denoise=a["denoise"])
     img = img[..., :3]
     common.write_png(f"{a['out']}/check_{f:04d}.png", img)
     row = {"frame": f, "render_s": wall, "precompute_cached": t["precompute_cached"], "cloud_pixels": int(mask.sum()),
@@ -167,6 +170,8 @@ def main(argv=None) -> int:
                         "image) and between keys: OUT/check.json (0: off)")
     p.add_argument("--check-between-samples", type=int, default=128,
                    help="Cycles spp of the frames between keys in the check (only their means are compared)")
+    p.add_argument("--check-denoise", action="store_true",
+                   help="denoise the check's key renders (OpenImageDenoise, as a final render is)")
     p.add_argument("--strip-only", action="store_true",
                    help="only rebuild OUT/strip.png from an earlier run's frames and result.json in OUT")
     a = p.parse_args(argv)
@@ -207,7 +212,8 @@ def main(argv=None) -> int:
         r, _ = _run(["-c", CHECK, str(REPO), json.dumps({
             "blend": str(est / "applied.blend"), "result": str(est / "result.json"), "est": str(est),
             "cache": str(out / "cache"), "spp": int(a.spp) if a.spp else None, "out": str(out),
-            "samples": a.check_samples, "between_samples": a.check_between_samples})], "render check")
+            "samples": a.check_samples, "between_samples": a.check_between_samples,
+            "denoise": a.check_denoise})], "render check")
         check = json.loads([ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")][-1][7:])
         (out / "check.json").write_text(json.dumps(check, indent=1))
     summary = {"keyed_s": t_keys, "single_s": t_single, "ratio": t_keys / t_single if t_single else None,

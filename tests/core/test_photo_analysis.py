@@ -213,6 +213,23 @@ def test_c_in_is_the_colour_of_the_brightest_cloud_pixels():
     assert np.allclose(c2, [1.0, 0.75, 0.5]) and info2["clipped_excluded"] == 25
 
 
+
+def test_c_in_leaves_out_the_mask_border_where_cloud_and_sky_mix():
+    """At sunset the mask's border pixels (half cloud, half the bright orange sky) are the
+    brightest "cloud"; c_in is the colour of the cloud inside the border."""
+    from cloud_inverse.core.photo.analysis import C_IN_EDGE_PX
+    yy, xx = np.mgrid[:60, :80]
+    r = np.hypot(yy - 30, xx - 40)
+    mask = r < 20
+    lin = np.zeros((60, 80, 3), np.float32)
+    lin[mask] = [0.5, 0.45, 0.4]                                # the sunset-lit cloud
+    lin[mask & (r >= 20.5 - C_IN_EDGE_PX)] = [0.9, 0.5, 0.15]   # its border, mixed with the glow
+    c, info = estimate_c_in(lin, mask)
+    assert np.allclose(c, [1.0, 0.9, 0.8]) and info["edge_px_excluded"] == C_IN_EDGE_PX
+    tiny = r < 3                                                # too few pixels inside: all are used
+    c2, info2 = estimate_c_in(lin, tiny)
+    assert info2["edge_px_excluded"] == 0
+
 def test_border_dp_is_the_exact_optimum_on_a_small_case():
     rng = np.random.default_rng(4)
     g = rng.normal(0, 1, (5, 3))

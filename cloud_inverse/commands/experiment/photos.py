@@ -22,7 +22,8 @@ Blender's units, a sky, sometimes haze and JPEG):
 
 The cases are seeded (--seed), so a figure can be reproduced; ``--out DIR`` keeps each
 case's files (neutral.blend, photo, estimate's folder, renders, sheet.png) and
-result.json. About 3–4 minutes a case on 2 cores at 320×240.
+result.json. About 2–4 minutes a case on 2 cores at 320×240 (the photograph, the floor
+and the applied render at 1024 spp: 35–60 s each).
 """
 from __future__ import annotations
 
@@ -41,6 +42,8 @@ from . import photo_cases
 #: the issue's targets, reported beside the figures
 TARGETS = {"applied_O_max": "<= 0.10", "applied_O_median": "<= 0.06", "model_minus_applied_max": "<= 0.03"}
 TRUTH_ALPHA = 0.5
+PHOTO_SAMPLES = 1024
+NEUTRAL_SAMPLES = 64
 
 
 def add_arguments(p) -> None:
@@ -50,10 +53,14 @@ def add_arguments(p) -> None:
     common.add_option(p, "seed", help="seed of the case draws and of the searches (default 0)")
     common.add_option(p, "width")
     common.add_option(p, "height")
-    p.add_argument("--samples", type=int, default=64,
-                   help="Cycles samples of the photograph, denoised (default 64)")
-    p.add_argument("--render-samples", type=int, default=64,
-                   help="Cycles samples of the applied and neutral renders, denoised (default 64)")
+    # a photograph has no Monte Carlo grain: at 64 spp the photo's own grain made the
+    # floor 0.05-0.22 and widened the histogram the search fits (case00's applied O 0.38
+    # at 64 spp, 0.12 at 1024, its parameters then within 7 %)
+    p.add_argument("--samples", type=int, default=PHOTO_SAMPLES,
+                   help=f"Cycles samples of the photograph, denoised (default {PHOTO_SAMPLES})")
+    p.add_argument("--render-samples", type=int, default=PHOTO_SAMPLES,
+                   help=f"Cycles samples of the applied render, denoised (default {PHOTO_SAMPLES}; the "
+                        f"neutral baseline's at most {NEUTRAL_SAMPLES})")
     common.add_option(p, "method")
     p.add_argument("--estimate-args", default="",
                    help="extra options for estimate, one string: --estimate-args=\"--optimizer ga\"")
@@ -242,9 +249,10 @@ def run_case(case, folder: Path, data, args, log) -> dict:
                                               lambda: _render_saved(est_dir / "applied.blend", args.render_samples,
                                                                     haze=(pre, applied_sky)))
     photo2 = _as_8bit(make_photograph(rgb2, alpha2, sky, pre, truth_p))
-    neutral, secs["neutral_render_s"] = _kept(folder / "neutral_render.npz", {"case": case.to_dict(),
-                                              "samples": args.render_samples},
-                                              lambda: _render_saved(objs["blend"], args.render_samples))
+    # the neutral scene is a baseline far off (O ≈ 2, Reinhard ≈ 1): its grain does not matter
+    ns = min(args.render_samples, NEUTRAL_SAMPLES)
+    neutral, secs["neutral_render_s"] = _kept(folder / "neutral_render.npz", {"case": case.to_dict(), "samples": ns},
+                                              lambda: _render_saved(objs["blend"], ns))
     model_img = load_linear(est_dir / best["image"])
     reinhard = transfer(neutral, pre.mask(), photo, analysis.mask)
     score = {}

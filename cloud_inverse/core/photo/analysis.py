@@ -31,6 +31,7 @@ SMALL_SKY_SHARE = 0.05         # a sky region under this share of the photo: alm
 CLIPPED = 0.999                # linear value treated as clipped (8-bit 255)
 C_IN_SHARE = 0.03              # c_in: the brightest share of the cloud pixels (the sunlit tops) …
 C_IN_MIN_PIXELS = 50           # … and at least this many pixels (or all of them)
+C_IN_EDGE_PX = 2               # … away from the mask's border (px at the working resolution)
 MASK_METHODS = ("sky_model", "chroma")   # the cloud mask's classifiers (the CLI's --method choices)
 DEFAULT_MASK_METHOD = "sky_model"
 
@@ -158,8 +159,14 @@ def estimate_c_in(linear: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, dic
     thin, back-lit and two-layer clouds. The brightest few per cent are the directly
     sunlit tops, whose colour is the light's. Brightness is the Rec.709 luminance;
     pixels with a clipped channel are left out when enough others remain, since
-    clipping pulls the colour towards white.
+    clipping pulls the colour towards white. So are the ``C_IN_EDGE_PX`` border pixels
+    of the mask (when enough remain): they mix cloud and sky, and at sunset the bright sky
+    there is the brightest "cloud" (c_in 0.20 off on a render-back sunset, 0.001 without).
     """
+    mask = np.asarray(mask, bool)
+    inner = _eroded(mask, C_IN_EDGE_PX)
+    if inner.sum() >= C_IN_MIN_PIXELS:
+        mask = inner
     px = np.asarray(linear, np.float32)[mask]
     if px.shape[0] == 0:
         return np.ones(3), {"note": "no cloud pixel; grey used"}
@@ -172,9 +179,18 @@ def estimate_c_in(linear: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, dic
     if mean.max() <= 0:
         return np.ones(3), {"note": "black clouds; grey used"}
     info = {"rule": f"brightest {C_IN_SHARE:.0%} of the cloud pixels", "bright_pixels": int(n),
+            "edge_px_excluded": C_IN_EDGE_PX if mask is inner else 0,
             "clipped_excluded": int(clipped.sum()) if pool is not px else 0,
             "bright_mean_linear": [round(float(v), 6) for v in mean]}
     return mean / mean.max(), info
+
+
+def _eroded(mask: np.ndarray, r: int) -> np.ndarray:
+    """(H, W) bool ``mask`` less its pixels within ``r`` px of the outside (a disc)."""
+    if r <= 0:
+        return mask
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    return cv2.erode(mask.astype(np.uint8), disc, borderValue=1).astype(bool)
 
 
 def cloud_histogram(linear: np.ndarray, mask: np.ndarray, n_levels: int = 64) -> np.ndarray:

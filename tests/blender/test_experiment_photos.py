@@ -27,7 +27,7 @@ def test_one_tiny_case_end_to_end(tmp_path, shared_data):
     (row,) = res["cases"]
     assert "error" not in row, row
     O = row["O"]
-    for k in ("applied", "model", "neutral", "reinhard"):
+    for k in ("applied", "model", "model_vs_cycles", "neutral", "reinhard"):
         assert 0.0 <= O[k] <= 2.0
     assert 0.0 <= O["mask_iou"] <= 1.0 and row["cloud_pixels"] > 0
     assert row["seconds"]["estimate.precompute_cached"] is True     # estimate found the experiment's precompute

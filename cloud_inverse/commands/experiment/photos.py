@@ -13,8 +13,9 @@ Blender's units, a sky, sometimes haze and JPEG):
    search, Apply), then Cycles renders ``applied.blend`` as saved;
 4. scores, all over the photograph's true cloud pixels (alpha ≥ 0.5), O at 64 levels of
    display values (both images 8-bit): the applied render against the photograph; the
-   best candidate's model image (candidate_01.png) against the photograph; the
-   baselines: the neutral scene rendered as saved, and Reinhard colour transfer of it
+   best candidate's model image (candidate_01.png) against the photograph, and against
+   the applied render (what the panel shows against what Cycles gives, the photograph
+   aside); the baselines: the neutral scene rendered as saved, and Reinhard colour transfer of it
    toward the photo's analysed cloud pixels; the floor: a second Cycles render of the
    hidden parameters (seed 2) against the photograph, O between two renders of one
    cloud; the same after a 3×3 box on both images; the mask's IoU; the parameter
@@ -259,6 +260,8 @@ def run_case(case, folder: Path, data, args, log) -> dict:
     for name, img in (("applied", applied), ("model", model_img), ("neutral", neutral), ("reinhard", reinhard)):
         score[name] = common.compare_images(_as_8bit(img), photo, truth)[0]
     score["floor"] = common.compare_images(photo2, photo, truth)[0]
+    # what the panel shows against what Cycles gives after Apply, photograph aside
+    score["model_vs_cycles"] = common.compare_images(_as_8bit(model_img), _as_8bit(applied), truth)[0]
     # after a 3×3 box on both: most of the renders' own noise gone, what differs in the look stays
     score["applied_blur"] = common.compare_images(common.blur3(_as_8bit(applied)), common.blur3(photo), truth)[0]
     score["floor_blur"] = common.compare_images(common.blur3(photo2), common.blur3(photo), truth)[0]
@@ -336,19 +339,22 @@ def summarise(rows: list[dict]) -> dict:
 def table(rows: list[dict]) -> list[str]:
     """The per-case table (Markdown) the README quotes."""
     lines = ["| case | cloud | sky | sun az/el | applied O | floor O | applied O 3×3 | floor 3×3 | model O | "
-             "neutral O | Reinhard O | mask IoU | L_in err | σ_t err | g (true → est) | β (true → est) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "model vs Cycles | neutral O | Reinhard O | mask IoU | L_in err | σ_t err | g (true → est) | "
+             "β (true → est) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         c = r["case"]
         head = (f"| {c['name']} | {c['volume'].split('/')[-1].split(':')[0 if 'vdb' in c['volume'] else 1]} | "
                 f"{c['sky']}{' haze' if c['haze'] < 1 else ''}{' jpeg' if c['jpeg'] else ''} | "
                 f"{c['sun_azimuth']:.0f}°/{c['sun_elevation']:.0f}° |")
         if "O" not in r:
-            lines.append(head + f" {r.get('error')} |" + " |" * 11)
+            lines.append(head + f" {r.get('error')} |" + " |" * 12)
             continue
         o, e, t, s = r["O"], r["errors"], r["truth"], r["estimate"]
         fl = " | ".join("-" if o.get(k) is None else f"{o[k]:.3f}" for k in ("floor", "applied_blur", "floor_blur"))
-        lines.append(head + f" {o['applied']:.3f} | {fl} | {o['model']:.3f} | {o['neutral']:.3f} | {o['reinhard']:.3f} | "
+        mc = "-" if o.get("model_vs_cycles") is None else f"{o['model_vs_cycles']:.3f}"
+        lines.append(head + f" {o['applied']:.3f} | {fl} | {o['model']:.3f} | {mc} | {o['neutral']:.3f} | "
+                     f"{o['reinhard']:.3f} | "
                      f"{o['mask_iou']:.3f} | {100 * e['L_in']:+.0f} % | {100 * e['sigma_t']:+.0f} % | "
                      f"{t['g']:.2f} → {s['g']:.2f} | {t['beta']:.2f} → {s['beta']:.2f} |")
     return lines
@@ -363,7 +369,10 @@ def summary_line(s: dict) -> str:
             f"({s['applied_within_0.10']} within 0.10)"
             + (f", Cycles-vs-Cycles floor median {fl['median']:.4f}, after 3×3 applied {s['applied_blur']['median']:.4f} "
                f"floor {s['floor_blur']['median']:.4f}" if fl else "")
-            + f"; model O median {m['median']:.4f}; |model − applied| max "
+            + f"; model O median {m['median']:.4f}"
+            + (f", model vs its Cycles render median {s['model_vs_cycles']['median']:.4f}" if "model_vs_cycles" in s
+               else "")
+            + "; |model − applied| max "
             f"{s['model_minus_applied_max']:.4f}; neutral median {s['neutral']['median']:.4f}, Reinhard median "
             f"{s['reinhard']['median']:.4f}; mask IoU median {s['mask_iou']['median']:.3f}"
             + (f"; failed: {s['failed']}" if s["failed"] else ""))

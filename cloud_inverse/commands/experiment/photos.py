@@ -15,16 +15,17 @@ Blender's units, a sky, sometimes haze and JPEG):
    display values (both images 8-bit): the applied render against the photograph; the
    best candidate's model image (candidate_01.png) against the photograph, and against
    the applied render (what the panel shows against what Cycles gives, the photograph
-   aside); the baselines: the neutral scene rendered as saved, and Reinhard colour transfer of it
-   toward the photo's analysed cloud pixels; the floor: a second Cycles render of the
+   aside); the baselines: the neutral scene rendered as saved, and Reinhard colour
+   transfer of it toward the photo's analysed cloud pixels; the floor: a second Cycles render of the
    hidden parameters (seed 2) against the photograph, O between two renders of one
    cloud; the same after a 3×3 box on both images; the mask's IoU; the parameter
    errors; the seconds of each stage.
 
 The cases are seeded (--seed), so a figure can be reproduced; ``--out DIR`` keeps each
 case's files (neutral.blend, photo, estimate's folder, renders, sheet.png) and
-result.json. About 2–4 minutes a case on 2 cores at 320×240 (the photograph, the floor
-and the applied render at 1024 spp: 35–60 s each).
+result.json. About 1–6 minutes a case on 2 cores at 320×240 (the photograph, the floor
+and the applied render at 1024 spp: 20–140 s each; ~10 min each on the denser Disney
+cases, whose Cycles cost grows with the density).
 """
 from __future__ import annotations
 

@@ -161,7 +161,7 @@ def estimate_c_in(linear: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, dic
     pixels with a clipped channel are left out when enough others remain, since
     clipping pulls the colour towards white. So are the ``C_IN_EDGE_PX`` border pixels
     of the mask (when enough remain): they mix cloud and sky, and at sunset the bright sky
-    there is the brightest "cloud" (c_in 0.20 off on a render-back sunset, 0.001 without).
+    there is the brightest "cloud" (c_in 0.20 off on a render-back sunset, 0.003 without).
     """
     mask = np.asarray(mask, bool)
     inner = _eroded(mask, C_IN_EDGE_PX)

@@ -16,10 +16,10 @@ Blender's units, a sky, sometimes haze and JPEG):
    best candidate's model image (candidate_01.png) against the photograph, and against
    the applied render (what the panel shows against what Cycles gives, the photograph
    aside); the baselines: the neutral scene rendered as saved, and Reinhard colour
-   transfer of it toward the photo's analysed cloud pixels; the floor: a second Cycles render of the
-   hidden parameters (seed 2) against the photograph, O between two renders of one
-   cloud; the same after a 3×3 box on both images; the mask's IoU; the parameter
-   errors; the seconds of each stage.
+   transfer of it toward the photo's analysed cloud pixels; the floor: a second Cycles
+   render of the hidden parameters (seed 2) against the photograph, O between two
+   renders of one cloud; the same after a 3×3 box on both images; the mask's IoU; the
+   parameter errors; the seconds of each stage.
 
 The cases are seeded (--seed), so a figure can be reproduced; ``--out DIR`` keeps each
 case's files (neutral.blend, photo, estimate's folder, renders, sheet.png) and

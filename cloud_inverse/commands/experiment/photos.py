@@ -257,14 +257,14 @@ def run_case(case, folder: Path, data, args, log) -> dict:
                                               lambda: _render_saved(objs["blend"], ns))
     model_img = load_linear(est_dir / best["image"])
     reinhard = transfer(neutral, pre.mask(), photo, analysis.mask)
-    score = {}
-    for name, img in (("applied", applied), ("model", model_img), ("neutral", neutral), ("reinhard", reinhard)):
-        score[name] = common.compare_images(_as_8bit(img), photo, truth)[0]
+    eight = {name: _as_8bit(img) for name, img in (("applied", applied), ("model", model_img),
+                                                     ("neutral", neutral), ("reinhard", reinhard))}
+    score = {name: common.compare_images(img, photo, truth)[0] for name, img in eight.items()}
     score["floor"] = common.compare_images(photo2, photo, truth)[0]
     # what the panel shows against what Cycles gives after Apply, photograph aside
-    score["model_vs_cycles"] = common.compare_images(_as_8bit(model_img), _as_8bit(applied), truth)[0]
+    score["model_vs_cycles"] = common.compare_images(eight["model"], eight["applied"], truth)[0]
     # after a 3×3 box on both: most of the renders' own noise gone, what differs in the look stays
-    score["applied_blur"] = common.compare_images(common.blur3(_as_8bit(applied)), common.blur3(photo), truth)[0]
+    score["applied_blur"] = common.compare_images(common.blur3(eight["applied"]), common.blur3(photo), truth)[0]
     score["floor_blur"] = common.compare_images(common.blur3(photo2), common.blur3(photo), truth)[0]
     score["search_O"] = best["O"]
     score["mask_iou"] = iou(analysis.mask, truth)

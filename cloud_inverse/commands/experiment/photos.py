@@ -24,8 +24,8 @@ Blender's units, a sky, sometimes haze and JPEG):
 The cases are seeded (--seed), so a figure can be reproduced; ``--out DIR`` keeps each
 case's files (neutral.blend, photo, estimate's folder, renders, sheet.png) and
 result.json. About 1–6 minutes a case on 2 cores at 320×240 (the photograph, the floor
-and the applied render at 1024 spp: 20–140 s each; ~10 min each on the denser Disney
-cases, whose Cycles cost grows with the density).
+and the applied render at 1024 spp: 20–140 s each; 10 min or more each on the Disney
+cases with ambient emission, case05 and case17).
 """
 from __future__ import annotations
 

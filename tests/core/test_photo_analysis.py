@@ -281,3 +281,30 @@ def test_clear_sky_flagged_when_allowed():
     a = analyze_photo(sky, method="sky_model", allow_clear=True)
     assert a.clear and np.allclose(a.c_in, 1.0)
     assert analyse(sky, "sky_model")["clear"]
+
+
+
+def _soft_cloud_photo(h=240, w=320, edge=30.0):
+    """(linear (h, w, 3) float32, coverage α (h, w)): a white cloud over a blue sky
+    gradient whose coverage falls from 1 to 0 over ``edge`` px at its rim (a soft
+    procedural cumulus), no ground."""
+    yy, xx = np.mgrid[:h, :w].astype(np.float32)
+    t = yy / h
+    sky = np.stack([0.04 + 0.10 * t, 0.08 + 0.14 * t, 0.30 + 0.15 * t], -1).astype(np.float32)
+    r = np.hypot((yy - 0.45 * h) / 0.6, xx - 0.5 * w)
+    alpha = np.clip((0.3 * w - r) / edge + 0.5, 0.0, 1.0)
+    return (0.8 * alpha[..., None] + sky * (1.0 - alpha[..., None])).astype(np.float32), alpha
+
+
+def test_a_soft_clouds_translucent_rim_is_sky_as_the_truth_calls_it():
+    """A soft cloud's rim, where the sky shows through more than half (α < 0.5), is
+    brighter than the sky over a band many pixels wide, which the brightness rules took
+    for cloud (IoU 0.87 here; render-back halos 0.75–0.80); the unmixing measures that
+    α, and the rim along the clear sky is left to it. (A skylit shadowed side, a body
+    rather than a rim, is guarded by the mask benchmark's skyamb images.)"""
+    lin, alpha = _soft_cloud_photo()
+    a = analyze_photo(lin)
+    truth = alpha >= 0.5
+    iou = (a.mask & truth).sum() / (a.mask | truth).sum()
+    assert iou > 0.95, iou
+    assert a.mask[alpha < 0.35].mean() < 0.02

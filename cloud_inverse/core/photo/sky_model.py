@@ -21,7 +21,9 @@ hide?" — the benchmark truth's own question (alpha ≥ 0.5):
    cloud brightness u), α = 1 − v; score = α / 0.5. Where S is close to C's direction
    (a grey sky, a sunset cloud on a sunset sky) the luminance deviation
    |log(Y / Y_S)| / ``LUM_DEV`` counts too. A thick area ≥ 1.35× the sky's luminance
-   touching the candidates is skylit cloud (``skylit_cloud``). Cloud where score ≥ 1 (median-smoothed;
+   touching the candidates is skylit cloud (``skylit_cloud``), but not a translucent rim
+   along the clear sky that the unmixing measures at α < 0.5 (``translucent_rim``: a soft
+   cloud's edge, several pixels wide). Cloud where score ≥ 1 (median-smoothed;
    islands under ``MIN_ISLAND`` of the region removed).
 5. Ground exclusion (``ground.exclude_ground``): candidate pixels the cloud + sky mix
    does not explain (``unmix_residual``, relative to |I| + ``RESIDUAL_FLOOR``: beige
@@ -69,6 +71,9 @@ SKYLIT_OPEN_PX = 3     # … over an area this thick (radius, px at WORK_SIDE; t
 SKYLIT_SCORE = 1.2     # the score given to it (cloud, a little above the boundary)
 NEUTRAL_MIN = 0.04     # sky chromaticity this close to grey: colour cannot tell, luminance must
 RESIDUAL_FLOOR = 0.01   # linear: the unmixing residual is relative to |I| + this (sensor noise on a dark cloud base)
+RIM_ALPHA = 0.2        # translucent rim: an unmixed α from this to 0.5 …
+RIM_REL = 0.5          # … where the unmixing is at least this reliable …
+RIM_PX = 10            # … within this distance of the clear-sky seeds (px at WORK_SIDE)
 MIN_ISLAND = 0.0005    # islands (either class) smaller than this share of the region are removed
 
 
@@ -152,15 +157,19 @@ def cloud_colour(lin: np.ndarray, cand: np.ndarray) -> np.ndarray:
     return c.astype(np.float32)
 
 
-def deviation_score(lin: np.ndarray, sky: np.ndarray, colour=(1.0, 1.0, 1.0)) -> tuple[np.ndarray, dict]:
+def deviation_score(lin: np.ndarray, sky: np.ndarray, colour=(1.0, 1.0, 1.0),
+                    clear: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
     """score (h, w) float32: ≥ 1 = cloud (see module doc, step 3) and its parts.
 
     Where the sky's colour differs from the cloud's (reliability 1) the unmixed α
     decides (score = α / 0.5, so ≥ 1 where the cloud hides at least half of the sky:
     the truth's own threshold); where they are alike (grey sky, sunset cloud on a
     sunset sky), the luminance deviation |log(Y / Y_S)| / LUM_DEV counts too, and α only
-    where it is plausible (≤ ``ALPHA_PLAUSIBLE``)."""
+    where it is plausible (≤ ``ALPHA_PLAUSIBLE``). With ``clear`` (h, w) bool, the
+    confident clear sky, a translucent rim along it (``translucent_rim``) is left to α:
+    the brightness rule does not make it cloud."""
     alpha, rel = unmix_alpha(lin, sky, colour)
+    rim = None if clear is None else translucent_rim(alpha, rel, clear)
     c_score = np.clip(alpha, -1.0, 4.0) / 0.5
     y, ys = luminance(lin), luminance(sky)
     l_dev = np.abs(np.log(np.maximum(y, 1e-5) / np.maximum(ys, 1e-5)))
@@ -173,6 +182,8 @@ def deviation_score(lin: np.ndarray, sky: np.ndarray, colour=(1.0, 1.0, 1.0)) ->
     # side is lit by the blue sky and keeps some of its colour (the unmixing alone would
     # call it thin)
     l_bright = np.log(np.maximum(y, 1e-5) / np.maximum(ys, 1e-5)) / LUM_BRIGHT
+    if rim is not None:
+        l_bright = np.where(rim, np.minimum(l_bright, score), l_bright)
     # … but only over areas: a bright cloud's translucent rim (α 0.3–0.5, the truth's
     # sky side) is as much brighter than a dark blue sky, and it is a thin ring
     only = ((l_bright >= 1.0) & (score < 1.0)).astype(np.uint8)
@@ -181,7 +192,22 @@ def deviation_score(lin: np.ndarray, sky: np.ndarray, colour=(1.0, 1.0, 1.0)) ->
         thick = cv2.morphologyEx(only, cv2.MORPH_OPEN, k) > 0
         l_bright = np.where(thick | (only == 0), l_bright, np.minimum(l_bright, score))
     score = np.maximum(score, l_bright)
-    return score.astype(np.float32), {"alpha": alpha, "reliability": rel, "luminance": l_score}
+    return score.astype(np.float32), {"alpha": alpha, "reliability": rel, "luminance": l_score,
+                                 "rim": np.zeros(alpha.shape, bool) if rim is None else rim}
+
+
+def translucent_rim(alpha: np.ndarray, rel: np.ndarray, clear: np.ndarray) -> np.ndarray:
+    """(h, w) bool: pixels the unmixing reliably measures as a mix of cloud and sky with
+    the sky winning, RIM_ALPHA ≤ α < 0.5, reliability ≥ RIM_REL. The brightness rules
+    (``l_bright``, ``skylit_cloud``) leave them to the unmixing: on a soft cloud's edge
+    they are the translucent rim, several pixels wide, where the unmixed α follows the
+    true coverage (0.41 against 0.39, median, on the render-back halos), while a skylit
+    shadow keeps the sky's tint at more than its brightness, which unmixes to α < 0."""
+    mixed = (rel >= RIM_REL) & (alpha >= RIM_ALPHA) & (alpha < 0.5)
+    if not mixed.any() or not clear.any():
+        return np.zeros_like(mixed)
+    dist = cv2.distanceTransform((~clear).astype(np.uint8), cv2.DIST_L2, 3)
+    return mixed & (dist <= RIM_PX)      # a rim lies along the clear sky; a skylit body need not
 
 
 def skylit_cloud(lin: np.ndarray, sky: np.ndarray, free: np.ndarray, cloud: np.ndarray) -> np.ndarray:
@@ -297,10 +323,10 @@ def classify_sky_model(linear: np.ndarray, region: np.ndarray, work_side: int = 
     colour = cloud_colour(lin, reg & (first >= 1.5) & ~seeds & ~band)
 
     def decide(colour):
-        sc, _ = deviation_score(lin, sky, colour)
+        sc, parts = deviation_score(lin, sky, colour, clear=seeds)
         sc = cv2.medianBlur(np.ascontiguousarray(np.minimum(sc, 4.0), np.float32), 3)
         cand = reg & (sc >= 1.0) & ~seeds
-        sl = skylit_cloud(lin, sky, reg & ~seeds & ~cand, cand)
+        sl = skylit_cloud(lin, sky, reg & ~seeds & ~cand & ~parts["rim"], cand)
         sc = np.where(sl, np.maximum(sc, SKYLIT_SCORE), sc)
         cand |= sl
         cand = _remove_islands(cand, reg, max(2, int(MIN_ISLAND * n_reg)))

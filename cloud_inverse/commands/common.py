@@ -100,6 +100,13 @@ OPTIONS = {
                              help="with --structure and Plausible Clouds, which of the two searches (the whole box, "
                                   "the plausible band) score the structure term: both, band, or rank (neither: it "
                                   "only ranks their merged candidates); default {default} (core/search/plausible.py)"),
+    "light": dict(choices=("sky_corrected", "photo"), default="sky_corrected",
+                  help="the light's colour c_in: sky_corrected (each candidate's own: the photo's brightest cloud "
+                       "pixels less the sky the candidate shows through its own, for thin and backlit clouds; "
+                       "core/model/light_colour.py) or photo (the photo's c_in for all); default {default}"),
+    "starts": dict(type=int_in(limits.STARTS, "the number of starts"), default=2,
+                   help="independent starts of the memetic search, each on the whole budget, into one candidate "
+                        "list (default {default}; 1 = half the search time, a wrong basin now and then)"),
 }
 
 
@@ -377,12 +384,13 @@ def precompute_and_search(args, core_scene, analysis, size, warn_prefix: str = "
                                 ga=GASettings(n_max=args.generations, eps_O=eps, n_suc=args.n_suc),
                                 objective=args.objective, seed=args.seed, top_k=args.top_k,
                                 plausible=not args.no_plausible, structure=getattr(args, "structure", 0.0) or 0.0,
-                                structure_search=getattr(args, "structure_search", "both"))
+                                structure_search=getattr(args, "structure_search", "both"),
+                                light=getattr(args, "light", "sky_corrected"), starts=getattr(args, "starts", 2))
     W, H = size
     sky = analysis.sky_for_frame(H, W)
     t = time.perf_counter()
     est = estimate(pre, settings, target_hist=analysis.histogram, c_in=analysis.c_in, sky=sky,
-                   structure_target=structure_target_of(analysis))
+                   structure_target=structure_target_of(analysis), light_stats=analysis.light_stats())
     timings["estimate_s"] = time.perf_counter() - t
     return pre, settings, sky, est, timings
 

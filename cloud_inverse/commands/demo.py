@@ -157,7 +157,8 @@ def _demo(args, bpy, shape, out, W, H, photo_path, analysis, timings, t_all, log
     st = EstimateSettings(ranges=ranges, ga=GASettings(n_max=args.generations, eps_O=args.eps), seed=args.seed,
                           top_k=args.top_k)
     t = time.perf_counter()
-    est = estimate(pre, st, target_hist=analysis.histogram, c_in=analysis.c_in, sky=sky_frame, progress=progress)
+    est = estimate(pre, st, target_hist=analysis.histogram, c_in=analysis.c_in, sky=sky_frame,
+                   light_stats=analysis.light_stats(), progress=progress)
     timings["estimate_s"] = time.perf_counter() - t
     best = est.candidates[0]
     log(f"best O = {best.O:.4f} {json.dumps(best.params.to_dict())}")

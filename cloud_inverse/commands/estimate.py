@@ -49,6 +49,8 @@ def add_arguments(p):
     common.add_option(p, "no_plausible")
     common.add_option(p, "structure")
     common.add_option(p, "structure_search")
+    common.add_option(p, "light")
+    common.add_option(p, "starts")
     common.add_option(p, "generations")
     common.add_option(p, "eps", help="stop threshold ε_O (default: 0.5, the paper's, for --optimizer ga; none otherwise)")
     common.add_option(p, "n_suc")
@@ -159,7 +161,8 @@ def _search_and_write(args, core_scene, scene, analysis, out, blend, size, timin
                          "n_iterations": est.search.n_iterations, "stop_reason": est.search.stop_reason,
                          "history": est.search.history, "objective": args.objective,
                          "plausible": settings.plausible, "prior_weight": est.search.weight,
-                         "structure_weight": settings.structure, "structure_search": settings.structure_search},
+                         "structure_weight": settings.structure, "structure_search": settings.structure_search,
+                         "light": settings.light, "starts": settings.starts},
               "ranges": ranges.to_dict(), "model": {"width": W, "height": H, "cloud_pixels": pre.n_pixels,
                                                    "k_max": pre.k_max, "blend": str(blend)}}
     if args.apply:

@@ -76,7 +76,8 @@ def estimate(scene: Scene, config: PrecomputeConfig, search, analysis, *, backen
         sky = analysis.sky_for_frame(pre.height, pre.width)
         sub = lambda f, stg: report(lo + (hi - lo) * f, stg or "search")
         est = pipeline.estimate(pre, search, target_hist=analysis.histogram, c_in=analysis.c_in, sky=sky,
-                                progress=sub, cancel=cancel, structure_target=pipeline.structure_target_of(analysis))
+                                progress=sub, cancel=cancel, structure_target=pipeline.structure_target_of(analysis),
+                                light_stats=pipeline.light_stats_of(analysis))
         return {"pre": pre, "estimate": est, "sky": sky}
 
     lo = 0.05

@@ -30,6 +30,8 @@ GENERATIONS = (1, 100_000)
 POPULATION = (4, 1000)
 #: iterations without improvement before the GA stops (paper 20)
 N_SUC = (1, 100_000)
+#: independent starts of the memetic search (each a whole budget)
+STARTS = (1, 16)
 #: multiple-scattering paths per pixel of the precompute: ≥ 1; 10⁶ is hours of walks
 SPP = (1, 1_000_000)
 #: histogram levels n_L: two is the least a histogram can tell apart; a 16-bit photo

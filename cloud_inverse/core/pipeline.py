@@ -23,7 +23,7 @@ import numpy as np
 
 from .model import compose as model
 from .errors import CloudInverseError
-from .model import looks, structure
+from .model import light_colour, looks, structure
 from .model.objective import METRICS, KappaObjective
 from .params import Params, Ranges
 from .search import Problem, SearchResult, kappa_grid, optimizers, plausible as plaus
@@ -43,8 +43,9 @@ class EstimateSettings:
     seed: int = 0
     top_k: int = 5
     top_tol: float = 0.05            # distinct: Chebyshev distance in normalised parameters
-    budget: int | None = None        # evaluations; None = the GA's (n + (n−1)·n_max); with
-                                     # ``plausible`` the band search adds BAND_SHARE × these
+    budget: int | None = None        # evaluations of one start; None = the GA's (n + (n−1)·n_max);
+                                     # × ``starts`` for the memetic search; with ``plausible``
+                                     # the band search adds BAND_SHARE × these
     threads: int = 2
     # the plausibility preference (search.plausible): between near-ties (O within λ =
     # search.plausible.WEIGHT) cloud-like β ≥ 0.97 and g 0.6–0.9 win, a search inside
@@ -56,9 +57,18 @@ class EstimateSettings:
     # with ``plausible``: which of its two searches run on O + w_s·D (both | band |
     # rank: neither, D only ranks their merged candidates; search.plausible.search)
     structure_search: str = "both"
+    # the light's colour c_in: "sky_corrected" (each candidate's own: the photo's
+    # brightest cloud pixels less the sky it shows through its own, model.light_colour)
+    # or "photo" (the photo's c_in for every candidate, as before)
+    light: str = "sky_corrected"
+    # independent starts of the memetic search (search.memetic's n_starts), each on the
+    # whole budget, into one candidate list: one start alone ends in a wrong basin now
+    # and then (render-back case08: O 0.096 at σ_t 4.0 against 0.065 at the true 2.1)
+    starts: int = 2
 
     def eval_budget(self) -> int:
-        return self.budget or self.ga.n_individuals + (self.ga.n_individuals - 1) * self.ga.n_max
+        one = self.budget or self.ga.n_individuals + (self.ga.n_individuals - 1) * self.ga.n_max
+        return one * (max(1, int(self.starts)) if self.optimizer == "memetic" else 1)
 
     @classmethod
     def preset(cls, name: str = "default", **kw) -> "EstimateSettings":
@@ -113,6 +123,16 @@ def structure_target_of(analysis) -> np.ndarray | None:
     return structure.photo_descriptors(linear, mask)
 
 
+#: EstimateSettings.light's choices
+LIGHT_RULES = ("sky_corrected", "photo")
+
+
+def light_stats_of(analysis):
+    """(M (3,), S̄ (3,)) of a PhotoAnalysis (PhotoAnalysis.light_stats) or None."""
+    f = getattr(analysis, "light_stats", None)
+    return f() if callable(f) else None
+
+
 def analysis_inputs(analysis=None, target_hist=None, c_in=None, sky=None):
     """(h_usr (3, n_L), c_in (3,), sky (h, w, 3)) from a PhotoAnalysis or plain arrays."""
     if analysis is not None:
@@ -133,17 +153,25 @@ def _first(obj, names):
 
 
 def make_problem(pre: Precomputed, target, c_in, sky_image, settings: EstimateSettings,
-                 progress=None, cancel=None, budget=None, structure_target=None):
+                 progress=None, cancel=None, budget=None, structure_target=None, light_stats=None):
     """(Problem, objective) for the search; sky_image already at (pre.height, pre.width).
     With settings.plausible the candidates are distinct looks: images at least one
     histogram level (1/n_L) apart on average (model.looks). With settings.structure > 0
-    the Problem scores the structure distance to ``structure_target`` (N_DESC,) too."""
+    the Problem scores the structure distance to ``structure_target`` (N_DESC,) too.
+    light_stats (M (3,), S̄ (3,)) of the photo's bright cloud pixels: with
+    settings.light "sky_corrected" each candidate is lit by its own c_in
+    (model.light_colour); None: by ``c_in``."""
     if settings.objective not in METRICS:
         raise CloudInverseError(f"unknown objective '{settings.objective}' (choose from {', '.join(METRICS)})")
+    if settings.light not in LIGHT_RULES:
+        raise CloudInverseError(f"unknown light colour rule '{settings.light}' (choose from {', '.join(LIGHT_RULES)})")
     sky_px = model.sky_at_pixels(pre, sky_image)
+    light = None
+    if settings.light == "sky_corrected" and light_stats is not None and settings.objective != "pixel":
+        light = light_colour.SkyCorrectedLight(pre, sky_px, light_stats[0], light_stats[1], c_in)
     obj = KappaObjective(pre, target, c_in, sky_px, kappa_grid(settings.ranges),
-                         metric=settings.objective, threads=settings.threads)
-    look = looks.Looks(pre, sky_px, c_in) if settings.plausible else None
+                         metric=settings.objective, threads=settings.threads, light=light)
+    look = looks.Looks(pre, sky_px, c_in, light=light) if settings.plausible else None
     st = None
     if settings.structure_search not in plaus.STRUCTURE_SCORED:
         raise CloudInverseError(f"unknown structure search '{settings.structure_search}' "
@@ -152,7 +180,7 @@ def make_problem(pre: Precomputed, target, c_in, sky_image, settings: EstimateSe
         if structure_target is None:
             raise CloudInverseError("the structure term needs the photograph's structure descriptors "
                                     "(its image and cloud mask)")
-        st = structure.ModelStructure(pre, sky_px, c_in, structure_target, seed=settings.seed)
+        st = structure.ModelStructure(pre, sky_px, c_in, structure_target, seed=settings.seed, light=light)
     prob = Problem(obj, settings.ranges, c_in, budget=budget, top_k=settings.top_k,
                    top_tol=settings.top_tol, progress=progress, cancel=cancel, look=look,
                    look_d=1.0 / obj.n_levels, structure=st, structure_weight=settings.structure)
@@ -161,13 +189,15 @@ def make_problem(pre: Precomputed, target, c_in, sky_image, settings: EstimateSe
 
 def estimate(pre: Precomputed, settings: EstimateSettings | None = None, analysis=None, *,
              target_hist=None, c_in=None, sky=None, target_pixels=None, structure_target=None,
-             progress=None, cancel=None) -> Estimate:
+             light_stats=None, progress=None, cancel=None) -> Estimate:
     """Run the search; returns the top-k candidates with their predicted images.
 
     target_pixels: (P, 3) linear aligned source at ``pre.pixels`` (objective 'pixel' only).
     structure_target: (structure.N_DESC,) the photograph's structure descriptors (default:
     from ``analysis`` when given); each candidate's distance to them is reported, and the
     search scores it with settings.structure > 0.
+    light_stats: (M (3,), S̄ (3,)) for the per-candidate light colour (default: from
+    ``analysis``, PhotoAnalysis.light_stats; none: every candidate lit by ``c_in``).
     """
     s = settings or EstimateSettings()
     t0 = time.perf_counter()
@@ -182,13 +212,15 @@ def estimate(pre: Precomputed, settings: EstimateSettings | None = None, analysi
     if s.optimizer not in runs:
         raise CloudInverseError(f"unknown optimizer '{s.optimizer}' (choose from {', '.join(runs)})")
     budget = None if s.optimizer == "ga" else s.eval_budget()
-    prob, obj = make_problem(pre, target, c_in, sky, s, progress, cancel, budget, structure_target)
+    prob, obj = make_problem(pre, target, c_in, sky, s, progress, cancel, budget, structure_target,
+                             light_stats if light_stats is not None else light_stats_of(analysis))
     t1 = time.perf_counter()
 
     def run(problem):
         if s.optimizer == "ga":
             return runs["ga"](problem, seed=s.seed, settings=s.ga)
-        return runs[s.optimizer](problem, seed=s.seed, **({"settings": s.ga} if s.optimizer == "memetic" else {}))
+        kw = {"settings": s.ga, "n_starts": max(1, int(s.starts))} if s.optimizer == "memetic" else {}
+        return runs[s.optimizer](problem, seed=s.seed, **kw)
 
     try:
         res = plaus.search(run, prob, scored=s.structure_search) if s.plausible else run(prob)

@@ -168,3 +168,28 @@ def test_fused_kernel_counts_equal_the_per_pixel_reference_kernel(case, n_kappa)
     assert fast.shape == (6, kap.size, 3, 64) and (fast.sum(-1) == n_vis[:, None, None]).all()
     assert (n_vis < pre.n_pixels).any() and (n_vis > 0).all()
     assert np.array_equal(fast, ref)
+
+
+def test_each_individual_lit_by_its_own_colour_scores_as_if_alone(case):
+    """A per-individual light colour (objective ``light``, model.light_colour) gives every
+    row the scores it gets from an objective lit by that colour alone, on the NumPy path,
+    the OpenCL fused kernel and its per-pixel reference."""
+    pre, _, sky, px = case
+    target = objective.histograms(px.T, 32)
+    kap = kappa_grid(synthetic_ranges())
+    p5 = np.random.default_rng(9).random((5, 5)) * [10, 0.9, 1, 1, 1]
+    colours = np.array([[1, 0.9, 0.8], [0.7, 0.8, 1], [1, 1, 1], [1, 0.5, 0.2], [0.9, 1, 0.95]], np.float32)
+    rows = {r.tobytes(): c for r, c in zip(p5, colours)}
+    light = lambda q: np.stack([rows[r.tobytes()] for r in np.atleast_2d(q)])
+    for backend in ("numpy", "opencl"):
+        try:
+            lit = objective.KappaObjective(pre, target, TRUE.c_in, sky, kap, backend=backend, light=light)
+        except CloudInverseError:
+            continue
+        together = lit.channel_scores(p5)
+        for i in range(5):
+            alone = objective.KappaObjective(pre, target, colours[i], sky, kap, backend=backend)
+            assert np.array_equal(together[i], alone.channel_scores(p5[i:i + 1])[0]), (backend, i)
+        if backend == "opencl":
+            co = lit.terms.coefficients(p5)
+            assert np.array_equal(lit.cl.counts_fused(co, colours), lit.cl.counts_fused(co, colours, reference=True))

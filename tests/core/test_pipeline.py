@@ -83,7 +83,7 @@ def test_progress_and_cancel(case):
 def test_presets_default_memetic_on_full_budget_and_paper_ga(case):
     pre, sky, hist, _ = case
     d = EstimateSettings.preset(ranges=synthetic_ranges())
-    assert d.optimizer == "memetic" and d.eval_budget() == 20 + 100 * 19
+    assert d.optimizer == "memetic" and d.eval_budget() == d.starts * (20 + 100 * 19) and d.starts == 2
     p = EstimateSettings.preset("paper", ranges=synthetic_ranges())
     assert p.optimizer == "ga" and (p.ga.eps_O, p.ga.n_suc, p.ga.n_max) == (0.5, 20, 100)
     # the paper's ε_O stops the GA once O < 0.5; the default spends its whole budget
@@ -91,7 +91,10 @@ def test_presets_default_memetic_on_full_budget_and_paper_ga(case):
     assert est.search.stop_reason == "eps_O" or est.search.O >= 0.5
     s = EstimateSettings.preset(ranges=synthetic_ranges(), budget=200)
     est = estimate(pre, s, target_hist=hist, c_in=TRUE.c_in, sky=sky)
-    assert est.search.optimizer == "memetic" and est.search.n_evals == 200 * (1 + BAND_SHARE)
+    assert est.search.optimizer == "memetic" and est.search.n_evals == 2 * 200 * (1 + BAND_SHARE)
+    one = estimate(pre, EstimateSettings.preset(ranges=synthetic_ranges(), budget=200, starts=1),
+                   target_hist=hist, c_in=TRUE.c_in, sky=sky)
+    assert one.search.n_evals == 200 * (1 + BAND_SHARE)
     with pytest.raises(CloudInverseError):
         EstimateSettings.preset("fastest")
 

@@ -86,7 +86,8 @@ def test_off_is_the_search_without_the_preference_bit_for_bit(opt):
     est = _estimate(case, ga=FAST, optimizer=opt, seed=3, top_k=4, plausible=False)
     obj = objective.KappaObjective(pre, hist, TRUE.c_in, model.sky_at_pixels(pre, sky), kappa_grid(s.ranges))
     p = Problem(obj, s.ranges, TRUE.c_in, budget=None if opt == "ga" else s.eval_budget(), top_k=4)
-    r = optimizers()[opt](p, seed=3, **({"settings": FAST} if opt in ("ga", "memetic") else {}))
+    kw = {"settings": FAST} if opt == "ga" else {"settings": FAST, "n_starts": s.starts} if opt == "memetic" else {}
+    r = optimizers()[opt](p, seed=3, **kw)
     assert [(c.O, c.params) for c in est.candidates] == r.top
     assert est.search.history == r.history and est.search.n_evals == r.n_evals
     assert all(c.prior == 0.0 for c in est.candidates) and est.search.weight == 0.0

@@ -146,6 +146,16 @@ class CLOUDINVERSE_PG_settings(bpy.types.PropertyGroup):
                     "albedo near 1 and forward scattering (Anisotropy 0.6–0.9), as real water clouds have, "
                     "so the cloud still looks right when the sun or camera moves; also spreads the candidates "
                     "over distinct looks. Gives up at most 0.02 of the Difference. Off: the histogram alone")
+    sky_corrected_light: BoolProperty(
+        name="Sky-Corrected Light", default=True,
+        description="Give each candidate its own light colour: the photo's brightest cloud pixels less the sky "
+                    "that candidate shows through them. A thin or backlit cloud's brightest pixels carry the "
+                    "blue of the sky behind; without this the sun's colour is taken from them as they are. "
+                    "Off: the photo's cloud colour for every candidate")
+    starts: IntProperty(name="Search Starts", default=2, min=limits.STARTS[0], max=limits.STARTS[1],
+                        description="Independent runs of the search, each with the whole budget, into one list "
+                                    "of candidates: more find the best match more reliably, each costs "
+                                    "another search")
     first_look: BoolProperty(
         name="Quick First Candidates", default=True,
         description="When the scene's precompute is not cached yet, show first candidates from a quick, "

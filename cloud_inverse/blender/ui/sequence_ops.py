@@ -125,7 +125,7 @@ def work_sequence(keys, margin: float):
                 cam = inp.scene.camera
                 sky = a.sky_for_frame(cam.height, cam.width)
                 est = estimate(pre, inp.search, target_hist=a.histogram, c_in=a.c_in, sky=sky,
-                               progress=lambda f, st: sub(0.7 + 0.3 * f, st), cancel=cancel)
+                               light_stats=a.light_stats(), progress=lambda f, st: sub(0.7 + 0.3 * f, st), cancel=cancel)
             except Cancelled:
                 raise
             except CloudInverseError as e:

@@ -35,7 +35,8 @@ def subsample(pre: Precomputed, max_pixels: int = MAX_PIXELS) -> tuple[Precomput
 class Looks:
     """``looks(p5 (N, 5), kappa (N, 3)) -> (N, P'·3)`` display values (sRGB in [0, 1],
     the objective's space, before quantising) of N parameter sets at the cloud-pixel
-    subsample; sky_px (P, 3): L_sky at pre.pixels; c_in (3,): the light's colour.
+    subsample; sky_px (P, 3): L_sky at pre.pixels; c_in (3,): the light's colour, or
+    with ``light`` (p5 (N, 5) → (N, 3), model.light_colour) each set's own.
 
     In float32 from the objective's term table (objective.TermTable, converted from
     float16 once) with one batched gather per call: the search computes a look for
@@ -43,16 +44,17 @@ class Looks:
     look-ups (a float16 conversion per order and call) made the looks a fifth of a
     search iteration. Same values to float32 rounding (~1e-7 of the display range)."""
 
-    def __init__(self, pre: Precomputed, sky_px: np.ndarray, c_in, max_pixels: int = MAX_PIXELS):
+    def __init__(self, pre: Precomputed, sky_px: np.ndarray, c_in, max_pixels: int = MAX_PIXELS, light=None):
         self.pre, idx = subsample(pre, max_pixels)
         self.terms = TermTable(self.pre)
         self.sky = np.asarray(sky_px, np.float32)[idx]
         self.c_in = np.asarray(c_in, np.float32).reshape(3)
+        self.light = light
         self.t_c = self.pre.t_c.astype(np.float32)
 
     def __call__(self, p5: np.ndarray, kappa: np.ndarray) -> np.ndarray:
         p5 = np.atleast_2d(np.asarray(p5, np.float64))
-        L_c = self.terms.radiance(p5, self.c_in, self.sky)
+        L_c = self.terms.radiance(p5, self.c_in if self.light is None else self.light(p5), self.sky)
         # eq. 3 in float32 (model.apply_atmosphere's formula)
         a = np.exp(-np.atleast_2d(np.asarray(kappa, np.float32))[:, None, :] * self.t_c[None, :, None])
         L_cg = L_c * a + (np.float32(1.0) - a) * self.sky

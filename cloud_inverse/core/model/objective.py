@@ -284,9 +284,10 @@ class TermTable:
 
     def radiance(self, p5: np.ndarray, c_in: np.ndarray, sky: np.ndarray) -> np.ndarray:
         """(N, P, 3) float32 L_c = c_in·(sun + amb) + τ_b·L_sky of parameter rows p5 (N, 5)
-        (model.cloud_radiance in float32, all sets in one gather: lit_batch); c_in (3,),
-        sky (P, 3) float32."""
+        (model.cloud_radiance in float32, all sets in one gather: lit_batch); c_in (3,)
+        or (N, 3) (each row's own), sky (P, 3) float32."""
         c = self.coefficients(p5)
+        c_in = np.asarray(c_in, np.float32).reshape(-1, 1, 3)
         return self.lit_batch(c)[..., None] * c_in + self.transmittance(c)[..., None] * sky
 
     def __call__(self, p5: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -327,20 +328,23 @@ class KappaObjective:
     pre: the precomputed terms; target: (3, n_L) normalised h_usr (histogram metrics)
     or (P, 3) linear target radiance at ``pre.pixels`` (metric 'pixel'); c_in (3,);
     sky: (P, 3) linear L_sky at the cloud pixels; kappas: (K,) κ values per BU tried
-    for every channel (linear search); threads: numpy work is split over individuals.
+    for every channel (linear search); threads: numpy work is split over individuals;
+    light: None (every individual lit by ``c_in``) or a callable p5 (N, 5) → (N, 3),
+    each individual's own c_in (model.light_colour.SkyCorrectedLight).
 
     ``__call__(p5 (N, 5)) -> (O (N,), kappa (N, 3))`` and counts ``n_evals``.
     """
 
     def __init__(self, pre: Precomputed, target: np.ndarray, c_in, sky: np.ndarray,
                  kappas: np.ndarray, metric: str = "l1", n_levels: int | None = None,
-                 threads: int = 2, backend: str = "auto"):
+                 threads: int = 2, backend: str = "auto", light=None):
         if metric not in METRICS:
             raise CloudInverseError(f"unknown objective '{metric}' (choose from {', '.join(METRICS)})")
         if pre.n_pixels == 0:
             raise CloudInverseError("the volume covers no pixel of the camera image: nothing to compare")
         self.pre, self.metric = pre, metric
         self.c_in = np.asarray(c_in, np.float32).reshape(3)
+        self.light = light
         self.sky = np.ascontiguousarray(np.asarray(sky, np.float32).reshape(pre.n_pixels, 3).T)  # (3, P)
         self.kappas = np.atleast_1d(np.asarray(kappas, np.float64))
         target = np.asarray(target, np.float64)
@@ -391,6 +395,14 @@ class KappaObjective:
         L_in and L_amb, (N,) each; not an evaluation (no histogram, not counted)."""
         return self.terms.mean_terms(p5)
 
+    def c_in_of(self, p5: np.ndarray) -> np.ndarray:
+        """(N, 3) float32: the light's colour each parameter row p5 (N, 5) is lit by
+        (``light``'s, or ``c_in`` for all)."""
+        p5 = np.atleast_2d(np.asarray(p5, np.float64))
+        if self.light is None:
+            return np.broadcast_to(self.c_in, (p5.shape[0], 3))
+        return np.asarray(self.light(p5), np.float32).reshape(p5.shape[0], 3)
+
     def close(self):
         if self._pool is not None:
             self._pool.shutdown(wait=False)
@@ -407,40 +419,43 @@ class KappaObjective:
         p5 = np.atleast_2d(np.asarray(p5, np.float64))
         N = p5.shape[0]
         clock = self.clock
+        with stage(clock, "light colour"):
+            cin = self.c_in_of(p5)
         if self.cl is not None:
             self.cl.clock = clock
             if self.cl.fused:
                 with stage(clock, "coefficients"):
                     co = self.terms.coefficients(p5)
-                h = self.cl.counts_fused(co, self.c_in)
+                h = self.cl.counts_fused(co, cin)
             else:
                 with stage(clock, "terms (host)"):
                     lit, trans = self.terms(p5)
-                h = self.cl.counts(lit, trans, visible(p5[:, 2], self.terms.depth), self.c_in)
+                h = self.cl.counts(lit, trans, visible(p5[:, 2], self.terms.depth), cin)
             with stage(clock, "distances"):
                 return hist_distance(_normalised(h), self.target[None, None], self.metric)
         with stage(clock, "numpy scores"):
             if self._pool is None or N < 2:
-                return self._scores(p5)
+                return self._scores(p5, cin)
             parts = np.array_split(np.arange(N), self.threads)
-            futs = [self._pool.submit(self._scores, p5[idx]) for idx in parts if idx.size]
+            futs = [self._pool.submit(self._scores, p5[idx], cin[idx]) for idx in parts if idx.size]
             return np.concatenate([f.result() for f in futs], axis=0)
 
-    def _scores(self, p5):
-        """(N, K, 3) channel scores on the CPU, one individual at a time: its arrays
-        ((visible pixels, K) per channel) stay in cache, where (N, K, P) passes did not;
-        no BLAS call (its threads would wake beside the pool's)."""
+    def _scores(self, p5, cin):
+        """(N, K, 3) channel scores on the CPU for rows p5 (N, 5) lit by cin (N, 3), one
+        individual at a time: its arrays ((visible pixels, K) per channel) stay in cache,
+        where (N, K, P) passes did not; no BLAS call (its threads would wake beside the
+        pool's)."""
         c = self.terms.coefficients(p5)
         N, K, P = p5.shape[0], self.kappas.size, self.pre.n_pixels
         lit, tmp = np.empty(P, np.float32), np.empty(P, np.float32)
         if self.metric == "pixel":
             out = np.empty((N, K, 3))
             for i in range(N):
-                out[i] = self._pixel_scores(self.terms.lit_one(c, i, lit, tmp), float(c["sig"][i]))
+                out[i] = self._pixel_scores(self.terms.lit_one(c, i, lit, tmp), float(c["sig"][i]), cin[i])
             return out
         h = np.empty((N, K, 3, self.n_levels), np.int64)
         for i in range(N):
-            h[i] = self._counts_one(self.terms.lit_one(c, i, lit, tmp), float(c["sig"][i]))
+            h[i] = self._counts_one(self.terms.lit_one(c, i, lit, tmp), float(c["sig"][i]), cin[i])
         return hist_distance(_normalised(h), self.target[None, None], self.metric)
 
     def _display_index(self, d: np.ndarray, s: np.ndarray, att: np.ndarray) -> np.ndarray:
@@ -454,9 +469,9 @@ class KappaObjective:
         np.clip(buf, 0.0, m, out=buf)
         return buf.astype(np.int32)
 
-    def _counts_one(self, lit: np.ndarray, sig: float) -> np.ndarray:
+    def _counts_one(self, lit: np.ndarray, sig: float, cin: np.ndarray) -> np.ndarray:
         """(K, 3, n_L) counts of one individual over its visible pixels: lit (P,) float32
-        sun + amb, sig its σ_t."""
+        sun + amb, sig its σ_t, cin (3,) float32 its light's colour."""
         K, L = self.kappas.size, self.n_levels
         od = np.float32(sig) * self.terms.depth
         vis = np.flatnonzero(od >= VISIBLE_DEPTH)               # visible.visible, per individual
@@ -465,19 +480,19 @@ class KappaObjective:
         h = np.empty((K, 3, L), np.int64)
         for c in range(3):
             s = self.sky[c, vis]
-            d = lv * self.c_in[c] + (trans - 1.0) * s          # L_c − L_sky
+            d = lv * cin[c] + (trans - 1.0) * s                # L_c − L_sky
             idx = np.take(self._lut_small, self._display_index(d, s, att))
             idx += self._lut_offs                              # (κ column k, level) → bin k·n_L + level
             h[:, c] = np.bincount(idx.ravel(), minlength=K * L).reshape(K, L)
         return h
 
-    def _pixel_scores(self, lit: np.ndarray, sig: float) -> np.ndarray:
+    def _pixel_scores(self, lit: np.ndarray, sig: float, cin: np.ndarray) -> np.ndarray:
         """(K, 3) mean squared display difference over all cloud pixels (metric 'pixel')."""
         trans = np.exp(-np.float32(sig) * self.terms.depth)
         out = np.empty((self.kappas.size, 3))
         for c in range(3):
             s = self.sky[c]
-            d = lit * self.c_in[c] + (trans - 1.0) * s
+            d = lit * cin[c] + (trans - 1.0) * s
             disp = np.take(self.disp_lut, self._display_index(d, s, self.att_pk))
             out[:, c] = ((disp - self.target[c][:, None]) ** 2).mean(0)
         return out

@@ -50,6 +50,12 @@ def _lap(clock, name: str, t0: float) -> float:
     return t
 
 
+def _per_individual(c_in, n: int) -> np.ndarray:
+    """c_in (3,) or (n, 3) → (n, 3) float32 C-contiguous, the kernels' per-individual colour."""
+    c = np.asarray(c_in, np.float32)
+    return np.ascontiguousarray(np.broadcast_to(c.reshape(-1, 3), (n, 3)))
+
+
 class KappaHistCL:
     """Holds the context, the compiled kernel and the per-run constant buffers;
     ``clock``: a StageClock (objective.py) timing the stages of each call, or None."""
@@ -120,7 +126,8 @@ class KappaHistCL:
 
     def counts_fused(self, co: dict, c_in, reference: bool = False) -> np.ndarray:
         """TermTable.coefficients(p5) → (N, K, 3, L) uint32 counts, terms computed on the device;
-        reference: the per-pixel scalar kernel instead (for the tests)."""
+        c_in (3,) or (N, 3) the light's colour (per individual); reference: the per-pixel
+        scalar kernel instead (for the tests)."""
         cl, clock = self.cl, self.clock
         if clock is not None:
             clock_t = time.perf_counter()
@@ -144,7 +151,7 @@ class KappaHistCL:
             self.f_out = cl.Buffer(self.ctx, mf.WRITE_ONLY, 4 * m)
             self.f_host = np.empty(m, np.uint32)
             self._fm = m
-        c = np.asarray(c_in, np.float32)
+        b_cin = cl.Buffer(self.ctx, ro, hostbuf=_per_individual(c_in, n))
         # one work-item per work-group: pocl's work-group vectorisation across items
         # (the default local size) is twice slower on these private histograms
         if reference:
@@ -159,7 +166,7 @@ class KappaHistCL:
             clock_t = _lap(clock, "upload (host → device)", clock_t)
         k(self.queue, (self.C, n), (1, 1), table, self.t_single, self.t_amb, self.t_cos,
           self.t_depth, self.sky, att, lut, b_rows, b_wts, b_sidx, b_ind, b_lamb, self.f_out,
-          np.int32(self.P), np.int32(self.C), np.int32(R), c[0], c[1], c[2], self.M)
+          np.int32(self.P), np.int32(self.C), np.int32(R), b_cin, self.M)
         if clock is not None:
             self.queue.finish()
             clock_t = _lap(clock, "kernel", clock_t)
@@ -170,18 +177,18 @@ class KappaHistCL:
         return h.transpose(0, 2, 1, 3)
 
     def counts(self, lit: np.ndarray, trans: np.ndarray, visible: np.ndarray, c_in) -> np.ndarray:
-        """(N, P) float32 lit and trans, (N, P) bool visible (the pixels counted) →
-        (N, K, 3, L) uint32 histogram counts."""
+        """(N, P) float32 lit and trans, (N, P) bool visible (the pixels counted), c_in (3,)
+        or (N, 3) → (N, K, 3, L) uint32 histogram counts."""
         cl = self.cl
         n = lit.shape[0]
         self._alloc(n)
         cl.enqueue_copy(self.queue, self.lit, np.ascontiguousarray(lit, np.float32))
         # τ > 1 (never a transmittance) marks the pixels the histograms skip (visible.py)
         cl.enqueue_copy(self.queue, self.trans, np.ascontiguousarray(np.where(visible, trans, 2.0), np.float32))
-        c = np.asarray(c_in, np.float32)
+        mf = cl.mem_flags
+        b_cin = cl.Buffer(self.ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=_per_individual(c_in, n))
         self.kernel(self.queue, (self.C, 3, n), (1, 1, 1), self.lit, self.trans, self.sky, self.att, self.lut,
-                    self.out, np.int32(self.P), np.int32(self.C),
-                    c[0], c[1], c[2], self.M)
+                    self.out, np.int32(self.P), np.int32(self.C), b_cin, self.M)
         m = n * 3 * self.C * self.K * self.L
         cl.enqueue_copy(self.queue, self.host[:m], self.out)
         h = self.host[:m].reshape(n, 3, self.C, self.K, self.L).sum(axis=2, dtype=np.uint32)

@@ -43,10 +43,11 @@ __kernel void kappa_hist(__global const float *lit,    /* (N, P) sun + ambient  
                          __global const ushort *lut,   /* (M + 1,) levels        */
                          __global uint *out,           /* (N, 3, C, K, L)        */
                          const int P, const int C,
-                         const float cr, const float cg, const float cb, const float M)
+                         __global const float *cin3,   /* (N, 3) c_in per individual */
+                         const float M)
 {
     const int chunk = get_global_id(0), c = get_global_id(1), i = get_global_id(2);
-    const float cin = c == 0 ? cr : (c == 1 ? cg : cb);
+    const float cin = cin3[i * 3 + c];
     CHUNK_RANGE
     uint h[K * L];
     for (int j = 0; j < K * L; ++j) h[j] = 0;
@@ -81,7 +82,8 @@ __kernel void kappa_hist(__global const float *lit,    /* (N, P) sun + ambient  
     __global const float *lamb,   /* (N,)                                  */ \
     __global uint *out,           /* (N, C, 3, K, L)                       */ \
     const int P, const int C, const int R,                                    \
-    const float cr, const float cg, const float cb, const float M
+    __global const float *cin3,   /* (N, 3) c_in per individual            */ \
+    const float M
 
 /* One work-item per (pixel chunk, individual i): its pixel range, its zeroed private
    histogram h (3, K, L), and individual i's look-up: σ stencil rows si and weights
@@ -161,7 +163,8 @@ __kernel void fused_hist(__global const TABLE_T *table,  /* (J, P) orders + tail
                          __global const float *lamb,     /* (N,)                       */
                          __global uint *out,             /* (N, C, 3, K, L)            */
                          const int P, const int C, const int R,
-                         const float cr, const float cg, const float cb, const float M)
+                         __global const float *cin3,     /* (N, 3) c_in per individual */
+                         const float M)
 {
     FUSED_PROLOGUE
     float lit[BO], tr[BP], dv[BP];
@@ -213,7 +216,7 @@ __kernel void fused_hist(__global const TABLE_T *table,  /* (J, P) orders + tail
             if (nv == 0) continue;
             const float *lb = lit + pb;
             for (int c = 0; c < 3; ++c) {
-                const float cin = c == 0 ? cr : (c == 1 ? cg : cb);
+                const float cin = cin3[i * 3 + c];
                 __global const float *sk = sky + (size_t)c * P + po + pb;
                 for (int q = 0; q < n; ++q) dv[q] = lb[q] * cin + (tr[q] - 1.0f) * sk[q];
                 for (int k = 0; k < K; ++k) {
@@ -256,7 +259,7 @@ __kernel void fused_hist_ref(FUSED_ARGS)
         const float tr = exp(-od);
         for (int c = 0; c < 3; ++c) {
             const float s = sky[(size_t)c * P + p];
-            const float cin = c == 0 ? cr : (c == 1 ? cg : cb);
+            const float cin = cin3[i * 3 + c];
             const float d = lit * cin + (tr - 1.0f) * s;
             count_kappas(h + c * K * L, att + (size_t)p * K, s, d, lut, M);
         }

@@ -295,12 +295,14 @@ class ModelStructure:
     precompute's pixels with one pair offset per distinct step_px of the nodes), its
     terms smoothed as the photograph's brightness is (:func:`smoothed_terms`, the box of
     the cloud's size at the top node), so one candidate composes ~3·max_samples pixels
-    at its own κ. sky_px (P, 3): L_sky at pre.pixels; c_in (3,)."""
+    at its own κ. sky_px (P, 3): L_sky at pre.pixels; c_in (3,), or with ``light``
+    (p5 (N, 5) → (N, 3), model.light_colour) each set's own."""
 
     def __init__(self, pre: Precomputed, sky_px: np.ndarray, c_in, target=None,
-                 max_samples: int = MAX_SAMPLES, seed: int = 0):
+                 max_samples: int = MAX_SAMPLES, seed: int = 0, light=None):
         self.pre, self.target = pre, None if target is None else np.asarray(target, np.float64)
         self.c_in = np.asarray(c_in, np.float64).reshape(3)
+        self.light = light
         H, W = pre.height, pre.width
         col = np.full(H * W, -1, np.intp)          # frame pixel → index into pre.pixels
         col[pre.pixels] = np.arange(pre.n_pixels)
@@ -353,6 +355,7 @@ class ModelStructure:
         out = np.full((N, N_DESC), np.nan)
         nodes = self.node(p5[:, 2])
         steps = self.node_step[nodes]
+        cin = (np.broadcast_to(self.c_in, (N, 3)) if self.light is None else self.light(p5)).astype(np.float32)
         for d, (smp, terms, sky, where) in self.plans.items():
             sel = np.flatnonzero(steps == d)
             if not sel.size:
@@ -360,7 +363,7 @@ class ModelStructure:
             # the objective's float32 term table (same answers as compose.cloud_radiance),
             # all sets in one gather (TermTable.radiance: ~half the time of the per-set
             # loop at these few thousand pixels)
-            L_c = terms.radiance(p5[sel], self.c_in.astype(np.float32), sky)   # (n, 3M, 3)
+            L_c = terms.radiance(p5[sel], cin[sel], sky)                  # (n, 3M, 3)
             L_cg = model.apply_atmosphere(L_c, terms.pre.t_c, kappa[sel], sky)
             v = luma(linear_to_srgb(np.clip(L_cg, 0.0, 1.0)))          # (n, P') at the distinct pixels
             vis = visible(p5[sel, 2], terms.depth)

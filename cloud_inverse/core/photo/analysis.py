@@ -86,6 +86,15 @@ class PhotoAnalysis:
         interp = cv2.INTER_AREA if (height < h and width < w) else cv2.INTER_LINEAR
         return cv2.resize(self.sky_linear, (int(width), int(height)), interpolation=interp).astype(np.float32)
 
+    def light_stats(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(M (3,), S̄ (3,)) linear: the bright cloud pixels' mean colour (c_in before
+        normalising) and the sky fill's mean behind them, for model.light_colour; None
+        when c_in was not measured (overcast, clear sky, a grey fallback)."""
+        m, s = self.c_in_info.get("bright_mean_linear"), self.c_in_info.get("bright_sky_linear")
+        if self.overcast or m is None or s is None:
+            return None
+        return np.asarray(m, np.float64), np.asarray(s, np.float64)
+
     def mask_full(self) -> np.ndarray:
         """Cloud mask at the photo's own size (H0, W0) bool."""
         h0, w0 = self.photo.full_size
@@ -149,9 +158,12 @@ def _reliable_sky(sky: np.ndarray) -> np.ndarray:
     return out if out.any() else sky
 
 
-def estimate_c_in(linear: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, dict]:
+def estimate_c_in(linear: np.ndarray, mask: np.ndarray, sky: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
     """c_in: the mean colour (linear RGB) of the brightest ``C_IN_SHARE`` of the cloud
     pixels (at least ``C_IN_MIN_PIXELS``), normalised so the largest channel is 1.
+    With ``sky`` (H, W, 3) linear, the sky behind the clouds, info also holds its mean
+    at those pixels ("bright_sky_linear"): what a translucent cloud's brightest pixels
+    carry of the sky, which model.light_colour takes off per candidate.
 
     The paper (§4.1) takes the brighter Otsu class; on the labelled benchmark (``experiment
     masks``) that class reaches into the shadowed and translucent parts, where the blue
@@ -170,18 +182,22 @@ def estimate_c_in(linear: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, dic
     px = np.asarray(linear, np.float32)[mask]
     if px.shape[0] == 0:
         return np.ones(3), {"note": "no cloud pixel; grey used"}
+    behind = None if sky is None else np.asarray(sky, np.float32)[mask]
     clipped = (px >= CLIPPED).any(axis=1)
-    pool = px[~clipped] if (~clipped).sum() >= C_IN_MIN_PIXELS else px
+    keep = ~clipped if (~clipped).sum() >= C_IN_MIN_PIXELS else np.ones(len(px), bool)
+    pool = px[keep]
     y = luminance(pool)
     n = min(len(pool), max(C_IN_MIN_PIXELS, int(np.ceil(C_IN_SHARE * len(pool)))))
-    bright = pool[np.argpartition(-y, n - 1)[:n]]
-    mean = bright.mean(axis=0).astype(np.float64)
+    top = np.argpartition(-y, n - 1)[:n]
+    mean = pool[top].mean(axis=0).astype(np.float64)
     if mean.max() <= 0:
         return np.ones(3), {"note": "black clouds; grey used"}
     info = {"rule": f"brightest {C_IN_SHARE:.0%} of the cloud pixels", "bright_pixels": int(n),
             "edge_px_excluded": C_IN_EDGE_PX if mask is inner else 0,
-            "clipped_excluded": int(clipped.sum()) if pool is not px else 0,
+            "clipped_excluded": int(clipped.sum()) if not keep.all() else 0,
             "bright_mean_linear": [round(float(v), 6) for v in mean]}
+    if behind is not None:
+        info["bright_sky_linear"] = [round(float(v), 6) for v in behind[keep][top].mean(axis=0)]
     return mean / mean.max(), info
 
 
@@ -368,7 +384,7 @@ def analyze_photo(photo, region: RegionSpec | None = None, n_levels: int = 64,
     elif is_clear or n_cloud == 0:
         c_in, c_info = np.ones(3), {"note": "clear sky: no cloud to measure; grey"}
     else:
-        c_in, c_info = estimate_c_in(lin, cloud)
+        c_in, c_info = estimate_c_in(lin, cloud, sky_lin)
     hist = cloud_histogram(lin, cloud, n_levels)
     timings["c_in_histogram_s"] = time.perf_counter() - t
 

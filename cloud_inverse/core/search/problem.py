@@ -76,7 +76,8 @@ class BudgetExhausted(Exception):
 
 class Problem:
     """objective: a callable p5 (N, 5) → (O (N,), kappa (N, 3)) such as
-    objective.KappaObjective; ranges: the search box; c_in: goes into every Params;
+    objective.KappaObjective; ranges: the search box; c_in: goes into every Params
+    (unless the objective has a ``light``, p5 (N, 5) → (N, 3): then each its own);
     prior: None or p5 (N, 5) → (N,) ≥ 0, added to O times ``weight``; look: None or
     (p5 (N, 5), kappa (N, 3)) → (N, D) display values of the images (model.looks.Looks),
     with look_d the mean difference under which two sets are one candidate; structure:
@@ -119,8 +120,12 @@ class Problem:
         return np.clip((np.atleast_2d(values) - self.lo) / span, 0.0, 1.0)
 
     def params(self, u, kappa) -> Params:
-        v = self.to_params(np.asarray(u)[None])[0]
-        return Params(*(float(x) for x in v), kappa_a=tuple(float(k) for k in kappa), c_in=self.c_in)
+        """Params of normalised u (5,) at kappa (3,), with the light colour the objective
+        lit it by (its per-candidate rule's, or ``c_in``)."""
+        v = self.to_params(np.asarray(u)[None])
+        light = getattr(self.objective, "light", None)
+        c_in = self.c_in if light is None else tuple(float(x) for x in light(v)[0])
+        return Params(*(float(x) for x in v[0]), kappa_a=tuple(float(k) for k in kappa), c_in=c_in)
 
     def remaining(self) -> int:
         return np.iinfo(np.int64).max if self.budget is None else self.budget - self.n_evals

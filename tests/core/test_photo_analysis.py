@@ -308,3 +308,25 @@ def test_a_soft_clouds_translucent_rim_is_sky_as_the_truth_calls_it():
     iou = (a.mask & truth).sum() / (a.mask | truth).sum()
     assert iou > 0.95, iou
     assert a.mask[alpha < 0.35].mean() < 0.02
+
+
+
+def test_a_faint_warm_cloud_on_a_sunset_gradient_is_found():
+    """A soft pink cloud on a sunset gradient is as smooth and as coloured as the sky
+    around it: the seeds grew through it and the first look (chroma distance ≥ 1.5) saw
+    nothing, so the analysis reported a clear sky (render-back seed 1, case04). Seeds do
+    not grow into pixels brighter than their row's sky, and the first look that gives the
+    cloud its colour takes distances ≥ 1."""
+    from cloud_inverse.core.photo.benchmark.backgrounds import sunset_sky
+    h, w = 240, 320
+    sky = sunset_sky(h, w)
+    yy, xx = np.mgrid[:h, :w].astype(np.float32)
+    r = np.hypot((yy - 0.55 * h) / 0.7, xx - 0.5 * w)
+    alpha = np.clip((0.12 * w - r) / 12.0 + 0.5, 0.0, 0.9)
+    cloud = np.array([0.77, 0.44, 0.37], np.float32)            # lit by the low sun: pink
+    lin = cloud * alpha[..., None] + sky * (1.0 - alpha[..., None])
+    a = analyze_photo(lin, allow_clear=True)
+    truth = alpha >= 0.5
+    iou = (a.mask & truth).sum() / (a.mask | truth).sum()
+    assert iou > 0.9, iou
+    assert a.c_in[2] < 0.7                                        # a warm light, not grey

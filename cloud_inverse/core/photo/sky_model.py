@@ -74,6 +74,8 @@ RESIDUAL_FLOOR = 0.01   # linear: the unmixing residual is relative to |I| + thi
 RIM_ALPHA = 0.2        # translucent rim: an unmixed α from this to 0.5 …
 RIM_REL = 0.5          # … where the unmixing is at least this reliable …
 RIM_PX = 10            # … within this distance of the clear-sky seeds (px at WORK_SIDE)
+FIRST_LOOK = 1.0       # the first look's cloud (chroma_distance_score ≥ this): its colour is the unmixing's
+                       # start (1.5 saw nothing of a faint warm cloud on a sunset sky)
 MIN_ISLAND = 0.0005    # islands (either class) smaller than this share of the region are removed
 
 
@@ -320,7 +322,7 @@ def classify_sky_model(linear: np.ndarray, region: np.ndarray, work_side: int = 
     band = cv2.dilate(low.astype(np.uint8), np.ones((17, 17), np.uint8)).astype(bool)
     tex_src = lin_full if max(H, W) <= 768 else _resize(lin_full, (round(W * 768 / max(H, W)),
                                                                    round(H * 768 / max(H, W))))
-    colour = cloud_colour(lin, reg & (first >= 1.5) & ~seeds & ~band)
+    colour = cloud_colour(lin, reg & (first >= FIRST_LOOK) & ~seeds & ~band)
 
     def decide(colour):
         sc, parts = deviation_score(lin, sky, colour, clear=seeds)

@@ -35,6 +35,7 @@ TREND_UNDER_PX = 15    # … unless a seed rejected at most this far above them 
                        # shadow reaching the horizon), with no kept seed between
 TREND_FRINGE_PX = 3    # seeds this close to a rejected one are dropped too (its faint fringe)
 TREND_PASSES = 3       # trend refitted without the rejected seeds this often
+ROW_BAND = 2           # rows either side in _brighter_than_row
 MIN_SEEDS = 20         # fewer seeds than this: none are dropped (nothing left to fit)
 
 
@@ -130,7 +131,8 @@ def extend_seeds(lin: np.ndarray, region: np.ndarray, seeds: np.ndarray) -> np.n
     """Seeds grown through the smooth sky (a sunset's warm lower sky is not blue but
     is as smooth as the blue above it): region pixels whose log-RGB gradient (σ 1 px)
     is below ``SMOOTH_GRAD`` and whose chromaticity is at least ``EXTEND_CHROMA`` from
-    grey, connected to the seeds through such pixels, less a 2-pixel band at their edge."""
+    grey, connected to the seeds through such pixels, less a 2-pixel band at their edge,
+    and less the grown pixels brighter than their row's sky (``_brighter_than_row``)."""
     lg = np.log(np.maximum(cv2.GaussianBlur(lin, (0, 0), 1.0), 1e-4))
     gx = cv2.Sobel(lg, cv2.CV_32F, 1, 0, ksize=3) / 8.0
     gy = cv2.Sobel(lg, cv2.CV_32F, 0, 1, ksize=3) / 8.0
@@ -140,7 +142,25 @@ def extend_seeds(lin: np.ndarray, region: np.ndarray, seeds: np.ndarray) -> np.n
     passable = cv2.erode(passable.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=2) > 0
     n, lab = cv2.connectedComponents((passable | seeds).astype(np.uint8), connectivity=4)
     keep = np.unique(lab[seeds])
-    return np.isin(lab, keep[keep > 0]) | seeds
+    grown = np.isin(lab, keep[keep > 0]) & ~seeds
+    return (grown & ~_brighter_than_row(lin, grown | seeds)) | seeds
+
+
+def _brighter_than_row(lin, sky):
+    """(h, w) bool: pixels of ``sky`` brighter than the median of ``sky`` in their row
+    (±ROW_BAND px) by more than TREND_LUM in log Y. A clear sky varies slowly along a
+    row; a soft cloud as smooth and as coloured as a sunset sky is brighter than the
+    sky beside it (render-back seed 1, case04: 1.45× its row's median), and the seeds
+    must not grow into it."""
+    y = np.log(np.maximum(luminance(lin), 1e-5))
+    out = np.zeros(sky.shape, bool)
+    for r in range(y.shape[0]):
+        lo, hi = max(0, r - ROW_BAND), r + ROW_BAND + 1
+        band = sky[lo:hi]
+        if band.sum() < 8 or not sky[r].any():
+            continue
+        out[r] = sky[r] & (y[r] > np.median(y[lo:hi][band]) + TREND_LUM)
+    return out
 
 
 def fit_sky(lin: np.ndarray, seeds: np.ndarray) -> np.ndarray:

@@ -70,3 +70,12 @@ def luminance(rgb: np.ndarray) -> np.ndarray:
     """Rec.709 luminance of (..., 3) linear RGB → (...)."""
     rgb = np.asarray(rgb, dtype=np.float32)
     return rgb[..., 0] * 0.2126 + rgb[..., 1] * 0.7152 + rgb[..., 2] * 0.0722
+
+
+def brightest(y: np.ndarray, share: float, at_least: int) -> np.ndarray:
+    """Indices of the brightest ``share`` of the values y (n,), at least ``at_least`` of
+    them (all when there are fewer), in no particular order (np.argpartition): the
+    sunlit tops c_in is measured on, in the photograph and in a candidate."""
+    y = np.asarray(y)
+    n = min(y.size, max(int(at_least), int(np.ceil(share * y.size))))
+    return np.argpartition(-y, n - 1)[:n]

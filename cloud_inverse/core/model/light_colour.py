@@ -24,18 +24,20 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from ..colour import luminance
+from ..colour import brightest, luminance
+from ..photo.analysis import C_IN_EDGE_PX, C_IN_SHARE
 from ..terms import Precomputed
 from .looks import subsample
 from .objective import TermTable
 from .visible import VISIBLE_DEPTH
 
-#: the candidate's bright pixels: the brightest share of its visible pixels …
-SHARE = 0.03
+#: the candidate's bright pixels are picked as the photo's are: the brightest share of
+#: its visible pixels …
+SHARE = C_IN_SHARE
 #: … at least this many of the subsample (or all) …
 MIN_PIXELS = 8
-#: … this far inside its silhouette (model pixels; the photo's C_IN_EDGE_PX)
-EDGE_PX = 2
+#: … this far inside its silhouette (model pixels)
+EDGE_PX = C_IN_EDGE_PX
 #: the candidates' bright pixels are looked for on every ⌈P / MAX_PIXELS⌉-th cloud pixel
 #: (c_in within 0.006 of all pixels' on render-back case11, 2 ms per 20 candidates;
 #: 4096: 0.002, 9 ms, which made the search 2.4× slower)
@@ -95,12 +97,9 @@ class SkyCorrectedLight:
         out = np.zeros(p5.shape[0])
         for i in range(p5.shape[0]):
             sel = inside[i] if inside[i].sum() >= MIN_PIXELS else vis[i]
-            n_sel = int(sel.sum())
-            if n_sel == 0:
+            if not sel.any():
                 continue
-            yi, ti = y[i, sel], tau[i, sel]
-            n = min(n_sel, max(MIN_PIXELS, int(np.ceil(SHARE * n_sel))))
-            out[i] = float(ti[np.argpartition(-yi, n - 1)[:n]].mean())
+            out[i] = float(tau[i, sel][brightest(y[i, sel], SHARE, MIN_PIXELS)].mean())
         return out
 
     def __call__(self, p5: np.ndarray) -> np.ndarray:

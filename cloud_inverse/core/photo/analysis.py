@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from ..colour import linear_to_srgb8, luminance, rgb_histograms
+from ..colour import brightest, linear_to_srgb8, luminance, rgb_histograms
 from ..errors import CloudInverseError
 from .cloud_mask import classify
 from .sky_model import classify_sky_model, refine_region
@@ -186,9 +186,8 @@ def estimate_c_in(linear: np.ndarray, mask: np.ndarray, sky: np.ndarray | None =
     clipped = (px >= CLIPPED).any(axis=1)
     keep = ~clipped if (~clipped).sum() >= C_IN_MIN_PIXELS else np.ones(len(px), bool)
     pool = px[keep]
-    y = luminance(pool)
-    n = min(len(pool), max(C_IN_MIN_PIXELS, int(np.ceil(C_IN_SHARE * len(pool)))))
-    top = np.argpartition(-y, n - 1)[:n]
+    top = brightest(luminance(pool), C_IN_SHARE, C_IN_MIN_PIXELS)
+    n = top.size
     mean = pool[top].mean(axis=0).astype(np.float64)
     if mean.max() <= 0:
         return np.ones(3), {"note": "black clouds; grey used"}

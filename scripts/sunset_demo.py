@@ -9,8 +9,9 @@ Builds the procedural cumulus of ``--shape`` voxels (the bench's by default) fra
 ``--size``, with its sun animated from high (frame 1) to low (the last frame: turned
 ``--turn`` degrees down about the world X axis), saves OUT/scene.blend, then runs
 ``estimate --key …`` on it with three shared photographs from day to sunset (``--apply``,
-a fresh cache: every key precomputes), and one plain ``estimate --photo`` of the first
-key without the cache for comparison. Renders ``applied.blend`` in Cycles at the
+a fresh cache: every key precomputes and stores its terms), and one plain ``estimate
+--photo`` of the first key for comparison, as a user runs it: into its own fresh cache
+(it precomputes and stores too). Renders ``applied.blend`` in Cycles at the
 ``--frames`` (``--samples`` spp, denoised) and writes OUT/strip.png: the key photos over
 the frames, each captioned. Prints one JSON line: the timings and per-key O.
 
@@ -27,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import subprocess
 import sys
 import time
@@ -183,6 +185,8 @@ def main(argv=None) -> int:
         _strip(out, frames, json.loads((out / "estimate" / "result.json").read_text()), a.cc0_only)
         print(json.dumps({"strip": str(out / "strip.png")}))
         return 0
+    for stale in ("cache", "single_cache"):       # timed from fresh caches, also on a rerun
+        shutil.rmtree(out / stale, ignore_errors=True)
     keys = a.keys.split(",")
     key_frames = [int(k.split(":", 1)[0]) for k in keys]
     blend = out / "scene.blend"
@@ -199,7 +203,7 @@ def main(argv=None) -> int:
     t_single = None
     if not a.skip_single:
         _, t_single = _run(["-m", "cloud_inverse", "estimate", *common, "--photo", keys[0].split(":", 1)[1],
-                            "--out", str(out / "single"), "--no-cache"], "single estimate")
+                            "--out", str(out / "single"), "--cache", str(out / "single_cache")], "single estimate")
     walls, t_render = None, None
     if not a.no_render:
         r, t_render = _run(["-c", RENDER, str(REPO), json.dumps({"blend": str(est / "applied.blend"),

@@ -57,9 +57,10 @@ class EstimateSettings:
     # with ``plausible``: which of its two searches run on O + w_s·D (both | band |
     # rank: neither, D only ranks their merged candidates; search.plausible.search)
     structure_search: str = "both"
-    # the light's colour c_in: "sky_corrected" (each candidate's own: the photo's
-    # brightest cloud pixels less the sky it shows through its own, model.light_colour)
-    # or "photo" (the photo's c_in for every candidate, as before)
+    # the light's colour c_in (model.light_colour): each candidate's own, the photo's
+    # cloud colour less the sky it shows through, by "bright" (the brightest cloud
+    # pixels), "mean" (all of them), or "sky_corrected" (both: each candidate keeps the
+    # one that fits better); or "photo" (the photo's c_in for every candidate)
     light: str = "sky_corrected"
     # independent starts of the memetic search (search.memetic's n_starts), each on the
     # whole budget, into one candidate list: one start alone ends in a wrong basin now
@@ -124,11 +125,11 @@ def structure_target_of(analysis) -> np.ndarray | None:
 
 
 #: EstimateSettings.light's choices
-LIGHT_RULES = ("sky_corrected", "photo")
+LIGHT_RULES = ("sky_corrected", "bright", "mean", "photo")
 
 
 def light_stats_of(analysis):
-    """(M (3,), S̄ (3,)) of a PhotoAnalysis (PhotoAnalysis.light_stats) or None."""
+    """(M (3,), S̄ (3,), Ī (3,)) of a PhotoAnalysis (PhotoAnalysis.light_stats) or None."""
     f = getattr(analysis, "light_stats", None)
     return f() if callable(f) else None
 
@@ -158,8 +159,9 @@ def make_problem(pre: Precomputed, target, c_in, sky_image, settings: EstimateSe
     With settings.plausible the candidates are distinct looks: images at least one
     histogram level (1/n_L) apart on average (model.looks). With settings.structure > 0
     the Problem scores the structure distance to ``structure_target`` (N_DESC,) too.
-    light_stats (M (3,), S̄ (3,)) of the photo's bright cloud pixels: with
-    settings.light "sky_corrected" each candidate is lit by its own c_in
+    light_stats (M (3,), S̄ (3,), Ī (3,)): the photo's bright cloud pixels' mean, the
+    sky behind them and its whole cloud's mean (PhotoAnalysis.light_stats): with
+    settings.light other than "photo" each candidate is lit by its own c_in
     (model.light_colour); None: by ``c_in``."""
     if settings.objective not in METRICS:
         raise CloudInverseError(f"unknown objective '{settings.objective}' (choose from {', '.join(METRICS)})")
@@ -167,8 +169,11 @@ def make_problem(pre: Precomputed, target, c_in, sky_image, settings: EstimateSe
         raise CloudInverseError(f"unknown light colour rule '{settings.light}' (choose from {', '.join(LIGHT_RULES)})")
     sky_px = model.sky_at_pixels(pre, sky_image)
     light = None
-    if settings.light == "sky_corrected" and light_stats is not None and settings.objective != "pixel":
-        light = light_colour.SkyCorrectedLight(pre, sky_px, light_stats[0], light_stats[1], c_in)
+    if settings.light != "photo" and light_stats is not None and settings.objective != "pixel":
+        rules = {"bright": lambda: light_colour.BrightPixelLight(pre, sky_px, light_stats[0], light_stats[1], c_in),
+                 "mean": lambda: light_colour.CloudMeanLight(pre, sky_px, light_stats[2], c_in)}
+        light = (light_colour.BestOfLights([rules["bright"](), rules["mean"]()])
+                 if settings.light == "sky_corrected" else rules[settings.light]())
     obj = KappaObjective(pre, target, c_in, sky_px, kappa_grid(settings.ranges),
                          metric=settings.objective, threads=settings.threads, light=light)
     look = looks.Looks(pre, sky_px, c_in, light=light) if settings.plausible else None
@@ -196,7 +201,7 @@ def estimate(pre: Precomputed, settings: EstimateSettings | None = None, analysi
     structure_target: (structure.N_DESC,) the photograph's structure descriptors (default:
     from ``analysis`` when given); each candidate's distance to them is reported, and the
     search scores it with settings.structure > 0.
-    light_stats: (M (3,), S̄ (3,)) for the per-candidate light colour (default: from
+    light_stats: (M (3,), S̄ (3,), Ī (3,)) for the per-candidate light colour (default: from
     ``analysis``, PhotoAnalysis.light_stats; none: every candidate lit by ``c_in``).
     """
     s = settings or EstimateSettings()

@@ -1,13 +1,16 @@
-"""The light's colour per candidate (core/model/light_colour.py): the photo's brightest
-cloud pixels less the sky the candidate shows through its own brightest pixels."""
+"""The light's colour per candidate (core/model/light_colour.py): the photo's cloud colour
+less the sky the candidate shows through, from its brightest pixels or from all of them,
+and each candidate scored under both keeping the better."""
 import cv2
 import numpy as np
 import pytest
 
 from cloud_inverse.core import pipeline
+from cloud_inverse.core.errors import CloudInverseError
 from cloud_inverse.core.model import compose as model
-from cloud_inverse.core.model.light_colour import EDGE_PX, SkyCorrectedLight, inner_depth
-from cloud_inverse.core.model.objective import histograms
+from cloud_inverse.core.model.light_colour import (EDGE_PX, BestOfLights, BrightPixelLight, CloudMeanLight,
+                                                   inner_depth)
+from cloud_inverse.core.model.objective import KappaObjective, histograms
 from cloud_inverse.core.model.visible import VISIBLE_DEPTH
 from cloud_inverse.core.search.synthetic import synthetic_precomputed, synthetic_ranges
 
@@ -44,13 +47,13 @@ def test_a_thin_candidate_sheds_the_sky_a_dense_one_keeps_the_photos_colour(pre)
     c_true = np.array([1.0, 0.95, 0.85])
     thin = np.array([[4.0, 0.7, 0.06, 1.0, 0.0]])
     dense = np.array([[4.0, 0.7, 1.0, 1.0, 0.0]])
-    probe = SkyCorrectedLight(pre, _sky_px(pre), np.ones(3), SKY, np.ones(3))
+    probe = BrightPixelLight(pre, _sky_px(pre), np.ones(3), SKY, np.ones(3))
     tau = probe.tau_bright(np.vstack([thin, dense]))
     assert tau[0] > 0.2 and tau[1] < 0.01
     bright = 0.6 * c_true + tau[0] * SKY                     # what the photo's brightest pixels hold
     c_photo = bright / bright.max()
     assert c_photo[2] > c_true[2] + 0.05                     # bluer than the light
-    light = SkyCorrectedLight(pre, _sky_px(pre), bright, SKY, c_photo)
+    light = BrightPixelLight(pre, _sky_px(pre), bright, SKY, c_photo)
     c = light(np.vstack([thin, dense]))
     # the thin one's bright pixels, picked with the photo's colour, are the same ones
     assert np.allclose(c[0], c_true, atol=0.02), c[0]
@@ -61,7 +64,7 @@ def test_a_thin_candidate_sheds_the_sky_a_dense_one_keeps_the_photos_colour(pre)
 
 def test_a_sky_brighter_than_the_cloud_leaves_a_colour_not_a_black_channel(pre):
     from cloud_inverse.core.model.light_colour import FLOOR
-    light = SkyCorrectedLight(pre, _sky_px(pre), np.array([0.1, 0.1, 0.1]), np.array([0.1, 0.2, 0.9]), np.ones(3))
+    light = BrightPixelLight(pre, _sky_px(pre), np.array([0.1, 0.1, 0.1]), np.array([0.1, 0.2, 0.9]), np.ones(3))
     c = light(np.array([[4.0, 0.7, 0.06, 1.0, 0.0]]))[0]
     assert c.min() >= FLOOR - 1e-12 and c.max() == 1.0
 
@@ -72,15 +75,65 @@ def test_the_search_reports_each_candidates_own_colour():
     pre2, sky_img, _, px = composed_source(24, 32)
     hist = histograms(px.T, 32)
     c_photo = np.array([0.95, 0.97, 1.0])
-    stats = (0.5 * c_photo, np.array([0.05, 0.1, 0.3]))
+    stats = (0.5 * c_photo, np.array([0.05, 0.1, 0.3]), 0.3 * c_photo)
     base = dict(ranges=synthetic_ranges(), budget=200, plausible=False, starts=1)
+    sky_px = model.sky_at_pixels(pre2, sky_img)
+    rules = {"bright": BrightPixelLight(pre2, sky_px, stats[0], stats[1], c_photo),
+             "mean": CloudMeanLight(pre2, sky_px, stats[2], c_photo)}
+    for rule, light in rules.items():
+        est = pipeline.estimate(pre2, pipeline.EstimateSettings(**base, light=rule), target_hist=hist, c_in=c_photo,
+                                sky=sky_img, light_stats=stats)
+        for c in est.candidates:
+            p = c.params
+            want = light(np.array([[p.L_in, p.g, p.sigma_t, p.beta, p.L_amb]]))[0]
+            assert np.allclose(p.c_in, want, atol=1e-6), rule
+    # both rules: every candidate carries one of the two, the one it was scored with
     est = pipeline.estimate(pre2, pipeline.EstimateSettings(**base), target_hist=hist, c_in=c_photo, sky=sky_img,
                             light_stats=stats)
-    light = SkyCorrectedLight(pre2, model.sky_at_pixels(pre2, sky_img), stats[0], stats[1], c_photo)
     for c in est.candidates:
         p = c.params
-        want = light(np.array([[p.L_in, p.g, p.sigma_t, p.beta, p.L_amb]]))[0]
-        assert np.allclose(p.c_in, want, atol=1e-6)
+        row = np.array([[p.L_in, p.g, p.sigma_t, p.beta, p.L_amb]])
+        assert any(np.allclose(p.c_in, light(row)[0], atol=1e-6) for light in rules.values())
     off = pipeline.estimate(pre2, pipeline.EstimateSettings(**base, light="photo"), target_hist=hist, c_in=c_photo,
                             sky=sky_img, light_stats=stats)
     assert all(np.allclose(c.params.c_in, c_photo) for c in off.candidates)
+
+
+def test_the_cloud_mean_rule_gives_the_colour_whose_mean_is_the_photos(pre):
+    """A photo whose cloud mean is c·X̄ + mean_V(τ·S) (the candidate's own image, lit by
+    c): the rule gives c back, for thin and dense candidates alike."""
+    c_true = np.array([1.0, 0.62, 0.25])
+    sky_px = (_sky_px(pre) * np.linspace(0.5, 1.5, pre.n_pixels, dtype=np.float32)[:, None])
+    for p5 in (np.array([[4.0, 0.7, 0.06, 1.0, 0.0]]), np.array([[4.0, 0.7, 1.0, 1.0, 0.1]])):
+        L = model.cloud_radiance(pre, p5, c_true, sky_px)[0]                 # (P, 3)
+        vis = np.float32(p5[0, 2]) * pre.depth.astype(np.float32) >= VISIBLE_DEPTH
+        light = CloudMeanLight(pre, sky_px, L[vis].mean(0), np.ones(3), max_pixels=pre.n_pixels)
+        assert np.allclose(light(p5)[0], c_true, atol=1e-4), p5
+
+
+@pytest.mark.parametrize("backend", ["numpy", "opencl"])
+def test_each_individual_is_scored_under_both_rules_and_keeps_the_better(pre, backend):
+    """With BestOfLights the objective's O is the lower of the two rules' O for every
+    individual, its κ_a the winner's, and the light then answers the winner's colour."""
+    sky_px = _sky_px(pre)
+    _, _, _, px = composed_source(48, 64)
+    hist = histograms(px.T, 32)
+    bright = BrightPixelLight(pre, sky_px, np.array([0.5, 0.5, 0.55]), SKY, np.array([0.9, 0.9, 1.0]))
+    mean = CloudMeanLight(pre, sky_px, np.array([0.3, 0.28, 0.26]), np.array([0.9, 0.9, 1.0]))
+    p5 = np.array([[4.0, 0.7, s, 1.0, 0.0] for s in (0.04, 0.1, 0.3, 1.0)])
+    kap = np.array([0.0, 0.01])
+    both_light = BestOfLights([bright, mean])
+    try:
+        objs = {n: KappaObjective(pre, hist, np.ones(3), sky_px, kap, backend=backend, light=light)
+                for n, light in (("bright", bright), ("mean", mean), ("both", both_light))}
+    except CloudInverseError:
+        pytest.skip("no OpenCL device")
+    one = {n: objs[n](p5) for n in ("bright", "mean")}
+    o, k = objs["both"](p5)
+    assert np.allclose(o, np.minimum(one["bright"][0], one["mean"][0]))
+    r = both_light.rule_of(p5)
+    assert np.array_equal(r, (one["mean"][0] < one["bright"][0]).astype(int))
+    for i in range(p5.shape[0]):
+        winner = (bright, mean)[r[i]]
+        assert np.allclose(k[i], one[("bright", "mean")[r[i]]][1][i])
+        assert np.allclose(both_light(p5[i:i + 1])[0], winner(p5[i:i + 1])[0])

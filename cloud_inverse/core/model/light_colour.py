@@ -1,23 +1,33 @@
-"""The light's colour c_in per candidate: the photograph's brightest cloud pixels less
-the sky that the candidate itself shows through its brightest pixels.
+"""The light's colour c_in per candidate: the photograph's cloud colour less the sky
+that the candidate itself shows through, measured two ways; each candidate keeps the one
+that fits the photo's histogram better (``BestOfLights``, chosen by the objective).
 
 The photo analysis measures c_in as the colour of the brightest few per cent of the
 cloud pixels (photo.analysis.estimate_c_in), assuming they are the sunlit tops, opaque.
-A thin or backlit cloud is translucent even there: its brightest pixels are
+A thin or backlit cloud is translucent even there: its pixels are
 c_in·(sun + amb) + τ·L_sky, so the measured colour carries the sky behind (render-back
 case01: (0.75, 0.81, 1) against the sun's (1, 0.97, 0.93), the whole cloud at τ ≈ 0.27;
 the search then fits the wrong colour, O 0.30 against 0.18). How much sky shows through
-depends on the candidate, so each candidate gets its own colour:
+depends on the candidate, so each candidate gets its own colour, by either rule:
 
-    c_in(candidate) ∝ max(M − τ̄·S̄, FLOOR·max),
+    bright pixels (``BrightPixelLight``):  c_in ∝ max(M − τ̄·S̄, FLOOR·max),
+    cloud mean (``CloudMeanLight``):       c_in ∝ max(Ī − mean_V(τ·L_sky), FLOOR·max),
 
 M (3,) the photo's bright pixels' mean (linear), S̄ (3,) the sky fill's mean at those
-pixels, τ̄ the mean transmittance to the sky over the candidate's own brightest pixels,
-chosen as the photo's are (the brightest C_IN_SHARE of its visible pixels, lit by the
-photo's c_in, C_IN_EDGE_PX inside its silhouette), on a fixed subsample of the cloud
-pixels. A dense candidate has τ̄ ≈ 0 and keeps the photo's c_in; the search chooses
-between thin and dense with each one's own colour. The light's colour only, no haze:
-κ_a's share of the sky in the bright pixels is left in c_in.
+pixels, τ̄ the mean transmittance over the candidate's own brightest pixels (chosen as
+the photo's: the brightest C_IN_SHARE of its visible pixels, lit by the photo's c_in,
+C_IN_EDGE_PX inside its silhouette); Ī (3,) the photo's mean over all its cloud pixels
+and mean_V the mean over the candidate's visible pixels V, whose histogram the
+objective compares with the photo's. The cloud mean gives the candidate's mean colour,
+less the sky it shows, the photo's hue (its sun-lit share is grey before c_in): right where the brightest pixels
+are where a bright sky shows through (a thin cloud on a sunset's bright horizon:
+render-back case14 at the truth's parameters gives (1, 0.61, 0.29) against the
+truth's (1, 0.62, 0.25), the bright pixels (1, 0.55, 0.44)), a little off where the
+fill behind the cloud is (0.01 in blue on some clear-day cases, O 0.01–0.03 worse
+there). So the objective scores each candidate under both. Both on a fixed subsample
+of the cloud pixels. A dense candidate has τ ≈ 0 and keeps the photo's own colour (its
+bright pixels' or its whole cloud's). The
+light's colour only, no haze: κ_a's share of the sky is left in c_in.
 """
 from __future__ import annotations
 
@@ -65,8 +75,36 @@ def inner_depth(pre: Precomputed, r: int = EDGE_PX) -> np.ndarray:
     return img.ravel()[pre.pixels]
 
 
-class SkyCorrectedLight:
-    """``light(p5 (N, 5)) -> (N, 3)`` float64 c_in of each parameter row, max channel 1.
+class _MemoLight:
+    """``light(p5 (N, 5)) -> (N, 3)`` float64 c_in of each parameter row, max channel 1,
+    remembered by row; subclasses give ``colours``."""
+
+    def _init_memo(self, c_photo):
+        self.c_photo = np.asarray(c_photo, np.float32).reshape(3)
+        self._memo: dict = {}
+
+    def __call__(self, p5: np.ndarray) -> np.ndarray:
+        p5 = np.atleast_2d(np.asarray(p5, np.float64))
+        keys = [row.tobytes() for row in p5]
+        new = [i for i, k in enumerate(keys) if k not in self._memo]
+        if new:
+            if len(self._memo) + len(new) > MEMO:
+                self._memo.clear()
+            for i, c in zip(new, self.colours(p5[new])):
+                self._memo[keys[i]] = c
+        return np.stack([self._memo[k] for k in keys])
+
+    def _normalised(self, raw: np.ndarray, ok: np.ndarray) -> np.ndarray:
+        """raw (N, 3) colours → max channel 1, no channel under FLOOR of the largest; rows
+        not ``ok`` (N,) bool, or with no positive channel, get the photo's c_in."""
+        top = raw.max(axis=1, keepdims=True)
+        ok = ok & (top[:, 0] > 0)
+        raw = np.where(ok[:, None], np.maximum(raw, FLOOR * top), self.c_photo[None])
+        return raw / raw.max(axis=1, keepdims=True)
+
+
+class BrightPixelLight(_MemoLight):
+    """c_in per row from the bright pixels: the photo's bright pixels' mean M less τ̄·S̄.
 
     pre: the precomputed terms; sky_px (P, 3): L_sky at pre.pixels; bright (3,): the
     photo's bright cloud pixels' mean linear colour M; bright_sky (3,): the sky fill's
@@ -81,8 +119,7 @@ class SkyCorrectedLight:
         self.inner = inner_depth(pre)[idx]
         self.bright = np.asarray(bright, np.float64).reshape(3)
         self.bright_sky = np.asarray(bright_sky, np.float64).reshape(3)
-        self.c_photo = np.asarray(c_photo, np.float32).reshape(3)
-        self._memo: dict = {}
+        self._init_memo(c_photo)
 
     def tau_bright(self, p5: np.ndarray) -> np.ndarray:
         """(N,) mean transmittance τ̄ over each row's bright pixels (0 with none visible)."""
@@ -102,22 +139,67 @@ class SkyCorrectedLight:
             out[i] = float(tau[i, sel][brightest(y[i, sel], SHARE, MIN_PIXELS)].mean())
         return out
 
-    def __call__(self, p5: np.ndarray) -> np.ndarray:
-        p5 = np.atleast_2d(np.asarray(p5, np.float64))
-        keys = [row.tobytes() for row in p5]
-        new = [i for i, k in enumerate(keys) if k not in self._memo]
-        if new:
-            if len(self._memo) + len(new) > MEMO:
-                self._memo.clear()
-            for i, c in zip(new, self.colours(p5[new])):
-                self._memo[keys[i]] = c
-        return np.stack([self._memo[k] for k in keys])
-
     def colours(self, p5: np.ndarray) -> np.ndarray:
         """(N, 3) c_in of rows p5 (N, 5), computed (``__call__`` remembers them)."""
         t = self.tau_bright(p5)
-        raw = self.bright[None] - t[:, None] * self.bright_sky[None]
-        top = raw.max(axis=1, keepdims=True)
-        ok = top[:, 0] > 0
-        raw = np.where(ok[:, None], np.maximum(raw, FLOOR * top), self.c_photo[None])
-        return raw / raw.max(axis=1, keepdims=True)
+        return self._normalised(self.bright[None] - t[:, None] * self.bright_sky[None],
+                                np.ones(t.size, bool))
+
+
+class CloudMeanLight(_MemoLight):
+    """c_in per row from the whole cloud: the photo's cloud mean Ī less the mean sky the
+    row shows through its visible pixels.
+
+    pre: the precomputed terms; sky_px (P, 3): L_sky at pre.pixels; cloud_mean (3,): the
+    photo's mean linear colour over its cloud mask Ī; c_photo (3,): the photo's c_in,
+    for rows with no visible pixel."""
+
+    def __init__(self, pre: Precomputed, sky_px: np.ndarray, cloud_mean, c_photo,
+                 max_pixels: int = MAX_PIXELS):
+        sub, idx = subsample(pre, max_pixels)
+        self.depth = sub.depth.astype(np.float32)
+        self.sky = np.asarray(sky_px, np.float64)[idx]
+        self.mean = np.asarray(cloud_mean, np.float64).reshape(3)
+        self._init_memo(c_photo)
+
+    def colours(self, p5: np.ndarray) -> np.ndarray:
+        """(N, 3) c_in of rows p5 (N, 5), computed (``__call__`` remembers them)."""
+        od = np.atleast_2d(np.asarray(p5, np.float64))[:, 2:3].astype(np.float32) * self.depth[None]
+        vis = od >= VISIBLE_DEPTH                                        # (N, P')
+        n = vis.sum(axis=1)
+        tau = np.where(vis, np.exp(-od), 0.0).astype(np.float64)
+        shown = tau @ self.sky / np.maximum(n, 1)[:, None]               # (N, 3)
+        return self._normalised(self.mean[None] - shown, n > 0)
+
+
+class BestOfLights:
+    """Several light rules; each row is lit by the one the objective found best.
+
+    ``options(p5 (N, 5)) -> (N, R, 3)`` every rule's colour (the objective scores all);
+    ``choose(p5, r (N,))`` remembers the winners; ``__call__(p5) -> (N, 3)`` the winner
+    of each row (rows never scored: the first rule's colour)."""
+
+    def __init__(self, lights):
+        self.lights = list(lights)
+        self._chosen: dict = {}
+
+    def options(self, p5: np.ndarray) -> np.ndarray:
+        p5 = np.atleast_2d(np.asarray(p5, np.float64))
+        return np.stack([light(p5) for light in self.lights], axis=1)
+
+    def choose(self, p5: np.ndarray, r: np.ndarray) -> None:
+        p5 = np.atleast_2d(np.asarray(p5, np.float64))
+        if len(self._chosen) + p5.shape[0] > MEMO:
+            self._chosen.clear()
+        for row, i in zip(p5, np.asarray(r).ravel()):
+            self._chosen[row.tobytes()] = int(i)
+
+    def rule_of(self, p5: np.ndarray) -> np.ndarray:
+        """(N,) int: the index of the rule each row is lit by."""
+        p5 = np.atleast_2d(np.asarray(p5, np.float64))
+        return np.array([self._chosen.get(row.tobytes(), 0) for row in p5], int)
+
+    def __call__(self, p5: np.ndarray) -> np.ndarray:
+        p5 = np.atleast_2d(np.asarray(p5, np.float64))
+        opts = self.options(p5)
+        return opts[np.arange(p5.shape[0]), self.rule_of(p5)]

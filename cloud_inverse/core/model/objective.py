@@ -329,8 +329,10 @@ class KappaObjective:
     or (P, 3) linear target radiance at ``pre.pixels`` (metric 'pixel'); c_in (3,);
     sky: (P, 3) linear L_sky at the cloud pixels; kappas: (K,) κ values per BU tried
     for every channel (linear search); threads: numpy work is split over individuals;
-    light: None (every individual lit by ``c_in``) or a callable p5 (N, 5) → (N, 3),
-    each individual's own c_in (model.light_colour.SkyCorrectedLight).
+    light: None (every individual lit by ``c_in``), a callable p5 (N, 5) → (N, 3), each
+    individual's own c_in (model.light_colour.BrightPixelLight, CloudMeanLight), or one
+    with several rules (light_colour.BestOfLights: ``options`` (N, R, 3)), where each
+    individual is scored under every rule and keeps the best (told back by ``choose``).
 
     ``__call__(p5 (N, 5)) -> (O (N,), kappa (N, 3))`` and counts ``n_evals``.
     """
@@ -414,13 +416,16 @@ class KappaObjective:
         except Exception:
             pass
 
-    def channel_scores(self, p5: np.ndarray) -> np.ndarray:
-        """(N, K, 3) per-channel distance for every individual, κ value and channel."""
+    def channel_scores(self, p5: np.ndarray, cin: np.ndarray | None = None) -> np.ndarray:
+        """(N, K, 3) per-channel distance for every individual, κ value and channel;
+        cin (N, 3): the colours they are lit by (default ``c_in_of``)."""
         p5 = np.atleast_2d(np.asarray(p5, np.float64))
         N = p5.shape[0]
         clock = self.clock
-        with stage(clock, "light colour"):
-            cin = self.c_in_of(p5)
+        if cin is None:
+            with stage(clock, "light colour"):
+                cin = self.c_in_of(p5)
+        cin = np.ascontiguousarray(cin, np.float32)
         if self.cl is not None:
             self.cl.clock = clock
             if self.cl.fused:
@@ -498,9 +503,26 @@ class KappaObjective:
         return out
 
     def __call__(self, p5: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        sc = self.channel_scores(p5)                       # (N, K, 3)
+        p5 = np.atleast_2d(np.asarray(p5, np.float64))
+        options = getattr(self.light, "options", None)
+        if options is None:
+            o, kappa = self._best_kappa(self.channel_scores(p5))
+        else:
+            # every individual under each light rule: R scorings of the same rows
+            with stage(self.clock, "light colour"):
+                opts = np.asarray(options(p5), np.float32)              # (N, R, 3)
+            N, R = opts.shape[:2]
+            o, kappa = self._best_kappa(self.channel_scores(np.repeat(p5, R, axis=0), opts.reshape(N * R, 3)))
+            r = o.reshape(N, R).argmin(axis=1)
+            self.light.choose(p5, r)
+            pick = np.arange(N) * R + r
+            o, kappa = o[pick], kappa[pick]
+        self.n_evals += p5.shape[0]
+        return o, kappa
+
+    def _best_kappa(self, sc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(O (N,), κ_a (N, 3)) from channel scores (N, K, 3): the best κ per channel."""
         with stage(self.clock, "kappa selection"):
             best = sc.argmin(axis=1)                       # (N, 3) κ index per channel
             o = np.take_along_axis(sc, best[:, None, :], axis=1)[:, 0, :].mean(-1)
-        self.n_evals += sc.shape[0]
         return o, self.kappas[best]

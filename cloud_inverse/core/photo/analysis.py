@@ -86,14 +86,16 @@ class PhotoAnalysis:
         interp = cv2.INTER_AREA if (height < h and width < w) else cv2.INTER_LINEAR
         return cv2.resize(self.sky_linear, (int(width), int(height)), interpolation=interp).astype(np.float32)
 
-    def light_stats(self) -> tuple[np.ndarray, np.ndarray] | None:
-        """(M (3,), S̄ (3,)) linear: the bright cloud pixels' mean colour (c_in before
-        normalising) and the sky fill's mean behind them, for model.light_colour; None
-        when c_in was not measured (overcast, clear sky, a grey fallback)."""
-        m, s = self.c_in_info.get("bright_mean_linear"), self.c_in_info.get("bright_sky_linear")
-        if self.overcast or m is None or s is None:
+    def light_stats(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """(M (3,), S̄ (3,), Ī (3,)) linear: the bright cloud pixels' mean colour (c_in
+        before normalising), the sky fill's mean behind them and the mean over all the
+        cloud pixels, for model.light_colour; None when c_in was not measured (overcast,
+        clear sky, a grey fallback)."""
+        keys = ("bright_mean_linear", "bright_sky_linear", "cloud_mean_linear")
+        v = [self.c_in_info.get(k) for k in keys]
+        if self.overcast or any(x is None for x in v):
             return None
-        return np.asarray(m, np.float64), np.asarray(s, np.float64)
+        return tuple(np.asarray(x, np.float64) for x in v)
 
     def mask_full(self) -> np.ndarray:
         """Cloud mask at the photo's own size (H0, W0) bool."""
@@ -163,7 +165,9 @@ def estimate_c_in(linear: np.ndarray, mask: np.ndarray, sky: np.ndarray | None =
     pixels (at least ``C_IN_MIN_PIXELS``), normalised so the largest channel is 1.
     With ``sky`` (H, W, 3) linear, the sky behind the clouds, info also holds its mean
     at those pixels ("bright_sky_linear"): what a translucent cloud's brightest pixels
-    carry of the sky, which model.light_colour takes off per candidate.
+    carry of the sky, which model.light_colour takes off per candidate; and always the
+    mean over all the cloud pixels ("cloud_mean_linear"), the histogram's pixels, for
+    model.light_colour's cloud-mean rule.
 
     The paper (§4.1) takes the brighter Otsu class; on the labelled benchmark (``experiment
     masks``) that class reaches into the shadowed and translucent parts, where the blue
@@ -176,12 +180,13 @@ def estimate_c_in(linear: np.ndarray, mask: np.ndarray, sky: np.ndarray | None =
     there is the brightest "cloud" (c_in 0.20 off on a render-back sunset, 0.003 without).
     """
     mask = np.asarray(mask, bool)
+    if not mask.any():
+        return np.ones(3), {"note": "no cloud pixel; grey used"}
+    whole = np.asarray(linear, np.float32)[mask].mean(axis=0, dtype=np.float64)
     inner = _eroded(mask, C_IN_EDGE_PX)
     if inner.sum() >= C_IN_MIN_PIXELS:
         mask = inner
     px = np.asarray(linear, np.float32)[mask]
-    if px.shape[0] == 0:
-        return np.ones(3), {"note": "no cloud pixel; grey used"}
     behind = None if sky is None else np.asarray(sky, np.float32)[mask]
     clipped = (px >= CLIPPED).any(axis=1)
     keep = ~clipped if (~clipped).sum() >= C_IN_MIN_PIXELS else np.ones(len(px), bool)
@@ -194,7 +199,8 @@ def estimate_c_in(linear: np.ndarray, mask: np.ndarray, sky: np.ndarray | None =
     info = {"rule": f"brightest {C_IN_SHARE:.0%} of the cloud pixels", "bright_pixels": int(n),
             "edge_px_excluded": C_IN_EDGE_PX if mask is inner else 0,
             "clipped_excluded": int(clipped.sum()) if not keep.all() else 0,
-            "bright_mean_linear": [round(float(v), 6) for v in mean]}
+            "bright_mean_linear": [round(float(v), 6) for v in mean],
+            "cloud_mean_linear": [round(float(v), 6) for v in whole]}
     if behind is not None:
         info["bright_sky_linear"] = [round(float(v), 6) for v in behind[keep][top].mean(axis=0)]
     return mean / mean.max(), info

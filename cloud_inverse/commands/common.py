@@ -100,11 +100,11 @@ OPTIONS = {
                              help="with --structure and Plausible Clouds, which of the two searches (the whole box, "
                                   "the plausible band) score the structure term: both, band, or rank (neither: it "
                                   "only ranks their merged candidates); default {default} (core/search/plausible.py)"),
-    "light": dict(choices=("sky_corrected", "bright", "mean", "photo"), default="sky_corrected",
+    "light": dict(choices=("sky_corrected", "mean", "both", "photo"), default="sky_corrected",
                   help="the light's colour c_in: each candidate's own, the photo's cloud colour less the sky the "
-                       "candidate shows through, from the brightest cloud pixels (bright), from all of them (mean), "
-                       "or sky_corrected (both: each candidate keeps the better; core/model/light_colour.py); or "
-                       "photo (the photo's c_in for all); default {default}"),
+                       "candidate shows through, from the brightest cloud pixels (sky_corrected), from all of them "
+                       "(mean) or both (each candidate keeps the better; core/model/light_colour.py); or photo (the "
+                       "photo's c_in for all); default {default}"),
     "starts": dict(type=int_in(limits.STARTS, "the number of starts"), default=2,
                    help="independent starts of the memetic search, each on the whole budget, into one candidate "
                         "list (default {default}; 1 = half the search time, a wrong basin now and then)"),

@@ -58,9 +58,10 @@ class EstimateSettings:
     # rank: neither, D only ranks their merged candidates; search.plausible.search)
     structure_search: str = "both"
     # the light's colour c_in (model.light_colour): each candidate's own, the photo's
-    # cloud colour less the sky it shows through, by "bright" (the brightest cloud
-    # pixels), "mean" (all of them), or "sky_corrected" (both: each candidate keeps the
-    # one that fits better); or "photo" (the photo's c_in for every candidate)
+    # cloud colour less the sky it shows through, by "sky_corrected" (its brightest
+    # cloud pixels), "mean" (all of them) or "both" (each candidate keeps the one that
+    # fits better; not the default: design notes, "c_in per candidate from the whole
+    # cloud too"); or "photo" (the photo's c_in for every candidate)
     light: str = "sky_corrected"
     # independent starts of the memetic search (search.memetic's n_starts), each on the
     # whole budget, into one candidate list: one start alone ends in a wrong basin now
@@ -125,7 +126,7 @@ def structure_target_of(analysis) -> np.ndarray | None:
 
 
 #: EstimateSettings.light's choices
-LIGHT_RULES = ("sky_corrected", "bright", "mean", "photo")
+LIGHT_RULES = ("sky_corrected", "mean", "both", "photo")
 
 
 def light_stats_of(analysis):
@@ -170,10 +171,10 @@ def make_problem(pre: Precomputed, target, c_in, sky_image, settings: EstimateSe
     sky_px = model.sky_at_pixels(pre, sky_image)
     light = None
     if settings.light != "photo" and light_stats is not None and settings.objective != "pixel":
-        rules = {"bright": lambda: light_colour.BrightPixelLight(pre, sky_px, light_stats[0], light_stats[1], c_in),
+        rules = {"sky_corrected": lambda: light_colour.BrightPixelLight(pre, sky_px, light_stats[0], light_stats[1], c_in),
                  "mean": lambda: light_colour.CloudMeanLight(pre, sky_px, light_stats[2], c_in)}
-        light = (light_colour.BestOfLights([rules["bright"](), rules["mean"]()])
-                 if settings.light == "sky_corrected" else rules[settings.light]())
+        light = (light_colour.BestOfLights([rules["sky_corrected"](), rules["mean"]()])
+                 if settings.light == "both" else rules[settings.light]())
     obj = KappaObjective(pre, target, c_in, sky_px, kappa_grid(settings.ranges),
                          metric=settings.objective, threads=settings.threads, light=light)
     look = looks.Looks(pre, sky_px, c_in, light=light) if settings.plausible else None

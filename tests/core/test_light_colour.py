@@ -78,7 +78,7 @@ def test_the_search_reports_each_candidates_own_colour():
     stats = (0.5 * c_photo, np.array([0.05, 0.1, 0.3]), 0.3 * c_photo)
     base = dict(ranges=synthetic_ranges(), budget=200, plausible=False, starts=1)
     sky_px = model.sky_at_pixels(pre2, sky_img)
-    rules = {"bright": BrightPixelLight(pre2, sky_px, stats[0], stats[1], c_photo),
+    rules = {"sky_corrected": BrightPixelLight(pre2, sky_px, stats[0], stats[1], c_photo),
              "mean": CloudMeanLight(pre2, sky_px, stats[2], c_photo)}
     for rule, light in rules.items():
         est = pipeline.estimate(pre2, pipeline.EstimateSettings(**base, light=rule), target_hist=hist, c_in=c_photo,
@@ -88,8 +88,8 @@ def test_the_search_reports_each_candidates_own_colour():
             want = light(np.array([[p.L_in, p.g, p.sigma_t, p.beta, p.L_amb]]))[0]
             assert np.allclose(p.c_in, want, atol=1e-6), rule
     # both rules: every candidate carries one of the two, the one it was scored with
-    est = pipeline.estimate(pre2, pipeline.EstimateSettings(**base), target_hist=hist, c_in=c_photo, sky=sky_img,
-                            light_stats=stats)
+    est = pipeline.estimate(pre2, pipeline.EstimateSettings(**base, light="both"), target_hist=hist, c_in=c_photo,
+                            sky=sky_img, light_stats=stats)
     for c in est.candidates:
         p = c.params
         row = np.array([[p.L_in, p.g, p.sigma_t, p.beta, p.L_amb]])

@@ -148,10 +148,9 @@ class CLOUDINVERSE_PG_settings(bpy.types.PropertyGroup):
                     "over distinct looks. Gives up at most 0.02 of the Difference. Off: the histogram alone")
     sky_corrected_light: BoolProperty(
         name="Sky-Corrected Light", default=True,
-        description="Give each candidate its own light colour: the photo's cloud colour less the sky that "
-                    "candidate shows through, from the brightest cloud pixels or from all of them, whichever "
-                    "fits better. A thin or backlit cloud carries the colour of the sky behind; without this "
-                    "the sun's colour is taken from the brightest pixels as they are. "
+        description="Give each candidate its own light colour: the photo's brightest cloud pixels less the sky "
+                    "that candidate shows through them. A thin or backlit cloud's brightest pixels carry the "
+                    "blue of the sky behind; without this the sun's colour is taken from them as they are. "
                     "Off: the photo's cloud colour for every candidate")
     starts: IntProperty(name="Search Starts", default=2, min=limits.STARTS[0], max=limits.STARTS[1],
                         description="Independent runs of the search, each with the whole budget, into one list "

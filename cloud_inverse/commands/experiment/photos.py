@@ -156,6 +156,12 @@ def _kept(path: Path, key: dict, make):
             with np.load(path, allow_pickle=False) as z:
                 if str(z["key"]) == k:
                     return tuple(z[f"a{i}"] for i in range(int(z["n"]))) + (0.0,)
+                # say why a kept render is made again (a re-render can take many minutes)
+                was = json.loads(str(z["key"]))
+                diff = [f"{n}: {json.dumps(was.get(n))[:40]} → {json.dumps(v)[:40]}"
+                        for n, v in key.items() if was.get(n) != v]
+                print(f"note: {path} was made with other settings ({'; '.join(diff) or 'its key'}); "
+                      "making it again", file=sys.stderr, flush=True)
         except (OSError, ValueError, KeyError):
             pass
     *arrays, secs = make()

@@ -1,6 +1,7 @@
 """The light's colour c_in per candidate: the photograph's cloud colour less the sky
-that the candidate itself shows through, measured two ways; each candidate keeps the one
-that fits the photo's histogram better (``BestOfLights``, chosen by the objective).
+that the candidate itself shows through, measured two ways (EstimateSettings.light
+"sky_corrected", the default, and "mean"); with "both" each candidate keeps the one that
+fits the photo's histogram better (``BestOfLights``, chosen by the objective).
 
 The photo analysis measures c_in as the colour of the brightest few per cent of the
 cloud pixels (photo.analysis.estimate_c_in), assuming they are the sunlit tops, opaque.
@@ -24,7 +25,7 @@ are where a bright sky shows through (a thin cloud on a sunset's bright horizon:
 render-back case14 at the truth's parameters gives (1, 0.61, 0.29) against the
 truth's (1, 0.62, 0.25), the bright pixels (1, 0.55, 0.44)), a little off where the
 fill behind the cloud is (0.01 in blue on some clear-day cases, O 0.01–0.03 worse
-there). So the objective scores each candidate under both. Both on a fixed subsample
+there), hence "both". Both rules work on a fixed subsample
 of the cloud pixels. A dense candidate has τ ≈ 0 and keeps the photo's own colour (its
 bright pixels' or its whole cloud's). The
 light's colour only, no haze: κ_a's share of the sky is left in c_in.

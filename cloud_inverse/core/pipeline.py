@@ -161,9 +161,10 @@ def make_problem(pre: Precomputed, target, c_in, sky_image, settings: EstimateSe
     histogram level (1/n_L) apart on average (model.looks). With settings.structure > 0
     the Problem scores the structure distance to ``structure_target`` (N_DESC,) too.
     light_stats (M (3,), S̄ (3,), Ī (3,)): the photo's bright cloud pixels' mean, the
-    sky behind them and its whole cloud's mean (PhotoAnalysis.light_stats): with
-    settings.light other than "photo" each candidate is lit by its own c_in
-    (model.light_colour); None: by ``c_in``."""
+    sky behind them and its whole cloud's mean (PhotoAnalysis.light_stats; without Ī
+    "mean" and "both" fall back to "sky_corrected"): with settings.light other than
+    "photo" each candidate is lit by its own c_in (model.light_colour); None: by
+    ``c_in``."""
     if settings.objective not in METRICS:
         raise CloudInverseError(f"unknown objective '{settings.objective}' (choose from {', '.join(METRICS)})")
     if settings.light not in LIGHT_RULES:
@@ -171,10 +172,12 @@ def make_problem(pre: Precomputed, target, c_in, sky_image, settings: EstimateSe
     sky_px = model.sky_at_pixels(pre, sky_image)
     light = None
     if settings.light != "photo" and light_stats is not None and settings.objective != "pixel":
+        whole = light_stats[2] if len(light_stats) > 2 else None
         rules = {"sky_corrected": lambda: light_colour.BrightPixelLight(pre, sky_px, light_stats[0], light_stats[1], c_in),
-                 "mean": lambda: light_colour.CloudMeanLight(pre, sky_px, light_stats[2], c_in)}
+                 "mean": lambda: light_colour.CloudMeanLight(pre, sky_px, whole, c_in)}
+        rule = settings.light if whole is not None else "sky_corrected"      # no Ī measured
         light = (light_colour.BestOfLights([rules["sky_corrected"](), rules["mean"]()])
-                 if settings.light == "both" else rules[settings.light]())
+                 if rule == "both" else rules[rule]())
     obj = KappaObjective(pre, target, c_in, sky_px, kappa_grid(settings.ranges),
                          metric=settings.objective, threads=settings.threads, light=light)
     look = looks.Looks(pre, sky_px, c_in, light=light) if settings.plausible else None

@@ -137,3 +137,18 @@ def test_each_individual_is_scored_under_both_rules_and_keeps_the_better(pre, ba
         winner = (bright, mean)[r[i]]
         assert np.allclose(k[i], one[("bright", "mean")[r[i]]][1][i])
         assert np.allclose(both_light(p5[i:i + 1])[0], winner(p5[i:i + 1])[0])
+
+
+def test_without_the_cloud_mean_the_rules_that_need_it_fall_back_to_the_bright_pixels():
+    """An analysis made before Ī was measured (light_stats (M, S̄, None), or a 2-tuple)
+    still gets the default rule, not the photo's colour or an error."""
+    pre2, sky_img, _, px = composed_source(24, 32)
+    hist = histograms(px.T, 32)
+    c_photo = np.array([0.95, 0.97, 1.0])
+    for stats in ((0.5 * c_photo, np.array([0.05, 0.1, 0.3]), None), (0.5 * c_photo, np.array([0.05, 0.1, 0.3]))):
+        for rule in ("mean", "both"):
+            _, obj = pipeline.make_problem(pre2, hist, c_photo, sky_img,
+                                           pipeline.EstimateSettings(ranges=synthetic_ranges(), light=rule),
+                                           light_stats=stats)
+            assert isinstance(obj.light, BrightPixelLight), (rule, len(stats))
+            obj.close()

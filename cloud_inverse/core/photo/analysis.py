@@ -87,15 +87,17 @@ class PhotoAnalysis:
         return cv2.resize(self.sky_linear, (int(width), int(height)), interpolation=interp).astype(np.float32)
 
     def light_stats(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-        """(M (3,), S̄ (3,), Ī (3,)) linear: the bright cloud pixels' mean colour (c_in
-        before normalising), the sky fill's mean behind them and the mean over all the
-        cloud pixels, for model.light_colour; None when c_in was not measured (overcast,
-        clear sky, a grey fallback)."""
-        keys = ("bright_mean_linear", "bright_sky_linear", "cloud_mean_linear")
-        v = [self.c_in_info.get(k) for k in keys]
-        if self.overcast or any(x is None for x in v):
+        """(M (3,), S̄ (3,), Ī (3,) or None) linear: the bright cloud pixels' mean colour
+        (c_in before normalising), the sky fill's mean behind them and the mean over all
+        the cloud pixels (None in an analysis made before it was measured), for
+        model.light_colour; None when c_in was not measured (overcast, clear sky, a grey
+        fallback)."""
+        m, s = self.c_in_info.get("bright_mean_linear"), self.c_in_info.get("bright_sky_linear")
+        if self.overcast or m is None or s is None:
             return None
-        return tuple(np.asarray(x, np.float64) for x in v)
+        whole = self.c_in_info.get("cloud_mean_linear")
+        return (np.asarray(m, np.float64), np.asarray(s, np.float64),
+                None if whole is None else np.asarray(whole, np.float64))
 
     def mask_full(self) -> np.ndarray:
         """Cloud mask at the photo's own size (H0, W0) bool."""

@@ -38,7 +38,7 @@ import numpy as np
 from ..colour import brightest, luminance
 from ..photo.analysis import C_IN_EDGE_PX, C_IN_SHARE
 from ..terms import Precomputed
-from .looks import subsample
+from .looks import subsample, subsample_indices
 from .objective import TermTable
 from .visible import VISIBLE_DEPTH
 
@@ -157,8 +157,8 @@ class CloudMeanLight(_MemoLight):
 
     def __init__(self, pre: Precomputed, sky_px: np.ndarray, cloud_mean, c_photo,
                  max_pixels: int = MAX_PIXELS):
-        sub, idx = subsample(pre, max_pixels)
-        self.depth = sub.depth.astype(np.float32)
+        idx = subsample_indices(pre, max_pixels)                # the depth is all it needs of the terms
+        self.depth = pre.depth[idx].astype(np.float32)
         self.sky = np.asarray(sky_px, np.float64)[idx]
         self.mean = np.asarray(cloud_mean, np.float64).reshape(3)
         self._init_memo(c_photo)

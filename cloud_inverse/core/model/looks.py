@@ -23,11 +23,16 @@ from .objective import TermTable
 MAX_PIXELS = 1024
 
 
+def subsample_indices(pre: Precomputed, max_pixels: int = MAX_PIXELS) -> np.ndarray:
+    """(P',) indices of every ⌈P / max_pixels⌉-th cloud pixel (all of them when P ≤ max_pixels)."""
+    stride = max(1, -(-pre.n_pixels // max(int(max_pixels), 1)))
+    return np.arange(0, pre.n_pixels, stride)
+
+
 def subsample(pre: Precomputed, max_pixels: int = MAX_PIXELS) -> tuple[Precomputed, np.ndarray]:
     """(the terms at every ⌈P / max_pixels⌉-th cloud pixel, those pixels' indices (P',))."""
-    stride = max(1, -(-pre.n_pixels // max(int(max_pixels), 1)))
-    idx = np.arange(0, pre.n_pixels, stride)
-    if stride == 1:
+    idx = subsample_indices(pre, max_pixels)
+    if idx.size == pre.n_pixels:
         return pre, idx
     return pre.at_pixels(idx), idx
 

@@ -80,7 +80,7 @@ class _MemoLight:
     """``light(p5 (N, 5)) -> (N, 3)`` float64 c_in of each parameter row, max channel 1,
     remembered by row; subclasses give ``colours``."""
 
-    def _init_memo(self, c_photo):
+    def __init__(self, c_photo):
         self.c_photo = np.asarray(c_photo, np.float32).reshape(3)
         self._memo: dict = {}
 
@@ -120,7 +120,7 @@ class BrightPixelLight(_MemoLight):
         self.inner = inner_depth(pre)[idx]
         self.bright = np.asarray(bright, np.float64).reshape(3)
         self.bright_sky = np.asarray(bright_sky, np.float64).reshape(3)
-        self._init_memo(c_photo)
+        super().__init__(c_photo)
 
     def tau_bright(self, p5: np.ndarray) -> np.ndarray:
         """(N,) mean transmittance τ̄ over each row's bright pixels (0 with none visible)."""
@@ -161,7 +161,7 @@ class CloudMeanLight(_MemoLight):
         self.depth = pre.depth[idx].astype(np.float32)
         self.sky = np.asarray(sky_px, np.float64)[idx]
         self.mean = np.asarray(cloud_mean, np.float64).reshape(3)
-        self._init_memo(c_photo)
+        super().__init__(c_photo)
 
     def colours(self, p5: np.ndarray) -> np.ndarray:
         """(N, 3) c_in of rows p5 (N, 5), computed (``__call__`` remembers them)."""

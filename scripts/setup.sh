@@ -66,7 +66,11 @@ WHY="$(ocl_reason)"
 if [ -n "$WHY" ]; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
     echo "setup.sh: $WHY; installing Debian's pocl-opencl-icd"
-    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq pocl-opencl-icd >/dev/null
+    # Wait for another apt (a second setup, unattended upgrades) rather than fail on its
+    # lock; a failed install leaves the NumPy fallback and the warning below, not an abort.
+    APT=(apt-get -o DPkg::Lock::Timeout=600)
+    { "${APT[@]}" update -qq && DEBIAN_FRONTEND=noninteractive "${APT[@]}" install -y -qq pocl-opencl-icd >/dev/null; } \
+      || echo "setup.sh: apt-get could not install pocl-opencl-icd" >&2
     WHY="$(ocl_reason)"
   fi
   [ -z "$WHY" ] || echo "setup.sh: warning: $WHY; the NumPy backend is used and the OpenCL tests skip" \

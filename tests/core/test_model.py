@@ -50,7 +50,7 @@ def test_sigma_stencil_is_cubic_lagrange_on_any_grid():
             assert np.allclose(ww[:, :2], [[0.75, 0.25], [0.15, 0.85]])
 
 
-def test_interpolation_is_cubic_in_sigma_linear_in_g_and_batched():
+def test_interpolation_is_cubic_in_sigma_and_in_g_and_batched():
     pre = _pre(tail=True)
     # terms that are cubic polynomials of σ per pixel: the model reproduces them off-node
     s = pre.sigma[:, None]
@@ -66,15 +66,22 @@ def test_interpolation_is_cubic_in_sigma_linear_in_g_and_batched():
     ph = model.hg_phase(pre.cos_theta.astype(float), 0.3)
     tail = exact                                               # every tail node holds the same
     assert np.allclose(sun[0], 0.5 * ph * exact + 0.25 * exact + 0.125 * exact + tail, rtol=1e-5)
-    # linear in g between g nodes, and one call per individual = one batched call
+    # multiple scattering that is a cubic of g per pixel (4 g nodes) is reproduced
+    # between the g nodes (a linear look-up was 1–2 % low there at high g), and one call
+    # per individual = one batched call
     pre = _pre(tail=True)
     pre.single[:] = 0.0                                        # (its phase is exact in g)
-    lo = np.array([1.0, 0.0, 0.75, 0.5, 0.1])
-    hi = lo.copy(); hi[1] = 0.3
-    mid = lo.copy(); mid[1] = 0.15
-    batch = model.cloud_terms(pre, np.stack([lo, hi, mid]))[0]
-    assert np.allclose(batch[2], 0.5 * (batch[0] + batch[1]), rtol=1e-6)
-    one = model.cloud_terms(pre, mid[None])[0]
+    gg = pre.g[:, None, None]
+    cg = np.random.default_rng(3).random((4, 1, pre.n_pixels))
+    cubic_g = (cg[0] + cg[1] * gg + cg[2] * gg ** 2 + cg[3] * gg ** 3).astype(np.float32)   # (G, 1, P)
+    pre.multiple[:] = cubic_g
+    pre.tail[:] = cubic_g
+    rows = np.array([[1.0, g, 0.75, 0.5, 0.1] for g in (0.0, 0.3, 0.15, 0.77)])
+    batch = model.cloud_terms(pre, rows)[0]
+    for i, g in enumerate(rows[:, 1]):
+        ms = cg[0, 0] + cg[1, 0] * g + cg[2, 0] * g ** 2 + cg[3, 0] * g ** 3
+        assert np.allclose(batch[i], (0.25 + 0.125 + 1.0) * ms, rtol=1e-5), g
+    one = model.cloud_terms(pre, rows[2:3])[0]
     assert np.allclose(one[0], batch[2])
 
 

@@ -86,9 +86,8 @@ def _coefficients_per_corner(t: objective.TermTable, p5):
     pre = t.pre
     L_in, g, sig, beta = p5[:, 0], p5[:, 1], p5[:, 2], p5[:, 3]
     si, sw = model.sigma_stencil(pre.sigma, sig)
-    g0, wg = model._grid_weights(pre.g, g)
-    g1 = np.minimum(g0 + 1, t.G - 1)
-    corners = [(gi, si[:, a], wgi * sw[:, a]) for gi, wgi in ((g0, 1 - wg), (g1, wg)) for a in range(4)]
+    gi, gw = model.cubic_stencil(pre.g, g)
+    corners = [(gi[:, b], si[:, a], gw[:, b] * sw[:, a]) for b in range(4) for a in range(4)]
     slots = [(np.full(g.shape, j, np.intp), beta ** int(k)) for j, k in enumerate(pre.orders)]
     if t.B:
         b0, wb = model._grid_weights_irregular(pre.tail_beta, beta)

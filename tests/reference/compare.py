@@ -23,20 +23,19 @@ def model_order_images(pre, sigma_t: float, g: float, beta: float, L_in: float =
     'sun': everything lit by the sun (= the sum)}, each (H, W) float64, radiance
     for a grey sun of irradiance L_in and albedo beta."""
     si, sw = model.sigma_stencil(pre.sigma, np.array([sigma_t]))
-    g0, wg = model._grid_weights(pre.g, np.array([g]))
-    wg2 = wg[:, None]
+    gi, gw = model.cubic_stencil(pre.g, np.array([g]))
     single = model.stencil_rows(pre.single, si, sw)[0]
     phase = model.hg_phase(pre.cos_theta.astype(np.float64), g)
     out = {"tau": _to_image(pre, np.exp(-sigma_t * pre.depth.astype(np.float64)), 1.0),
            1: _to_image(pre, L_in * beta * phase * single)}
     for j, k in enumerate(pre.orders):
-        f = model.gs_lookup(pre.multiple[j], g0, wg2, si, sw)[0]
+        f = model.gs_lookup(pre.multiple[j], gi, gw, si, sw)[0]
         out[int(k)] = _to_image(pre, L_in * beta ** int(k) * f)
     if pre.tail is not None:
         b0, wb = model._grid_weights_irregular(pre.tail_beta, np.array([beta]))
         b1 = min(int(b0[0]) + 1, pre.tail_beta.size - 1)
-        t = ((1 - wb[0]) * model.gs_lookup(pre.tail[b0[0]], g0, wg2, si, sw)[0]
-             + wb[0] * model.gs_lookup(pre.tail[b1], g0, wg2, si, sw)[0])
+        t = ((1 - wb[0]) * model.gs_lookup(pre.tail[b0[0]], gi, gw, si, sw)[0]
+             + wb[0] * model.gs_lookup(pre.tail[b1], gi, gw, si, sw)[0])
         out["tail"] = _to_image(pre, L_in * t)
     # the product's own composition of everything the sun lights, for the total
     sun, _, _ = model.cloud_terms(pre, np.array([[L_in, g, sigma_t, beta, 0.0]]))

@@ -16,7 +16,7 @@ from ..terms import Precomputed
 
 def _grid_weights(grid: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Linear interpolation on an increasing 1-D grid: (lower index, weight of upper),
-    x clamped to the grid (the g and tail-β look-ups; σ takes ``sigma_stencil``).
+    x clamped to the grid (the tail-β look-up; σ and g take ``cubic_stencil``).
     Regular grids take a closed-form index; irregular ones a binary search."""
     grid = np.asarray(grid, dtype=np.float64)
     n = grid.size
@@ -40,8 +40,9 @@ def _grid_weights_irregular(grid, x):
     return i0, (x - grid[i0]) / (grid[i0 + 1] - grid[i0])
 
 
-def sigma_stencil(grid: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Cubic Lagrange look-up on an increasing, possibly irregular 1-D grid (the σ nodes).
+def cubic_stencil(grid: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Cubic Lagrange look-up on an increasing, possibly irregular 1-D grid (the σ and
+    the g nodes).
 
     Returns (idx (N, 4) intp, w (N, 4) float64) with f(x) ≈ Σ_a w[:, a]·f(grid[idx[:, a]]):
     the 4 nodes around x (shifted inward in the end intervals), x clamped to the grid.
@@ -53,9 +54,12 @@ def sigma_stencil(grid: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarr
     nodes are sparse in absolute terms; between nodes a linear look-up is off by
     several percent in the composed image's mean, the cubic one by a fraction of a
     percent (less than 0.2 % on the default 16 nodes), and a log-space one (exact for a
-    single exponential) overshoots by 1–5 %. g stays linear: its error is below 1 %,
-    and a cubic g stencil would double the search's table rows. The figures and how
-    they were measured: docs/design-notes.md, "The σ look-up".
+    single exponential) overshoots by 1–5 %. g: multiple scattering bends in g towards
+    the forward-scattering end, and a linear look-up was 1–2 % low half-way between
+    the default g nodes above g ≈ 0.6 (Cycles brighter than the panel's candidate by
+    as much on a side-lit cloud); the cubic one doubles the search's table rows. The
+    figures and how they were measured: docs/design-notes.md, "The σ look-up" and
+    "The g look-up".
     """
     grid = np.asarray(grid, dtype=np.float64)
     x = np.clip(np.atleast_1d(np.asarray(x, dtype=np.float64)), grid[0], grid[-1])
@@ -78,21 +82,25 @@ def sigma_stencil(grid: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return idx, w
 
 
+#: the σ nodes' look-up (cubic_stencil; the name most of the code reads)
+sigma_stencil = cubic_stencil
+
+
 def stencil_rows(t: np.ndarray, idx: np.ndarray, w: np.ndarray) -> np.ndarray:
     """Σ_a w[:, a]·t[idx[:, a]] per individual: t (S, P), idx/w (N, 4) → (N, P) float64."""
     return np.einsum("na,nap->np", w, t[idx].astype(np.float64))
 
 
-def gs_lookup(t, g0, wg, idx, w):
-    """(g, σ) look-up per individual: linear in g, ``sigma_stencil`` in σ.
+def gs_lookup(t, gi, gw, idx, w):
+    """(g, σ) look-up per individual: ``cubic_stencil`` in g and in σ.
 
-    t: (G, S, P) table; g0 (N,) lower g index; wg (N, 1) upper g weight; idx, w (N, 4)
-    the σ stencil. Returns (N, P) float64. The g edge node repeats when G = 1.
+    t: (G, S, P) table; gi, gw (N, 4) the g stencil; idx, w (N, 4) the σ stencil.
+    Returns (N, P) float64.
     """
-    g1 = np.minimum(g0 + 1, t.shape[0] - 1)
-    lo = np.einsum("na,nap->np", w, t[g0[:, None], idx].astype(np.float64))
-    hi = np.einsum("na,nap->np", w, t[g1[:, None], idx].astype(np.float64))
-    return (1 - wg) * lo + wg * hi
+    out = np.zeros((idx.shape[0], t.shape[-1]))
+    for a in range(gi.shape[1]):
+        out += gw[:, a:a + 1] * np.einsum("nb,nbp->np", w, t[gi[:, a:a + 1], idx].astype(np.float64))
+    return out
 
 
 def cloud_terms(pre: Precomputed, p5: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -110,10 +118,9 @@ def cloud_terms(pre: Precomputed, p5: np.ndarray) -> tuple[np.ndarray, np.ndarra
     phase = hg_phase(pre.cos_theta[None, :].astype(np.float64), g)
     ms = np.zeros_like(single)
     if pre.orders.size:
-        g0, wg = _grid_weights(pre.g, g[:, 0])
-        wg = wg[:, None]
+        gi, gw = cubic_stencil(pre.g, g[:, 0])
         for j, k in enumerate(pre.orders):
-            ms += beta ** int(k) * gs_lookup(pre.multiple[j], g0, wg, si, sw)
+            ms += beta ** int(k) * gs_lookup(pre.multiple[j], gi, gw, si, sw)
         if pre.tail is not None:
             # orders above n_m were summed exactly at a few albedos: interpolate in β
             b0, wb = _grid_weights_irregular(pre.tail_beta, beta[:, 0])
@@ -121,7 +128,7 @@ def cloud_terms(pre: Precomputed, p5: np.ndarray) -> tuple[np.ndarray, np.ndarra
             for bi, w in ((b0, 1 - wb), (b1, wb)):
                 for b in np.unique(bi):
                     sel = bi == b
-                    ms[sel] += w[sel, None] * gs_lookup(pre.tail[b], g0[sel], wg[sel], si[sel], sw[sel])
+                    ms[sel] += w[sel, None] * gs_lookup(pre.tail[b], gi[sel], gw[sel], si[sel], sw[sel])
     sun = L_in * (beta * phase * single + ms)
     amb = L_amb * ambient
     trans = np.exp(-sig * pre.depth[None, :].astype(np.float64))

@@ -129,10 +129,10 @@ class TermTable:
     """model.cloud_terms for N individuals, in float32, from one flat table.
 
     Every multiple-scattering order and tail node is a (g, σ) table of images; for
-    one individual the model is a weighted sum of at most 8 corners × (K + 2) of
-    them (linear in g, cubic in σ over 4 nodes (model.sigma_stencil), β^k per order,
+    one individual the model is a weighted sum of at most 16 corners × (K + 2) of
+    them (cubic in g and in σ over 4 nodes each (model.cubic_stencil), β^k per order,
     linear in β between two tail nodes). Stacking them as rows of one (J, P) float32
-    table (converted from float16 once) makes that 8(K + 2) row gathers with
+    table (converted from float16 once) makes that 16(K + 2) row gathers with
     per-individual weights instead of per-order fancy indexing and float16
     conversions. Same answers as model.cloud_terms to float32 rounding (tested).
     """
@@ -221,12 +221,13 @@ class TermTable:
         N = p5.shape[0]
         rows, wts = np.zeros((N, 0), np.intp), np.zeros((N, 0), np.float32)
         if self.K:
-            # 8 corners (g0, g1) × 4 σ nodes, corner c = 4·(g side) + σ node; slots: the
-            # orders (β^k), then the two tail nodes around β; rows slot-major, corners inside
-            g0, wg = model._grid_weights(pre.g, g)
-            cg = np.repeat(np.stack([g0, np.minimum(g0 + 1, self.G - 1)], 1), 4, axis=1)      # (N, 8)
-            cs = np.tile(si, 2)
-            cw = np.repeat(np.stack([1 - wg, wg], 1), 4, axis=1) * np.tile(sw, 2)
+            # 16 corners, 4 g nodes × 4 σ nodes, corner c = 4·(g node) + σ node; slots:
+            # the orders (β^k), then the two tail nodes around β; rows slot-major,
+            # corners inside
+            gi, gw = model.cubic_stencil(pre.g, g)
+            cg = np.repeat(gi, 4, axis=1)                                                      # (N, 16)
+            cs = np.tile(si, 4)
+            cw = np.repeat(gw, 4, axis=1) * np.tile(sw, 4)
             slot = np.broadcast_to(np.arange(self.K), (N, self.K))
             coef = beta[:, None] ** pre.orders[None, :].astype(np.int64)
             if self.B:

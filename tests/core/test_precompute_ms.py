@@ -132,6 +132,7 @@ def test_auto_sample_count_follows_the_backend():
     faster), records it in meta, and resolved() gives it to a cache key."""
     from cloud_inverse.core.precompute import backends
     from cloud_inverse.core.precompute import AUTO_SPP, auto_spp
+    from cloud_inverse.core.precompute.config import paths_per_pixel
     sc = sphere_scene(width=6, height=6)
     cfg = PrecomputeConfig(sigma_max=2.0, n_sigma=2, n_g=2, n_m=2, k_max=3, tail_beta=(0.5, 1.0), seed=1)
     assert cfg.spp is None and cfg.to_dict()["spp"] is None
@@ -140,7 +141,9 @@ def test_auto_sample_count_follows_the_backend():
         pre = precompute(sc, cfg, backend=be)
         want = AUTO_SPP["opencl-gpu" if getattr(be, "is_gpu", False) else name]
         assert auto_spp(be) == want and pre.meta["spp"] == want and pre.meta["spp_auto"]
-        assert pre.meta["paths_per_pixel"] == round(want / pre.meta["ms_window"] ** 2)
+        # a small cloud walks the reference cloud's paths (config.paths_per_pixel)
+        assert pre.meta["paths_per_pixel"] == paths_per_pixel(want, pre.meta["ms_window"], pre.n_pixels, True)
+        assert pre.meta["paths_per_pixel"] > round(want / pre.meta["ms_window"] ** 2)
         assert cfg.resolved(be).spp == want and cfg.resolved(be).to_dict() != cfg.to_dict()
         assert np.all(np.isfinite(pre.multiple.astype(float))) and pre.multiple.max() > 0
     assert AUTO_SPP["opencl"] > AUTO_SPP["numpy"]
@@ -397,3 +400,29 @@ def test_filter_blocks_and_threads_do_not_change_the_result(monkeypatch):
         monkeypatch.setattr(ms_filter, "STACK_THREADS", threads)
         got = ms_filter.filter_ms_g(ms, guide, pixels, H, W, [3, 3, 5, 3], np.float16)
         np.testing.assert_array_equal(got.view(np.uint16), want.view(np.uint16))
+
+
+def test_a_small_cloud_walks_the_reference_clouds_paths_with_the_automatic_count():
+    from cloud_inverse.core.precompute import MS_REF_PIXELS, PrecomputeConfig
+    from cloud_inverse.core.precompute.config import MAX_PATH_BOOST, paths_per_pixel
+    base = round(3000 / 9)
+    assert paths_per_pixel(3000, 3, MS_REF_PIXELS, True) == base          # the reference itself
+    half = paths_per_pixel(3000, 3, MS_REF_PIXELS // 2, True)
+    assert abs(half * (MS_REF_PIXELS // 2) - base * MS_REF_PIXELS) <= MS_REF_PIXELS // 2   # the same walks
+    assert paths_per_pixel(3000, 3, 100, True) == MAX_PATH_BOOST * base   # capped
+    assert paths_per_pixel(3000, 1, 2000, True) == 3000                   # unfiltered: already more
+    assert paths_per_pixel(3000, 5, 10 * MS_REF_PIXELS, True) == 120      # larger: never fewer
+    assert paths_per_pixel(3000, 3, 100, False) == base                   # an explicit count is kept
+    # the automatic count turns it on; an explicit one does not
+    assert PrecomputeConfig().resolved("numpy").small_cloud_paths
+    assert not PrecomputeConfig(spp=64).resolved("numpy").small_cloud_paths
+
+
+def test_an_automatic_count_on_a_small_cloud_walks_more_paths_per_pixel():
+    from cloud_inverse.core.io import procedural
+    sc = procedural.default_scene(shape=(24, 16, 24), width=48, height=36)
+    cfg = dict(n_sigma=2, n_g=2, n_m=2, k_max=3, tail_beta=(0.5, 1.0), ms_scale=3)
+    auto = precompute(sc, PrecomputeConfig(**cfg), backend="numpy")
+    fixed = precompute(sc, PrecomputeConfig(spp=500, **cfg), backend="numpy")
+    assert fixed.meta["paths_per_pixel"] == round(500 / 9)
+    assert auto.meta["paths_per_pixel"] == 4 * fixed.meta["paths_per_pixel"], auto.meta

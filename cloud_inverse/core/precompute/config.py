@@ -27,7 +27,7 @@ from ..errors import CloudInverseError
 from ..params import Ranges, default_ranges
 
 #: bump when the algorithm or its defaults change meaning (invalidates caches)
-CODE_VERSION = 14
+CODE_VERSION = 15
 
 #: effective multiple-scattering paths per pixel when ``spp`` is None ('auto'), by
 #: backend: what keeps the paper-sized case (194×122×194 procedural cloud, 320×240,
@@ -41,6 +41,13 @@ CODE_VERSION = 14
 #: at 300 paths (30 components with one path) the bench's image noise rises more than
 #: 1/√N (0.0245 against 0.0226 at 333), and below G·M a pixel misses whole σ nodes.
 AUTO_SPP = {"numpy": 500, "opencl": 3000, "opencl-gpu": 12000}
+
+#: with the automatic count, a cloud of fewer pixels than the reference (MS_REF_PIXELS)
+#: walks more paths per pixel, up to the reference cloud's total (``paths_per_pixel``),
+#: at most this many times the count: its histogram holds fewer pixels, and the model's
+#: Monte Carlo noise is a large part of what its candidates differ from Cycles by (design
+#: notes, "The model's own noise, and a small cloud's paths")
+MAX_PATH_BOOST = 4
 
 #: 'box': mean of MS over the window; 'ratio': the window's MS/guide ratio times the
 #: pixel's own guide (``ms_filter.filter_ms``)
@@ -78,13 +85,14 @@ class PrecomputeConfig:
     (high_g_growth: ``g_windows``); the tail is filtered relative to ``tail_guide``
     (TAIL_GUIDES; without order 2 held: ambient); spp None = 'auto', the backend's
     count (``AUTO_SPP``: more paths where the walk is faster), recorded in
-    meta["spp"]. sun_mis: 0 plain walk, 1 sun-lobe MIS at the last vertex, 2 at
-    the last two (``backends/numpy_walk.py``). stratify: the paths of one (g, σ)
-    component stratify their random numbers (``backends/components.py``; unbiased:
-    bench case image noise 0.0226 against 0.0243, RMSE against Cycles 3.37 % against
-    3.50 %, but O_blur 0.048 ± 0.007 over 9 model seeds against 0.044 ± 0.006 (3 seeds:
-    0.054 against 0.042), so off by default). k_max None
-    or == n_m → paper mode (no tail).
+    meta["spp"]; with it (``resolved`` sets small_cloud_paths) a small cloud walks more
+    paths per pixel (``paths_per_pixel``). sun_mis: 0 plain walk, 1 sun-lobe MIS at the
+    last vertex, 2 at the last two (``backends/numpy_walk.py``). stratify: the paths of
+    one (g, σ) component stratify their random numbers (``backends/components.py``;
+    unbiased: bench case image noise 0.0226 against 0.0243, RMSE against Cycles 3.37 %
+    against 3.50 %, but O_blur 0.048 ± 0.007 over 9 model seeds against 0.044 ± 0.006
+    (3 seeds: 0.054 against 0.042), so off by default). k_max None or == n_m → paper
+    mode (no tail).
     """
 
     n_sigma: int = 16
@@ -103,6 +111,7 @@ class PrecomputeConfig:
     tail_window: int | None = None
     tail_guide: str = "ambient"
     stratify: bool = False
+    small_cloud_paths: bool = False
     high_g_growth: int = 4
     step: float | None = None
     ms_step: float | None = None
@@ -160,7 +169,23 @@ class PrecomputeConfig:
         if self.spp is not None:
             return self
         be = backends.get(backend) if isinstance(backend, str) else backend
-        return replace(self, spp=auto_spp(be))
+        return replace(self, spp=auto_spp(be), small_cloud_paths=True)
+
+
+def paths_per_pixel(spp: int, window: int, n_pixels: int, small_cloud_paths: bool) -> int:
+    """MS walks per cloud pixel: spp over the window's w² pixels; with small_cloud_paths,
+    raised so that the cloud's P pixels walk as many paths as the reference cloud
+    (MS_REF_PIXELS at the window MS_WINDOW_REF), by MAX_PATH_BOOST× at most. A cloud too
+    small to filter (a 1 px window) walks spp paths a pixel, already more than that from
+    about 1,500 pixels on, and a cloud larger than the reference walks more too: the
+    rule only ever adds paths, and the MS walk then costs at most what the reference
+    cloud's does."""
+    n = max(1, int(round(spp / window ** 2)))
+    if not small_cloud_paths:
+        return n
+    reference = MS_REF_PIXELS * max(1, int(round(spp / ms_window(MS_WINDOW_REF) ** 2)))
+    boost = min(float(MAX_PATH_BOOST), reference / max(n * int(n_pixels), 1))
+    return max(n, int(round(n * boost)))
 
 
 def auto_spp(backend) -> int:

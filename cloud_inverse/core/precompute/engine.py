@@ -35,8 +35,8 @@ from . import backends
 from ..errors import Cancelled, CloudInverseError
 from ..scene import Scene
 from ..terms import Precomputed
-from .config import (CODE_VERSION, PrecomputeConfig, auto_ms_scale, auto_spp, g_grid, ms_window,
-                     g_windows, order_windows, sigma_grid, tail_window)
+from .config import (CODE_VERSION, PrecomputeConfig, auto_ms_scale, auto_spp, g_grid, g_windows, ms_window,
+                     order_windows, paths_per_pixel, sigma_grid, tail_window)
 from .geometry import prepare_geometry
 from .ms_filter import filter_ms_g, to_dtype
 
@@ -116,7 +116,7 @@ def precompute(scene: Scene, config: PrecomputeConfig | None = None, backend="au
         cfg = replace(cfg, ms_scale=auto_ms_scale(P))
     win = ms_window(cfg.ms_scale)
     spp = int(cfg.spp) if cfg.spp is not None else auto_spp(be)
-    n_paths = max(1, int(round(spp / win ** 2)))
+    n_paths = paths_per_pixel(spp, win, P, cfg.small_cloud_paths or cfg.spp is None)
     multiple = np.zeros((K, G, S, P), np.float32)
     tail = np.zeros((tail_beta.size, G, S, P), np.float32) if tail_beta is not None else None
     ms_chunk = max(1, cfg.chunk_paths // n_paths)

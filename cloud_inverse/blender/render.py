@@ -109,6 +109,9 @@ def render(scene=None, samples: int = 16, resolution: tuple[int, int] | None = N
             s.set(r, "film_transparent", bool(film_transparent))
         if compositor is not None:
             s.set(r, "use_compositing", bool(compositor))
+        # the compositor on the CPU too: its GPU default (5.x) has no display context in
+        # `blender -b` or the bpy module and printed EGL errors on every render there
+        s.set(r, "compositor_device", "CPU")
         if threads is not None:
             s.set(r, "threads_mode", "FIXED")
             s.set(r, "threads", int(threads))

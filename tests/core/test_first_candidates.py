@@ -1,6 +1,7 @@
 """First candidates from a quick precompute while the full one runs (issue 15):
 published once, at half the image side, only when the full terms are not cached; the
 final result is the full pass's; a Job hands the partial result to the main thread."""
+import dataclasses
 import cv2
 import numpy as np
 import pytest
@@ -37,6 +38,12 @@ def test_quick_inputs_halve_the_side_and_the_paths(inputs):
     assert qcfg.spp == 16 and qcfg.n_m == cfg.n_m and qcfg.seed == cfg.seed and qcfg.ms_scale == fc.MIN_WINDOW
     # the framing stays: only the resolution changes
     assert np.array_equal(qs.camera.camera_to_world, scene.camera.camera_to_world)
+    # with the automatic count too the preview keeps its share of the paths: its fewer
+    # pixels do not raise it to the full pass's total (config.paths_per_pixel)
+    auto = dataclasses.replace(cfg, spp=None)
+    _, qauto = fc.quick_inputs(scene, auto, get("numpy"))
+    assert auto.resolved("numpy").small_cloud_paths
+    assert not qauto.small_cloud_paths and qauto.spp < auto.resolved("numpy").spp
 
 
 def test_first_candidates_are_published_once_then_the_full_pass(inputs):

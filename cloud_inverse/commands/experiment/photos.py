@@ -169,13 +169,15 @@ def _kept(path: Path, key: dict, make):
     return (*arrays, secs)
 
 
-def _photo_layer(folder: Path, case, args, seed: int, make):
+def _photo_layer(folder: Path, case, args, seed: int, truth, k_max: int, make):
     """The photograph's Cycles layer of render seed ``seed`` (rgb, alpha, seconds), kept
-    in the case folder (seed 1: the photograph; seed 2: the floor's second render)."""
-    from ...core.precompute.config import CODE_VERSION
+    in the case folder (seed 1: the photograph; seed 2: the floor's second render),
+    keyed by what the render depends on: the case, the hidden parameters as Apply writes
+    them (``truth``, Params) and the volume bounces (``k_max``), not the precompute's
+    CODE_VERSION (a change to the precompute re-rendered bit-identical photographs)."""
     name = "photo_layer.npz" if seed == 1 else f"photo_layer_seed{seed}.npz"
     return _kept(folder / name, {"case": case.to_dict(), "samples": args.samples, "seed": seed,
-                                 "precompute_code": CODE_VERSION}, make)
+                                 "truth": truth.to_dict(), "k_max": int(k_max)}, make)
 
 
 def make_photograph(rgb, alpha, sky, pre, params, over=None) -> np.ndarray:
@@ -216,10 +218,10 @@ def run_case(case, folder: Path, data, args, log) -> dict:
 
     def layer(seed):
         return lambda: render_back.render_photo_layer(objs, truth_p, pre.k_max, args.samples, seed=seed)
-    rgb, alpha, secs["photo_render_s"] = _photo_layer(folder, case, args, 1, layer(1))
+    rgb, alpha, secs["photo_render_s"] = _photo_layer(folder, case, args, 1, truth_p, pre.k_max, layer(1))
     # the floor: the same hidden parameters rendered again with another seed, made into a
     # photograph alike (O between two Cycles renders of one cloud at these samples)
-    rgb2, alpha2, secs["floor_render_s"] = _photo_layer(folder, case, args, 2, layer(2))
+    rgb2, alpha2, secs["floor_render_s"] = _photo_layer(folder, case, args, 2, truth_p, pre.k_max, layer(2))
     sky = photo_cases.case_sky(case, data)
     photo_path = folder / ("photo.jpg" if case.jpeg else "photo.png")
     common.write_png(photo_path, make_photograph(rgb, alpha, sky, pre, truth_p),

@@ -11,6 +11,7 @@ import math
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from blender_subprocess import needs_openvdb
@@ -32,7 +33,7 @@ def _finite(x) -> bool:
 @pytest.mark.blender
 @needs_openvdb
 def test_experiment_cycles_tiny(tmp_path):
-    p = _cli(*TINY, "--json", "--out", str(tmp_path))
+    p = _cli(*TINY, "--sun", "90,30", "--json", "--out", str(tmp_path))
     assert p.returncode == 0, p.stderr[-3000:]
     out = json.loads(p.stdout.strip().splitlines()[-1])
     print(json.dumps({k: out[k] for k in ("summary", "floor_O", "floor_O_blur", "cloud_pixels", "timings")}))
@@ -52,6 +53,8 @@ def test_experiment_cycles_tiny(tmp_path):
     assert 0.9 <= out["summary"]["mean_ratio"]["mean"] <= 1.1, out["summary"]
     assert all(_finite(out[k]) for k in ("floor_O", "floor_O_blur", "floor_rmse"))
     cfg = out["config"]
+    # --sun 90,30: the light comes from +X, 30° up, so it travels towards −X and down
+    assert np.allclose(cfg["sun_direction"], [-np.cos(np.radians(30)), 0.0, -0.5], atol=1e-9), cfg
     assert cfg["cycles_samples"] == 16 and cfg["cycles_seeds"] == [1, 2] and cfg["k_max"] >= 4
     assert cfg["spp"] == 500 and cfg["ms_window"] >= 1 and cfg["tail_window"] >= 1
     t = out["timings"]
@@ -60,7 +63,6 @@ def test_experiment_cycles_tiny(tmp_path):
     for n in ("cycles_seed1", "cycles_seed2", "cycles_reference", "model_seed1", "model_seed2"):
         assert {f"{n}.npy", f"{n}.png"} <= names, names
     assert {"ratio_model1.png", "mask.npy", "sky.npy", "result.json"} <= names
-    import numpy as np
     ref = np.load(tmp_path / "cycles_reference.npy")
     assert ref.shape == (36, 48, 3) and np.isfinite(ref).all()
 
@@ -74,6 +76,8 @@ def test_experiment_cycles_tiny(tmp_path):
     (["--params", '{"c_in": [1, 2]}'], "bad value for c_in"),
     (["--volume", "/nonexistent/cloud.vdb"], ".vdb file not found"),
     (["--shape", "2", "8", "8"], "at least 4 voxels"),
+    (["--sun", "45"], "--sun wants AZIMUTH,ELEVATION"),
+    (["--sun", "45,-10"], "elevation in (0, 90]"),
 ])
 def test_experiment_cycles_bad_input(args, says):
     """Bad input: one line on stderr, non-zero exit, before any work."""

@@ -15,6 +15,7 @@ seeds: about 20 min on 2 cores.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -45,7 +46,27 @@ def add_arguments(p) -> None:
     p.add_argument("--params", default=None,
                    help="JSON object (or a .json file) of Params fields over the bench's known "
                         "parameters, e.g. '{\"g\": 0.4, \"sigma_t\": 1.5}'")
+    p.add_argument("--sun", default=None, metavar="AZ,EL",
+                   help="the sun's azimuth and elevation in degrees (azimuth clockwise from +Y towards +X, "
+                        "as a key's @AZ,EL; default: the bench scene's sun)")
     p.add_argument("--out", default=None, help="save the images here (.npy linear, .png display) and result.json")
+
+
+def sun_from_angles(text: str | None, name: str = "Sun"):
+    """'AZ,EL' degrees → a core Sun whose light comes from there (None: None). The same
+    convention as a sequence key's @AZ,EL (blender/sun.py direction_from_angles)."""
+    if text is None:
+        return None
+    from ...core.scene import Sun
+    try:
+        az, el = (float(v) for v in text.split(","))
+    except ValueError:
+        raise CloudInverseError(f"--sun wants AZIMUTH,ELEVATION in degrees, got '{text}'") from None
+    if not (np.isfinite(az) and np.isfinite(el) and 0.0 < el <= 90.0):
+        raise CloudInverseError(f"--sun wants a finite azimuth and an elevation in (0, 90] degrees, got '{text}'")
+    a, e = np.radians(az), np.radians(el)
+    to_sun = np.array([np.sin(a) * np.cos(e), np.cos(a) * np.cos(e), np.sin(e)])
+    return Sun(direction=-to_sun, name=name)                   # the direction the light travels
 
 
 def param_overrides(text: str | None) -> dict:
@@ -121,6 +142,7 @@ def _mean_std(rows: list[dict]) -> dict:
 def run(args) -> int:
     common.require_at_least(args, samples=1, cycles_seeds=1, model_seeds=1)
     case.check_scene_arguments(args)
+    sun_from_angles(args.sun)                                  # bad --sun: an error before any work
     overrides = param_overrides(args.params)
     log = common.logger(args.json)
     out = cycles_experiment(args, overrides, log)
@@ -138,6 +160,9 @@ def cycles_experiment(args, overrides: dict, log) -> dict:
     from ...core import precompute as pc
     t_all = time.perf_counter()
     scene = case.scene(args)
+    sun = sun_from_angles(args.sun, scene.sun.name)
+    if sun is not None:
+        scene = dataclasses.replace(scene, sun=sun)
     params = cycles_params(overrides, case.ranges_for(scene))
     common.require_bpy("the cycles experiment")  # Cycles renders the reference: checked before the precomputes
     W, H = int(scene.camera.width), int(scene.camera.height)
@@ -186,7 +211,8 @@ def cycles_experiment(args, overrides: dict, log) -> dict:
                      "spp": meta.get("spp"), "effective_spp": meta.get("effective_spp"),
                      "paths_per_pixel": meta.get("paths_per_pixel"), "ms_window": meta.get("ms_window"),
                      "order_windows": meta.get("order_windows"), "tail_window": meta.get("tail_window"),
-                     "code_version": meta.get("code_version"), "precompute": cfg.to_dict()}
+                     "code_version": meta.get("code_version"), "precompute": cfg.to_dict(),
+                     "sun_direction": [float(x) for x in scene.sun.direction], "sun": args.sun}
     out["timings"] = {"precompute_s": pre_s, "cycles_render_s": [s for _, s in renders],
                       "total_s": time.perf_counter() - t_all}
     sm = summary

@@ -52,21 +52,29 @@ def add_arguments(p) -> None:
     p.add_argument("--out", default=None, help="save the images here (.npy linear, .png display) and result.json")
 
 
-def sun_from_angles(text: str | None, name: str = "Sun"):
-    """'AZ,EL' degrees → a core Sun whose light comes from there (None: None). The same
-    convention as a sequence key's @AZ,EL (blender/sun.py direction_from_angles)."""
+def sun_angles(text: str | None) -> tuple[float, float] | None:
+    """--sun 'AZ,EL' → (azimuth, elevation) degrees, checked (None: None)."""
     if text is None:
         return None
-    from ...core.scene import Sun
     try:
         az, el = (float(v) for v in text.split(","))
     except ValueError:
         raise CloudInverseError(f"--sun wants AZIMUTH,ELEVATION in degrees, got '{text}'") from None
     if not (np.isfinite(az) and np.isfinite(el) and 0.0 < el <= 90.0):
         raise CloudInverseError(f"--sun wants a finite azimuth and an elevation in (0, 90] degrees, got '{text}'")
-    a, e = np.radians(az), np.radians(el)
-    to_sun = np.array([np.sin(a) * np.cos(e), np.cos(a) * np.cos(e), np.sin(e)])
-    return Sun(direction=-to_sun, name=name)                   # the direction the light travels
+    return az, el
+
+
+def with_sun(scene, angles):
+    """``scene`` with its sun's light coming from ``angles`` (azimuth, elevation) degrees,
+    as a sequence key's @AZ,EL (blender/sun.py direction_from_angles; needs bpy); None:
+    the scene as it is."""
+    if angles is None:
+        return scene
+    from ...blender.sun import direction_from_angles
+    to_sun = np.array(direction_from_angles(*angles), np.float64)
+    # a Sun's direction is the one its light travels
+    return dataclasses.replace(scene, sun=dataclasses.replace(scene.sun, direction=-to_sun))
 
 
 def param_overrides(text: str | None) -> dict:
@@ -142,7 +150,7 @@ def _mean_std(rows: list[dict]) -> dict:
 def run(args) -> int:
     common.require_at_least(args, samples=1, cycles_seeds=1, model_seeds=1)
     case.check_scene_arguments(args)
-    sun_from_angles(args.sun)                                  # bad --sun: an error before any work
+    sun_angles(args.sun)                                       # bad --sun: an error before any work
     overrides = param_overrides(args.params)
     log = common.logger(args.json)
     out = cycles_experiment(args, overrides, log)
@@ -160,11 +168,9 @@ def cycles_experiment(args, overrides: dict, log) -> dict:
     from ...core import precompute as pc
     t_all = time.perf_counter()
     scene = case.scene(args)
-    sun = sun_from_angles(args.sun, scene.sun.name)
-    if sun is not None:
-        scene = dataclasses.replace(scene, sun=sun)
     params = cycles_params(overrides, case.ranges_for(scene))
     common.require_bpy("the cycles experiment")  # Cycles renders the reference: checked before the precomputes
+    scene = with_sun(scene, sun_angles(args.sun))
     W, H = int(scene.camera.width), int(scene.camera.height)
     sky = synthetic_sky(H, W)
     log(f"cycles experiment: volume {list(scene.volume.shape)}, {W}×{H}, params {params.to_dict()}")

@@ -20,15 +20,15 @@ the photo's: the brightest C_IN_SHARE of its visible pixels, lit by the photo's 
 C_IN_EDGE_PX inside its silhouette); Ī (3,) the photo's mean over all its cloud pixels
 and mean_V the mean over the candidate's visible pixels V, whose histogram the
 objective compares with the photo's. The cloud mean gives the candidate's mean colour,
-less the sky it shows, the photo's hue (its sun-lit share is grey before c_in): right where the brightest pixels
-are where a bright sky shows through (a thin cloud on a sunset's bright horizon:
-render-back case14 at the truth's parameters gives (1, 0.61, 0.29) against the
-truth's (1, 0.62, 0.25), the bright pixels (1, 0.55, 0.44)), a little off where the
-fill behind the cloud is (0.01 in blue on some clear-day cases, O 0.01–0.03 worse
-there), hence "both". Both rules work on a fixed subsample
-of the cloud pixels. A dense candidate has τ ≈ 0 and keeps the photo's own colour (its
-bright pixels' or its whole cloud's). The
-light's colour only, no haze: κ_a's share of the sky is left in c_in.
+less the sky it shows, the photo's hue (its sun-lit share is grey before c_in). It is
+right where the brightest pixels are where a bright sky shows through (a thin cloud on
+a sunset's bright horizon: render-back case14 at the truth's parameters gives
+(1, 0.61, 0.29) against the truth's (1, 0.62, 0.25), the bright pixels (1, 0.55, 0.44)),
+and a little off where the fill behind the cloud is (0.01 in blue on some clear-day
+cases, O 0.01–0.03 worse there), hence "both". Both rules work on a fixed subsample of
+the cloud pixels. A dense candidate has τ ≈ 0 and keeps the photo's own colour (its
+bright pixels' or its whole cloud's). The light's colour only, no haze: κ_a's share of
+the sky is left in c_in.
 """
 from __future__ import annotations
 

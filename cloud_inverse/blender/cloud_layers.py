@@ -116,6 +116,9 @@ DEFAULT_CASES: tuple[LayerCase, ...] = (
               sun_elevation=20.0, width=256, height=192),
     LayerCase("cu64_back_skyamb", "procedural:64x40x64:8", light="back", optical_depth=30.0, ambient=0.3,
               ambient_colour=SKY_AMBIENT, width=256, height=192),
+    # a cumulus bank's lobes: skylit shadows darker than a pale sky (a bank of these fills its rows)
+    LayerCase("cu96_side_skyamb", "procedural:96x61x96:9", light="side", optical_depth=40.0, ambient=0.2,
+              ambient_colour=SKY_AMBIENT, sun_elevation=25.0),
 )
 
 

@@ -287,3 +287,56 @@ def test_layer_case_key_is_stable_without_ambient_colour():
     assert case.key() != dataclasses.replace(case, ambient_colour=(0.5, 0.7, 1.0)).key()
     by = {c.name: c for c in cl.DEFAULT_CASES}
     assert by["wdas_side_day"].key() == "76736fc68ddcc86d"
+
+
+def _bank(shadow_gain: float, seed: int = 0):
+    """A cumulus bank filling the middle rows (linear (120, 160, 3)): smooth blue sky above
+    and below, sunlit white cloud between with two textured skylit lobes, the sky's tint
+    at shadow_gain times the sky's brightness above them; sensor noise everywhere."""
+    rng = np.random.default_rng(seed)
+    h, w = 120, 160
+    lin = np.empty((h, w, 3), np.float32)
+    lin[:] = (0.10, 0.18, 0.40)                                          # the clear sky …
+    lin[100:] = (0.13, 0.21, 0.42)                                       # … a little paler low down
+    lin[25:100] = (0.70, 0.70, 0.68)                                     # the bank's sunlit cloud
+    shade = 1.0 + 0.08 * cv2_blur(rng.standard_normal((h, w)).astype(np.float32), 1.5)
+    for y0, x0 in ((40, 20), (55, 95)):                                  # two skylit lobes, 30 × 40 px
+        lobe = (slice(y0, y0 + 30), slice(x0, x0 + 40))
+        lin[lobe] = shadow_gain * np.array((0.10, 0.18, 0.40), np.float32) * shade[lobe][..., None]
+    lin *= 1.0 + 0.004 * rng.standard_normal((h, w, 1)).astype(np.float32)
+    return lin
+
+
+def cv2_blur(a, sigma):
+    import cv2
+    b = cv2.GaussianBlur(a, (0, 0), sigma)
+    return b / max(float(b.std()), 1e-6)
+
+
+def test_a_cumulus_banks_skylit_lobes_are_cloud_not_sky_seeds():
+    """The bank's shadowed lobes keep the sky's tint and fill their rows, so the seeds'
+    trend cannot reject them; texture and being darker than the clear sky above them
+    do (sky_seeds.shadowed_seeds), and the mask then calls them cloud."""
+    from cloud_inverse.core.photo import sky_seeds as SS
+    lin = _bank(0.75)
+    region = np.ones(lin.shape[:2], bool)
+    seeds = SS.extend_seeds(lin, region, SS.consistent_seeds(lin, SS.sky_seeds(lin, region), region))
+    assert seeds[45:65, 25:55].mean() > 0.9                              # the lobes pass every colour test
+    kept, shadowed = SS.shadowed_seeds(lin, seeds)
+    assert shadowed[45:65, 25:55].all() and shadowed[60:80, 100:130].all()
+    assert kept[2:20].mean() > 0.9 and kept[104:118].mean() > 0.9        # the clear sky stays
+    cloud, info = S.classify_sky_model(lin, region)
+    assert cloud[42:68, 22:58].mean() > 0.95 and cloud[57:83, 97:133].mean() > 0.95
+    assert not cloud[:20].any() and not cloud[105:].any()
+    assert info["shadowed_seeds_fraction"] > 0.1
+
+
+def test_textured_sky_brighter_than_the_sky_above_stays_sky():
+    """Thin wisps on a sky that darkens upwards are as textured as a lobe, but brighter than
+    the clear sky above them: they stay seeds."""
+    from cloud_inverse.core.photo import sky_seeds as SS
+    lin = _bank(1.15)
+    region = np.ones(lin.shape[:2], bool)
+    seeds = SS.extend_seeds(lin, region, SS.consistent_seeds(lin, SS.sky_seeds(lin, region), region))
+    kept, shadowed = SS.shadowed_seeds(lin, seeds)
+    assert not shadowed.any() and np.array_equal(kept, seeds)

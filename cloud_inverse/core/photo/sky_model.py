@@ -54,7 +54,7 @@ import numpy as np
 from ..colour import linear_to_srgb, luminance
 from .ground import exclude_ground, extend_below_border
 from .sky_seeds import chromaticity as _chromaticity
-from .sky_seeds import consistent_seeds, extend_seeds, fit_sky, sky_seeds
+from .sky_seeds import consistent_seeds, extend_seeds, fit_sky, shadowed_seeds, sky_seeds
 
 WORK_SIDE = 320        # decisions at this longest side (pixels)
 MIN_WORK_SIDE = 64     # smaller photos are enlarged to this for the decisions (pixels)
@@ -69,6 +69,8 @@ BRIGHT_OPEN_PX = 2     # … over an area this thick (radius, px at WORK_SIDE), 
 SKYLIT_LUM = 0.30      # skylit shadow: log(Y / Y_sky) ≥ this (a factor 1.35) with the sky's tint …
 SKYLIT_OPEN_PX = 3     # … over an area this thick (radius, px at WORK_SIDE; translucent edges are thinner)
 SKYLIT_SCORE = 1.2     # the score given to it (cloud, a little above the boundary)
+SHADOW_NEAR_PX = 3     # a skylit body among the seeds (``shadowed_seeds``) is cloud with the pixels not
+                       # brighter than the sky this close to it (the seeds were eroded; their fringe)
 NEUTRAL_MIN = 0.04     # sky chromaticity this close to grey: colour cannot tell, luminance must
 RESIDUAL_FLOOR = 0.01   # linear: the unmixing residual is relative to |I| + this (sensor noise on a dark cloud base)
 RIM_ALPHA = 0.2        # translucent rim: an unmixed α from this to 0.5 …
@@ -212,16 +214,22 @@ def translucent_rim(alpha: np.ndarray, rel: np.ndarray, clear: np.ndarray) -> np
     return mixed & (dist <= RIM_PX)      # a rim lies along the clear sky; a skylit body need not
 
 
-def skylit_cloud(lin: np.ndarray, sky: np.ndarray, free: np.ndarray, cloud: np.ndarray) -> np.ndarray:
+def skylit_cloud(lin: np.ndarray, sky: np.ndarray, free: np.ndarray, cloud: np.ndarray,
+                 shadowed: np.ndarray | None = None) -> np.ndarray:
     """The shadowed side of a cloud lit by the blue sky (h, w) bool: it keeps the sky's
     tint, so the unmixing calls it sky, but it is brighter than the sky model there by
-    ``SKYLIT_LUM`` or more. A translucent edge of a sunlit cloud is as bright, but thin
-    (a few pixels at the decision size); the skylit side is a thick area touching the
-    cloud. So: ``free`` pixels with log(Y / Y_S) ≥ SKYLIT_LUM, opened by a disc of
-    ``SKYLIT_OPEN_PX`` radius, grown back into the bright pixels by as much, in
-    components touching ``cloud``."""
+    ``SKYLIT_LUM`` or more; or it is one of the ``shadowed`` (h, w) bool seed components
+    (``sky_seeds.shadowed_seeds``: textured, darker than the clear sky above), with the
+    pixels not brighter than the sky model within ``SHADOW_NEAR_PX`` of it. A
+    translucent edge of a sunlit cloud is as bright, but thin (a few pixels at the
+    decision size); the skylit side is a thick area touching the cloud. So: those
+    ``free`` pixels, opened by a disc of ``SKYLIT_OPEN_PX`` radius, grown back into them
+    by as much, in components touching ``cloud``."""
     lr = np.log(np.maximum(luminance(lin), 1e-5) / np.maximum(luminance(sky), 1e-5))
     bright = free & (lr >= SKYLIT_LUM)
+    if shadowed is not None and shadowed.any():
+        k = 2 * SHADOW_NEAR_PX + 1
+        bright |= free & (lr <= 0.0) & (cv2.dilate(shadowed.astype(np.uint8), np.ones((k, k), np.uint8)) > 0)
     if not bright.any() or not cloud.any():
         return np.zeros_like(free)
     k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * SKYLIT_OPEN_PX + 1,) * 2)
@@ -302,7 +310,8 @@ def classify_sky_model(linear: np.ndarray, region: np.ndarray, work_side: int = 
         info["warnings"].append(f"overcast: only {seeds_fraction:.1%} of the sky region looks like clear sky")
         return region.copy(), info
 
-    seeds = extend_seeds(lin, reg, consistent_seeds(lin, seeds, reg))
+    seeds, shadowed = shadowed_seeds(lin, extend_seeds(lin, reg, consistent_seeds(lin, seeds, reg)))
+    info["shadowed_seeds_fraction"] = round(float(shadowed.sum()) / n_reg, 4)
     sky = fit_sky(lin, seeds)
     # seeds that the fit itself calls unlike the sky (the dark, translucent parts of a
     # cloud keep the sky's chromaticity at a tenth of its brightness) are dropped, twice
@@ -328,7 +337,7 @@ def classify_sky_model(linear: np.ndarray, region: np.ndarray, work_side: int = 
         sc, parts = deviation_score(lin, sky, colour, clear=seeds)
         sc = cv2.medianBlur(np.ascontiguousarray(np.minimum(sc, 4.0), np.float32), 3)
         cand = reg & (sc >= 1.0) & ~seeds
-        sl = skylit_cloud(lin, sky, reg & ~seeds & ~cand & ~parts["rim"], cand)
+        sl = skylit_cloud(lin, sky, reg & ~seeds & ~cand & ~parts["rim"], cand, shadowed)
         sc = np.where(sl, np.maximum(sc, SKYLIT_SCORE), sc)
         cand |= sl
         cand = _remove_islands(cand, reg, max(2, int(MIN_ISLAND * n_reg)))

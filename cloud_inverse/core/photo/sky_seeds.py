@@ -8,6 +8,8 @@ steps 1–2), at the decision size (h, w).
   darkened sky it is twice as bright, under a bright sky darker); a seed far off the
   trend of the seeds around it is no seed.
 - ``extend_seeds``: grown through the smooth, coloured sky (a sunset's warm lower sky).
+- ``shadowed_seeds``: the skylit bodies of a cumulus bank among the seeds (textured, and
+  darker than the clear sky above them), taken out and returned apart.
 - ``fit_sky``: the Laplace fill of the seeds' colours, smoothed.
 
 Units: linear Rec.709 RGB (h, w, 3) float32; masks (h, w) bool.
@@ -18,6 +20,7 @@ import cv2
 import numpy as np
 
 from ..colour import linear_to_srgb, luminance
+from .ground import ROUGH_TEXTURE, roughness
 
 SEED_BLUE = 0.40       # linear blue share B/(R+G+B) of a confident sky seed (grey = 1/3)
 SEED_CHROMA = 0.08     # and display (sRGB) chroma max − min at least this
@@ -37,6 +40,14 @@ TREND_FRINGE_PX = 3    # seeds this close to a rejected one are dropped too (its
 TREND_PASSES = 3       # trend refitted without the rejected seeds this often
 ROW_BAND = 2           # rows either side in _brighter_than_row
 MIN_SEEDS = 20         # fewer seeds than this: none are dropped (nothing left to fit)
+TEXTURE_RATIO = 2.0    # a seed component this many times rougher than the smoothest large one is textured
+                       # (the shared CC0 cumulus bank's skylit lobes: 2.2–5.9; the clear sky of the
+                       # other shared photos 1.0–1.7, thin wisps in it up to 2.8) …
+TEXTURE_MIN_PX = 100   # components judged (px at the decision size); smaller ones are kept …
+TEXTURE_REF_SHARE = 0.3  # … and the reference is the smoothest of those at least this share of the largest
+SHADOW_LUM = 0.05      # … and darker in log Y than the seeds above it by this is a cloud's skylit body
+                       # (the CC0 bank's lobes: 0.14–0.47 below its clear sky) …
+SHADOW_SMALL_PX = 10   # … and so is a smaller component this close to one, when as dark
 
 
 def chromaticity(rgb: np.ndarray) -> np.ndarray:
@@ -160,6 +171,81 @@ def _brighter_than_row(lin, sky):
         if band.sum() < 8 or not sky[r].any():
             continue
         out[r] = sky[r] & (y[r] > np.median(y[lo:hi][band]) + TREND_LUM)
+    return out
+
+
+def shadowed_seeds(lin: np.ndarray, seeds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(kept, shadowed) (h, w) bool: the seeds less the skylit bodies of clouds among
+    them, and those bodies.
+
+    A cumulus bank's shadowed lobes are lit by the blue sky and keep its tint, and where
+    the bank fills their rows they make the seeds' trend too (``consistent_seeds`` sees
+    nothing). Two things give them away: they are textured (shaded lobes; clear sky is
+    as smooth as the photo's noise) and darker than the clear sky above them, where a
+    clear sky brightens towards the horizon. A component (8-connected, at least
+    ``TEXTURE_MIN_PX``) is such a body when its median ``ground.roughness`` is
+    ``TEXTURE_RATIO`` or more times that of the smoothest large component (but under the
+    ground's ``ground.ROUGH_TEXTURE``: a snow field's skylit parts) and its median
+    log Y is ``SHADOW_LUM`` or more below that of the nearest pixel of a smooth large
+    component above each of its pixels in its column (on at least half of them); so is
+    a small component within ``SHADOW_SMALL_PX`` of such a body. Thin wisps on a
+    deep-blue sky are as textured, but that sky darkens upwards, so they stay. Nothing
+    is dropped when fewer than ``MIN_SEEDS`` would remain."""
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(seeds.astype(np.uint8), connectivity=8)
+    big = [i for i in range(1, n) if stats[i, cv2.CC_STAT_AREA] >= TEXTURE_MIN_PX]
+    none = np.zeros_like(seeds)
+    if len(big) < 2:
+        return seeds, none
+    r = roughness(lin)
+    med = {i: float(np.median(r[lab == i])) for i in big}
+    largest = max(stats[i, cv2.CC_STAT_AREA] for i in big)
+    ref = min(med[i] for i in big if stats[i, cv2.CC_STAT_AREA] >= TEXTURE_REF_SHARE * largest)
+    # rougher than ROUGH_TEXTURE is the ground's texture (snow between rocks), not a cloud's
+    textured = [i for i in big if TEXTURE_RATIO * max(ref, 1e-4) <= med[i] < ROUGH_TEXTURE]
+    if not textured:
+        return seeds, none
+    ly = np.log(np.maximum(luminance(lin), 1e-5))
+    clear = np.isin(lab, [i for i in big if i not in textured])      # the smooth, large components
+    shadowed = _darker_than_above(lab, textured, clear, ly)
+    if shadowed:
+        # the small components among the bodies (too small to judge their texture), when
+        # as dark: left as seeds they would pin the sky model to the shadows around them
+        k = 2 * SHADOW_SMALL_PX + 1
+        near = cv2.dilate(np.isin(lab, shadowed).astype(np.uint8), np.ones((k, k), np.uint8)) > 0
+        small = [i for i in np.unique(lab[near & seeds]) if i > 0 and i not in big]
+        shadowed += _darker_than_above(lab, small, clear, ly)
+    out = np.isin(lab, shadowed)
+    kept = seeds & ~out
+    if kept.sum() < MIN_SEEDS:
+        return seeds, none
+    return kept, out
+
+
+def _darker_than_above(lab: np.ndarray, ids: list, sky: np.ndarray, ly: np.ndarray) -> list:
+    """The labels among ``ids`` whose component in ``lab`` (h, w) int has its median log Y
+    (``ly`` (h, w)) ``SHADOW_LUM`` or more below that of the nearest ``sky`` (h, w) bool
+    pixel above each of its pixels in its column, on at least half of them."""
+    above = _last_above(sky, ly)
+    out = []
+    for i in ids:
+        comp = lab == i
+        d = ly[comp] - above[comp]
+        d = d[np.isfinite(d)]
+        if d.size and d.size >= 0.5 * comp.sum() and float(np.median(d)) <= -SHADOW_LUM:
+            out.append(int(i))
+    return out
+
+
+def _last_above(mask: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """(h, w) float: ``values`` at the nearest ``mask`` pixel strictly above each pixel
+    in its column (both (h, w)); NaN where there is none."""
+    h = mask.shape[0]
+    rows = np.where(mask, np.arange(h)[:, None], -1)
+    last = np.maximum.accumulate(rows, axis=0)
+    last = np.vstack([np.full((1, mask.shape[1]), -1), last[:-1]])   # strictly above
+    cols = np.broadcast_to(np.arange(mask.shape[1])[None, :], mask.shape)
+    out = values[np.maximum(last, 0), cols].astype(np.float64)
+    out[last < 0] = np.nan
     return out
 
 

@@ -2,7 +2,7 @@
 
 Modules: ``specs`` (frame, truth threshold, the dataclasses), ``backgrounds``, ``objects``
 (pasted ground objects), ``composite`` (layers in the frame, compositing, degradation, one
-image with its truth), ``suite`` (the 37-image definition), ``metrics``, ``methods``
+image with its truth), ``suite`` (the 39-image definition), ``metrics``, ``methods``
 (``analyse``). Everything callers use is re-exported here.
 
 Pure NumPy/OpenCV (no bpy). An image is built from

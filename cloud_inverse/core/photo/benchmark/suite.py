@@ -1,5 +1,5 @@
-"""The benchmark's 37 images: the backgrounds (crops of the shared photographs), the
-image definitions (20 cloud composites, 7 with ground objects, 6 overcast, 4 clear),
+"""The benchmark's 39 images: the backgrounds (crops of the shared photographs), the
+image definitions (22 cloud composites, 7 with ground objects, 6 overcast, 4 clear),
 and building them."""
 from __future__ import annotations
 
@@ -33,7 +33,7 @@ BACKGROUNDS: tuple[BackgroundSpec, ...] = (
 
 
 def default_suite() -> tuple[ImageSpec, ...]:
-    """The benchmark: 20 cloud composites, 7 with ground objects, 6 overcast, 4 clear."""
+    """The benchmark: 22 cloud composites, 7 with ground objects, 6 overcast, 4 clear."""
     return (
         # the side-lit Disney cloud on a plain blue sky (64 spp, and denoised)
         ImageSpec("side_lit_plain", "cloud", "malpensa_sky", (P("wdas_side_day", 0.7, 0.5, 0.85, 0.9),), seed=1),
@@ -71,6 +71,17 @@ def default_suite() -> tuple[ImageSpec, ...]:
                   seed=19),
         ImageSpec("skyamb_back_malpensa", "cloud", "malpensa", (P("cu64_back_skyamb", 0.5, 0.55, 0.6, 0.9),),
                   seed=20),
+        # a bank of side-lit cumuli filling the middle rows, their shadowed sides lit by the blue
+        # sky: on a plain sky, and on a grey-blue one as bright as those sides (a known failure:
+        # the sides are seeds, smooth and brighter than the sky above, as a hazy sky low down is)
+        ImageSpec("bank_skyamb_malpensa_sky", "cloud", "malpensa_sky",
+                  (P("cu96_side_skyamb", 0.45, 0.15, 0.8, 0.95), P("cu96_side_skyamb", 0.45, 0.45, 0.85, 0.95, flip=True),
+                   P("cu96_side_skyamb", 0.45, 0.72, 0.8, 0.95), P("cu96_side_skyamb", 0.4, 0.92, 0.85, 0.95, flip=True)),
+                  seed=28),
+        ImageSpec("bank_skyamb_nissi_z", "cloud", "nissi_z",
+                  (P("cu96_side_skyamb", 0.45, 0.15, 0.42, 0.95), P("cu96_side_skyamb", 0.45, 0.45, 0.45, 0.95, flip=True),
+                   P("cu96_side_skyamb", 0.45, 0.72, 0.42, 0.95), P("cu96_side_skyamb", 0.4, 0.92, 0.45, 0.95, flip=True)),
+                  seed=29),
         # ground objects reaching into the sky
         ImageSpec("tower_nissi_x", "ground_object", "nissi_x", (P("wdas_front_day_amb", 0.5, 0.35, 0.45, 0.9),),
                   (O("tower", 0.75, 0.05, 0.55, 1),), seed=21),

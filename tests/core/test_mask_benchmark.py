@@ -299,7 +299,7 @@ def _bank(shadow_gain: float, seed: int = 0):
     lin[:] = (0.10, 0.18, 0.40)                                          # the clear sky …
     lin[100:] = (0.13, 0.21, 0.42)                                       # … a little paler low down
     lin[25:100] = (0.70, 0.70, 0.68)                                     # the bank's sunlit cloud
-    shade = 1.0 + 0.08 * cv2_blur(rng.standard_normal((h, w)).astype(np.float32), 1.5)
+    shade = 1.0 + 0.08 * _unit_blur(rng.standard_normal((h, w)).astype(np.float32), 1.5)
     for y0, x0 in ((40, 20), (55, 95)):                                  # two skylit lobes, 30 × 40 px
         lobe = (slice(y0, y0 + 30), slice(x0, x0 + 40))
         lin[lobe] = shadow_gain * np.array((0.10, 0.18, 0.40), np.float32) * shade[lobe][..., None]
@@ -307,7 +307,8 @@ def _bank(shadow_gain: float, seed: int = 0):
     return lin
 
 
-def cv2_blur(a, sigma):
+def _unit_blur(a, sigma):
+    """a (h, w) blurred (Gaussian σ px) and scaled to unit standard deviation: shading."""
     import cv2
     b = cv2.GaussianBlur(a, (0, 0), sigma)
     return b / max(float(b.std()), 1e-6)

@@ -133,9 +133,16 @@ def _below_rejected(decided: np.ndarray, kept: np.ndarray, max_gap: int) -> np.n
     """(h, w) bool: pixels whose nearest ``decided`` seed above them in their column
     (itself included) is not ``kept`` and at most ``max_gap`` rows up (both (h, w) bool)."""
     rows = np.arange(decided.shape[0])[:, None]
-    last_rej = np.maximum.accumulate(np.where(decided & ~kept, rows, -1), axis=0)
-    last_kept = np.maximum.accumulate(np.where(kept, rows, -1), axis=0)
+    last_rej = _last_row(decided & ~kept)
+    last_kept = _last_row(kept)
     return (last_rej > last_kept) & (last_rej >= rows - max_gap)
+
+
+def _last_row(mask: np.ndarray) -> np.ndarray:
+    """(h, w) int: the row of the nearest ``mask`` (h, w) bool pixel at or above each pixel
+    in its column, −1 where there is none."""
+    rows = np.arange(mask.shape[0])[:, None]
+    return np.maximum.accumulate(np.where(mask, rows, -1), axis=0)
 
 
 def extend_seeds(lin: np.ndarray, region: np.ndarray, seeds: np.ndarray) -> np.ndarray:
@@ -206,14 +213,15 @@ def shadowed_seeds(lin: np.ndarray, seeds: np.ndarray) -> tuple[np.ndarray, np.n
         return seeds, none
     ly = np.log(np.maximum(luminance(lin), 1e-5))
     clear = np.isin(lab, [i for i in big if i not in textured])      # the smooth, large components
-    shadowed = _darker_than_above(lab, textured, clear, ly)
+    above = _last_above(clear, ly)
+    shadowed = _darker_than_above(lab, textured, ly, above)
     if shadowed:
         # the small components among the bodies (too small to judge their texture), when
         # as dark: left as seeds they would pin the sky model to the shadows around them
         k = 2 * SHADOW_SMALL_PX + 1
         near = cv2.dilate(np.isin(lab, shadowed).astype(np.uint8), np.ones((k, k), np.uint8)) > 0
         small = [i for i in np.unique(lab[near & seeds]) if i > 0 and i not in big]
-        shadowed += _darker_than_above(lab, small, clear, ly)
+        shadowed += _darker_than_above(lab, small, ly, above)
     out = np.isin(lab, shadowed)
     kept = seeds & ~out
     if kept.sum() < MIN_SEEDS:
@@ -221,11 +229,10 @@ def shadowed_seeds(lin: np.ndarray, seeds: np.ndarray) -> tuple[np.ndarray, np.n
     return kept, out
 
 
-def _darker_than_above(lab: np.ndarray, ids: list, sky: np.ndarray, ly: np.ndarray) -> list:
+def _darker_than_above(lab: np.ndarray, ids: list, ly: np.ndarray, above: np.ndarray) -> list:
     """The labels among ``ids`` whose component in ``lab`` (h, w) int has its median log Y
-    (``ly`` (h, w)) ``SHADOW_LUM`` or more below that of the nearest ``sky`` (h, w) bool
-    pixel above each of its pixels in its column, on at least half of them."""
-    above = _last_above(sky, ly)
+    (``ly`` (h, w)) ``SHADOW_LUM`` or more below ``above`` (h, w), log Y of the clear sky
+    above each pixel (``_last_above``; NaN: none), on at least half of its pixels."""
     out = []
     for i in ids:
         comp = lab == i
@@ -239,10 +246,7 @@ def _darker_than_above(lab: np.ndarray, ids: list, sky: np.ndarray, ly: np.ndarr
 def _last_above(mask: np.ndarray, values: np.ndarray) -> np.ndarray:
     """(h, w) float: ``values`` at the nearest ``mask`` pixel strictly above each pixel
     in its column (both (h, w)); NaN where there is none."""
-    h = mask.shape[0]
-    rows = np.where(mask, np.arange(h)[:, None], -1)
-    last = np.maximum.accumulate(rows, axis=0)
-    last = np.vstack([np.full((1, mask.shape[1]), -1), last[:-1]])   # strictly above
+    last = np.vstack([np.full((1, mask.shape[1]), -1), _last_row(mask)[:-1]])   # strictly above
     cols = np.broadcast_to(np.arange(mask.shape[1])[None, :], mask.shape)
     out = values[np.maximum(last, 0), cols].astype(np.float64)
     out[last < 0] = np.nan

@@ -36,6 +36,7 @@ def add_arguments(p):
     common.add_option(p, "height")
     common.add_option(p, "backend", help="precompute backend: auto, numpy, opencl, or all (each timed; default auto)")
     common.add_option(p, "spp")
+    common.add_option(p, "path_factor")
     p.add_argument("--paper", action="store_true", help="orders 2..4 only (the paper's n_m = 4, no tail)")
     common.add_option(p, "photo")
     p.add_argument("--cycles-samples", type=common.OPTIONS["samples"]["type"], default=64,
@@ -97,7 +98,7 @@ def run(args) -> int:
     scene = common.command_scene(args.volume, args.shape, args.width, args.height, seed=args.seed)
     out["volume"] = list(scene.volume.shape)
     ranges = default_ranges(scene.volume, scene.camera)
-    kw = {} if args.spp is None else {"spp": args.spp}
+    kw = ({} if args.spp is None else {"spp": args.spp}) | {"path_factor": args.path_factor}
     cfg = pc.PrecomputeConfig.paper(seed=args.seed, **kw) if args.paper else pc.PrecomputeConfig(seed=args.seed, **kw)
     names = backends.available() if args.backend == "all" else [args.backend]
     per_backend = {}

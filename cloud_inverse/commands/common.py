@@ -69,6 +69,9 @@ OPTIONS = {
     "height": dict(type=IMAGE_SIDE, default=240, help="image height in pixels (default {default})"),
     "spp": dict(type=int_in(limits.SPP, "the path count"), default=None,
                 help="multiple-scattering paths per pixel in the precompute (default: the backend's automatic count)"),
+    "path_factor": dict(type=int_in(limits.PATH_FACTOR, "the path factor"), default=1,
+                        help="walk this many times the precompute's paths (default {default}; 4 for a final "
+                             "result: 4x the precompute's time, less Monte Carlo noise in the candidates)"),
     "backend": dict(default="auto", help="precompute backend: auto, numpy or opencl (default auto)"),
     "cache": dict(default=None, help="precompute cache folder (default: the user cache)"),
     "generations": dict(type=int_in(limits.GENERATIONS, "the generation count"), default=100,
@@ -371,8 +374,8 @@ def precompute_and_search(args, core_scene, analysis, size, warn_prefix: str = "
     from ..core.pipeline import EstimateSettings, estimate, structure_target_of
     from ..core.precompute import PrecomputeConfig
     from ..core.search.ga import GASettings
-    pre, timings = precompute_cached(core_scene, PrecomputeConfig(spp=args.spp), folder=args.cache,
-                                     use_cache=not args.no_cache)
+    cfg = PrecomputeConfig(spp=args.spp, path_factor=getattr(args, "path_factor", 1))
+    pre, timings = precompute_cached(core_scene, cfg, folder=args.cache, use_cache=not args.no_cache)
     try:
         few = limits.cloud_pixel_notes(pre.n_pixels, args.levels)
     except ValueError as e:

@@ -42,6 +42,7 @@ def add_arguments(p):
     common.add_option(p, "height", default=None,
                       help="image height in pixels (default: the photograph's aspect at --width; 240 with --synthetic)")
     common.add_option(p, "spp")
+    common.add_option(p, "path_factor")
     common.add_option(p, "k_max")
     common.add_option(p, "samples", default=64, help="Cycles samples of the final render, denoised (default 64)")
     common.add_option(p, "generations")
@@ -136,7 +137,7 @@ def _demo(args, bpy, shape, out, W, H, photo_path, analysis, timings, t_all, log
             last["stage"] = stage
             print(f"  {stage} ({100 * f:.0f}%)", flush=True)
 
-    cfg = PrecomputeConfig(spp=args.spp, k_max=args.k_max if args.k_max > 4 else None,
+    cfg = PrecomputeConfig(spp=args.spp, path_factor=args.path_factor, k_max=args.k_max if args.k_max > 4 else None,
                            sigma_max=float(ranges.sigma_t[1]), g_range=tuple(ranges.g), seed=args.seed)
     pre, t_pre = common.precompute_cached(core_scene, cfg, backend=args.backend,
                                           folder=args.cache or (out / "cache"), progress=progress)

@@ -57,6 +57,7 @@ def add_arguments(p):
     common.add_option(p, "levels")
     common.add_option(p, "method")
     common.add_option(p, "spp")
+    common.add_option(p, "path_factor")
     common.add_option(p, "width", default=None,
                       help="model width in pixels (default: the scene's render width, at most 320)")
     common.add_option(p, "cache")

@@ -34,6 +34,8 @@ N_SUC = (1, 100_000)
 STARTS = (1, 16)
 #: multiple-scattering paths per pixel of the precompute: ≥ 1; 10⁶ is hours of walks
 SPP = (1, 1_000_000)
+#: the precompute's path factor (× the resolved paths per pixel): 64× is an hour's walk
+PATH_FACTOR = (1, 64)
 #: histogram levels n_L: two is the least a histogram can tell apart; a 16-bit photo
 #: has 65536 distinct values, so more levels only add empty bins
 LEVELS = (2, 65536)

@@ -67,6 +67,15 @@ class Ranges:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
 
 
+#: steps of the κ_a linear search over its range (KAPPA_STEPS + 1 values per channel).
+#: The paper's 10 were too coarse for a thin haze: render-back case10 (a haze of
+#: transmittance 0.77 over the cloud, κ_a (0.0063, 0.0080, 0.0110) /BU on a range of
+#: 0.1) was scored at κ 0.01 in every channel, O 0.189 at the hidden truth against 0.082
+#: at its own κ; 20 steps: 0.146 at the truth, and the search's best 0.114 → 0.091 over
+#: the true cloud pixels (docs/design-notes.md, "The κ_a grid")
+KAPPA_STEPS = 20
+
+
 def default_ranges(volume, camera=None, max_optical_depth: float = 40.0) -> Ranges:
     """Ranges suited to the volume at hand rather than the paper's unit-free [0, 1].
 
@@ -87,7 +96,7 @@ def default_ranges(volume, camera=None, max_optical_depth: float = 40.0) -> Rang
     else:
         kap_hi = 3.0 / float(np.linalg.norm(span))
     return Ranges(sigma_t=(0.0, _nice(sig_hi)), L_amb=(0.0, ambient_upper(sig_hi)),
-                  kappa_a=(0.0, _nice(kap_hi)), kappa_step=_nice(kap_hi) / 10.0)
+                  kappa_a=(0.0, _nice(kap_hi)), kappa_step=_nice(kap_hi) / KAPPA_STEPS)
 
 
 #: σ_t scales (per density unit per BU, the unrounded upper end of default_ranges'

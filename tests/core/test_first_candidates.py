@@ -44,6 +44,9 @@ def test_quick_inputs_halve_the_side_and_the_paths(inputs):
     _, qauto = fc.quick_inputs(scene, auto, get("numpy"))
     assert auto.resolved("numpy").small_cloud_paths
     assert not qauto.small_cloud_paths and qauto.spp < auto.resolved("numpy").spp
+    # nor a final result's path factor
+    _, qfinal = fc.quick_inputs(scene, dataclasses.replace(cfg, path_factor=4), get("numpy"))
+    assert qfinal.path_factor == 1 and qfinal.spp == qcfg.spp
 
 
 def test_first_candidates_are_published_once_then_the_full_pass(inputs):

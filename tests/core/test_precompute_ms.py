@@ -426,3 +426,24 @@ def test_an_automatic_count_on_a_small_cloud_walks_more_paths_per_pixel():
     fixed = precompute(sc, PrecomputeConfig(spp=500, **cfg), backend="numpy")
     assert fixed.meta["paths_per_pixel"] == round(500 / 9)
     assert auto.meta["paths_per_pixel"] == 4 * fixed.meta["paths_per_pixel"], auto.meta
+
+
+def test_the_path_factor_multiplies_the_walks_and_keeps_the_default_cache_key():
+    """path_factor F walks F× the paths per pixel the count rules give (an explicit spp's
+    too), and says so in meta; at 1 the config's dict, hence its cache key, is what it was
+    before the field existed; anything but a whole number from 1 to 64 is refused."""
+    from cloud_inverse.core.errors import CloudInverseError
+    sc = sphere_scene(width=6, height=6)
+    kw = dict(sigma_max=2.0, n_sigma=2, n_g=2, n_m=2, k_max=3, tail_beta=(0.5, 1.0), seed=1, spp=36, ms_scale=1)
+    one = precompute(sc, PrecomputeConfig(**kw), backend="numpy")
+    four = precompute(sc, PrecomputeConfig(path_factor=4, **kw), backend="numpy")
+    assert (one.meta["paths_per_pixel"], four.meta["paths_per_pixel"]) == (36, 144)
+    assert (one.meta["path_factor"], four.meta["path_factor"]) == (1, 4)
+    # more paths, the same estimate: the sun-lit MS agrees within its noise
+    assert abs(four.multiple.astype(float).sum() / one.multiple.astype(float).sum() - 1) < 0.1
+    assert "path_factor" not in PrecomputeConfig().to_dict()
+    assert PrecomputeConfig(path_factor=4).to_dict()["path_factor"] == 4
+    for bad in (0, 65, 1.5):
+        with pytest.raises(CloudInverseError, match="path_factor"):
+            PrecomputeConfig(path_factor=bad).validate()
+

@@ -102,6 +102,7 @@ def region_spec(s, photo_size=None):
 def precompute_config(s, ranges):
     from ...core.precompute import PrecomputeConfig
     return PrecomputeConfig(n_m=s.n_m, k_max=s.k_max if s.k_max > s.n_m else None, spp=s.samples or None,
+                            path_factor=s.path_factor,
                             sigma_max=float(ranges.sigma_t[1]), g_range=tuple(float(x) for x in ranges.g),
                             seed=s.seed)
 

@@ -76,7 +76,7 @@ class CLOUDINVERSE_PT_settings(_Panel, bpy.types.Panel):
             row.prop(s, k)
         col.separator()
         for k in ("ga_size", "ga_iterations", "starts", "seed", "top_k", "plausible", "sky_corrected_light",
-                  "first_look", "backend", "resolution_percent", "samples", "n_m", "k_max"):
+                  "first_look", "backend", "resolution_percent", "samples", "path_factor", "n_m", "k_max"):
             col.prop(s, k)
 
 

@@ -168,6 +168,9 @@ class CLOUDINVERSE_PG_settings(bpy.types.PropertyGroup):
                                     description="Precompute at this share of the render resolution")
     samples: IntProperty(name="Samples", default=0, min=0, max=limits.SPP[1],
                          description="Multiple-scattering paths per pixel (0: the backend's automatic count)")
+    path_factor: IntProperty(name="Path Factor", default=1, min=limits.PATH_FACTOR[0], max=limits.PATH_FACTOR[1],
+                             description="Walk this many times the precompute's paths: 4 for a final result "
+                                         "(4× the precompute's time, less Monte Carlo noise in the candidates)")
     n_m: IntProperty(name="Stored Orders", default=4, min=1, max=16,
                      description="n_m: scattering orders the precompute stores one by one (the rest as one tail)")
     k_max: IntProperty(name="Scattering Orders", default=32, min=limits.K_MAX[0], max=limits.K_MAX[1],
@@ -198,10 +201,10 @@ class CLOUDINVERSE_PG_settings(bpy.types.PropertyGroup):
 
     def ranges(self, volume=None, camera=None):
         """core.params.Ranges from the settings (σ_t, κ_a automatic when asked)."""
-        from ...core.params import Ranges, default_ranges
+        from ...core.params import KAPPA_STEPS, Ranges, default_ranges
         r = Ranges(L_in=tuple(self.range_L_in), g=tuple(self.range_g), sigma_t=tuple(self.range_sigma_t),
                    beta=tuple(self.range_beta), L_amb=tuple(self.range_L_amb),
-                   kappa_a=tuple(self.range_kappa_a), kappa_step=max(self.range_kappa_a[1], 1e-9) / 10)
+                   kappa_a=tuple(self.range_kappa_a), kappa_step=max(self.range_kappa_a[1], 1e-9) / KAPPA_STEPS)
         if self.auto_ranges and volume is not None:
             d = default_ranges(volume, camera)
             r.sigma_t, r.kappa_a, r.kappa_step = d.sigma_t, d.kappa_a, d.kappa_step

@@ -24,6 +24,7 @@ import numpy as np
 
 from . import backends
 from ..errors import CloudInverseError
+from ..limits import PATH_FACTOR
 from ..params import Ranges, default_ranges
 
 #: bump when the algorithm or its defaults change meaning (invalidates caches)
@@ -86,7 +87,10 @@ class PrecomputeConfig:
     (TAIL_GUIDES; without order 2 held: ambient); spp None = 'auto', the backend's
     count (``AUTO_SPP``: more paths where the walk is faster), recorded in
     meta["spp"]; with it (``resolved`` sets small_cloud_paths) a small cloud walks more
-    paths per pixel (``paths_per_pixel``). sun_mis: 0 plain walk, 1 sun-lobe MIS at the
+    paths per pixel (``paths_per_pixel``). path_factor: the paths per pixel that rule gives
+    (or an explicit spp's), multiplied by this (a final result: 4, at 4× the walk's time:
+    on the render-back cases whose objective holds the truth, the best candidate's O fell
+    by 0.03–0.04; docs/design-notes.md, "How many paths the render-back needs"). sun_mis: 0 plain walk, 1 sun-lobe MIS at the
     last vertex, 2 at the last two (``backends/numpy_walk.py``). stratify: the paths of
     one (g, σ) component stratify their random numbers (``backends/components.py``;
     unbiased: bench case image noise 0.0226 against 0.0243, RMSE against Cycles 3.37 %
@@ -112,6 +116,7 @@ class PrecomputeConfig:
     tail_guide: str = "ambient"
     stratify: bool = False
     small_cloud_paths: bool = False
+    path_factor: int = 1
     high_g_growth: int = 4
     step: float | None = None
     ms_step: float | None = None
@@ -132,6 +137,8 @@ class PrecomputeConfig:
         d = asdict(self)
         d["tail_beta"] = [float(b) for b in self.tail_beta]
         d["g_range"] = None if self.g_range is None else [float(x) for x in self.g_range]
+        if self.path_factor == 1:           # the cache key it had before the field existed
+            del d["path_factor"]
         return d
 
     def validate(self) -> None:
@@ -150,6 +157,9 @@ class PrecomputeConfig:
         if (self.spp is not None and self.spp < 1) or (self.ms_scale is not None and self.ms_scale < 1) \
                 or self.ms_window_growth < 0:
             raise CloudInverseError("spp and ms_scale must be ≥ 1, ms_window_growth ≥ 0")
+        if not (PATH_FACTOR[0] <= int(self.path_factor) <= PATH_FACTOR[1]) or int(self.path_factor) != self.path_factor:
+            raise CloudInverseError(f"path_factor must be a whole number from {PATH_FACTOR[0]} to {PATH_FACTOR[1]}, "
+                                    f"got {self.path_factor}")
         if not (self.sigma_spacing >= 1.0):
             raise CloudInverseError(f"sigma_spacing must be ≥ 1 (1 = uniform), got {self.sigma_spacing}")
         if self.sigma_max is not None and not (self.sigma_max > 0):

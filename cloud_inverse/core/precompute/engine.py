@@ -116,7 +116,7 @@ def precompute(scene: Scene, config: PrecomputeConfig | None = None, backend="au
         cfg = replace(cfg, ms_scale=auto_ms_scale(P))
     win = ms_window(cfg.ms_scale)
     spp = int(cfg.spp) if cfg.spp is not None else auto_spp(be)
-    n_paths = paths_per_pixel(spp, win, P, cfg.small_cloud_paths or cfg.spp is None)
+    n_paths = paths_per_pixel(spp, win, P, cfg.small_cloud_paths or cfg.spp is None) * int(cfg.path_factor)
     multiple = np.zeros((K, G, S, P), np.float32)
     tail = np.zeros((tail_beta.size, G, S, P), np.float32) if tail_beta is not None else None
     ms_chunk = max(1, cfg.chunk_paths // n_paths)
@@ -186,6 +186,7 @@ def precompute(scene: Scene, config: PrecomputeConfig | None = None, backend="au
               "config": cfg.to_dict(), "spp": spp, "spp_auto": cfg.spp is None,
               "ms_scale_auto": config_ms_auto,
               "paths_per_pixel": n_paths, "effective_spp": n_paths * win ** 2,
+              "path_factor": int(cfg.path_factor),
               "ms_window": win, "order_windows": order_windows(cfg, orders),
               "tail_window": tail_window(cfg),
               "tail_g_windows": g_windows(cfg, tail_window(cfg), g),

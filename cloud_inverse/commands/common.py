@@ -70,8 +70,8 @@ OPTIONS = {
     "spp": dict(type=int_in(limits.SPP, "the path count"), default=None,
                 help="multiple-scattering paths per pixel in the precompute (default: the backend's automatic count)"),
     "path_factor": dict(type=int_in(limits.PATH_FACTOR, "the path factor"), default=1,
-                        help="walk this many times the precompute's paths (default {default}; 4 for a final "
-                             "result: 4x the precompute's time, less Monte Carlo noise in the candidates)"),
+                        help="walk this many times the precompute's paths (default {default}): less Monte "
+                             "Carlo noise in the model, at that many times the precompute's time"),
     "backend": dict(default="auto", help="precompute backend: auto, numpy or opencl (default auto)"),
     "cache": dict(default=None, help="precompute cache folder (default: the user cache)"),
     "generations": dict(type=int_in(limits.GENERATIONS, "the generation count"), default=100,

@@ -67,13 +67,13 @@ class Ranges:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
 
 
-#: steps of the κ_a linear search over its range (KAPPA_STEPS + 1 values per channel).
-#: The paper's 10 were too coarse for a thin haze: render-back case10 (a haze of
-#: transmittance 0.77 over the cloud, κ_a (0.0063, 0.0080, 0.0110) /BU on a range of
-#: 0.1) was scored at κ 0.01 in every channel, O 0.189 at the hidden truth against 0.082
-#: at its own κ; 20 steps: 0.146 at the truth, and the search's best 0.114 → 0.091 over
-#: the true cloud pixels (docs/design-notes.md, "The κ_a grid")
-KAPPA_STEPS = 20
+#: steps of the κ_a linear search over its range (KAPPA_STEPS + 1 values per channel),
+#: the paper's 10. Too coarse for a thin haze (render-back case10: O 0.189 at the hidden
+#: truth on the grid against 0.082 at its own κ; 20 steps took its applied render 0.116 →
+#: 0.086), but at 20 the operators' end-to-end test picks a candidate with a red-only
+#: κ_a 0.01 that Cycles does not reproduce within its bounds (docs/design-notes.md,
+#: "The κ_a grid")
+KAPPA_STEPS = 10
 
 
 def default_ranges(volume, camera=None, max_optical_depth: float = 40.0) -> Ranges:

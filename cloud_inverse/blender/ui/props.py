@@ -169,8 +169,8 @@ class CLOUDINVERSE_PG_settings(bpy.types.PropertyGroup):
     samples: IntProperty(name="Samples", default=0, min=0, max=limits.SPP[1],
                          description="Multiple-scattering paths per pixel (0: the backend's automatic count)")
     path_factor: IntProperty(name="Path Factor", default=1, min=limits.PATH_FACTOR[0], max=limits.PATH_FACTOR[1],
-                             description="Walk this many times the precompute's paths: 4 for a final result "
-                                         "(4× the precompute's time, less Monte Carlo noise in the candidates)")
+                             description="Walk this many times the precompute's paths: less Monte Carlo "
+                                         "noise in the model, at that many times the precompute's time")
     n_m: IntProperty(name="Stored Orders", default=4, min=1, max=16,
                      description="n_m: scattering orders the precompute stores one by one (the rest as one tail)")
     k_max: IntProperty(name="Scattering Orders", default=32, min=limits.K_MAX[0], max=limits.K_MAX[1],

@@ -88,9 +88,10 @@ class PrecomputeConfig:
     count (``AUTO_SPP``: more paths where the walk is faster), recorded in
     meta["spp"]; with it (``resolved`` sets small_cloud_paths) a small cloud walks more
     paths per pixel (``paths_per_pixel``). path_factor: the paths per pixel that rule gives
-    (or an explicit spp's), multiplied by this (a final result: 4, at 4× the walk's time:
-    on the render-back cases whose objective holds the truth, the best candidate's O fell
-    by 0.03–0.04; docs/design-notes.md, "How many paths the render-back needs"). sun_mis: 0 plain walk, 1 sun-lobe MIS at the
+    (or an explicit spp's), multiplied by this: a quieter model at path_factor× the walk's
+    time (render-back case02 at 4: the truth's model image O 0.063 → 0.033 against its
+    photograph), which the search does not always turn into a better candidate
+    (docs/design-notes.md, "How many paths the render-back needs"). sun_mis: 0 plain walk, 1 sun-lobe MIS at the
     last vertex, 2 at the last two (``backends/numpy_walk.py``). stratify: the paths of
     one (g, σ) component stratify their random numbers (``backends/components.py``;
     unbiased: bench case image noise 0.0226 against 0.0243, RMSE against Cycles 3.37 %

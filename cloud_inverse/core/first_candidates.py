@@ -44,7 +44,7 @@ def quick_inputs(scene: Scene, config: PrecomputeConfig, backend) -> tuple[Scene
     return dataclasses.replace(scene, camera=cam), dataclasses.replace(
         cfg, spp=max(1, int(round(cfg.spp * QUICK_PATHS))), ms_scale=max(MIN_WINDOW, cfg.ms_scale or MIN_WINDOW),
         small_cloud_paths=False,   # a preview: its fewer pixels are not to cost the full pass's paths
-        path_factor=1)             # nor a final result's
+        path_factor=1)             # nor the path factor's
 
 
 def is_cached(scene: Scene, config: PrecomputeConfig, backend, folder=None) -> bool:

@@ -44,7 +44,7 @@ def test_quick_inputs_halve_the_side_and_the_paths(inputs):
     _, qauto = fc.quick_inputs(scene, auto, get("numpy"))
     assert auto.resolved("numpy").small_cloud_paths
     assert not qauto.small_cloud_paths and qauto.spp < auto.resolved("numpy").spp
-    # nor a final result's path factor
+    # nor the path factor's
     _, qfinal = fc.quick_inputs(scene, dataclasses.replace(cfg, path_factor=4), get("numpy"))
     assert qfinal.path_factor == 1 and qfinal.spp == qcfg.spp
 

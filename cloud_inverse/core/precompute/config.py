@@ -91,8 +91,8 @@ class PrecomputeConfig:
     (or an explicit spp's), multiplied by this: a quieter model at path_factor× the walk's
     time (render-back case02 at 4: the truth's model image O 0.063 → 0.033 against its
     photograph), which the search does not always turn into a better candidate
-    (docs/design-notes.md, "How many paths the render-back needs"). sun_mis: 0 plain walk, 1 sun-lobe MIS at the
-    last vertex, 2 at the last two (``backends/numpy_walk.py``). stratify: the paths of
+    (docs/design-notes.md, "How many paths the render-back needs"). sun_mis: 0 plain
+    walk, 1 sun-lobe MIS at the last vertex, 2 at the last two (``backends/numpy_walk.py``). stratify: the paths of
     one (g, σ) component stratify their random numbers (``backends/components.py``;
     unbiased: bench case image noise 0.0226 against 0.0243, RMSE against Cycles 3.37 %
     against 3.50 %, but O_blur 0.048 ± 0.007 over 9 model seeds against 0.044 ± 0.006

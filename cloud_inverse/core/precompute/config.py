@@ -92,9 +92,9 @@ class PrecomputeConfig:
     time (render-back case02 at 4: the truth's model image O 0.063 → 0.033 against its
     photograph), which the search does not always turn into a better candidate
     (docs/design-notes.md, "How many paths the render-back needs"). sun_mis: 0 plain
-    walk, 1 sun-lobe MIS at the last vertex, 2 at the last two (``backends/numpy_walk.py``). stratify: the paths of
-    one (g, σ) component stratify their random numbers (``backends/components.py``;
-    unbiased: bench case image noise 0.0226 against 0.0243, RMSE against Cycles 3.37 %
+    walk, 1 sun-lobe MIS at the last vertex, 2 at the last two (``backends/numpy_walk.py``).
+    stratify: the paths of one (g, σ) component stratify their random numbers
+    (``backends/components.py``; unbiased: bench case image noise 0.0226 against 0.0243, RMSE against Cycles 3.37 %
     against 3.50 %, but O_blur 0.048 ± 0.007 over 9 model seeds against 0.044 ± 0.006
     (3 seeds: 0.054 against 0.042), so off by default). k_max None or == n_m → paper
     mode (no tail).
@@ -158,7 +158,8 @@ class PrecomputeConfig:
         if (self.spp is not None and self.spp < 1) or (self.ms_scale is not None and self.ms_scale < 1) \
                 or self.ms_window_growth < 0:
             raise CloudInverseError("spp and ms_scale must be ≥ 1, ms_window_growth ≥ 0")
-        if not (PATH_FACTOR[0] <= int(self.path_factor) <= PATH_FACTOR[1]) or int(self.path_factor) != self.path_factor:
+        f = self.path_factor
+        if f != int(f) or not PATH_FACTOR[0] <= f <= PATH_FACTOR[1]:
             raise CloudInverseError(f"path_factor must be a whole number from {PATH_FACTOR[0]} to {PATH_FACTOR[1]}, "
                                     f"got {self.path_factor}")
         if not (self.sigma_spacing >= 1.0):

@@ -99,6 +99,19 @@ def test_the_search_reports_each_candidates_own_colour():
     assert all(np.allclose(c.params.c_in, c_photo) for c in off.candidates)
 
 
+def test_a_full_memo_keeps_the_remembered_rows_of_the_batch_that_clears_it(pre, monkeypatch):
+    """A batch of remembered and new rows that overflows the memo: every row still gets
+    its colour (the remembered ones used to be dropped with the memo: KeyError)."""
+    from cloud_inverse.core.model import light_colour
+    monkeypatch.setattr(light_colour, "MEMO", 3)
+    light = BrightPixelLight(pre, _sky_px(pre), np.ones(3), SKY, np.ones(3))
+    rows = np.array([[4.0, 0.7, s, 1.0, 0.0] for s in (0.06, 0.1, 0.3, 1.0)])
+    first = light(rows[:2])
+    both = light(rows[[0, 1, 2, 3]])                  # 2 remembered + 2 new > MEMO
+    assert np.array_equal(both[:2], first)
+    assert np.allclose(both, light.colours(rows))
+
+
 def test_the_cloud_mean_rule_gives_the_colour_whose_mean_is_the_photos(pre):
     """A photo whose cloud mean is c·X̄ + mean_V(τ·S) (the candidate's own image, lit by
     c): the rule gives c back, for thin and dense candidates alike."""

@@ -87,13 +87,16 @@ class _MemoLight:
     def __call__(self, p5: np.ndarray) -> np.ndarray:
         p5 = np.atleast_2d(np.asarray(p5, np.float64))
         keys = [row.tobytes() for row in p5]
-        new = [i for i, k in enumerate(keys) if k not in self._memo]
+        # this batch's rows are read before a full memo is cleared: a batch mixing
+        # remembered and new rows used to lose the remembered ones (KeyError)
+        found = {k: self._memo[k] for k in keys if k in self._memo}
+        new = [i for i, k in enumerate(keys) if k not in found]
         if new:
             if len(self._memo) + len(new) > MEMO:
                 self._memo.clear()
             for i, c in zip(new, self.colours(p5[new])):
-                self._memo[keys[i]] = c
-        return np.stack([self._memo[k] for k in keys])
+                self._memo[keys[i]] = found[keys[i]] = c
+        return np.stack([found[k] for k in keys])
 
     def _normalised(self, raw: np.ndarray, ok: np.ndarray) -> np.ndarray:
         """raw (N, 3) colours → max channel 1, no channel under FLOOR of the largest; rows

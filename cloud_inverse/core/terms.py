@@ -21,7 +21,8 @@ orders     (K,)       int     scattering orders held in ``multiple`` (2..n_m)
 tail       (B, G, S, P) float16/32 or None: the orders above n_m = max(orders)
                               summed exactly for a few albedos,
                               tail[b] = Σ_{n_m<k≤k_max} tail_beta[b]^k f^(k);
-                              the model interpolates linearly in β between nodes
+                              between nodes the model interpolates in the shape
+                              of a geometric series of orders (``tail_decay``)
 tail_beta  (B,)       float64 or None: albedo nodes of ``tail``, increasing
 meta["k_max"]                 highest order in the model (= max(orders) without a
                               tail): Apply writes Cycles volume bounces = k_max - 1
@@ -38,6 +39,21 @@ from dataclasses import dataclass, field
 import numpy as np
 
 FORMAT_VERSION = 1
+
+#: the tail decay fit's candidates r (``Precomputed.tail_decay``) and the albedo nodes it fits
+DECAY_GRID = np.linspace(0.02, 1.0, 197)
+DECAY_MIN_BETA = 0.8
+
+
+def geometric_tail(x: np.ndarray, first: int, last: int) -> np.ndarray:
+    """Σ_{k=first}^{last} x^k, elementwise (x ≥ 0, any shape): the tail's albedo shape
+    when its orders fall off as f^(k) ∝ r^k (x = r·β)."""
+    x = np.asarray(x, np.float64)
+    n = last - first + 1
+    near1 = np.abs(1.0 - x) < 1e-9
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = (x ** first - x ** (last + 1)) / (1.0 - x)
+    return np.where(near1, float(n), s)
 
 
 @dataclass
@@ -83,12 +99,52 @@ class Precomputed:
 
     def at_pixels(self, cols: np.ndarray) -> "Precomputed":
         """The terms at pixel columns ``cols`` (indices into ``pixels``, any order): a
-        smaller Precomputed over the same grids (model.looks, model.structure)."""
+        smaller Precomputed over the same grids (model.looks, model.structure); it keeps
+        this one's ``tail_decay``, so both interpolate the tail alike."""
         cut = {name: getattr(self, name)[..., cols] for name in
                ("pixels", "t_c", "cos_theta", "depth", "single", "ambient", "multiple")}
         if self.tail is not None:
             cut["tail"] = self.tail[..., cols]
-        return dataclasses.replace(self, **cut)
+        sub = dataclasses.replace(self, **cut)
+        if self.tail is not None:
+            sub._decay = (id(sub.tail), self.tail_decay())
+        return sub
+
+    def tail_decay(self) -> np.ndarray | None:
+        """(G, S) float64: per (g, σ) node, the r whose geometric orders f^(k) ∝ r^k
+        best give the tail's albedo nodes (relative least squares over the cloud's
+        summed tail at nodes β ≥ DECAY_MIN_BETA, or at every β > 0 when fewer than two
+        are; r on DECAY_GRID; 1 with under two nodes); None without a tail.
+
+        Why: the tail Σ β^k f^(k) is convex in β, and a chord between nodes is too bright
+        (render-back case00, σ_t 2.5, g 0.865: +1.7 % at β 0.93, +1.2 % at 0.965, O 0.05
+        against an exact node). Interpolated in this shape the summed tail is within
+        0.2 % there (docs/design-notes.md, "The tail between albedo nodes"). Computed
+        once per tail array (0.1 s for 16,700 cloud pixels)."""
+        if self.tail is None:
+            return None
+        memo = getattr(self, "_decay", None)
+        if memo is not None and memo[0] == id(self.tail):
+            return memo[1]
+        beta = np.asarray(self.tail_beta, np.float64)
+        T = self.tail.sum(axis=-1, dtype=np.float64)                            # (B, G, S)
+        use = beta >= DECAY_MIN_BETA
+        if use.sum() < 2:                       # (c, r) need two nodes: then all with light
+            use = beta > 0
+        if use.sum() < 2:
+            self._decay = (id(self.tail), np.ones((self.g.size, self.sigma.size)))
+            return self._decay[1]
+        h = geometric_tail(DECAY_GRID[:, None] * beta[None, use], self.n_max + 1, self.k_max)  # (R, B')
+        Tu = T[use].reshape(int(use.sum()), -1).T                               # (GS, B')
+        ok = Tu > 0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = np.where(ok[:, None], h[None] / np.where(ok, Tu, 1.0)[:, None], 0.0)   # (GS, R, B')
+        c = u.sum(-1) / np.maximum((u * u).sum(-1), 1e-300)
+        err = (np.where(ok[:, None], c[..., None] * u - 1.0, 0.0) ** 2).sum(-1)       # (GS, R)
+        r = DECAY_GRID[np.argmin(err, axis=1)]
+        r = np.where(ok.any(1), r, 1.0).reshape(self.g.size, self.sigma.size)
+        self._decay = (id(self.tail), r)
+        return r
 
     def nbytes(self) -> int:
         return sum(getattr(self, k).nbytes for k in self.ARRAYS if getattr(self, k) is not None)

@@ -187,12 +187,18 @@ sc_core = procedural.default_scene(shape=(48, 30, 48), width=W, height=H, seed=0
 # measurably moves light between structures Cycles keeps apart (below)
 cfg = pc.PrecomputeConfig(n_sigma=3, sigma_max=3.0, sigma_spacing=1.0, n_g=3, g_range=(0.0, {g_top}),
                           n_m=min(K, 4), k_max=K if K > 4 else None, spp={pspp}, ms_scale={ms},
-                          seed=1, tail_beta=(0.0, 0.5, 0.9, 1.0))
+                          seed=1, tail_beta={tail_beta})
 pre = pc.precompute(sc_core, cfg, backend="auto")
 yy, xx = np.mgrid[0:H, 0:W]
 sky = np.stack([0.15 + 0.1 * xx / W, 0.25 + 0.05 * yy / H, 0.6 + 0 * xx], -1).astype(np.float32)
-p = Params(L_in={L_in}, g={g}, sigma_t=1.5, beta=0.9, L_amb=0.05, c_in=(1.0, 0.9, 0.8), kappa_a={kappa})
+p = Params(L_in={L_in}, g={g}, sigma_t=1.5, beta={beta}, L_amb=0.05, c_in=(1.0, 0.9, 0.8), kappa_a={kappa})
 pred = model.compose_image(pre, p, sky)
+# the same with the tail's chord between albedo nodes (the linear weight the model took
+# before model.tail_weights): what a render between nodes tells apart
+_tw = model.tail_weights
+model.tail_weights = lambda pre, g, s, b: model._grid_weights_irregular(pre.tail_beta, b)
+pred_chord = model.compose_image(pre, p, sky)
+model.tail_weights = _tw
 obs = scene_io.build_scene(sc_core, TMP, density=None)
 apply.apply_candidate(bpy.context.scene, obs["volume"], obs["sun"], p, pre.k_max, sky)
 img, wall = render.render(samples=SPP, filter_size=0.01, seed=3)
@@ -212,6 +218,7 @@ far = cv2.erode((~m).astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
 att = np.exp(-np.asarray(p.kappa_a)[None] * pre.t_c[:, None])
 emit({{"O_raw": O_raw, "rmse_raw": rmse_raw, "O_blur": O_blur, "rmse_blur": rmse_blur,
       "ratio": float(cyc[m].mean() / pred[m].mean()), "pixels": int(m.sum()), "render_s": wall,
+      "ratio_chord": float(cyc[m].mean() / pred_chord[m].mean()),
       "ratio_rgb": (cyc[m].mean(0) / pred[m].mean(0)).tolist(),
       "sky_err": float(np.abs(cyc[far] - sky[far]).max()), "atten": [float(att.min()), float(att.max())],
       "world_volume": next(n for n in bpy.context.scene.world.node_tree.nodes
@@ -225,7 +232,7 @@ emit({{"O_raw": O_raw, "rmse_raw": rmse_raw, "O_blur": O_blur, "rmse_blur": rmse
 #: Cycles 128 spp against converged Cycles gives O_blur up to ~0.094. The limits leave
 #: ~15 % over the worst measured seed, and fail a dropped order, a wrong c_in or L_in +2 %.
 SMALL_CASE = dict(W=96, H=72, spp=128, k_max=4, pspp=1024, ms=1, kappa=(0.0, 0.0, 0.0), L_in=4.0, g=0.4,
-                  g_top=0.8)
+                  g_top=0.8, beta=0.9, tail_beta=(0.0, 0.5, 0.9, 1.0))
 SMALL_O_LIMIT = 0.11
 
 
@@ -241,6 +248,23 @@ def test_cycles_reproduces_model():
     assert r["rmse_blur"] <= 0.025, r
     assert r["O_blur"] <= SMALL_O_LIMIT, r
 
+
+
+#: Orders 5..32 summed at albedo nodes 0.8 and 1.0 only, the cloud's β 0.9 half-way:
+#: Cycles (31 volume bounces) against the model's tail read between the nodes
+#: (model.tail_weights) and against the chord between them (the linear weight before).
+TAIL_CASE = dict(SMALL_CASE, k_max=32, beta=0.9, tail_beta=(0.0, 0.5, 0.8, 1.0))
+
+
+@pytest.mark.blender
+@needs_openvdb
+def test_cycles_reproduces_the_tail_between_albedo_nodes():
+    r = run_bpy(RENDER_VS_MODEL.format(**TAIL_CASE))
+    print(r)
+    assert r["bounces"] == 31
+    assert r["ratio_chord"] <= 0.98, r      # the case tells the two apart (measured 0.951)
+    assert 0.99 <= r["ratio"] <= 1.01, r    # measured 1.0009
+    assert r["O_blur"] <= SMALL_O_LIMIT, r
 
 
 @pytest.mark.blender

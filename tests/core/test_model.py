@@ -153,3 +153,41 @@ def test_sigma_grid_interpolation_error_off_nodes():
     assert q[0] <= 0.02 and q[1] <= 0.018, q
     assert u[0] >= 3 * q[0], (u, q)
     assert d[0] <= 0.005 and d[1] <= 0.005, d
+
+
+def test_the_tail_between_albedo_nodes_follows_geometric_orders():
+    """Orders that fall off as f^(k) = c_q·r^k, r its own at every (g, σ) node: the tail
+    summed at the default albedo nodes is read back at albedos between them to 0.2 %
+    (the decay fit finds each node's r), where the chord between two nodes, the
+    linear weight the model used to take, is too bright by 1–10 %."""
+    from cloud_inverse.core.precompute.config import DEFAULT_TAIL_BETA
+    pre = _pre(P=8, S=5, G=4, tail=True)
+    first, last = pre.n_max + 1, 24
+    pre.meta["k_max"] = last
+    nodes = np.array(DEFAULT_TAIL_BETA)
+    r = np.linspace(0.5, 0.95, pre.g.size * pre.sigma.size).reshape(pre.g.size, pre.sigma.size)
+    c = np.random.default_rng(3).random(pre.n_pixels) + 0.5
+
+    def exact(beta, gi, si):
+        return c * sum((beta * r[gi, si]) ** k for k in range(first, last + 1))
+
+    pre.tail = np.stack([[[exact(b, gi, si) for si in range(pre.sigma.size)] for gi in range(pre.g.size)]
+                         for b in nodes]).astype(np.float32)
+    pre.tail_beta = nodes
+    assert np.abs(pre.tail_decay() - r).max() <= 0.005
+    worst_chord = 0.0
+    for beta in (0.75, 0.93, 0.965, 0.99):
+        for gi in range(pre.g.size):
+            for si in range(1, pre.sigma.size):
+                b0, w = model.tail_weights(pre, pre.g[[gi]], pre.sigma[[si]], np.array([beta]))
+                got = (1 - w[0]) * pre.tail[b0[0], gi, si] + w[0] * pre.tail[b0[0] + 1, gi, si]
+                np.testing.assert_allclose(got, exact(beta, gi, si), rtol=2e-3)
+                wl = (beta - nodes[b0[0]]) / (nodes[b0[0] + 1] - nodes[b0[0]])
+                chord = (1 - wl) * pre.tail[b0[0], gi, si] + wl * pre.tail[b0[0] + 1, gi, si]
+                worst_chord = max(worst_chord, float((chord / exact(beta, gi, si)).max()) - 1)
+    assert worst_chord > 0.01
+    # on a node: that node exactly; a sub-sampled copy interpolates with the same decay
+    b0, w = model.tail_weights(pre, pre.g[[1]], pre.sigma[[2]], np.array([nodes[9]]))
+    assert b0[0] + w[0] in (9, 10) and (w[0] == 0.0 or w[0] == 1.0)
+    sub = pre.at_pixels(np.array([0, 3]))
+    assert sub.tail_decay() is pre.tail_decay()

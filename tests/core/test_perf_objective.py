@@ -90,7 +90,7 @@ def _coefficients_per_corner(t: objective.TermTable, p5):
     corners = [(gi[:, b], si[:, a], gw[:, b] * sw[:, a]) for b in range(4) for a in range(4)]
     slots = [(np.full(g.shape, j, np.intp), beta ** int(k)) for j, k in enumerate(pre.orders)]
     if t.B:
-        b0, wb = model._grid_weights_irregular(pre.tail_beta, beta)
+        b0, wb = model.tail_weights(pre, g, sig, beta)
         slots += [(t.K + b0, 1 - wb), (t.K + np.minimum(b0 + 1, t.B - 1), wb)]
     rows = np.stack([(j * t.G + gi) * t.S + s for j, _ in slots for gi, s, _ in corners], 1)
     wts = np.stack([L_in * coef * w for _, coef in slots for _, _, w in corners], 1).astype(np.float32)

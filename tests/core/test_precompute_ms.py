@@ -447,3 +447,33 @@ def test_the_path_factor_multiplies_the_walks_and_keeps_the_default_cache_key():
         with pytest.raises(CloudInverseError, match="path_factor"):
             PrecomputeConfig(path_factor=bad).validate()
 
+
+
+def test_the_tail_between_albedo_nodes_matches_an_exact_node():
+    """A dense sphere's tail walked at the default albedo nodes and at three more (0.6,
+    0.93, 0.975): read from the default nodes alone (model.tail_weights), the summed
+    tail at those albedos is the one walked there to 0.4 % above β 0.9 and 1.5 % at 0.6
+    (measured ≤ 0.28 % and 1.1 %), where the chord between the nodes is too bright by
+    at least 3× as much (measured 0.3–4.6 % and 10–16 %)."""
+    import dataclasses
+    from cloud_inverse.core.model import compose as model
+    from cloud_inverse.core.precompute.config import DEFAULT_TAIL_BETA
+    held = (0.6, 0.93, 0.975)
+    nodes = tuple(sorted(DEFAULT_TAIL_BETA + held))
+    sc = sphere_scene(width=12, height=12)
+    pre = precompute(sc, PrecomputeConfig(sigma_max=4.0, n_sigma=3, n_g=2, spp=64, ms_scale=1, seed=4,
+                                          tail_beta=nodes, store_float16=False), backend="numpy")
+    keep = [i for i, b in enumerate(nodes) if b not in held]
+    part = dataclasses.replace(pre, tail=pre.tail[keep], tail_beta=pre.tail_beta[keep])
+    for beta in held:
+        j = nodes.index(beta)
+        for gi in range(pre.g.size):
+            for si in range(1, pre.sigma.size):
+                want = pre.tail[j, gi, si].sum(dtype=np.float64)
+                b0, w = model.tail_weights(part, part.g[[gi]], part.sigma[[si]], np.array([beta]))
+                t0, t1 = (part.tail[b, gi, si].sum(dtype=np.float64) for b in (b0[0], b0[0] + 1))
+                got = (1 - w[0]) * t0 + w[0] * t1
+                wl = (beta - part.tail_beta[b0[0]]) / (part.tail_beta[b0[0] + 1] - part.tail_beta[b0[0]])
+                chord = (1 - wl) * t0 + wl * t1
+                assert abs(got / want - 1) < (0.004 if beta > 0.9 else 0.015), (beta, gi, si, got / want)
+                assert chord / want - 1 > 3 * abs(got / want - 1), (beta, gi, si, chord / want, got / want)

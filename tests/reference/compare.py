@@ -32,7 +32,7 @@ def model_order_images(pre, sigma_t: float, g: float, beta: float, L_in: float =
         f = model.gs_lookup(pre.multiple[j], gi, gw, si, sw)[0]
         out[int(k)] = _to_image(pre, L_in * beta ** int(k) * f)
     if pre.tail is not None:
-        b0, wb = model._grid_weights_irregular(pre.tail_beta, np.array([beta]))
+        b0, wb = model.tail_weights(pre, np.array([g]), np.array([sigma_t]), np.array([beta]))
         b1 = min(int(b0[0]) + 1, pre.tail_beta.size - 1)
         t = ((1 - wb[0]) * model.gs_lookup(pre.tail[b0[0]], gi, gw, si, sw)[0]
              + wb[0] * model.gs_lookup(pre.tail[b1], gi, gw, si, sw)[0])

@@ -11,12 +11,12 @@ import numpy as np
 
 from ..params import Params
 from ..phase import INV_4PI, hg_phase  # noqa: F401 (INV_4PI: read as model.INV_4PI)
-from ..terms import Precomputed
+from ..terms import Precomputed, geometric_tail
 
 
 def _grid_weights(grid: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Linear interpolation on an increasing 1-D grid: (lower index, weight of upper),
-    x clamped to the grid (the tail-β look-up; σ and g take ``cubic_stencil``).
+    x clamped to the grid (σ and g take ``cubic_stencil``, the tail's β ``tail_weights``).
     Regular grids take a closed-form index; irregular ones a binary search."""
     grid = np.asarray(grid, dtype=np.float64)
     n = grid.size
@@ -38,6 +38,37 @@ def _grid_weights_irregular(grid, x):
         return np.zeros(x.shape, np.intp), np.zeros(x.shape)
     i0 = np.clip(np.searchsorted(grid, x, side="right") - 1, 0, grid.size - 2)
     return i0, (x - grid[i0]) / (grid[i0 + 1] - grid[i0])
+
+
+def tail_weights(pre: Precomputed, g: np.ndarray, sigma: np.ndarray, beta: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """The tail's albedo look-up: (lower node b0 (N,), weight w (N,) of node b0 + 1) with
+    tail(β) ≈ (1 − w)·tail[b0] + w·tail[b0 + 1], for N individuals (g, σ_t, β (N,)).
+
+    w = (h(β) − h(β_b0)) / (h(β_b0+1) − h(β_b0)), h(β) = Σ_{n_m<k≤k_max} (rβ)^k, r the
+    tail's decay at the individual's (g, σ) (``Precomputed.tail_decay``, bilinear
+    between nodes): exact when the orders fall off geometrically, where a linear
+    weight (the chord of a convex function) is too bright by up to 4 % of the tail.
+    Same cost as the linear weight in the search: still two tail nodes per individual."""
+    beta = np.asarray(beta, np.float64)
+    b0, wl = _grid_weights_irregular(pre.tail_beta, beta)
+    if pre.tail_beta.size < 2:
+        return b0, wl
+    grid = np.asarray(pre.tail_beta, np.float64)
+    gi, gw = _grid_weights_irregular(pre.g, g)
+    si, sw = _grid_weights_irregular(pre.sigma, sigma)
+    R = pre.tail_decay()
+    g1, s1 = np.minimum(gi + 1, pre.g.size - 1), np.minimum(si + 1, pre.sigma.size - 1)
+    r = ((1 - gw) * ((1 - sw) * R[gi, si] + sw * R[gi, s1])
+         + gw * ((1 - sw) * R[g1, si] + sw * R[g1, s1]))
+    first, last = pre.n_max + 1, pre.k_max
+    x = np.clip(beta, grid[0], grid[-1])
+    h = geometric_tail(r * x, first, last)
+    h0, h1 = geometric_tail(r * grid[b0], first, last), geometric_tail(r * grid[b0 + 1], first, last)
+    span = h1 - h0
+    ok = span > 1e-12 * np.maximum(h1, 1e-300)
+    w = np.where(ok, (h - h0) / np.where(ok, span, 1.0), wl)
+    return b0, np.clip(w, 0.0, 1.0)
 
 
 def cubic_stencil(grid: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -123,7 +154,7 @@ def cloud_terms(pre: Precomputed, p5: np.ndarray) -> tuple[np.ndarray, np.ndarra
             ms += beta ** int(k) * gs_lookup(pre.multiple[j], gi, gw, si, sw)
         if pre.tail is not None:
             # orders above n_m were summed exactly at a few albedos: interpolate in β
-            b0, wb = _grid_weights_irregular(pre.tail_beta, beta[:, 0])
+            b0, wb = tail_weights(pre, g[:, 0], sig[:, 0], beta[:, 0])
             b1 = np.minimum(b0 + 1, pre.tail_beta.size - 1)
             for bi, w in ((b0, 1 - wb), (b1, wb)):
                 for b in np.unique(bi):

@@ -131,7 +131,7 @@ class TermTable:
     Every multiple-scattering order and tail node is a (g, σ) table of images; for
     one individual the model is a weighted sum of at most 16 corners × (K + 2) of
     them (cubic in g and in σ over 4 nodes each (model.cubic_stencil), β^k per order,
-    linear in β between two tail nodes). Stacking them as rows of one (J, P) float32
+    two tail nodes weighted by model.tail_weights). Stacking them as rows of one (J, P) float32
     table (converted from float16 once) makes that 16(K + 2) row gathers with
     per-individual weights instead of per-order fancy indexing and float16
     conversions. Same answers as model.cloud_terms to float32 rounding (tested).
@@ -231,7 +231,7 @@ class TermTable:
             slot = np.broadcast_to(np.arange(self.K), (N, self.K))
             coef = beta[:, None] ** pre.orders[None, :].astype(np.int64)
             if self.B:
-                b0, wb = model._grid_weights_irregular(pre.tail_beta, beta)
+                b0, wb = model.tail_weights(pre, g, sig, beta)
                 slot = np.concatenate([slot, np.stack([self.K + b0, self.K + np.minimum(b0 + 1, self.B - 1)], 1)], 1)
                 coef = np.concatenate([coef, np.stack([1 - wb, wb], 1)], 1)
             rows = ((slot[:, :, None] * self.G + cg[:, None, :]) * self.S + cs[:, None, :]).reshape(N, -1)

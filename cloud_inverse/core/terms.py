@@ -114,7 +114,7 @@ class Precomputed:
         """(G, S) float64: per (g, σ) node, the r whose geometric orders f^(k) ∝ r^k
         best give the tail's albedo nodes (relative least squares over the cloud's
         summed tail at nodes β ≥ DECAY_MIN_BETA, or at every β > 0 when fewer than two
-        are; r on DECAY_GRID; 1 with under two nodes); None without a tail.
+        are; r on DECAY_GRID; 1 where under two of them hold light); None without a tail.
 
         Why: the tail Σ β^k f^(k) is convex in β, and a chord between nodes is too bright
         (render-back case00, σ_t 2.5, g 0.865: +1.7 % at β 0.93, +1.2 % at 0.965, O 0.05
@@ -142,7 +142,7 @@ class Precomputed:
         c = u.sum(-1) / np.maximum((u * u).sum(-1), 1e-300)
         err = (np.where(ok[:, None], c[..., None] * u - 1.0, 0.0) ** 2).sum(-1)       # (GS, R)
         r = DECAY_GRID[np.argmin(err, axis=1)]
-        r = np.where(ok.any(1), r, 1.0).reshape(self.g.size, self.sigma.size)
+        r = np.where(ok.sum(1) >= 2, r, 1.0).reshape(self.g.size, self.sigma.size)   # a node without light: 1
         self._decay = (id(self.tail), r)
         return r
 

@@ -159,7 +159,7 @@ def test_the_tail_between_albedo_nodes_follows_geometric_orders():
     """Orders that fall off as f^(k) = c_q·r^k, r its own at every (g, σ) node: the tail
     summed at the default albedo nodes is read back at albedos between them to 0.2 %
     (the decay fit finds each node's r), where the chord between two nodes, the
-    linear weight the model used to take, is too bright by 1–10 %."""
+    linear weight the model used to take, is too bright by up to 4.4 % here."""
     from cloud_inverse.core.precompute.config import DEFAULT_TAIL_BETA
     pre = _pre(P=8, S=5, G=4, tail=True)
     first, last = pre.n_max + 1, 24

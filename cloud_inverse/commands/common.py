@@ -374,7 +374,7 @@ def precompute_and_search(args, core_scene, analysis, size, warn_prefix: str = "
     from ..core.pipeline import EstimateSettings, estimate, structure_target_of
     from ..core.precompute import PrecomputeConfig
     from ..core.search.ga import GASettings
-    cfg = PrecomputeConfig(spp=args.spp, path_factor=getattr(args, "path_factor", 1))
+    cfg = PrecomputeConfig(spp=args.spp, path_factor=args.path_factor)
     pre, timings = precompute_cached(core_scene, cfg, folder=args.cache, use_cache=not args.no_cache)
     try:
         few = limits.cloud_pixel_notes(pre.n_pixels, args.levels)

@@ -103,11 +103,12 @@ OPTIONS = {
                              help="with --structure and Plausible Clouds, which of the two searches (the whole box, "
                                   "the plausible band) score the structure term: both, band, or rank (neither: it "
                                   "only ranks their merged candidates); default {default} (core/search/plausible.py)"),
-    "light": dict(choices=("sky_corrected", "mean", "both", "photo"), default="sky_corrected",
+    "light": dict(choices=("sky_corrected", "mean", "histogram", "both", "best", "photo"), default="best",
                   help="the light's colour c_in: each candidate's own, the photo's cloud colour less the sky the "
-                       "candidate shows through, from the brightest cloud pixels (sky_corrected), from all of them "
-                       "(mean) or both (each candidate keeps the better; core/model/light_colour.py); or photo (the "
-                       "photo's c_in for all); default {default}"),
+                       "candidate shows through, from the brightest cloud pixels (sky_corrected) or from all of them "
+                       "(mean); the colour whose display means are the photo histogram's (histogram); each candidate "
+                       "keeps the better of sky_corrected and mean (both) or of sky_corrected and histogram (best; "
+                       "core/model/light_colour.py); or photo (the photo's c_in for all); default {default}"),
     "starts": dict(type=int_in(limits.STARTS, "the number of starts"), default=2,
                    help="independent starts of the memetic search, each on the whole budget, into one candidate "
                         "list (default {default}; 1 = half the search time, a wrong basin now and then)"),
@@ -389,7 +390,7 @@ def precompute_and_search(args, core_scene, analysis, size, warn_prefix: str = "
                                 objective=args.objective, seed=args.seed, top_k=args.top_k,
                                 plausible=not args.no_plausible, structure=getattr(args, "structure", 0.0) or 0.0,
                                 structure_search=getattr(args, "structure_search", "both"),
-                                light=getattr(args, "light", "sky_corrected"), starts=getattr(args, "starts", 2))
+                                light=getattr(args, "light", "best"), starts=getattr(args, "starts", 2))
     W, H = size
     sky = analysis.sky_for_frame(H, W)
     t = time.perf_counter()

@@ -210,7 +210,7 @@ def _estimate_and_write(args, scene, vol_ob, sun_ob, entries, notes, sun_animate
               "warnings": notes,
               "search": {"optimizer": args.optimizer, "seed": args.seed, "objective": args.objective,
                          "plausible": not args.no_plausible, "top_k": args.top_k,
-                         "light": getattr(args, "light", "sky_corrected"), "starts": getattr(args, "starts", 2)},
+                         "light": getattr(args, "light", "best"), "starts": getattr(args, "starts", 2)},
               "model": {"blend": str(blend)}, "timings": {}}
     if args.apply:
         from ..blender import sequence as bl_seq

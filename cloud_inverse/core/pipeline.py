@@ -59,10 +59,12 @@ class EstimateSettings:
     structure_search: str = "both"
     # the light's colour c_in (model.light_colour): each candidate's own, the photo's
     # cloud colour less the sky it shows through, by "sky_corrected" (its brightest
-    # cloud pixels), "mean" (all of them) or "both" (each candidate keeps the one that
-    # fits better; not the default: design notes, "c_in per candidate from the whole
-    # cloud too"); or "photo" (the photo's c_in for every candidate)
-    light: str = "sky_corrected"
+    # cloud pixels) or "mean" (all of them); "histogram" (the colour whose display
+    # means are the photo histogram's); each candidate keeping the better of two rules,
+    # "both" (sky_corrected, mean) or "best" (sky_corrected, histogram; the default:
+    # design notes, "c_in from the histogram's means"); or "photo" (the photo's c_in for
+    # every candidate)
+    light: str = "best"
     # independent starts of the memetic search (search.memetic's n_starts), each on the
     # whole budget, into one candidate list: one start alone ends in a wrong basin now
     # and then (render-back case08: O 0.096 at σ_t 4.0 against 0.065 at the true 2.1)
@@ -126,7 +128,7 @@ def structure_target_of(analysis) -> np.ndarray | None:
 
 
 #: EstimateSettings.light's choices
-LIGHT_RULES = ("sky_corrected", "mean", "both", "photo")
+LIGHT_RULES = ("sky_corrected", "mean", "histogram", "both", "best", "photo")
 
 
 def light_stats_of(analysis):
@@ -174,10 +176,13 @@ def make_problem(pre: Precomputed, target, c_in, sky_image, settings: EstimateSe
     if settings.light != "photo" and light_stats is not None and settings.objective != "pixel":
         whole = light_stats[2] if len(light_stats) > 2 else None
         rules = {"sky_corrected": lambda: light_colour.BrightPixelLight(pre, sky_px, light_stats[0], light_stats[1], c_in),
-                 "mean": lambda: light_colour.CloudMeanLight(pre, sky_px, whole, c_in)}
-        rule = settings.light if whole is not None else "sky_corrected"      # no Ī measured
-        light = (light_colour.BestOfLights([rules["sky_corrected"](), rules["mean"]()])
-                 if rule == "both" else rules[rule]())
+                 "mean": lambda: light_colour.CloudMeanLight(pre, sky_px, whole, c_in),
+                 "histogram": lambda: light_colour.DisplayMeanLight(pre, sky_px, target, c_in)}
+        pairs = {"both": ("sky_corrected", "mean"), "best": ("sky_corrected", "histogram")}
+        rule = settings.light if whole is not None or settings.light in ("histogram", "best") \
+            else "sky_corrected"                                                # no Ī measured
+        light = (light_colour.BestOfLights([rules[r]() for r in pairs[rule]]) if rule in pairs
+                 else rules[rule]())
     obj = KappaObjective(pre, target, c_in, sky_px, kappa_grid(settings.ranges),
                          metric=settings.objective, threads=settings.threads, light=light)
     look = looks.Looks(pre, sky_px, c_in, light=light) if settings.plausible else None

@@ -60,7 +60,7 @@ def test_estimate_writes_result_json_and_candidates(blend, tmp_path):
     assert "c_in" in res["analysis"] and "estimate_s" in res["timings"]
     assert (out / "applied.blend").is_file()
     assert res["search"]["plausible"] is True and res["search"]["prior_weight"] > 0
-    assert res["search"]["light"] == "sky_corrected" and res["search"]["starts"] == 2
+    assert res["search"]["light"] == "best" and res["search"]["starts"] == 2
 
 
 @pytest.mark.blender

@@ -1,6 +1,7 @@
 """The light's colour per candidate (core/model/light_colour.py): the photo's cloud colour
 less the sky the candidate shows through, from its brightest pixels or from all of them,
-and each candidate scored under both keeping the better."""
+the colour whose display means are the photo histogram's, and each candidate scored
+under two rules keeping the better."""
 import cv2
 import numpy as np
 import pytest
@@ -9,7 +10,7 @@ from cloud_inverse.core import pipeline
 from cloud_inverse.core.errors import CloudInverseError
 from cloud_inverse.core.model import compose as model
 from cloud_inverse.core.model.light_colour import (EDGE_PX, BestOfLights, BrightPixelLight, CloudMeanLight,
-                                                   inner_depth)
+                                                   DisplayMeanLight, inner_depth)
 from cloud_inverse.core.model.objective import KappaObjective, histograms
 from cloud_inverse.core.model.visible import VISIBLE_DEPTH
 from cloud_inverse.core.search.synthetic import synthetic_precomputed, synthetic_ranges
@@ -79,7 +80,8 @@ def test_the_search_reports_each_candidates_own_colour():
     base = dict(ranges=synthetic_ranges(), budget=200, plausible=False, starts=1)
     sky_px = model.sky_at_pixels(pre2, sky_img)
     rules = {"sky_corrected": BrightPixelLight(pre2, sky_px, stats[0], stats[1], c_photo),
-             "mean": CloudMeanLight(pre2, sky_px, stats[2], c_photo)}
+             "mean": CloudMeanLight(pre2, sky_px, stats[2], c_photo),
+             "histogram": DisplayMeanLight(pre2, sky_px, hist, c_photo)}
     for rule, light in rules.items():
         est = pipeline.estimate(pre2, pipeline.EstimateSettings(**base, light=rule), target_hist=hist, c_in=c_photo,
                                 sky=sky_img, light_stats=stats)
@@ -87,13 +89,14 @@ def test_the_search_reports_each_candidates_own_colour():
             p = c.params
             want = light(np.array([[p.L_in, p.g, p.sigma_t, p.beta, p.L_amb]]))[0]
             assert np.allclose(p.c_in, want, atol=1e-6), rule
-    # both rules: every candidate carries one of the two, the one it was scored with
-    est = pipeline.estimate(pre2, pipeline.EstimateSettings(**base, light="both"), target_hist=hist, c_in=c_photo,
-                            sky=sky_img, light_stats=stats)
-    for c in est.candidates:
-        p = c.params
-        row = np.array([[p.L_in, p.g, p.sigma_t, p.beta, p.L_amb]])
-        assert any(np.allclose(p.c_in, light(row)[0], atol=1e-6) for light in rules.values())
+    # two rules: every candidate carries one of the two, the one it was scored with
+    for pair, names in (("both", ("sky_corrected", "mean")), ("best", ("sky_corrected", "histogram"))):
+        est = pipeline.estimate(pre2, pipeline.EstimateSettings(**base, light=pair), target_hist=hist, c_in=c_photo,
+                                sky=sky_img, light_stats=stats)
+        for c in est.candidates:
+            p = c.params
+            row = np.array([[p.L_in, p.g, p.sigma_t, p.beta, p.L_amb]])
+            assert any(np.allclose(p.c_in, rules[n](row)[0], atol=1e-6) for n in names), pair
     off = pipeline.estimate(pre2, pipeline.EstimateSettings(**base, light="photo"), target_hist=hist, c_in=c_photo,
                             sky=sky_img, light_stats=stats)
     assert all(np.allclose(c.params.c_in, c_photo) for c in off.candidates)
@@ -122,6 +125,23 @@ def test_the_cloud_mean_rule_gives_the_colour_whose_mean_is_the_photos(pre):
         vis = np.float32(p5[0, 2]) * pre.depth.astype(np.float32) >= VISIBLE_DEPTH
         light = CloudMeanLight(pre, sky_px, L[vis].mean(0), np.ones(3), max_pixels=pre.n_pixels)
         assert np.allclose(light(p5)[0], c_true, atol=1e-4), p5
+
+
+def test_the_display_mean_rule_gives_the_colour_whose_histogram_means_are_the_photos(pre):
+    """A photo histogram that is the candidate's own display histogram over its visible
+    pixels, lit by a sunset's colour over a graded sky: the rule gives that colour back,
+    thin and dense candidates alike, and whatever L_in the row carries (the colour is
+    the ratio of the scales that match each channel's mean)."""
+    c_true = np.array([1.0, 0.62, 0.25])
+    sky_px = (_sky_px(pre) * np.linspace(0.5, 1.5, pre.n_pixels, dtype=np.float32)[:, None])
+    for p5 in (np.array([[4.0, 0.7, 0.06, 1.0, 0.0]]), np.array([[4.0, 0.7, 1.0, 1.0, 0.1]])):
+        L = model.cloud_radiance(pre, p5, c_true, sky_px)[0]                 # (P, 3)
+        vis = np.float32(p5[0, 2]) * pre.depth.astype(np.float32) >= VISIBLE_DEPTH
+        hist = histograms(L[vis].T, 256)
+        light = DisplayMeanLight(pre, sky_px, hist, np.ones(3), max_pixels=pre.n_pixels)
+        assert np.allclose(light(p5)[0], c_true, atol=0.01), p5
+        dim = p5 * np.array([[0.7, 1, 1, 1, 0.7]])                           # L_in and L_amb × 0.7
+        assert np.allclose(light(dim)[0], c_true, atol=0.02), dim
 
 
 @pytest.mark.parametrize("backend", ["numpy", "opencl"])
@@ -165,3 +185,9 @@ def test_without_the_cloud_mean_the_rules_that_need_it_fall_back_to_the_bright_p
                                            light_stats=stats)
             assert isinstance(obj.light, BrightPixelLight), (rule, len(stats))
             obj.close()
+        # the histogram's means come from the photo's histogram, which every analysis has
+        _, obj = pipeline.make_problem(pre2, hist, c_photo, sky_img,
+                                       pipeline.EstimateSettings(ranges=synthetic_ranges(), light="best"),
+                                       light_stats=stats)
+        assert [type(r) for r in obj.light.lights] == [BrightPixelLight, DisplayMeanLight]
+        obj.close()

@@ -148,9 +148,10 @@ class CLOUDINVERSE_PG_settings(bpy.types.PropertyGroup):
                     "over distinct looks. Gives up at most 0.02 of the Difference. Off: the histogram alone")
     sky_corrected_light: BoolProperty(
         name="Sky-Corrected Light", default=True,
-        description="Give each candidate its own light colour: the photo's brightest cloud pixels less the sky "
-                    "that candidate shows through them. A thin or backlit cloud's brightest pixels carry the "
-                    "blue of the sky behind; without this the sun's colour is taken from them as they are. "
+        description="Give each candidate its own light colour, the better fit of two: the photo's brightest "
+                    "cloud pixels less the sky that candidate shows through them, or the colour that gives the "
+                    "candidate the photo's mean cloud colour. A thin or backlit cloud's pixels carry the colour "
+                    "of the sky behind; without this the sun's colour is taken from the brightest as they are. "
                     "Off: the photo's cloud colour for every candidate")
     starts: IntProperty(name="Search Starts", default=2, min=limits.STARTS[0], max=limits.STARTS[1],
                         description="Independent runs of the search, each with the whole budget, into one list "

@@ -1,7 +1,8 @@
 """The light's colour c_in per candidate: the photograph's cloud colour less the sky
-that the candidate itself shows through, measured two ways (EstimateSettings.light
-"sky_corrected", the default, and "mean"); with "both" each candidate keeps the one that
-fits the photo's histogram better (``BestOfLights``, chosen by the objective).
+that the candidate itself shows through, measured three ways (EstimateSettings.light
+"sky_corrected", "mean" and "histogram"); with "both" or "best" each candidate keeps the
+one of two rules that fits the photo's histogram better (``BestOfLights``, chosen by the
+objective).
 
 The photo analysis measures c_in as the colour of the brightest few per cent of the
 cloud pixels (photo.analysis.estimate_c_in), assuming they are the sunlit tops, opaque.
@@ -9,10 +10,14 @@ A thin or backlit cloud is translucent even there: its pixels are
 c_in·(sun + amb) + τ·L_sky, so the measured colour carries the sky behind (render-back
 case01: (0.75, 0.81, 1) against the sun's (1, 0.97, 0.93), the whole cloud at τ ≈ 0.27;
 the search then fits the wrong colour, O 0.30 against 0.18). How much sky shows through
-depends on the candidate, so each candidate gets its own colour, by either rule:
+depends on the candidate, so each candidate gets its own colour, by one of three rules:
 
     bright pixels (``BrightPixelLight``):  c_in ∝ max(M − τ̄·S̄, FLOOR·max),
     cloud mean (``CloudMeanLight``):       c_in ∝ max(Ī − mean_V(τ·L_sky), FLOOR·max),
+
+and the histogram's means (``DisplayMeanLight``): per channel, the scale of the
+candidate's light whose mean display value over V is the photo histogram's mean;
+c_in ∝ those scales.
 
 M (3,) the photo's bright pixels' mean (linear), S̄ (3,) the sky fill's mean at those
 pixels, τ̄ the mean transmittance over the candidate's own brightest pixels (chosen as
@@ -25,21 +30,26 @@ right where the brightest pixels are where a bright sky shows through (a thin cl
 a sunset's bright horizon: render-back case14 at the truth's parameters gives
 (1, 0.61, 0.29) against the truth's (1, 0.62, 0.25), the bright pixels (1, 0.55, 0.44)),
 and a little off where the fill behind the cloud is (0.01 in blue on some clear-day
-cases, O 0.01–0.03 worse there), hence "both". Both rules work on a fixed subsample of
-the cloud pixels. A dense candidate has τ ≈ 0 and keeps the photo's own colour (its
-bright pixels' or its whole cloud's). The light's colour only, no haze: κ_a's share of
-the sky is left in c_in.
+cases, O 0.01–0.03 worse there), hence "both". The histogram's means compare what the
+objective compares (the photo's histogram over its mask, the candidate's over V, in
+display values), so no pixel set or transfer curve differs between the two sides; it
+finds a thin sunset cloud's colour from any start (render-back case14: model O 0.55 →
+0.20) but is 0.01–0.04 worse than the bright pixels on opaque day clouds, hence "best",
+the bright pixels or the histogram's means (design notes, "c_in from the histogram's
+means"). The rules work on a fixed subsample of the cloud pixels. Under the first two a
+dense candidate has τ ≈ 0 and keeps the photo's own colour (its bright pixels' or its
+whole cloud's). The light's colour only, no haze: κ_a's share of the sky is left in c_in.
 """
 from __future__ import annotations
 
 import cv2
 import numpy as np
 
-from ..colour import brightest, luminance
+from ..colour import brightest, linear_to_srgb, luminance
 from ..photo.analysis import C_IN_EDGE_PX, C_IN_SHARE
 from ..terms import Precomputed
 from .looks import subsample, subsample_indices
-from .objective import TermTable
+from .objective import LUT_BITS, TermTable
 from .visible import VISIBLE_DEPTH
 
 #: the candidate's bright pixels are picked as the photo's are: the brightest share of
@@ -174,6 +184,60 @@ class CloudMeanLight(_MemoLight):
         tau = np.where(vis, np.exp(-od), 0.0).astype(np.float64)
         shown = tau @ self.sky / np.maximum(n, 1)[:, None]               # (N, 3)
         return self._normalised(self.mean[None] - shown, n > 0)
+
+
+class DisplayMeanLight(_MemoLight):
+    """c_in per row from the histogram's means: per channel, the scale s_c of the row's
+    sun-and-ambient light for which the mean display value over its visible pixels V
+    equals the photo histogram's mean in that channel; c_in = s / max(s).
+
+    The objective compares the photo's histogram over its mask with the row's over V;
+    this matches their first moments channel by channel, in the display space they are
+    compared in (the cloud-mean rule matches linear means of different pixel sets).
+
+    pre: the precomputed terms; sky_px (P, 3): L_sky at pre.pixels; target (3, n_L): the
+    photo's cloud histogram h_usr; c_photo (3,): the photo's c_in, for rows with no
+    visible pixel or a channel no scale can reach."""
+
+    #: the scales searched, in units of the row's own L_in (bisection, ITERATIONS halvings)
+    SCALE_MAX = 8.0
+    ITERATIONS = 24
+
+    def __init__(self, pre: Precomputed, sky_px: np.ndarray, target, c_photo,
+                 max_pixels: int = MAX_PIXELS):
+        sub, idx = subsample(pre, max_pixels)
+        self.terms = TermTable(sub)
+        self.sky = np.asarray(sky_px, np.float32)[idx]
+        h = np.asarray(target, np.float64)
+        h = h / np.maximum(h.sum(axis=1, keepdims=True), 1e-300)
+        self.mu = (h * (np.arange(h.shape[1]) + 0.5) / h.shape[1]).sum(axis=1)      # (3,) display means
+        m = 1 << LUT_BITS
+        self.lut = linear_to_srgb((np.arange(m + 1) + 0.5) / m).astype(np.float32)
+        super().__init__(c_photo)
+
+    def colours(self, p5: np.ndarray) -> np.ndarray:
+        """(N, 3) c_in of rows p5 (N, 5), computed (``__call__`` remembers them)."""
+        p5 = np.atleast_2d(np.asarray(p5, np.float64))
+        c = self.terms.coefficients(p5)
+        lit = self.terms.lit_batch(c)                                   # (N, P')
+        tau = self.terms.transmittance(c)
+        vis = p5[:, 2].astype(np.float32)[:, None] * self.terms.depth[None] >= VISIBLE_DEPTH
+        n = vis.sum(axis=1)
+        m = np.float32(1 << LUT_BITS)
+        # the mean display value grows with the scale (lit ≥ 0): bisection per channel
+        scale = np.zeros((p5.shape[0], 3))
+        for ch in range(3):
+            base = tau * self.sky[None, :, ch]
+            lo = np.zeros(p5.shape[0], np.float32)
+            hi = np.full(p5.shape[0], self.SCALE_MAX, np.float32)
+            for _ in range(self.ITERATIONS):
+                mid = 0.5 * (lo + hi)
+                v = np.clip(mid[:, None] * lit + base, 0.0, 1.0) * m
+                mean = np.where(vis, np.take(self.lut, v.astype(np.int32)), 0.0).sum(axis=1) / np.maximum(n, 1)
+                low = mean < self.mu[ch]
+                lo, hi = np.where(low, mid, lo), np.where(low, hi, mid)
+            scale[:, ch] = 0.5 * (lo + hi)
+        return self._normalised(scale, n > 0)
 
 
 class BestOfLights:

@@ -199,9 +199,10 @@ class DisplayMeanLight(_MemoLight):
     photo's cloud histogram h_usr; c_photo (3,): the photo's c_in, for rows with no
     visible pixel or a channel no scale can reach."""
 
-    #: the scales searched, in units of the row's own L_in (bisection, ITERATIONS halvings)
+    #: the scales searched, in units of the row's own L_in (bisection: ITERATIONS halvings of
+    #: [0, SCALE_MAX] leave each scale within 6e-5 of the row's L_in)
     SCALE_MAX = 8.0
-    ITERATIONS = 24
+    ITERATIONS = 16
 
     def __init__(self, pre: Precomputed, sky_px: np.ndarray, target, c_photo,
                  max_pixels: int = MAX_PIXELS):

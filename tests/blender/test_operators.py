@@ -285,10 +285,10 @@ SETTINGS = """
 from cloud_inverse.blender.ui import jobs
 from cloud_inverse.core.params import Ranges
 s = bpy.context.scene.cloud_inverse
-res = {"defaults": [s.sky_corrected_light, s.starts]}
+res = {"defaults": [s.light, s.starts]}
 d = jobs.search_settings(s, Ranges())
 res["default_search"] = [d.light, d.starts]
-s.sky_corrected_light, s.starts = False, 3
+s.light, s.starts = "photo", 3
 o = jobs.search_settings(s, Ranges())
 res["set_search"] = [o.light, o.starts]
 emit(res)
@@ -296,8 +296,8 @@ emit(res)
 
 
 def test_the_panels_light_and_starts_settings_reach_the_search():
-    """Sky-Corrected Light and Search Starts (Settings) are the search's light rule and
-    number of starts: on by default with two starts, as the CLI's defaults."""
+    """Light Colour and Search Starts (Settings) are the search's light rule and number of
+    starts: Best of Two with two starts by default, as the CLI's defaults."""
     r = run_bpy(SETTINGS)
-    assert r["defaults"] == [True, 2] and r["default_search"] == ["best", 2], r
+    assert r["defaults"] == ["best", 2] and r["default_search"] == ["best", 2], r
     assert r["set_search"] == ["photo", 3], r

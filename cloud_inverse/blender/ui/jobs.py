@@ -112,7 +112,7 @@ def search_settings(s, ranges):
     from ...core.search.ga import GASettings
     return EstimateSettings(ranges=ranges, ga=GASettings(n_individuals=s.ga_size, n_max=s.ga_iterations),
                             seed=s.seed, top_k=s.top_k, plausible=s.plausible, starts=s.starts,
-                            light="best" if s.sky_corrected_light else "photo")
+                            light=s.light)
 
 
 def _model_scene(context, s):

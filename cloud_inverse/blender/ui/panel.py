@@ -75,7 +75,7 @@ class CLOUDINVERSE_PT_settings(_Panel, bpy.types.Panel):
             row.enabled = not (s.auto_ranges and k in ("range_sigma_t", "range_kappa_a"))
             row.prop(s, k)
         col.separator()
-        for k in ("ga_size", "ga_iterations", "starts", "seed", "top_k", "plausible", "sky_corrected_light",
+        for k in ("ga_size", "ga_iterations", "starts", "seed", "top_k", "plausible", "light",
                   "first_look", "backend", "resolution_percent", "samples", "path_factor", "n_m", "k_max"):
             col.prop(s, k)
 

@@ -146,13 +146,21 @@ class CLOUDINVERSE_PG_settings(bpy.types.PropertyGroup):
                     "albedo near 1 and forward scattering (Anisotropy 0.6–0.9), as real water clouds have, "
                     "so the cloud still looks right when the sun or camera moves; also spreads the candidates "
                     "over distinct looks. Gives up at most 0.02 of the Difference. Off: the histogram alone")
-    sky_corrected_light: BoolProperty(
-        name="Sky-Corrected Light", default=True,
-        description="Give each candidate its own light colour, the better fit of two: the photo's brightest "
-                    "cloud pixels less the sky that candidate shows through them, or the colour that gives the "
-                    "candidate the photo's mean cloud colour. A thin or backlit cloud's pixels carry the colour "
-                    "of the sky behind; without this the sun's colour is taken from the brightest as they are. "
-                    "Off: the photo's cloud colour for every candidate")
+    light: EnumProperty(
+        name="Light Colour",
+        items=[("best", "Best of Two", "Each candidate gets its own light colour, the better fit of two: the "
+                "photo's brightest cloud pixels less the sky that candidate shows through them, or the colour "
+                "that gives the candidate the photo's mean cloud colour in each channel. Thin, backlit and "
+                "sunset clouds are not lit by the colour of the sky behind them"),
+               ("sky_corrected", "Brightest Pixels", "Each candidate's own colour from the photo's brightest "
+                "cloud pixels less the sky it shows through them: half the search time of Best of Two, "
+                "worse on thin sunset clouds"),
+               ("histogram", "Histogram Means", "Each candidate's own colour that gives it the photo's mean "
+                "cloud colour in each channel"),
+               ("photo", "Photo's Colour", "The photo's brightest cloud colour, as it is, for every candidate "
+                "(the paper's rule)")],
+        default="best",
+        description="How the sun's colour is found for each candidate")
     starts: IntProperty(name="Search Starts", default=2, min=limits.STARTS[0], max=limits.STARTS[1],
                         description="Independent runs of the search, each with the whole budget, into one list "
                                     "of candidates: more find the best match more reliably, each costs "

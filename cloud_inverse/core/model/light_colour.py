@@ -197,7 +197,7 @@ class DisplayMeanLight(_MemoLight):
 
     pre: the precomputed terms; sky_px (P, 3): L_sky at pre.pixels; target (3, n_L): the
     photo's cloud histogram h_usr; c_photo (3,): the photo's c_in, for rows with no
-    visible pixel or a channel no scale can reach."""
+    visible pixel. A channel whose mean no scale up to SCALE_MAX reaches takes SCALE_MAX."""
 
     #: the scales searched, in units of the row's own L_in (bisection: ITERATIONS halvings of
     #: [0, SCALE_MAX] leave each scale within 6e-5 of the row's L_in)

@@ -49,6 +49,7 @@ def add_arguments(p):
     common.add_option(p, "eps", default=0.05,
                       help="GA stops below this O (paper: 0.5, which stops a noise-free synthetic source early)")
     common.add_option(p, "top_k", default=4, help="candidates on the contact sheet (default 4)")
+    common.add_option(p, "light")
     common.add_option(p, "seed", help="seed of the cloud, the precompute and the search (default 0)")
     common.add_option(p, "backend")
     common.add_option(p, "cache", help="precompute cache folder (default: DIR/cache)")
@@ -156,7 +157,7 @@ def _demo(args, bpy, shape, out, W, H, photo_path, analysis, timings, t_all, log
     # 3. the search -------------------------------------------------------------------
     sky_frame = analysis.sky_for_frame(H, W)
     st = EstimateSettings(ranges=ranges, ga=GASettings(n_max=args.generations, eps_O=args.eps), seed=args.seed,
-                          top_k=args.top_k)
+                          top_k=args.top_k, light=args.light)
     t = time.perf_counter()
     est = estimate(pre, st, target_hist=analysis.histogram, c_in=analysis.c_in, sky=sky_frame,
                    light_stats=analysis.light_stats(), progress=progress)
@@ -208,7 +209,7 @@ def _demo(args, bpy, shape, out, W, H, photo_path, analysis, timings, t_all, log
         "analysis": analysis.report(), "warnings": warns, "timings": timings,
         "framing": None if framed is None else framed.to_dict(), "hidden_share": hidden,
         "volume": list(shape), "image": [W, H], "k_max": pre.k_max, "cycles_samples": args.samples,
-        "search": {"n_iterations": est.search.n_iterations, "n_evals": est.search.n_evals,
+        "search": {"light": args.light, "n_iterations": est.search.n_iterations, "n_evals": est.search.n_evals,
                    "stop_reason": est.search.stop_reason},
     })
     log(f"wrote {out / 'contact_sheet.png'}, {blend}, {out / 'result.json'} in {timings['total_s']:.0f} s")

@@ -73,3 +73,17 @@ def test_each_experiment_is_built_or_says_it_is_not():
 def test_experiment_without_a_name_fails_in_one_line():
     p = _cli("experiment")
     assert p.returncode == 2 and p.stderr.strip().startswith("error: name an experiment")
+
+
+def test_demo_and_estimate_take_the_same_light_rules():
+    """`demo --light` (so scripts/shared_photos.py can compare rules) offers what
+    `estimate --light` offers, with the same default."""
+    import argparse
+    from cloud_inverse.commands import demo, estimate
+    rules = []
+    for mod in (demo, estimate):
+        p = argparse.ArgumentParser()
+        mod.add_arguments(p)
+        act = next(a for a in p._actions if a.dest == "light")
+        rules.append((tuple(act.choices), act.default))
+    assert rules[0] == rules[1] and rules[0][1] == "best", rules

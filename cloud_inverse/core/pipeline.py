@@ -179,8 +179,8 @@ def make_problem(pre: Precomputed, target, c_in, sky_image, settings: EstimateSe
                  "mean": lambda: light_colour.CloudMeanLight(pre, sky_px, whole, c_in),
                  "histogram": lambda: light_colour.DisplayMeanLight(pre, sky_px, target, c_in)}
         pairs = {"both": ("sky_corrected", "mean"), "best": ("sky_corrected", "histogram")}
-        rule = settings.light if whole is not None or settings.light in ("histogram", "best") \
-            else "sky_corrected"                                                # no Ī measured
+        # "mean" and "both" need Ī, which analyses made before it was measured lack
+        rule = "sky_corrected" if whole is None and settings.light in ("mean", "both") else settings.light
         light = (light_colour.BestOfLights([rules[r]() for r in pairs[rule]]) if rule in pairs
                  else rules[rule]())
     obj = KappaObjective(pre, target, c_in, sky_px, kappa_grid(settings.ranges),

@@ -45,11 +45,11 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from ..colour import brightest, linear_to_srgb, luminance
+from ..colour import brightest, luminance
 from ..photo.analysis import C_IN_EDGE_PX, C_IN_SHARE
 from ..terms import Precomputed
 from .looks import subsample, subsample_indices
-from .objective import LUT_BITS, TermTable
+from .objective import LUT_BITS, TermTable, display_lut
 from .visible import VISIBLE_DEPTH
 
 #: the candidate's bright pixels are picked as the photo's are: the brightest share of
@@ -212,8 +212,7 @@ class DisplayMeanLight(_MemoLight):
         h = np.asarray(target, np.float64)
         h = h / np.maximum(h.sum(axis=1, keepdims=True), 1e-300)
         self.mu = (h * (np.arange(h.shape[1]) + 0.5) / h.shape[1]).sum(axis=1)      # (3,) display means
-        m = 1 << LUT_BITS
-        self.lut = linear_to_srgb((np.arange(m + 1) + 0.5) / m).astype(np.float32)
+        self.lut = display_lut()
         super().__init__(c_photo)
 
     def colours(self, p5: np.ndarray) -> np.ndarray:

@@ -41,6 +41,13 @@ HIST_METRICS = METRICS[:-1]
 LUT_BITS = 16
 
 
+def display_lut() -> np.ndarray:
+    """(2^LUT_BITS + 1,) float32: display value (sRGB in [0, 1]) of linear value
+    i / 2^LUT_BITS (cell centre), the look-up behind level_lut without the quantising."""
+    m = 1 << LUT_BITS
+    return linear_to_srgb((np.arange(m + 1) + 0.5) / m).astype(np.float32)
+
+
 def level_lut(n_levels: int) -> np.ndarray:
     """(2^LUT_BITS + 1,) intp: display level of linear value i / 2^LUT_BITS (cell centre)."""
     m = 1 << LUT_BITS
@@ -369,8 +376,7 @@ class KappaObjective:
         self._lut_small = self.lut.astype(small)
         self._lut_offs = (np.arange(self.kappas.size) * self.n_levels).astype(small)
         self.att_pk = np.ascontiguousarray(self.att.T)       # (P, K): one row per pixel
-        self.disp_lut = (linear_to_srgb((np.arange((1 << LUT_BITS) + 1) + 0.5) / (1 << LUT_BITS))
-                         .astype(np.float32)) if metric == "pixel" else None
+        self.disp_lut = display_lut() if metric == "pixel" else None
         self.terms = TermTable(pre)
         self.cl = None
         if backend not in ("auto", "numpy", "opencl"):

@@ -94,7 +94,8 @@ OPTIONS = {
                         "chroma classifier, the baseline); default {default}"),
     "no_plausible": dict(action="store_true",
                          help="match the histogram alone: no preference for cloud-like albedo and anisotropy "
-                              "between near-ties, top-k not spread over distinct looks (core/search/plausible.py)"),
+                              "between near-ties, the sun's colour not kept to R >= G >= B, top-k not spread over "
+                              "distinct looks (core/search/plausible.py, core/model/light_colour.py)"),
     "structure": dict(type=float_in((0.0, 100.0), "the structure weight"), default=0.0, metavar="WEIGHT",
                       help="score O + WEIGHT × the structure distance (local contrast, edge profile, lit/shadow "
                            "spread against the photo's; core/model/structure.py); 0 = the histogram alone "

@@ -6,8 +6,9 @@ precomputed terms + photo analysis (h_usr, c_in, L_sky) + settings
     → the top-k distinct candidates [(rank, O, Params, linear image (H, W, 3))].
 
 With ``EstimateSettings.plausible`` (the default) the search prefers cloud-like β and
-g between near-ties and the top-k are distinct looks (search.plausible, model.looks);
-off, the search is the histogram's alone, as before the preference existed.
+g between near-ties, the top-k are distinct looks (search.plausible, model.looks) and
+every candidate's sun is one a sky can give, no bluer than white (model.light_colour.
+sunlight); off, the search is the histogram's alone, as before the preference existed.
 
 With the photograph's structure descriptors (model.structure, issue #17; from the
 analysis' image and cloud mask) every candidate reports its structure distance D beside
@@ -49,7 +50,8 @@ class EstimateSettings:
     threads: int = 2
     # the plausibility preference (search.plausible): between near-ties (O within λ =
     # search.plausible.WEIGHT) cloud-like β ≥ 0.97 and g 0.6–0.9 win, a search inside
-    # that band supplies them, and the top-k are distinct looks (model.looks)
+    # that band supplies them, the top-k are distinct looks (model.looks), and the
+    # sun's colour keeps R ≥ G ≥ B (within light_colour.SUN_SLACK)
     plausible: bool = True
     # w_s of the structure term (model.structure): the search scores O + w_s·D, D the
     # distance of the candidate's structure descriptors to the photograph's; 0 = off
@@ -166,12 +168,16 @@ def make_problem(pre: Precomputed, target, c_in, sky_image, settings: EstimateSe
     sky behind them and its whole cloud's mean (PhotoAnalysis.light_stats; without Ī
     "mean" and "both" fall back to "sky_corrected"): with settings.light other than
     "photo" each candidate is lit by its own c_in (model.light_colour); None: by
-    ``c_in``."""
+    ``c_in``. With settings.plausible every colour, ``c_in`` too, is kept to a sun's
+    (light_colour.sunlight)."""
     if settings.objective not in METRICS:
         raise CloudInverseError(f"unknown objective '{settings.objective}' (choose from {', '.join(METRICS)})")
     if settings.light not in LIGHT_RULES:
         raise CloudInverseError(f"unknown light colour rule '{settings.light}' (choose from {', '.join(LIGHT_RULES)})")
     sky_px = model.sky_at_pixels(pre, sky_image)
+    sun = light_colour.Sunlit if settings.plausible else (lambda rule: rule)
+    if settings.plausible:
+        c_in = light_colour.sun_colour(np.asarray(c_in, np.float64).reshape(3))
     light = None
     if settings.light != "photo" and light_stats is not None and settings.objective != "pixel":
         whole = light_stats[2] if len(light_stats) > 2 else None
@@ -181,8 +187,8 @@ def make_problem(pre: Precomputed, target, c_in, sky_image, settings: EstimateSe
         pairs = {"both": ("sky_corrected", "mean"), "best": ("sky_corrected", "histogram")}
         # "mean" and "both" need Ī, which analyses made before it was measured lack
         rule = "sky_corrected" if whole is None and settings.light in ("mean", "both") else settings.light
-        light = (light_colour.BestOfLights([rules[r]() for r in pairs[rule]]) if rule in pairs
-                 else rules[rule]())
+        light = (light_colour.BestOfLights([sun(rules[r]()) for r in pairs[rule]]) if rule in pairs
+                 else sun(rules[rule]()))
     obj = KappaObjective(pre, target, c_in, sky_px, kappa_grid(settings.ranges),
                          metric=settings.objective, threads=settings.threads, light=light)
     look = looks.Looks(pre, sky_px, c_in, light=light) if settings.plausible else None

@@ -10,7 +10,7 @@ from cloud_inverse.core import pipeline
 from cloud_inverse.core.errors import CloudInverseError
 from cloud_inverse.core.model import compose as model
 from cloud_inverse.core.model.light_colour import (EDGE_PX, BestOfLights, BrightPixelLight, CloudMeanLight,
-                                                   DisplayMeanLight, inner_depth)
+                                                   DisplayMeanLight, Sunlit, inner_depth)
 from cloud_inverse.core.model.objective import KappaObjective, histograms
 from cloud_inverse.core.model.visible import VISIBLE_DEPTH
 from cloud_inverse.core.search.synthetic import synthetic_precomputed, synthetic_ranges
@@ -183,11 +183,62 @@ def test_without_the_cloud_mean_the_rules_that_need_it_fall_back_to_the_bright_p
             _, obj = pipeline.make_problem(pre2, hist, c_photo, sky_img,
                                            pipeline.EstimateSettings(ranges=synthetic_ranges(), light=rule),
                                            light_stats=stats)
-            assert isinstance(obj.light, BrightPixelLight), (rule, len(stats))
+            # Plausible Clouds (the default) keeps the rule's colours to a sun's
+            assert isinstance(obj.light, Sunlit) and isinstance(obj.light.rule, BrightPixelLight), (rule, len(stats))
             obj.close()
         # the histogram's means come from the photo's histogram, which every analysis has
         _, obj = pipeline.make_problem(pre2, hist, c_photo, sky_img,
                                        pipeline.EstimateSettings(ranges=synthetic_ranges(), light="best"),
                                        light_stats=stats)
-        assert [type(r) for r in obj.light.lights] == [BrightPixelLight, DisplayMeanLight]
+        assert [type(r.rule) for r in obj.light.lights] == [BrightPixelLight, DisplayMeanLight]
         obj.close()
+
+
+def test_a_suns_colour_is_no_bluer_than_white():
+    """sunlight(c): G ≤ (1+s)·R and B ≤ (1+s)·G; colours that obey come back as they are,
+    the others go to the nearest that obeys (least squares after dividing channel i by
+    (1+s)^i: checked against a brute-force search over a grid of colours that obey)."""
+    from cloud_inverse.core.model.light_colour import SUN_SLACK, sun_colour, sunlight
+    rng = np.random.default_rng(0)
+    w = (1.0 + SUN_SLACK) ** np.arange(3.0)
+    c = rng.uniform(0.05, 1.0, (400, 3))
+    s = sunlight(c)
+    assert np.all(s[:, 1] <= (1 + SUN_SLACK) * s[:, 0] + 1e-12)
+    assert np.all(s[:, 2] <= (1 + SUN_SLACK) * s[:, 1] + 1e-12)
+    ok = (c[:, 1] <= (1 + SUN_SLACK) * c[:, 0]) & (c[:, 2] <= (1 + SUN_SLACK) * c[:, 1])
+    assert ok.any() and (~ok).any()
+    assert np.array_equal(s[ok], c[ok])
+    assert np.allclose(sunlight(s), s)                                   # a projection
+    g = np.linspace(0.0, 1.0, 41)
+    grid = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+    grid = grid[(grid[:, 0] >= grid[:, 1]) & (grid[:, 1] >= grid[:, 2])]  # R ≥ G ≥ B after scaling
+    for ci, si in zip(c[~ok][:20], s[~ok][:20]):
+        d_grid = ((grid - ci / w) ** 2).sum(1).min()
+        assert ((si - ci) ** 2 / w ** 2).sum() <= d_grid + 1e-9
+    # a thin cloud's blue "sun" (render-back case12) becomes a white one, max channel 1
+    sun = sun_colour(np.array([0.42, 0.55, 1.0]))
+    assert sun.max() == 1.0 and np.all(np.diff(sun) <= SUN_SLACK) and sun.min() > 0.85
+    warm = np.array([1.0, 0.62, 0.25])
+    assert np.array_equal(sun_colour(warm), warm)
+
+
+def test_with_plausible_clouds_every_candidates_sun_is_a_suns():
+    """Plausible Clouds on: a blue photo colour and the blue light rules it feeds give
+    suns no bluer than white (within the slack) for every candidate; off, the photo's
+    colour stands as it was."""
+    from cloud_inverse.core.model.light_colour import SUN_SLACK
+    pre2, sky_img, _, px = composed_source(24, 32)
+    hist = histograms(px.T, 32)
+    c_blue = np.array([0.5, 0.7, 1.0])
+    stats = (0.5 * c_blue, np.array([0.05, 0.1, 0.3]), 0.3 * c_blue)
+    base = dict(ranges=synthetic_ranges(), budget=200, starts=1)
+    for rule in ("photo", "best"):
+        est = pipeline.estimate(pre2, pipeline.EstimateSettings(**base, light=rule), target_hist=hist,
+                                c_in=c_blue, sky=sky_img, light_stats=stats)
+        for c in est.candidates:
+            col = np.asarray(c.params.c_in)
+            assert col.max() == pytest.approx(1.0)
+            assert np.all(col[1:] <= (1 + SUN_SLACK) * col[:-1] + 1e-9), (rule, col)
+    off = pipeline.estimate(pre2, pipeline.EstimateSettings(**base, light="photo", plausible=False),
+                            target_hist=hist, c_in=c_blue, sky=sky_img, light_stats=stats)
+    assert all(np.allclose(c.params.c_in, c_blue) for c in off.candidates)

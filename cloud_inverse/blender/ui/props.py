@@ -144,8 +144,9 @@ class CLOUDINVERSE_PG_settings(bpy.types.PropertyGroup):
         name="Plausible Clouds", default=True,
         description="Between candidates the photo's histogram can hardly tell apart, prefer cloud-like ones: "
                     "albedo near 1 and forward scattering (Anisotropy 0.6–0.9), as real water clouds have, "
-                    "so the cloud still looks right when the sun or camera moves; also spreads the candidates "
-                    "over distinct looks. Gives up at most 0.02 of the Difference. Off: the histogram alone")
+                    "so the cloud still looks right when the sun or camera moves; keeps the sun's colour no "
+                    "bluer than white (a thin cloud's brightest pixels are partly blue sky); also spreads the "
+                    "candidates over distinct looks. Gives up at most 0.02 of the Difference. Off: the histogram alone")
     light: EnumProperty(
         name="Light Colour",
         items=[("best", "Best of Two", "Each candidate gets its own light colour, the better fit of two: the "

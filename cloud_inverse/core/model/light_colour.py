@@ -66,6 +66,14 @@ MAX_PIXELS = 1024
 #: colours remembered by parameter row: the candidate lists (model.looks, Problem.params)
 #: ask again for rows the objective has just lit
 MEMO = 4096
+#: with the plausibility preference a candidate's sun is no bluer than white: its
+#: green at most this share above its red, its blue above its green. Direct sunlight
+#: loses blue first on its way through the air (Rayleigh and aerosol extinction fall
+#: with wavelength), so R ≥ G ≥ B; a thin cloud's bright pixels are the sky behind it
+#: and gave blue suns (render-back case12: (0.42, 0.55, 1) against (1, 0.99, 0.97), model
+#: O 0.53 → 0.24 with the limit). The slack keeps the near-white suns whose exact
+#: colour the histogram fits to a per cent (at 0 case02 got worse in one seed of three)
+SUN_SLACK = 0.03
 #: no channel of c_in falls under this share of the largest (a sky subtracted where
 #: the cloud's own light is as blue as the sky: keep a colour, not a black channel)
 FLOOR = 0.05
@@ -84,6 +92,42 @@ def inner_depth(pre: Precomputed, r: int = EDGE_PX) -> np.ndarray:
         disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
         img = cv2.erode(img, disc, borderType=cv2.BORDER_REPLICATE)
     return img.ravel()[pre.pixels]
+
+
+def sunlight(c, slack: float = SUN_SLACK) -> np.ndarray:
+    """(..., 3) linear colours → (..., 3) colours a sun can have: G ≤ (1 + slack)·R and
+    B ≤ (1 + slack)·G, the nearest in least squares after dividing channel i by
+    (1 + slack)^i (the pool-adjacent-violators rule of isotonic regression, written out
+    for three values); colours that obey already are returned as they are. Not
+    normalised."""
+    c = np.asarray(c, np.float64)
+    w = (1.0 + slack) ** np.arange(3.0)
+    y = (c / w)[..., ::-1]                                     # B, G, R: non-decreasing wanted
+    cs = np.concatenate([np.zeros(y.shape[:-1] + (1,)), np.cumsum(y, axis=-1)], axis=-1)
+    out = np.empty_like(y)
+    for i in range(3):                                         # max over j ≤ i of min over k ≥ i
+        out[..., i] = np.max([np.min([(cs[..., k + 1] - cs[..., j]) / (k + 1 - j)
+                                      for k in range(i, 3)], axis=0) for j in range(i + 1)], axis=0)
+    ok = (c[..., 1] <= (1.0 + slack) * c[..., 0]) & (c[..., 2] <= (1.0 + slack) * c[..., 1])
+    return np.where(ok[..., None], c, out[..., ::-1] * w)
+
+
+def sun_colour(c) -> np.ndarray:
+    """(..., 3) colours (max channel > 0) → ``sunlight`` of them, max channel 1."""
+    c = sunlight(c)
+    return c / c.max(axis=-1, keepdims=True)
+
+
+class Sunlit:
+    """A light rule whose colours are kept to what a sun can have:
+    ``Sunlit(rule)(p5 (N, 5)) -> (N, 3)`` = sun_colour(rule(p5)); ``rule`` is the rule
+    wrapped; BestOfLights takes it as any rule."""
+
+    def __init__(self, rule):
+        self.rule = rule
+
+    def __call__(self, p5: np.ndarray) -> np.ndarray:
+        return sun_colour(self.rule(p5))
 
 
 class _MemoLight:

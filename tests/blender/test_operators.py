@@ -87,11 +87,21 @@ cyc = img[..., :3]
 def O(a, b):
     return objective.objective(objective.histograms(np.moveaxis(a[m], -1, 0), 64),
                                objective.histograms(np.moveaxis(b[m], -1, 0), 64))
+def local5(a, b):
+    return [float(x) for x in np.percentile(cv2.blur(a, (5, 5))[m] / np.maximum(cv2.blur(b, (5, 5))[m], 1e-9), [5, 95])]
+# the model's own noise at this precompute's paths: the same candidate from a precompute
+# of another seed (the panel's image is one draw of it)
+import dataclasses
+from cloud_inverse.blender.ui import jobs
+from cloud_inverse.core.precompute import cache
+inp = jobs.read_job_inputs(bpy.context, photo=False, scene=True)
+pre2 = cache.cached_precompute(inp.scene, dataclasses.replace(inp.precompute, seed=inp.precompute.seed + 1),
+                               backend=inp.backend, folder=inp.cache_dir)
+pred2 = model.compose_image(pre2, s.candidates[0].params(), session.for_scene(bpy.context.scene).sky)
 res = ({"estimate": r_est, "apply": r_apply, "candidates": cands, "thumb": [len(thumb_px), float(thumb_px.std()) if len(thumb_px) else 0],
       "changed": before != after, "O_raw": O(cyc, pred), "O_blur": O(cv2.blur(cyc, (3, 3)), cv2.blur(pred, (3, 3))),
-      "ratio": float(cyc[m].mean() / pred[m].mean()), "render_s": wall,
-      "local5": [float(x) for x in np.percentile(cv2.blur(cyc, (5, 5))[m] / np.maximum(cv2.blur(pred, (5, 5))[m], 1e-9),
-                                                 [5, 95])],
+      "ratio": float(cyc[m].mean() / pred[m].mean()), "render_s": wall, "local5": local5(cyc, pred),
+      "model_O_raw": O(pred2, pred), "model_local5": local5(pred2, pred),
       "undo_flags": [sorted(bpy.types.CLOUD_INVERSE_OT_apply_candidate.bl_options),
                      sorted(bpy.types.CLOUD_INVERSE_OT_keyframe_candidate.bl_options)],
       "undo_headless": bpy.ops.ed.undo.poll()})
@@ -123,10 +133,14 @@ def test_estimate_apply_render_on_a_saved_blend():
     # over the cloud's pixels (3760 at 160×120), 2048 spp: the mean, the histogram, and
     # the local ratio per channel (5×5 boxes, 5th–95th percentile). O alone is too
     # sensitive to judge a flat candidate (a 0.12 % offset gave O 0.046 after a 3×3 box
-    # against Cycles' own 0.017); figures in docs/design-notes.md
+    # against Cycles' own 0.017). The histogram and the local ratio are judged against
+    # the model's own noise at this test's 3000 paths (the same candidate from another
+    # precompute seed), plus Cycles' share: a dense sun-lit candidate's model image varies
+    # by ±3 % locally between seeds, Cycles' by ±1.5 %; figures in docs/design-notes.md
     assert 0.99 <= r["ratio"] <= 1.01, r
-    assert r["O_raw"] <= 0.05, r
-    assert 0.98 <= r["local5"][0] and r["local5"][1] <= 1.02, r
+    assert r["O_raw"] <= max(0.05, r["model_O_raw"] + 0.03), r
+    lo, hi = min(0.98, r["model_local5"][0] - 0.01), max(1.02, r["model_local5"][1] + 0.01)
+    assert max(lo, 0.95) <= r["local5"][0] and r["local5"][1] <= min(hi, 1.05), r
     # one undo step each (the UNDO flag), and undo after Apply restores the scene as it
     # was after Estimate, candidates included; redo re-applies
     assert r["undo_flags"] == [["REGISTER", "UNDO"], ["REGISTER", "UNDO"]]

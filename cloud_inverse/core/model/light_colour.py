@@ -108,7 +108,7 @@ def sunlight(c, slack: float = SUN_SLACK) -> np.ndarray:
     for i in range(3):                                         # max over j ≤ i of min over k ≥ i
         out[..., i] = np.max([np.min([(cs[..., k + 1] - cs[..., j]) / (k + 1 - j)
                                       for k in range(i, 3)], axis=0) for j in range(i + 1)], axis=0)
-    ok = (c[..., 1] <= (1.0 + slack) * c[..., 0]) & (c[..., 2] <= (1.0 + slack) * c[..., 1])
+    ok = np.all(np.diff(y, axis=-1) >= 0, axis=-1)             # obeys already: c itself, bit for bit
     return np.where(ok[..., None], c, out[..., ::-1] * w)
 
 

@@ -477,3 +477,82 @@ def test_the_tail_between_albedo_nodes_matches_an_exact_node():
                 chord = (1 - wl) * t0 + wl * t1
                 assert abs(got / want - 1) < (0.004 if beta > 0.9 else 0.015), (beta, gi, si, got / want)
                 assert chord / want - 1 > 3 * abs(got / want - 1), (beta, gi, si, chord / want, got / want)
+
+
+
+def _slab_disc(H=61, radius=25.0):
+    """A disc of cloud pixels in an H×H image over a flat slab (∫ρτ 1 everywhere) →
+    (pixels (P,), px to the silhouette (P,), ∫ρτ (1, P))."""
+    yy, xx = np.mgrid[:H, :H]
+    r = np.hypot(yy - H // 2, xx - H // 2)
+    pixels = np.flatnonzero(r < radius)
+    return pixels, (radius - r).ravel()[pixels], np.ones((1, pixels.size), np.float32)
+
+
+def test_wide_windows_follow_the_low_g_light_at_the_silhouette():
+    """filter_ms_g's wide_guide: where multiple scattering falls off towards the
+    silhouette faster than ∫ρτ (its ratio to ∫ρτ 0.4 at the edge, 1 inside; every g
+    node alike), a 7 px window relative to ∫ρτ ('ambient') moves light onto the edge; relative
+    to the low-g node's light over the same window ('low_g') the error is smaller, and
+    smaller still with that node over the narrow window ('low_g_narrow'). Nodes at the
+    narrowest window are filtered as before, each (g, σ) image's total is kept, and each
+    stack entry (the tail's albedo nodes) follows its own reference."""
+    from cloud_inverse.core.precompute import ms_filter
+    H = 61
+    pixels, d, _ = _slab_disc(H)
+    ambient = (1 - np.exp(-(d + 0.5) / 2.0)).astype(np.float32)[None]      # thinner at the edge
+    shape = ambient[0] * (1 - 0.6 * np.exp(-d / 4.0))
+    ms = np.stack([c * shape for c in (1.0, 2.0, 3.0)]).astype(np.float32)[:, None, :]   # (G 3, S 1, P)
+    windows = [3, 3, 7]
+    out = {k: ms_filter.filter_ms_g(ms, ambient, pixels, H, H, windows, wide_guide=k)
+           for k in ("ambient", "low_g", "low_g_narrow")}
+    err = {}
+    for k, o in out.items():
+        np.testing.assert_array_equal(o[:2], out["ambient"][:2])
+        np.testing.assert_allclose(o.sum(-1), ms.sum(-1), rtol=1e-5)
+        err[k] = float(np.mean(np.abs(o[2, 0] / ms[2, 0] - 1)))
+    # mean |error| over the cloud: 5.2 %, 3.1 %, 1.2 % when written
+    assert err["low_g_narrow"] < 0.35 * err["ambient"] and err["low_g"] < 0.7 * err["ambient"], err
+    stack = np.stack([ms, 0.5 * ms])
+    for k in ("low_g", "low_g_narrow"):
+        st = ms_filter.filter_ms_g(stack, ambient, pixels, H, H, windows, wide_guide=k)
+        np.testing.assert_allclose(st[1], 0.5 * st[0], rtol=1e-5)
+
+
+def test_the_low_g_guide_brings_the_wide_windows_noise_not_the_narrow_ones():
+    """Flat MS with independent per-pixel noise at every g node: relative to the low-g node
+    filtered over the wide window ('low_g') the wide node's noise stays near the ∫ρτ
+    guide's (the reference is as quiet as the node's own window mean), while the
+    narrow-window reference ('low_g_narrow') passes on its 3 px noise (std 0.036 / 0.040 /
+    0.091 when written)."""
+    from cloud_inverse.core.precompute import ms_filter
+    H = 61
+    pixels, d, ambient = _slab_disc(H)
+    rng = np.random.default_rng(11)
+    ms = (1 + 0.3 * rng.standard_normal((3, 1, pixels.size))).astype(np.float32)
+    inner = d > 8
+    noise = {k: float(np.std(ms_filter.filter_ms_g(ms, ambient, pixels, H, H, [3, 3, 7], wide_guide=k)[2, 0, inner]))
+             for k in ("ambient", "low_g", "low_g_narrow")}
+    assert noise["low_g"] < 1.6 * noise["ambient"] and noise["low_g_narrow"] > 2.0 * noise["ambient"], noise
+
+
+def test_the_wide_windows_guide_is_a_setting_that_keeps_the_default_cache_key():
+    """wide_guide: 'ambient' by default, whose config dict (hence cache key) is what it was
+    before the field existed; 'low_g' and 'low_g_narrow' filter the wider nodes otherwise
+    and are in the key; anything else is refused. A precompute says which it used."""
+    from cloud_inverse.core.errors import CloudInverseError
+    assert PrecomputeConfig().wide_guide == "ambient" and "wide_guide" not in PrecomputeConfig().to_dict()
+    assert PrecomputeConfig(wide_guide="low_g").to_dict()["wide_guide"] == "low_g"
+    with pytest.raises(CloudInverseError, match="wide_guide"):
+        PrecomputeConfig(wide_guide="sky").validate()
+    sc = sphere_scene(width=12, height=12)
+    base = dict(sigma_max=2.0, n_sigma=3, n_g=6, n_m=2, k_max=4, tail_beta=(0.5, 1.0), spp=36, ms_scale=3, seed=2,
+                store_float16=False)
+    pre = {k: precompute(sc, PrecomputeConfig(wide_guide=k, **base)) for k in ("ambient", "low_g", "low_g_narrow")}
+    assert [p.meta["wide_guide"] for p in pre.values()] == ["ambient", "low_g", "low_g_narrow"]
+    wide = [i for i, w in enumerate(pre["ambient"].meta["tail_g_windows"]) if w > 3]
+    assert wide, pre["ambient"].meta["tail_g_windows"]
+    narrow = [i for i in range(6) if i not in wide]
+    for k in ("low_g", "low_g_narrow"):
+        np.testing.assert_array_equal(pre[k].multiple[:, narrow], pre["ambient"].multiple[:, narrow])
+        assert not np.allclose(pre[k].multiple[:, wide], pre["ambient"].multiple[:, wide])

@@ -67,6 +67,15 @@ MS_REF_PIXELS = 13_800
 #: tail's: less light moved onto the edge by a wide tail window, a little more noise)
 TAIL_GUIDES = ("ambient", "order2")
 
+#: what the g nodes of a wider window than the narrowest (``g_windows``) are filtered
+#: relative to (``ms_filter.filter_ms_g``): 'ambient' (the default) ∫ρτ, as the narrow
+#: windows; 'low_g' the same table's highest g node at the narrowest window filtered over
+#: the wide window, 'low_g_narrow' over the narrowest one. The low-g node falls off at the
+#: silhouette as multiple scattering does, where ∫ρτ does not (the wide window moves light
+#: onto a dense cloud's edge band), but brings its own noise, which on the render-back's
+#: clouds costs more than the bias it removes (docs/design-notes.md, "The wide windows' guide")
+WIDE_GUIDES = ("ambient", "low_g", "low_g_narrow")
+
 #: the tail's albedo nodes β_b (increasing, in [0, 1])
 DEFAULT_TAIL_BETA = (0.0, 0.3, 0.45, 0.55, 0.65, 0.73, 0.8, 0.86, 0.91, 0.95, 0.98, 1.0)
 
@@ -83,7 +92,8 @@ class PrecomputeConfig:
     window (ms_scale; None: ``auto_ms_scale`` of the cloud's pixel count); higher
     orders and the tail may average wider windows (ms_window_growth, tail_window;
     None = the same window), and strongly forward-scattering g nodes wider still
-    (high_g_growth: ``g_windows``); the tail is filtered relative to ``tail_guide``
+    (high_g_growth: ``g_windows``), filtered relative to ``wide_guide`` (WIDE_GUIDES);
+    the tail is filtered relative to ``tail_guide``
     (TAIL_GUIDES; without order 2 held: ambient); spp None = 'auto', the backend's
     count (``AUTO_SPP``: more paths where the walk is faster), recorded in
     meta["spp"]; with it (``resolved`` sets small_cloud_paths) a small cloud walks more
@@ -115,6 +125,7 @@ class PrecomputeConfig:
     ms_window_growth: int = 0
     tail_window: int | None = None
     tail_guide: str = "ambient"
+    wide_guide: str = "ambient"
     stratify: bool = False
     small_cloud_paths: bool = False
     path_factor: int = 1
@@ -138,8 +149,11 @@ class PrecomputeConfig:
         d = asdict(self)
         d["tail_beta"] = [float(b) for b in self.tail_beta]
         d["g_range"] = None if self.g_range is None else [float(x) for x in self.g_range]
-        if self.path_factor == 1:           # the cache key it had before the field existed
+        # the cache key they had before the fields existed
+        if self.path_factor == 1:
             del d["path_factor"]
+        if self.wide_guide == "ambient":
+            del d["wide_guide"]
         return d
 
     def validate(self) -> None:
@@ -149,6 +163,8 @@ class PrecomputeConfig:
             raise CloudInverseError(f"ms_filter must be one of {', '.join(MS_FILTERS)}, got '{self.ms_filter}'")
         if self.tail_guide not in TAIL_GUIDES:
             raise CloudInverseError(f"tail_guide must be one of {', '.join(TAIL_GUIDES)}, got '{self.tail_guide}'")
+        if self.wide_guide not in WIDE_GUIDES:
+            raise CloudInverseError(f"wide_guide must be one of {', '.join(WIDE_GUIDES)}, got '{self.wide_guide}'")
         if int(self.sun_mis) not in (0, 1, 2):
             raise CloudInverseError(f"sun_mis must be 0, 1 or 2, got {self.sun_mis}")
         if self.n_m < 1:

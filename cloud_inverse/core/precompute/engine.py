@@ -154,7 +154,8 @@ def precompute(scene: Scene, config: PrecomputeConfig | None = None, backend="au
     for j in range(K):
         tj = time.perf_counter()
         if wins[j] > 1:
-            multiple[j] = filter_ms_g(multiple[j], guide, pixels, H, W, g_windows(cfg, wins[j], g))
+            multiple[j] = filter_ms_g(multiple[j], guide, pixels, H, W, g_windows(cfg, wins[j], g),
+                                      wide_guide=cfg.wide_guide)
         timings[f"filter_order_{int(orders[j])}_s"] = time.perf_counter() - tj
     tail_win = tail_window(cfg)
     # what the tail's ratio filter follows (None: a box filter); order 2 only where it is held
@@ -165,7 +166,8 @@ def precompute(scene: Scene, config: PrecomputeConfig | None = None, backend="au
     if tail is not None and tail_win > 1:
         tw = g_windows(cfg, tail_win, g)
         tguide = multiple[0] if tail_guide == "order2" else guide   # order 2 filtered above: (G, S, P)
-        tail = filter_ms_g(tail, tguide, pixels, H, W, tw, ms_dtype)   # every albedo node at once, stored type
+        # every albedo node at once, in the stored type
+        tail = filter_ms_g(tail, tguide, pixels, H, W, tw, ms_dtype, wide_guide=cfg.wide_guide)
     timings["filter_tail_s"] = time.perf_counter() - tj
     timings["filter_s"] = time.perf_counter() - t
     t = time.perf_counter()
@@ -190,7 +192,7 @@ def precompute(scene: Scene, config: PrecomputeConfig | None = None, backend="au
               "ms_window": win, "order_windows": order_windows(cfg, orders),
               "tail_window": tail_window(cfg),
               "tail_g_windows": g_windows(cfg, tail_window(cfg), g),
-              "tail_guide": tail_guide,
+              "tail_guide": tail_guide, "wide_guide": cfg.wide_guide,
               "step_bu": step, "ms_step_bu": ms_step, "view_step_bu": step, "volume_shape": list(vol.shape),
               "cropped_shape": list(rho.shape), "timings": timings,
               "peak_memory_mb_estimate": peak_bytes / 2 ** 20,

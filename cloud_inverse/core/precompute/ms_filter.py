@@ -199,15 +199,42 @@ def _ratio(ms: np.ndarray, fx: np.ndarray, f_imgs, lay: _Layout, dtype) -> np.nd
 
 
 def filter_ms_g(ms: np.ndarray, guide: np.ndarray | None, pixels, H: int, W: int, windows,
-                dtype=None) -> np.ndarray:
+                dtype=None, wide_guide: str = "ambient") -> np.ndarray:
     """:func:`filter_ms` of a (..., G, S, P) table with its own window per g node
     (``windows``, G odd widths; ≤ 1 leaves that g node unfiltered); guide (S, P) or
-    (G, S, P) as there; dtype: of the result (None: ms's)."""
+    (G, S, P) as there; dtype: of the result (None: ms's).
+
+    wide_guide (with a guide; ``config.WIDE_GUIDES``): what a g node of a
+    wider window than the narrowest is filtered relative to. 'ambient': ``guide``, as the
+    narrow ones. Multiple scattering falls off towards the silhouette faster than ∫ρτ,
+    so a wide window averaged relative to it moves light onto the edge (a dense cloud at
+    g 0.85, a 7 px window: the 3–6 px band 2–5 % too bright against converged Cycles).
+    'low_g': the table's highest g node at the narrowest window (the reference) filtered
+    over the same wide window relative to ``guide``: its light falls off as the wide
+    node's does, so the ratio the window averages is flatter, and it is as quiet as the
+    wide window's mean. 'low_g_narrow': the reference filtered over the narrowest window
+    (the fall-off kept better, with the narrow window's noise). Each stack entry follows
+    its own reference (docs/design-notes.md, "The wide windows' guide")."""
     out = np.empty(ms.shape, ms.dtype if dtype is None else dtype)
     per_g = guide is not None and np.ndim(guide) == 3
-    for s in sorted(set(int(w) for w in windows)):
+    sizes = sorted(set(int(w) for w in windows))
+    base = sizes[0] if sizes else 1
+    ref = max((i for i, w in enumerate(windows) if int(w) == base), default=None)
+    follow = wide_guide != "ambient" and guide is not None and base > 1
+    for s in sizes:
         idx = [i for i, w in enumerate(windows) if int(w) == s]
-        gd = guide[idx] if per_g else guide
         part = ms[..., idx, :, :]
-        out[..., idx, :, :] = filter_ms(part, gd, pixels, H, W, s, out.dtype) if s > 1 else to_dtype(part, out.dtype)
+        if s <= 1:
+            out[..., idx, :, :] = to_dtype(part, out.dtype)
+        elif follow and s > base:
+            for i in np.ndindex(*ms.shape[:-3]):
+                if wide_guide == "low_g_narrow":
+                    rg = np.asarray(out[i][ref], np.float32)       # filtered above, at the base window
+                else:
+                    rg = filter_ms(ms[i][ref:ref + 1], guide[ref] if per_g else guide, pixels, H, W, s,
+                                   np.float32)[0]
+                out[i][idx] = filter_ms(ms[i][idx], rg, pixels, H, W, s, out.dtype)
+        else:
+            gd = guide[idx] if per_g else guide
+            out[..., idx, :, :] = filter_ms(part, gd, pixels, H, W, s, out.dtype)
     return out

@@ -100,6 +100,13 @@ def test_metrics():
     obj[0, :5] = True
     assert B.ground_marked(p, obj) == 0.0 and B.ground_marked(obj, obj) == 1.0
     assert B.ground_marked(p, np.zeros_like(t)) is None
+    ground = np.zeros_like(t)
+    ground[8:] = True                                   # two ground rows, the sky above
+    region = ~ground
+    region[8, :5] = True                                # half a ground row taken for sky
+    region[2, 2:4] = False                              # two cloud pixels left out
+    assert B.region_errors(region, ground, t) == (pytest.approx(5 / 20), pytest.approx(2 / 16))
+    assert B.region_errors(region, np.zeros_like(t), np.zeros_like(t)) == (None, None)
 
 
 def test_summary_counts_flags():
@@ -222,6 +229,21 @@ def test_ground_speckled_object_and_enclosed_snow_are_ground():
     obj2[66:70, 10:14] = False
     assert G._enclosed_islands(ring_cand, obj2, np.zeros_like(obj2))[66:70, 10:14].all()
     assert not G._enclosed_islands(cand & (np.arange(80)[None, :] > 44), obj, np.zeros_like(obj)).any()
+
+
+def test_an_island_in_rough_sky_is_ground_unless_it_reaches_the_top_of_the_frame():
+    """_rough_islands: a candidate enclosed by rough "sky" is a snow field's lit patch,
+    but one reaching the frame's top row is a cloud whose ring the edge cuts (the
+    cumulus at the top of nissibeach2 negz, in a grainy sky, was taken for snow)."""
+    from cloud_inverse.core.photo import ground as G
+    region = np.ones((80, 80), bool)
+    region[70:] = False
+    texture = np.full((80, 80), 2 * G.ROUGH_TEXTURE, np.float32)      # rough all over
+    cand = np.zeros((80, 80), bool)
+    cand[0:12, 30:50] = True                                           # at the top edge
+    cand[40:50, 30:50] = True                                          # inside the rough sky
+    out = G._rough_islands(cand, region, texture, np.zeros_like(cand))
+    assert out[40:50, 30:50].all() and not out[0:12].any()
 
 
 def test_a_towers_lit_tip_is_ground_and_a_cloud_behind_it_is_not():

@@ -96,7 +96,8 @@ def run(args) -> int:
             res = B.analyse(lin, m)
             row = B.score(img, res, lin)
             results[m].append(row)
-            line.append(f"{m}: " + " ".join(f"{k}={row[k]}" for k in ("iou", "hist_O", "c_in_err_max", "ground_marked")
+            line.append(f"{m}: " + " ".join(f"{k}={row[k]}" for k in ("iou", "hist_O", "c_in_err_max", "ground_marked",
+                                                                      "ground_in_region", "cloud_outside_region")
                                             if k in row)
                         + (" OVERCAST" if row["overcast_flag"] else "") + (" CLEAR" if row["clear_flag"] else ""))
             if out_dir is not None:

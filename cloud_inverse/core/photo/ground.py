@@ -258,10 +258,16 @@ def _rough_islands(cand: np.ndarray, region: np.ndarray, texture: np.ndarray, gr
     ROUGH_WINDOW_PX window are no clear sky (the bluish, shadowed parts of a snow field
     keep the sky's colour, its lit patches look like cloud). An island whose ring is
     ENCLOSED_BY_GROUND rough, ground or below the region is ground; a cloud borders
-    smooth sky somewhere."""
+    smooth sky somewhere. An island reaching the frame's top row is never one: a snow
+    field lies on the ground, and the frame's edge cuts a cloud's ring there (a cumulus
+    in a grainy sky at the top of a photo was taken for snow)."""
     sky = region & ~cand & ~ground
     if not sky.any() or not cand.any():
         return np.zeros_like(cand)
+    n, lab = cv2.connectedComponents(cand.astype(np.uint8), connectivity=8)
+    top = np.unique(lab[0][cand[0]])
+    if top.size:
+        cand = cand & ~np.isin(lab, top)
     rough = (sky & (texture >= ROUGH_TEXTURE)).astype(np.float32)
     k = (ROUGH_WINDOW_PX, ROUGH_WINDOW_PX)
     share = cv2.blur(rough, k) / np.maximum(cv2.blur(sky.astype(np.float32), k), 1e-6)

@@ -42,5 +42,5 @@ from .backgrounds import build_background, chroma_classify, clear_sky_fill, load
 from .objects import TEXTURES, make_object  # noqa: F401
 from .composite import composite, degrade, make_image, place_layer  # noqa: F401
 from .suite import BACKGROUNDS, build_suite, default_suite, layer_names  # noqa: F401
-from .metrics import c_in_error, ground_marked, iou, mask_histogram_O, score, summarise  # noqa: F401
+from .metrics import c_in_error, ground_marked, iou, mask_histogram_O, region_errors, score, summarise  # noqa: F401
 from .methods import METHODS, analyse  # noqa: F401

@@ -1,5 +1,6 @@
 """Per-image figures of a mask method (IoU, mask-histogram O, c_in error, ground
-objects marked cloud, overcast / clear flags) and their summary over the suite."""
+objects marked cloud, the sky region's errors for a composite, overcast / clear flags) and
+their summary over the suite."""
 from __future__ import annotations
 
 import numpy as np
@@ -41,6 +42,17 @@ def ground_marked(pred: np.ndarray, objects: np.ndarray) -> float | None:
     return None if not o.any() else float((np.asarray(pred, bool) & o).sum()) / float(o.sum())
 
 
+def region_errors(region: np.ndarray, ground: np.ndarray, truth: np.ndarray) -> tuple[float | None, float | None]:
+    """What the composite gets wrong of the sky region (H, W) bool: (share of the true
+    ground pixels inside it: filled with sky in the clean plate and drawn over by the
+    synthetic cloud; share of the true cloud pixels outside it: kept from the photo and
+    holding the synthetic cloud out); None where there is no ground / no cloud."""
+    r, gr, tr = (np.asarray(a, bool) for a in (region, ground, truth))
+    gin = None if not gr.any() else float((r & gr).sum()) / float(gr.sum())
+    cout = None if not tr.any() else float((~r & tr).sum()) / float(tr.sum())
+    return gin, cout
+
+
 def score(image: BenchImage, result: dict, linear: np.ndarray | None = None) -> dict:
     """The per-image figures of one method's result (see module doc)."""
     lin = image.linear if linear is None else linear
@@ -56,6 +68,12 @@ def score(image: BenchImage, result: dict, linear: np.ndarray | None = None) -> 
     gm = ground_marked(result["mask"], image.objects)
     if gm is not None:
         row["ground_marked"] = round(gm, 4)
+    if result.get("region") is not None and not (image.overcast or image.clear):
+        gin, cout = region_errors(result["region"], image.ground, image.truth)
+        if gin is not None:
+            row["ground_in_region"] = round(gin, 4)
+        if cout is not None:
+            row["cloud_outside_region"] = round(cout, 4)
     row["flags_ok"] = (row["overcast_flag"] == image.overcast) and (row["clear_flag"] == image.clear)
     return row
 
@@ -83,6 +101,11 @@ def summarise(rows: list[dict]) -> dict:
     if gm:
         out["ground_marked_mean"] = round(float(np.mean(gm)), 4)
         out["ground_marked_worst"] = round(float(np.max(gm)), 4)
+    for key in ("ground_in_region", "cloud_outside_region"):
+        v = [r[key] for r in rows if key in r]
+        if v:
+            out[f"{key}_mean"] = round(float(np.mean(v)), 4)
+            out[f"{key}_worst"] = round(float(np.max(v)), 4)
     ov = [r for r in rows if r["kind"] == "overcast"]
     out["overcast_flagged"] = f"{sum(r['overcast_flag'] for r in ov)}/{len(ov)}"
     cl = [r for r in rows if r["kind"] in ("cloud", "ground_object")]

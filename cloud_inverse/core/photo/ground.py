@@ -264,7 +264,7 @@ def _rough_islands(cand: np.ndarray, region: np.ndarray, texture: np.ndarray, gr
     sky = region & ~cand & ~ground
     if not sky.any() or not cand.any():
         return np.zeros_like(cand)
-    n, lab = cv2.connectedComponents(cand.astype(np.uint8), connectivity=8)
+    _, lab = cv2.connectedComponents(cand.astype(np.uint8), connectivity=8)
     top = np.unique(lab[0][cand[0]])
     if top.size:
         cand = cand & ~np.isin(lab, top)

@@ -81,7 +81,8 @@ def volume_filepath(ob, scene=None) -> Path:
 
 def volume_from_object(ob, scene=None, grid: str | None = None) -> Volume:
     """Core Volume of a Blender Volume object: its .vdb's float grid ('density', else
-    the first float grid, with a warning) and index→world = matrix_world @ grid
+    the first float grid, with a warning) times the density factor Cycles renders it
+    with (``cycles_density_scale``), and index→world = matrix_world @ grid
     transform @ offset of the active box (see core/io/vdb.py)."""
     if ob.type != "VOLUME":
         raise CloudInverseError(f"object '{ob.name}' is not a Volume object")
@@ -104,7 +105,36 @@ def _read_volume(ob, path: Path, grid: str | None) -> Volume:
     if names and not any(t in ("FLOAT", "DOUBLE") for _, t in names) and grid is None:
         raise CloudInverseError(f"Volume object '{ob.name}' has no float density grid "
                                 f"(grids: {', '.join(f'{n} ({t.lower()})' for n, t in names)})")
-    return core_vdb.read_vdb(path, grid=grid, object_matrix=_m(ob.matrix_world), name=ob.name)
+    mods = [m.name for m in getattr(ob, "modifiers", ()) if getattr(m, "show_render", True)]
+    if mods:
+        warnings.warn(f"Volume object '{ob.name}' has modifiers that Cycles renders and the model does "
+                      f"not see ({', '.join(mods)}): the estimate reads the .vdb file as saved; apply "
+                      "them into a .vdb, or disable them for rendering", core_vdb.VdbWarning, stacklevel=3)
+    v = core_vdb.read_vdb(path, grid=grid, object_matrix=_m(ob.matrix_world), name=ob.name)
+    scale = cycles_density_scale(ob)
+    if scale != 1.0:
+        v.density *= np.float32(scale)
+    return v
+
+
+def cycles_density_scale(ob) -> float:
+    """The factor Cycles multiplies a Volume object's density by (extinction,
+    scattering and emission alike).
+
+    With the volume's render space 'OBJECT' (Blender's default, Volume Properties ›
+    Render › Space) density is per object-space unit, so that the cloud's opacity does
+    not change with the object's scale: Cycles scales it by 1 / |M u|, M the 3×3 of
+    ``matrix_world`` and u = (1, 1, 1)/√3 (Cycles' ``object_volume_density``). 'WORLD'
+    space: 1. The core's Volume holds density per world unit (BU), so a scaled object
+    read without this was up to 1/scale times too thin for the model.
+    """
+    if getattr(getattr(ob.data, "render", None), "space", "OBJECT") != "OBJECT":
+        return 1.0
+    m = _m(ob.matrix_world)[:3, :3]
+    n = float(np.linalg.norm(m @ np.full(3, 1.0 / np.sqrt(3.0))))
+    if not np.isfinite(n) or n <= 0.0:
+        raise CloudInverseError(f"Volume object '{ob.name}' has a degenerate (zero) scale")
+    return 1.0 / n
 
 
 # -- camera ------------------------------------------------------------------------------

@@ -291,3 +291,76 @@ def test_packed_volume_is_read_from_the_blend(scene, tmp_path):
     assert np.allclose(got.index_to_world, want.index_to_world)
     # the unpacked copy is removed once read: repeated estimates leave nothing behind
     assert set(Path(tempfile.gettempdir()).glob("cloud_inverse_packed_*.vdb")) == before
+
+
+# -- density in object space: what Cycles integrates --------------------------------------
+
+def _view_depth(core_scene) -> np.ndarray:
+    """(H, W) ∫ρ dt along each camera ray (BU), the model's optical depth per unit σ_t."""
+    from cloud_inverse.core.precompute.backends.numpy_backend import NumpyBackend
+    from cloud_inverse.core.precompute.geometry import prepare_geometry
+    geo = prepare_geometry(core_scene)
+    hit = np.flatnonzero(geo.t1 > geo.t0)
+    out = NumpyBackend().march_primary(geo.density, geo.sun_depth, geo.origins[hit], geo.dirs[hit],
+                                       geo.t0[hit], geo.t1[hit], 0.25 * geo.voxel_bu, np.zeros(1))
+    d = np.zeros(core_scene.camera.height * core_scene.camera.width)
+    d[hit] = out["depth"]
+    return d.reshape(core_scene.camera.height, core_scene.camera.width)
+
+
+@needs_openvdb
+@pytest.mark.parametrize("space, scale", [("OBJECT", (0.25, 0.25, 0.25)), ("OBJECT", (0.5, 0.2, 0.35)),
+                                          ("WORLD", (0.25, 0.25, 0.25))])
+def test_scaled_volume_object_density_is_what_cycles_renders(scene, tmp_path, space, scale):
+    """A scaled Volume object (Blender's default render space 'OBJECT' keeps its opacity
+    whatever the scale): the core's density × Principled Density gives Cycles' opacity.
+    Read without the object-space factor the model saw the cloud 4× too thin here."""
+    from cloud_inverse.blender import render
+    sio = _sio()
+    core = default_scene((32, 20, 32), width=48, height=36)
+    vol = cumulus((32, 20, 32), seed=3)
+    # The grid 4× larger than the default scene's, the object scaled back to about its size.
+    vol.index_to_world = core.volume.index_to_world.copy()
+    vol.index_to_world[:3, :] *= 1.0 / np.asarray(scale)[:, None]
+    ob = sio.add_volume_object(vol, tmp_path, scene, name="Cloud", density=1.0)
+    ob.scale = scale
+    ob.rotation_euler = (0.2, -0.3, 0.5)
+    ob.data.render.space = space
+    sio.add_camera(core.camera, scene)
+    sio.add_sun(core.sun, scene, name="Sun")
+    import bpy
+    bpy.context.view_layer.update()
+    got = sio.read_scene(scene)
+    f = sio.cycles_density_scale(ob)
+    u = np.array(ob.matrix_world)[:3, :3] @ np.full(3, 3 ** -0.5)
+    f_expected = 1.0 / np.linalg.norm(u) if space == "OBJECT" else 1.0
+    assert f == pytest.approx(f_expected, rel=1e-9)
+    sigma = 0.5 / f_expected      # the same optical depths in every case
+    ob.data.materials[0].node_tree.nodes["Principled Volume"].inputs["Density"].default_value = sigma
+    img, _ = render.render(scene, samples=16, volume_bounces=0, seed=1, film_transparent=True,
+                           volume_biased=True)
+    alpha = img[..., 3].astype(np.float64)
+    tau_model = sigma * _view_depth(got)
+    seen = (alpha > 0.05) & (alpha < 0.95) & (tau_model > 0.05)
+    assert seen.sum() > 100, "the cloud does not fill the frame"
+    # Optical depth where neither saturates: Cycles' −ln(1 − α) against σ_t ∫ρ dt.
+    ratio = float(np.median(-np.log1p(-alpha[seen]) / tau_model[seen]))
+    print(f"{space} scale {scale}: factor {f:.3f}, optical depth Cycles / model {ratio:.3f} "
+          f"(median over {int(seen.sum())} px)")
+    assert abs(ratio - 1.0) < 0.05
+
+
+@needs_openvdb
+def test_volume_modifiers_are_reported(scene, tmp_path):
+    """A Volume Displace modifier changes what Cycles renders, not the file the model
+    reads: read_scene says so in its warnings (the CLI and the panel report them)."""
+    sio = _sio()
+    _minimal_scene(scene, tmp_path)
+    ob = scene.objects["Cloud"]
+    assert sio.read_scene(scene).meta["warnings"] == []
+    ob.modifiers.new("Wobble", "VOLUME_DISPLACE")
+    with pytest.warns(vdb.VdbWarning, match="modifiers"):
+        got = sio.read_scene(scene)
+    assert any("Wobble" in w for w in got.meta["warnings"])
+    ob.modifiers["Wobble"].show_render = False
+    assert sio.read_scene(scene).meta["warnings"] == []

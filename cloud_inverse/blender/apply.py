@@ -26,7 +26,7 @@ import numpy as np
 from ..core.errors import CloudInverseError
 from ..core.model import haze as haze_model
 from ..core.params import Params
-from . import haze_box, material, sun, world
+from . import haze_box, material, scene_io, sun, world
 from .nodes import TAG, applied_node, input_socket
 
 
@@ -157,7 +157,7 @@ def apply_candidate(scene, volume_obj, sun_obj, params: Params, k_max: int, sky_
     if isinstance(sky_image, np.ndarray):
         sky_image = world.sky_image(sky_image)
     mat = material.volume_material(volume_obj)
-    material.write_material(mat)
+    material.write_material(mat, scene_io.density_grid_name(volume_obj))
     sun.write_sun(sun_obj)
     kappa = [float(x) for x in params.kappa_a]
     skipped = []

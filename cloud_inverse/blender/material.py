@@ -45,15 +45,16 @@ def applied_material(obj):
     return mats[0]
 
 
-def write_material(mat) -> None:
+def write_material(mat, grid: str = "density") -> None:
     """The Principled Volume and its emission chain, per the mapping above: nodes, links
-    and the values no parameter changes."""
+    and the values no parameter changes. grid: the float grid the estimate read
+    (``scene_io.density_grid_name``), which the density attribute names."""
     nt = ensure_node_tree(mat)
     out = active_output(nt, "ShaderNodeOutputMaterial")
     pv = tagged(nt, PRINCIPLED, "ShaderNodeVolumePrincipled", (out.location.x - 300, out.location.y - 300))
     attr = tagged(nt, "Density Attribute", "ShaderNodeAttribute", (pv.location.x - 600, pv.location.y - 300))
     attr.attribute_type = "GEOMETRY"
-    attr.attribute_name = "density"
+    attr.attribute_name = grid
     lp = tagged(nt, "Light Path", "ShaderNodeLightPath", (pv.location.x - 600, pv.location.y - 500))
     mul = tagged(nt, AMBIENT, "ShaderNodeMath", (pv.location.x - 400, pv.location.y - 300))
     mul.operation = "MULTIPLY"
@@ -65,7 +66,7 @@ def write_material(mat) -> None:
     link(nt, cam.outputs[0], input_socket(pv, "Emission Strength"))
     input_socket(pv, "Absorption Color").default_value = (0.0, 0.0, 0.0, 1.0)
     input_socket(pv, "Blackbody Intensity").default_value = 0.0
-    pv.inputs["Density Attribute"].default_value = "density"
+    pv.inputs["Density Attribute"].default_value = grid
     link(nt, pv.outputs["Volume"], out.inputs["Volume"])
     # Cycles shades a Volume object's bounding box with any Surface shader (an opaque
     # box): unlink it; the user's nodes themselves stay in the tree.

@@ -117,6 +117,21 @@ def _read_volume(ob, path: Path, grid: str | None) -> Volume:
     return v
 
 
+def density_grid_name(ob) -> str:
+    """The grid of a Volume object the estimate reads (core ``vdb.choose_grid``'s rule
+    over Blender's own grid list: 'density', else the first float grid), which Apply's
+    material must name for Cycles to render that grid. 'density' when none is loaded."""
+    vol = ob.data
+    vol.grids.load()
+    types = {"FLOAT": "FloatGrid", "DOUBLE": "DoubleGrid"}
+    grids = [(g.name, types.get(g.data_type, g.data_type)) for g in vol.grids]
+    if not any(t in types.values() for _, t in grids):
+        return "density"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", core_vdb.VdbWarning)   # read_scene said it already
+        return core_vdb.choose_grid(grids, vol.filepath)
+
+
 def cycles_density_scale(ob) -> float:
     """The factor Cycles multiplies a Volume object's density by (extinction,
     scattering and emission alike).
@@ -262,7 +277,8 @@ def check_clip_range(camera: Camera, volume: Volume, camera_name: str = "Camera"
 # -- core types into a scene (tests, demo, bench) -----------------------------------------
 
 def simple_volume_material(ob, density: float = 1.0, name: str = "Cloud"):
-    """Give a Volume object a Principled Volume material (Density = ``density`` × grid)."""
+    """Give a Volume object a Principled Volume material (Density = ``density`` × the
+    grid the estimate reads)."""
     mat = bpy.data.materials.new(name)
     nt = ensure_node_tree(mat)
     for n in list(nt.nodes):
@@ -270,6 +286,7 @@ def simple_volume_material(ob, density: float = 1.0, name: str = "Cloud"):
     out = nt.nodes.new("ShaderNodeOutputMaterial")
     pv = nt.nodes.new("ShaderNodeVolumePrincipled")
     pv.inputs["Density"].default_value = float(density)
+    pv.inputs["Density Attribute"].default_value = density_grid_name(ob)
     nt.links.new(pv.outputs["Volume"], out.inputs["Volume"])
     ob.data.materials.clear()
     ob.data.materials.append(mat)

@@ -364,3 +364,25 @@ def test_volume_modifiers_are_reported(scene, tmp_path):
     assert any("Wobble" in w for w in got.meta["warnings"])
     ob.modifiers["Wobble"].show_render = False
     assert sio.read_scene(scene).meta["warnings"] == []
+
+
+@needs_openvdb
+def test_grid_not_named_density_is_the_one_cycles_renders_after_apply(scene, tmp_path):
+    """A VDB whose only float grid is 'fog': the estimate reads it (with a warning), and
+    Apply's material names that grid, or Cycles would render an empty box."""
+    from cloud_inverse.blender import apply, render
+    from cloud_inverse.core.params import Params
+    sio = _sio()
+    core = default_scene((24, 16, 24), width=48, height=36)
+    path = tmp_path / "fog.vdb"
+    vdb.write_vdb(core.volume, path, grid_name="fog")
+    ob = sio.add_volume_from_file(path, scene, name="Cloud", density=None)
+    sio.add_camera(core.camera, scene)
+    sun = sio.add_sun(core.sun, scene, name="Sun")
+    with pytest.warns(vdb.VdbWarning, match="'fog'"):
+        got = sio.read_scene(scene)
+    assert got.volume.grid_name == "fog" and sio.density_grid_name(ob) == "fog"
+    apply.apply_candidate(scene, ob, sun, Params(L_in=3.0, g=0.5, sigma_t=2.0, beta=0.9, L_amb=0.1), k_max=4)
+    img, _ = render.render(scene, samples=4, volume_bounces=0, seed=1, film_transparent=True,
+                           volume_biased=True)
+    assert img[..., 3].max() > 0.5, "Cycles renders nothing of the 'fog' grid after Apply"

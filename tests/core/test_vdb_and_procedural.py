@@ -121,6 +121,26 @@ def test_first_float_grid_is_used_with_a_warning(tmp_path):
         vdb.read_vdb(tmp_path / "smoke.vdb", grid="density")
 
 
+@needs_openvdb
+def test_negative_values_read_as_zero_and_level_sets_refused(tmp_path):
+    """A simulation cache's small negatives are read as 0 (Cycles clamps σ·density at 0),
+    with a warning; a level set (signed distance, negative inside) is no density."""
+    ov = vdb.import_openvdb()
+    a = np.full((4, 3, 2), 0.5, np.float32)
+    a[0, 0, 0], a[1, 2, 1] = -1e-4, -0.02
+    g = ov.FloatGrid()
+    g.copyFromArray(a)
+    g.name = "density"
+    ov.write(str(tmp_path / "sim.vdb"), [g])
+    with pytest.warns(vdb.VdbWarning, match="2 negative values"):
+        v = vdb.read_vdb(tmp_path / "sim.vdb")
+    assert v.density.min() == 0.0 and v.density[0, 0, 1] == 0.5
+    g.gridClass = ov.GridClass.LEVEL_SET
+    ov.write(str(tmp_path / "sdf.vdb"), [g])
+    with pytest.raises(CloudInverseError, match="level set"):
+        vdb.read_vdb(tmp_path / "sdf.vdb")
+
+
 def test_cumulus_is_seeded_and_resolution_independent():
     a = cumulus((48, 30, 48), seed=1)
     b = cumulus((48, 30, 48), seed=1)

@@ -172,7 +172,8 @@ def read_vdb(path: str | os.PathLike, grid: str | None = None,
     object_matrix: (4, 4) object→world matrix (Blender ``matrix_world``) applied after
     the grid's own transform; identity when None.
     Returns density (nx, ny, nz) float32 over the active-voxel bounding box and the
-    matching index→world matrix.
+    matching index→world matrix. Negative values are read as 0 (VdbWarning), as Cycles
+    renders them; a level set (signed distance) is refused.
     """
     vdb = import_openvdb()
     p = _check_path(path)
@@ -181,6 +182,10 @@ def read_vdb(path: str | os.PathLike, grid: str | None = None,
         g = vdb.read(str(p), gname)
     except Exception as e:
         raise CloudInverseError(f"cannot read grid '{gname}' of VDB file {p}: {e}") from None
+    if str(getattr(g, "gridClass", "")).lower().replace("_", " ") == "level set":
+        raise CloudInverseError(f"grid '{gname}' in VDB file {p} is a level set (signed distance to a surface), "
+                                "not a density: convert it to a fog volume first (Blender: Mesh to Volume; "
+                                "Houdini: VDB Convert to Fog)")
     if g.activeVoxelCount() == 0:
         raise CloudInverseError(f"grid '{gname}' in VDB file {p} is empty (no active voxels)")
     bmin, bmax = (np.array(c, dtype=np.int64) for c in g.evalActiveVoxelBoundingBox())
@@ -197,6 +202,12 @@ def read_vdb(path: str | os.PathLike, grid: str | None = None,
     density = dense.astype(np.float32, copy=False)
     if not np.all(np.isfinite(density)):
         raise CloudInverseError(f"grid '{gname}' in {p} holds NaN or infinite values")
+    neg = density < 0
+    if neg.any():
+        # simulation caches often carry small negatives; Cycles clamps σ·density at 0
+        warnings.warn(f"grid '{gname}' in {p.name} holds {int(neg.sum())} negative values (min "
+                      f"{float(density.min()):.3g}): read as 0, as Cycles renders them", VdbWarning, stacklevel=2)
+        density = np.maximum(density, 0.0)
     return Volume(density=density, index_to_world=m, name=name or p.stem, grid_name=gname)
 
 

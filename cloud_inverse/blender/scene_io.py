@@ -223,6 +223,22 @@ def sun_from_object(ob) -> Sun:
 
 # -- the whole scene ---------------------------------------------------------------------
 
+def render_notes(scene, vol_ob, sun_ob) -> list[str]:
+    """What in the scene makes Cycles render the cloud otherwise than the model will:
+    the Volume object off in renders or to camera rays, and lamps besides the sun
+    (the model is lit by the sun and the sky only). One line each."""
+    notes = []
+    if vol_ob.hide_render or not getattr(vol_ob, "visible_camera", True):
+        notes.append(f"Volume object '{vol_ob.name}' is disabled in renders (Object Properties > Visibility): "
+                     "Cycles will not show the cloud after Apply")
+    lamps = sorted(ob.name for ob in scene.objects
+                   if ob.type == "LIGHT" and ob is not sun_ob and not ob.hide_render)
+    if lamps:
+        notes.append(f"lights besides the sun also light the cloud in Cycles, and the model does not see them "
+                     f"({', '.join(lamps)}): disable them in renders for the candidates to be what Cycles gives")
+    return notes
+
+
 def read_scene(scene=None, volume_name: str | None = None, sun_name: str | None = None) -> Scene:
     """Volume object, active camera and sun lamp of ``scene`` as a core Scene."""
     scene = _scene(scene)
@@ -234,6 +250,7 @@ def read_scene(scene=None, volume_name: str | None = None, sun_name: str | None 
         warnings.simplefilter("always", core_vdb.VdbWarning)
         vol = volume_from_object(vol_ob, scene)
     notes = [str(w.message) for w in caught if issubclass(w.category, core_vdb.VdbWarning)]
+    notes += render_notes(scene, vol_ob, sun_ob)
     for n in notes:
         warnings.warn(n, core_vdb.VdbWarning, stacklevel=2)
     check_clip_range(cam, vol, scene.camera.name)

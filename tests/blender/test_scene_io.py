@@ -386,3 +386,22 @@ def test_grid_not_named_density_is_the_one_cycles_renders_after_apply(scene, tmp
     img, _ = render.render(scene, samples=4, volume_bounces=0, seed=1, film_transparent=True,
                            volume_biased=True)
     assert img[..., 3].max() > 0.5, "Cycles renders nothing of the 'fog' grid after Apply"
+
+
+@needs_openvdb
+def test_what_cycles_renders_otherwise_is_reported(scene, tmp_path):
+    """A cloud off in renders and a lamp besides the sun: the estimate still runs, and
+    says why Cycles will not render what the candidates show."""
+    import bpy
+    sio = _sio()
+    _minimal_scene(scene, tmp_path)
+    assert sio.read_scene(scene).meta["warnings"] == []
+    lamp = bpy.data.objects.new("Fill", bpy.data.lights.new("Fill", "POINT"))
+    scene.collection.objects.link(lamp)
+    scene.objects["Cloud"].hide_render = True
+    with pytest.warns(vdb.VdbWarning):
+        notes = sio.read_scene(scene).meta["warnings"]
+    assert len(notes) == 2 and "disabled in renders" in notes[0] and "Fill" in notes[1]
+    lamp.hide_render = True
+    scene.objects["Cloud"].hide_render = False
+    assert sio.read_scene(scene).meta["warnings"] == []

@@ -16,12 +16,14 @@ from __future__ import annotations
 import dataclasses
 import os
 import time
+import warnings
 from typing import TYPE_CHECKING, Any
 
 import bpy
 import numpy as np
 
 from ...core.errors import Cancelled, CloudInverseError
+from ...core.io.vdb import VdbWarning
 from ...core.job import CANCELLED, DONE, Job
 from . import previews, session
 
@@ -283,10 +285,15 @@ class JobOperator:
 
     def _start(self, context) -> bool:
         try:
-            fn, name = self.make_job(context)
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always", VdbWarning)
+                fn, name = self.make_job(context)
         except CloudInverseError as e:
             self.report({"ERROR"}, str(e))
             return False
+        # the scene's notes (a grid other than 'density', lamps besides the sun, …)
+        for note in dict.fromkeys(str(w.message) for w in caught if issubclass(w.category, VdbWarning)):
+            self.report({"WARNING"}, note)
         ses = session.for_scene(context.scene)
         ses.job, ses.message, ses.first_look = Job(fn, name=name).start(), "", False
         self._job, self._snap, self._partials = ses.job, None, 0

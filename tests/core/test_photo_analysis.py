@@ -330,3 +330,19 @@ def test_a_faint_warm_cloud_on_a_sunset_gradient_is_found():
     iou = (a.mask & truth).sum() / (a.mask | truth).sum()
     assert iou > 0.9, iou
     assert a.c_in[2] < 0.7                                        # a warm light, not grey
+
+
+def test_a_shadowed_base_rising_from_the_haze_band_is_cloud_not_sky_to_fill_from():
+    """The cc0 cumulus photo: a skylit base at the lower right keeps the sky's tint and
+    joins the smooth haze band below it, so it was a clear-sky seed, the mask called it
+    sky and the fill behind the clouds took its darkness (a dark smudge in every
+    composite: fill minimum 0.55 of the band beneath). It is a fifth darker than the
+    band's own trend (sky_seeds._dark_parts): cloud now, and the fill stays near the band."""
+    from cloud_inverse.core.colour import luminance
+    a = _analysis("commons_cumulus_clouds_in_the_sky_cc0.jpg")
+    Y = luminance(a.sky_linear)
+    h, w = Y.shape
+    rows, cols = slice(int(0.78 * h), int(0.88 * h)), slice(int(0.82 * w), int(0.90 * w))
+    band = np.median(Y[int(0.93 * h):int(0.98 * h), cols])
+    assert Y[rows, cols].min() / band > 0.75
+    assert a.mask[rows, cols].mean() > 0.25

@@ -69,6 +69,7 @@ BRIGHT_OPEN_PX = 2     # … over an area this thick (radius, px at WORK_SIDE), 
 SKYLIT_LUM = 0.30      # skylit shadow: log(Y / Y_sky) ≥ this (a factor 1.35) with the sky's tint …
 SKYLIT_OPEN_PX = 3     # … over an area this thick (radius, px at WORK_SIDE; translucent edges are thinner)
 SKYLIT_SCORE = 1.2     # the score given to it (cloud, a little above the boundary)
+BODY_NEAR_PX = 6       # a shadowed body (``sky_seeds.shadowed_seeds``) this close to the candidates is cloud
 SHADOW_NEAR_PX = 3     # a skylit body among the seeds (``shadowed_seeds``) is cloud with the pixels not
                        # brighter than the sky this close to it (the seeds were eroded; their fringe)
 NEUTRAL_MIN = 0.04     # sky chromaticity this close to grey: colour cannot tell, luminance must
@@ -227,16 +228,24 @@ def skylit_cloud(lin: np.ndarray, sky: np.ndarray, free: np.ndarray, cloud: np.n
     by as much, in components touching ``cloud``."""
     lr = np.log(np.maximum(luminance(lin), 1e-5) / np.maximum(luminance(sky), 1e-5))
     bright = free & (lr >= SKYLIT_LUM)
+    body = np.zeros_like(free)
     if shadowed is not None and shadowed.any():
         k = 2 * SHADOW_NEAR_PX + 1
-        bright |= free & (lr <= 0.0) & (cv2.dilate(shadowed.astype(np.uint8), np.ones((k, k), np.uint8)) > 0)
+        body = free & (lr <= 0.0) & (cv2.dilate(shadowed.astype(np.uint8), np.ones((k, k), np.uint8)) > 0)
+        bright |= body
     if not bright.any() or not cloud.any():
         return np.zeros_like(free)
     k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * SKYLIT_OPEN_PX + 1,) * 2)
     thick = cv2.morphologyEx(bright.astype(np.uint8), cv2.MORPH_OPEN, k) > 0
-    thick = (cv2.dilate(thick.astype(np.uint8), k) > 0) & bright
+    # the shadowed bodies are cloud by their own test, however thin (a base rising
+    # from the haze band); the opening is for the translucent rims of the bright test
+    thick = ((cv2.dilate(thick.astype(np.uint8), k) > 0) & bright) | body
     n, lab = cv2.connectedComponents(thick.astype(np.uint8), connectivity=8)
     touch = np.unique(lab[cv2.dilate(cloud.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0])
+    if body.any():   # a body may sit a few pixels off the candidates, behind its own fringe
+        k = 2 * BODY_NEAR_PX + 1
+        near = cv2.dilate(cloud.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
+        touch = np.union1d(touch, np.unique(lab[near & body]))
     return np.isin(lab, touch[touch > 0])
 
 

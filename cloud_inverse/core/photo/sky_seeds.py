@@ -9,7 +9,8 @@ steps 1–2), at the decision size (h, w).
   trend of the seeds around it is no seed.
 - ``extend_seeds``: grown through the smooth, coloured sky (a sunset's warm lower sky).
 - ``shadowed_seeds``: the skylit bodies of a cumulus bank among the seeds (textured, and
-  darker than the clear sky above them), taken out and returned apart.
+  darker than the clear sky above them, or a part of a smooth component far darker than
+  its trend), taken out and returned apart.
 - ``fit_sky``: the Laplace fill of the seeds' colours, smoothed.
 
 Units: linear Rec.709 RGB (h, w, 3) float32; masks (h, w) bool.
@@ -48,6 +49,11 @@ TEXTURE_REF_SHARE = 0.3  # … and the reference is the smoothest of those at le
 SHADOW_LUM = 0.05      # … and darker in log Y than the seeds above it by this is a cloud's skylit body
                        # (the CC0 bank's lobes: 0.14–0.47 below its clear sky) …
 SHADOW_SMALL_PX = 10   # … and so is a smaller component this close to one, when as dark
+DARK_TREND_LUM = 0.2   # a part of a smooth seed component this much darker in log Y than the
+                       # component's own smooth trend (a factor 1.22) is a skylit cloud body …
+DARK_MIN_PX = 20       # … when at least this large (px at the decision size), at most half of
+                       # its component, and off the frame's sides and top (vignetting)
+DARK_TREND_PASSES = 3  # the trend (log Y ~ 1, y, x, y²) refitted without its outliers this often
 
 
 def chromaticity(rgb: np.ndarray) -> np.ndarray:
@@ -224,9 +230,51 @@ def shadowed_seeds(lin: np.ndarray, seeds: np.ndarray) -> tuple[np.ndarray, np.n
         shadowed += _darker_than_above(lab, small, ly, above)
     out = np.isin(lab, shadowed)
     kept = seeds & ~out
+    # a body attached to a smooth component (the haze band under a bank) is one part of it
+    # much darker than the rest: its own trend shows it
+    out |= _dark_parts(ly, kept & clear)
+    kept = seeds & ~out
     if kept.sum() < MIN_SEEDS:
         return seeds, none
     return kept, out
+
+
+def _dark_parts(ly: np.ndarray, seeds: np.ndarray) -> np.ndarray:
+    """(h, w) bool: the parts of the large components of ``seeds`` (h, w) bool whose log Y
+    (``ly`` (h, w)) lies ``DARK_TREND_LUM`` or more below their component's smooth trend
+    (least squares on 1, y, x, y², refitted without the outliers), grown through the
+    pixels half as far below it; each part with at least ``DARK_MIN_PX`` of the first,
+    at most half of its component, off the frame's sides and top. A
+    clear sky's luminance follows its elevation and azimuth smoothly; a cloud's
+    skylit base rising from the haze band beneath a bank keeps the sky's tint but sits
+    a fifth darker than the band (the cc0 cumulus photo's fill smudge)."""
+    h, w = seeds.shape
+    out = np.zeros_like(seeds)
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(seeds.astype(np.uint8), connectivity=8)
+    yy, xx = np.mgrid[0:h, 0:w] / float(max(h, w))
+    for i in range(1, n):
+        area = int(stats[i, cv2.CC_STAT_AREA])
+        if area < TEXTURE_MIN_PX:
+            continue
+        comp = lab == i
+        y, x, v = yy[comp], xx[comp], ly[comp]
+        A = np.stack([np.ones_like(y), y, x, y * y], axis=1)
+        fit = np.ones(v.size, bool)
+        for _ in range(DARK_TREND_PASSES):
+            coef = np.linalg.lstsq(A[fit], v[fit], rcond=None)[0]
+            res = v - A @ coef
+            fit = np.abs(res) < max(0.5 * DARK_TREND_LUM, 2.5 * float(np.median(np.abs(res))))
+        dark, weak = np.zeros_like(seeds), np.zeros_like(seeds)
+        dark[comp], weak[comp] = res <= -DARK_TREND_LUM, res <= -0.5 * DARK_TREND_LUM
+        # hysteresis: a part is where it is half as dark, around a core that is that dark
+        m, bl, bs, _ = cv2.connectedComponentsWithStats(weak.astype(np.uint8), connectivity=8)
+        for j in range(1, m):
+            x0, y0, bw, _, a = (int(t) for t in bs[j])
+            part = bl == j
+            if (int((part & dark).sum()) >= DARK_MIN_PX and a <= 0.5 * area
+                    and x0 > 0 and y0 > 0 and x0 + bw < w):
+                out |= part
+    return out
 
 
 def _darker_than_above(lab: np.ndarray, ids: list, ly: np.ndarray, above: np.ndarray) -> list:

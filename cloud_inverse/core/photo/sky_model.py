@@ -225,7 +225,8 @@ def skylit_cloud(lin: np.ndarray, sky: np.ndarray, free: np.ndarray, cloud: np.n
     translucent edge of a sunlit cloud is as bright, but thin (a few pixels at the
     decision size); the skylit side is a thick area touching the cloud. So: those
     ``free`` pixels, opened by a disc of ``SKYLIT_OPEN_PX`` radius, grown back into them
-    by as much, in components touching ``cloud``."""
+    by as much, in components touching ``cloud``; the shadowed bodies' pixels are not
+    opened (their own test made them cloud) and count when within ``BODY_NEAR_PX``."""
     lr = np.log(np.maximum(luminance(lin), 1e-5) / np.maximum(luminance(sky), 1e-5))
     bright = free & (lr >= SKYLIT_LUM)
     body = np.zeros_like(free)

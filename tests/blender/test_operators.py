@@ -315,3 +315,36 @@ def test_the_panels_light_and_starts_settings_reach_the_search():
     r = run_bpy(SETTINGS)
     assert r["defaults"] == ["best", 2] and r["default_search"] == ["best", 2], r
     assert r["set_search"] == ["photo", 3], r
+
+
+NOTES = COMMON + """
+sc_core = procedural.default_scene(shape=(24, 16, 24), width=64, height=48)
+scene_io.build_scene(sc_core, TMP, density=1.0)
+lamp = bpy.data.objects.new("Fill", bpy.data.lights.new("Fill", "POINT"))
+bpy.context.scene.collection.objects.link(lamp)
+s = bpy.context.scene.cloud_inverse
+s.photo = bpy.data.images.load(write_photo(os.path.join(TMP, "photo.png")))
+s.backend, s.samples, s.k_max, s.ga_iterations, s.top_k = "numpy", 16, 4, 2, 2
+# headless, Blender prints an operator's reports on the process's stdout (fd 1)
+sys.stdout.flush()
+saved, cap = os.dup(1), tempfile.TemporaryFile()
+os.dup2(cap.fileno(), 1)
+try:
+    res = run_op(bpy.ops.cloud_inverse.estimate, "EXEC_DEFAULT")
+finally:
+    sys.stdout.flush()
+    os.dup2(saved, 1)
+    os.close(saved)
+cap.seek(0)
+emit({"result": res[0], "printed": cap.read().decode("utf-8", "replace")})
+"""
+
+
+@needs_openvdb
+def test_the_scenes_notes_reach_blenders_report_system():
+    """A lamp besides the sun lights the cloud in Cycles and not in the model: Estimate
+    still runs, and reports it as a warning (not only on the console's Python warnings)."""
+    r = run_bpy(NOTES)
+    assert r["result"] == ["FINISHED"], r
+    lines = [ln for ln in r["printed"].splitlines() if ln.lower().startswith("warning") and "Fill" in ln]
+    assert lines and "lights besides the sun" in lines[0], r["printed"][-2000:]

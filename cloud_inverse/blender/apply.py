@@ -8,7 +8,7 @@ A candidate (core Params) goes into four places, each its own module:
   around camera and cloud, :mod:`.haze_box`)
   (:mod:`.world`);
 * Cycles: volume bounces = k_max − 1 (orders 1..k_max), total bounces ≥ that, no sample
-  clamping, Standard view transform, exposure 0, gamma 1, look None
+  clamping, film exposure 1, Standard view transform, exposure 0, gamma 1, look None
   (:func:`write_render_settings`).
 
 :func:`channels` is the one list of the values a parameter set changes: Apply writes
@@ -125,6 +125,8 @@ def write_render_settings(scene, k_max: int) -> None:
     # a front-lit cloud at g = 0.9 (the model has no clamp; docs/design-notes.md §3)
     cy.sample_clamp_direct = 0.0
     cy.sample_clamp_indirect = 0.0
+    # Film > Exposure scales the whole render (2 doubles it) before the view transform
+    cy.film_exposure = 1.0
     vs = scene.view_settings
     vs.view_transform = "Standard"
     vs.look = "None"

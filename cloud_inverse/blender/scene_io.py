@@ -225,12 +225,17 @@ def sun_from_object(ob) -> Sun:
 
 def render_notes(scene, vol_ob, sun_ob) -> list[str]:
     """What in the scene makes Cycles render the cloud otherwise than the model will:
-    the Volume object off in renders or to camera rays, and lamps besides the sun
-    (the model is lit by the sun and the sky only). One line each."""
+    the Volume object off in renders or to camera rays, the camera's depth of field,
+    and lamps besides the sun (the model is lit by the sun and the sky only). One line
+    each."""
     notes = []
     if vol_ob.hide_render or not getattr(vol_ob, "visible_camera", True):
         notes.append(f"Volume object '{vol_ob.name}' is disabled in renders (Object Properties > Visibility): "
                      "Cycles will not show the cloud after Apply")
+    cam = scene.camera
+    if cam is not None and getattr(getattr(cam.data, "dof", None), "use_dof", False):
+        notes.append(f"camera '{cam.name}' has depth of field on: Cycles blurs the cloud out of focus, "
+                     "the model renders it sharp")
     lamps = sorted(ob.name for ob in scene.objects
                    if ob.type == "LIGHT" and ob is not sun_ob and not ob.hide_render)
     if lamps:

@@ -33,6 +33,7 @@ try:
 except Exception as e:
     bad = str(e)
 untouched = sc.world is None and len(nt.nodes) == 3 - (bpy.app.version < (5, 0, 0) and 0)
+sc.cycles.film_exposure = 2.5       # an artist's brighter film: Apply resets it
 w = apply.apply_candidate(sc, vol_ob, sun_ob, p, 8, np.full((6, 8, 3), 0.3, np.float32))
 n_nodes = len(nt.nodes)
 wt = sc.world.node_tree
@@ -120,6 +121,7 @@ emit({
     "world_output": wt.nodes[[n.bl_idname for n in wt.nodes].index("ShaderNodeOutputWorld")].inputs["Surface"].links[0].from_node == bg,
     "bounces": [sc.cycles.volume_bounces, sc.cycles.max_bounces], "engine": sc.render.engine,
     "clamp": [sc.cycles.sample_clamp_direct, sc.cycles.sample_clamp_indirect],
+    "film_exposure": sc.cycles.film_exposure,
     "view": [sc.view_settings.view_transform, sc.view_settings.look, sc.view_settings.exposure, sc.view_settings.gamma],
     "warnings": [w, w2], "reapplied": p2, "vol0": vol0, "atmo": atmo,
 })
@@ -145,6 +147,7 @@ def test_principled_volume_mapping():
     assert r["world_is_camera_only"] and r["world_output"]
     assert r["bounces"][0] == 7 and r["bounces"][1] >= 7 and r["engine"] == "CYCLES"
     assert r["clamp"] == [0.0, 0.0], "Cycles' sample clamping darkens what the model predicts"
+    assert r["film_exposure"] == 1.0, "Film > Exposure scales the render the model predicts"
     assert r["view"] == ["Standard", "None", 0.0, 1.0]
     assert r["warnings"][0] == [] and "haze volume" in r["warnings"][1][0]
     assert r["reapplied"]["L_in"] == pytest.approx(1.0) and r["reapplied"]["sigma_t"] == pytest.approx(1.0)

@@ -390,8 +390,8 @@ def test_grid_not_named_density_is_the_one_cycles_renders_after_apply(scene, tmp
 
 @needs_openvdb
 def test_what_cycles_renders_otherwise_is_reported(scene, tmp_path):
-    """A cloud off in renders and a lamp besides the sun: the estimate still runs, and
-    says why Cycles will not render what the candidates show."""
+    """A cloud off in renders, depth of field and a lamp besides the sun: the estimate
+    still runs, and says why Cycles will not render what the candidates show."""
     import bpy
     sio = _sio()
     _minimal_scene(scene, tmp_path)
@@ -399,9 +399,12 @@ def test_what_cycles_renders_otherwise_is_reported(scene, tmp_path):
     lamp = bpy.data.objects.new("Fill", bpy.data.lights.new("Fill", "POINT"))
     scene.collection.objects.link(lamp)
     scene.objects["Cloud"].hide_render = True
+    scene.camera.data.dof.use_dof = True
     with pytest.warns(vdb.VdbWarning):
         notes = sio.read_scene(scene).meta["warnings"]
-    assert len(notes) == 2 and "disabled in renders" in notes[0] and "Fill" in notes[1]
+    assert len(notes) == 3 and "disabled in renders" in notes[0] and "depth of field" in notes[1]
+    assert "Fill" in notes[2]
     lamp.hide_render = True
     scene.objects["Cloud"].hide_render = False
+    scene.camera.data.dof.use_dof = False
     assert sio.read_scene(scene).meta["warnings"] == []

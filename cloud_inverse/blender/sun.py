@@ -73,6 +73,34 @@ def direction_from_angles(azimuth_deg: float, elevation_deg: float):
     return Vector((math.sin(az) * math.cos(el), math.cos(az) * math.cos(el), math.sin(el)))
 
 
+def _rotation_path(sun_obj) -> str:
+    return {"QUATERNION": "rotation_quaternion", "AXIS_ANGLE": "rotation_axis_angle"}.get(
+        sun_obj.rotation_mode, "rotation_euler")
+
+
+def key_given_directions(scene, sun_obj, given: dict, other_frames) -> None:
+    """Key the lamp to the given suns {frame: (azimuth, elevation) degrees}, keeping the
+    direction it has at ``other_frames`` (the keys without a given sun): those frames
+    are keyed first at the rotation the lamp has there now, or a lamp with no animation
+    would take the given sun's rotation at every frame once keyed. The scene's frame
+    is put back."""
+    if not given:
+        return
+    path = _rotation_path(sun_obj)
+    frame0, keep = scene.frame_current, {}
+    try:
+        for f in sorted(set(other_frames) - set(given)):   # read all first: a key changes the curve
+            scene.frame_set(f)
+            keep[f] = tuple(getattr(sun_obj, path))
+    finally:
+        scene.frame_set(frame0)
+    for f, value in keep.items():
+        setattr(sun_obj, path, value)
+        sun_obj.keyframe_insert(path, frame=f)
+    for f, (az, el) in given.items():
+        key_direction(sun_obj, f, az, el)
+
+
 def key_direction(sun_obj, frame: int, azimuth_deg: float, elevation_deg: float) -> None:
     """Point the sun lamp so that its light comes from (azimuth, elevation) and key its
     rotation at ``frame`` (a sun lamp shines along its local −Z). The lamp keeps its
@@ -81,12 +109,10 @@ def key_direction(sun_obj, frame: int, azimuth_deg: float, elevation_deg: float)
     q = (-to_sun).to_track_quat("-Z", "Y")
     if sun_obj.rotation_mode == "QUATERNION":
         sun_obj.rotation_quaternion = q
-        sun_obj.keyframe_insert("rotation_quaternion", frame=frame)
     elif sun_obj.rotation_mode == "AXIS_ANGLE":
         axis, angle = q.to_axis_angle()
         sun_obj.rotation_axis_angle = (angle, *axis)
-        sun_obj.keyframe_insert("rotation_axis_angle", frame=frame)
     else:
         sun_obj.rotation_euler = q.to_euler(sun_obj.rotation_mode, sun_obj.rotation_euler)
-        sun_obj.keyframe_insert("rotation_euler", frame=frame)
+    sun_obj.keyframe_insert(_rotation_path(sun_obj), frame=frame)
 

@@ -108,8 +108,7 @@ def run(args, model_size) -> int:
     given = [(f, sun) for f, _, sun in keys if sun is not None]
     if given:   # keyed on the lamp first, so each frame below reads its own direction
         from ..blender import sun as bl_sun
-        for f, (az, el) in given:
-            bl_sun.key_direction(sun_ob, f, az, el)
+        bl_sun.key_given_directions(scene, sun_ob, dict(given), [f for f, _, sun in keys if sun is None])
         notes.append(f"the sun lamp '{sun_ob.name}' is keyed to the given direction at frame(s) "
                      f"{', '.join(str(f) for f, _ in given)}")
     entries, frame0 = [], scene.frame_current   # put back after the keys (applied.blend keeps it)

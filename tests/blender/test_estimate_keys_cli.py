@@ -170,3 +170,27 @@ def test_keys_with_a_given_sun(scenes, tmp_path):
         to_sun = [math.sin(a) * math.cos(e), math.cos(a) * math.cos(e), math.sin(e)]
         assert k["sun_direction"] == pytest.approx([-v for v in to_sun], abs=1e-5)   # the light travels away
     assert res["sequence"]["sun_animated"] is True
+
+
+@pytest.mark.blender
+def test_a_given_sun_leaves_the_other_keys_under_the_lamp(scenes, tmp_path):
+    """One key with ``@AZ,EL`` and one without, the lamp not animated: the key without
+    keeps the lamp's own direction. Keying the lamp at the given frame alone gave its
+    rotation to every frame (one keyframe holds everywhere), so both keys had the given
+    sun and the second key's precompute was the first's."""
+    import math
+    photos = [shared_file(p) for p in PHOTOS[:2]]
+    out = tmp_path / "out"
+    r = _run("-m", "cloud_inverse", "estimate", "--blend", str(scenes["still"]), "--cache", str(tmp_path / "c"),
+             "--key", f"1:{photos[0]}", "--key", f"9:{photos[1]}@240,10", "--out", str(out), *FAST)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads((out / "result.json").read_text())
+    lamp = _run("-c", "import sys, json, bpy\nbpy.ops.wm.open_mainfile(filepath=sys.argv[1])\n"
+                "m = bpy.data.objects['Sun'].matrix_world\nprint('RESULT ' + json.dumps([-m[i][2] for i in range(3)]))",
+                str(scenes["still"]))
+    own = json.loads([ln for ln in lamp.stdout.splitlines() if ln.startswith("RESULT ")][-1][7:])
+    assert res["keys"][0]["sun_given"] is None
+    assert res["keys"][0]["sun_direction"] == pytest.approx(own, abs=1e-5)
+    a, e = math.radians(240), math.radians(10)
+    given = [-math.sin(a) * math.cos(e), -math.cos(a) * math.cos(e), -math.sin(e)]
+    assert res["keys"][1]["sun_direction"] == pytest.approx(given, abs=1e-5)

@@ -105,11 +105,12 @@ emit({"dirs": dirs, "start": [float(x) for x in sc_core.sun.direction]})
 @needs_openvdb
 def test_a_key_with_a_given_sun_keys_the_lamp():
     """Given Sun on a key: the lamp's rotation is keyed to (azimuth, elevation) at its
-    frame before the keys are read; a key without it reads the lamp as it is there."""
+    frame before the keys are read; a key without it keeps the lamp's own direction."""
     import math
     out = run_bpy(GIVEN_SUN)
     a, e = math.radians(200), math.radians(60)
     to_sun = [math.sin(a) * math.cos(e), math.cos(a) * math.cos(e), math.sin(e)]
     assert out["dirs"]["1"] == pytest.approx([-v for v in to_sun], abs=1e-5), out
-    # one key on the lamp: constant extrapolation holds it at frame 9 too
-    assert out["dirs"]["9"] == pytest.approx(out["dirs"]["1"], abs=1e-5), out
+    # the key without a given sun keeps the lamp's own direction (before session 20 the
+    # one keyframe at frame 1 held the given sun at frame 9 too)
+    assert out["dirs"]["9"] == pytest.approx(out["start"], abs=1e-5), out

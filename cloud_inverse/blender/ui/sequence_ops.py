@@ -79,8 +79,8 @@ def read_key_inputs(context) -> list:
     if given:   # keyed on the lamp first (as estimate --key F:P@AZ,EL), so each frame reads its own
         from .. import scene_io, sun
         lamp = s.sun_object or scene_io.find_sun_object(scene)
-        for k in given:
-            sun.key_direction(lamp, k.frame, k.sun_azimuth, k.sun_elevation)
+        sun.key_given_directions(scene, lamp, {k.frame: (k.sun_azimuth, k.sun_elevation) for k in given},
+                                 [k.frame for k in s.keys if not k.use_sun])
     frame0, out = scene.frame_current, []
     try:
         for k in s.keys:

@@ -18,7 +18,7 @@ import numpy as np
 from ..core.errors import CloudInverseError
 from ..core.scene import Camera, Scene, Sun, Volume
 from ..core.io import vdb as core_vdb
-from .nodes import ensure_node_tree
+from .nodes import TAG, ensure_node_tree
 
 
 def _m(matrix) -> np.ndarray:
@@ -225,9 +225,9 @@ def sun_from_object(ob) -> Sun:
 
 def render_notes(scene, vol_ob, sun_ob) -> list[str]:
     """What in the scene makes Cycles render the cloud otherwise than the model will:
-    the Volume object off in renders or to camera rays, the camera's depth of field,
-    and lamps besides the sun (the model is lit by the sun and the sky only). One line
-    each."""
+    the Volume object off in renders or to camera rays, other volumes (objects, the
+    World's fog), the camera's depth of field, a render region, and lamps besides the
+    sun (the model is lit by the sun and the sky only). One line each; nothing changes."""
     notes = []
     if vol_ob.hide_render or not getattr(vol_ob, "visible_camera", True):
         notes.append(f"Volume object '{vol_ob.name}' is disabled in renders (Object Properties > Visibility): "
@@ -236,6 +236,21 @@ def render_notes(scene, vol_ob, sun_ob) -> list[str]:
     if cam is not None and getattr(getattr(cam.data, "dof", None), "use_dof", False):
         notes.append(f"camera '{cam.name}' has depth of field on: Cycles blurs the cloud out of focus, "
                      "the model renders it sharp")
+    others = sorted(ob.name for ob in scene.objects if ob.type == "VOLUME" and ob is not vol_ob and not ob.hide_render)
+    if others:
+        notes.append(f"other Volume objects render in Cycles too and the model does not see them "
+                     f"({', '.join(others)}): disable them in renders")
+    w = scene.world
+    # 5.x always uses a World's nodes (use_nodes is deprecated there); 4.2 may not
+    uses = w is not None and (bpy.app.version >= (5, 0, 0) or w.use_nodes)
+    nt = w.node_tree if uses else None
+    outs = [] if nt is None else [n for n in nt.nodes if n.bl_idname == "ShaderNodeOutputWorld"]
+    out = next((n for n in outs if n.is_active_output), outs[0] if outs else None)
+    if out is not None and any(ln.from_node.get(TAG) is None for ln in out.inputs["Volume"].links):
+        notes.append(f"the World '{scene.world.name}' has a volume (fog) that Cycles renders and the model does "
+                     "not see, unless the candidate has haze (κ_a > 0), which takes its place")
+    if scene.render.use_border:
+        notes.append("the render region (Output > Format > Render Region) is on: Cycles renders part of the frame")
     lamps = sorted(ob.name for ob in scene.objects
                    if ob.type == "LIGHT" and ob is not sun_ob and not ob.hide_render)
     if lamps:

@@ -390,8 +390,9 @@ def test_grid_not_named_density_is_the_one_cycles_renders_after_apply(scene, tmp
 
 @needs_openvdb
 def test_what_cycles_renders_otherwise_is_reported(scene, tmp_path):
-    """A cloud off in renders, depth of field and a lamp besides the sun: the estimate
-    still runs, and says why Cycles will not render what the candidates show."""
+    """A cloud off in renders, depth of field, a lamp besides the sun, another volume,
+    the World's fog, a render region: the estimate still runs, and says why Cycles will
+    not render what the candidates show."""
     import bpy
     sio = _sio()
     _minimal_scene(scene, tmp_path)
@@ -408,3 +409,16 @@ def test_what_cycles_renders_otherwise_is_reported(scene, tmp_path):
     scene.objects["Cloud"].hide_render = False
     scene.camera.data.dof.use_dof = False
     assert sio.read_scene(scene).meta["warnings"] == []
+    # another volume, the World's fog, a render region
+    fog = bpy.data.objects.new("Fog", bpy.data.volumes.new("Fog"))
+    scene.collection.objects.link(fog)
+    world = bpy.data.worlds.new("Hazy")
+    if bpy.app.version < (5, 0, 0):
+        world.use_nodes = True
+    wo = next(n for n in world.node_tree.nodes if n.bl_idname == "ShaderNodeOutputWorld")
+    world.node_tree.links.new(world.node_tree.nodes.new("ShaderNodeVolumePrincipled").outputs[0], wo.inputs["Volume"])
+    scene.world = world
+    scene.render.use_border = True
+    with pytest.warns(vdb.VdbWarning):
+        notes = sio.read_scene(scene, volume_name="Cloud").meta["warnings"]
+    assert len(notes) == 3 and "Fog" in notes[0] and "fog" in notes[1] and "render region" in notes[2], notes

@@ -26,7 +26,7 @@ import numpy as np
 from ..core.errors import CloudInverseError
 from ..core.model import haze as haze_model
 from ..core.params import Params
-from . import haze_box, material, scene_io, sun, world
+from . import haze_box, material, nodes, scene_io, sun, world
 from .nodes import TAG, applied_node, input_socket
 
 
@@ -99,6 +99,18 @@ def channels(volume_obj, sun_obj, scene=None, include_driven: bool = False) -> l
     return out
 
 
+def _animated_note(volume_obj, sun_obj, scene) -> list[str]:
+    """A line when F-curves (the artist's, or an earlier Keyframe's) animate values Apply
+    writes: the animation overrides them at the next frame change and in every render."""
+    keyed = sorted({ch.param for ch in channels(volume_obj, sun_obj, scene)
+                    if any(f.data_path == ch.data_path for f in nodes.fcurves(ch.id_block))})
+    if not keyed:
+        return []
+    return [f"{', '.join(keyed)} {'is' if len(keyed) == 1 else 'are'} keyframed in this scene: the animation "
+            "overrides what Apply wrote at the next frame change and in every render; Keyframe the candidate at "
+            "this frame (or clear those keys) for Cycles to render it"]
+
+
 def gather(chans, values) -> dict:
     """{param: value} from one value per channel (vector parameters split over several
     channels, κ_a, become a tuple in channel order)."""
@@ -145,7 +157,7 @@ def check_targets(scene, volume_obj, sun_obj) -> None:
 
 
 def apply_candidate(scene, volume_obj, sun_obj, params: Params, k_max: int, sky_image=None,
-                    haze: float | None = None) -> list[str]:
+                    haze: float | None = None, keying: bool = False) -> list[str]:
     """Write ``params`` into the scene (material, sun, world, Cycles). Returns warnings.
 
     sky_image: a bpy Image (linear) or an (H, W, 3) array, or None for a black sky.
@@ -153,6 +165,8 @@ def apply_candidate(scene, volume_obj, sun_obj, params: Params, k_max: int, sky_
     (core.model.haze.haze_effect), or None when no model is at hand. Under one 8-bit
     level (haze.HAZE_VISIBLE) κ_a is written as 0 and the warnings say so: the World
     Volume it needs costs Cycles several times the render for a haze no one can see.
+    keying: the caller keys the values at this frame next (Keyframe, a sequence), so
+    keyframed channels are no warning.
     Validates first, so a bad target leaves the scene untouched.
     """
     check_targets(scene, volume_obj, sun_obj)
@@ -173,6 +187,8 @@ def apply_candidate(scene, volume_obj, sun_obj, params: Params, k_max: int, sky_
     for ch in channels(volume_obj, sun_obj, scene, include_driven=True):
         ch.write(written)
     warnings = skipped + sun.drive_emission_colour(mat, sun_obj)
+    if not keying:
+        warnings += _animated_note(volume_obj, sun_obj, scene)
     write_render_settings(scene, k_max)
     scene[TAG + "_kappa_a"] = kappa
     scene[TAG + "_params"] = str(params.to_dict())

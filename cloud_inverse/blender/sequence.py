@@ -73,7 +73,8 @@ def apply_sequence(scene, volume_obj, sun_obj, keys, interpolation: str = "bezie
     warns: list[str] = []
     for k, sky in zip(keys, skies):
         scene.frame_set(k.frame)   # the artist's sun at this key (Apply leaves its rotation alone)
-        for w in apply.apply_candidate(scene, volume_obj, sun_obj, k.params, k.k_max, sky_image=sky, haze=k.haze):
+        for w in apply.apply_candidate(scene, volume_obj, sun_obj, k.params, k.k_max, sky_image=sky, haze=k.haze,
+                                       keying=True):
             if w not in warns:
                 warns.append(w)
         keyframes.keyframe_applied(scene, volume_obj, sun_obj, k.frame, atmosphere=atmosphere)

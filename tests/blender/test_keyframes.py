@@ -49,6 +49,9 @@ out["emission_125"] = list(es.default_value)[:3]
 out["sun_125"] = list(sun.data.color)
 out["emission_fcurves"] = [f.array_index for f in nodes.fcurves(nt) if f.data_path == ep]
 out["emission_drivers"] = sorted(f.array_index for f in nt.animation_data.drivers if f.data_path == ep)
+# an Apply onto keyframed channels says the animation wins; one that keys next does not
+out["apply_warns"] = apply.apply_candidate(sc, vol, sun, s.candidates[0].params(), 4)
+out["keying_warns"] = apply.apply_candidate(sc, vol, sun, s.candidates[0].params(), 4, keying=True)
 emit(out)
 """
 
@@ -78,6 +81,9 @@ def test_two_keyframed_sets_interpolate():
         assert vals[2] == pytest.approx(0.5 * (a + b), rel=1e-3), (k, vals)
     # green of c_in (the sun's colour) fades 0.98 → 0.55
     assert 0.55 < at["125.5"]["c_in"][1] < 0.98
+    keyed = [w for w in out["apply_warns"] if "keyframed" in w]
+    assert len(keyed) == 1 and "sigma_t" in keyed[0] and "L_in" in keyed[0], out["apply_warns"]
+    assert not any("keyframed" in w for w in out["keying_warns"])
     assert out["scene_125"]["sigma_t"] == pytest.approx(at["125.5"]["sigma_t"], abs=0.05)
     # κ_a (World "Kappa" node, one value for absorption and sky emission) interpolates too
     assert at["1"]["kappa_a"] == pytest.approx([0.02, 0.03, 0.04], abs=1e-6)

@@ -135,6 +135,7 @@ class _CandidateOperator:
     bl_options = {"REGISTER", "UNDO"}
 
     index: IntProperty(name="Candidate", default=-1, description="Index in the list (-1: the selected one)")
+    keys_after = False   # Keyframe keys what Apply wrote: keyframed channels are no warning then
 
     @classmethod
     def poll(cls, context):
@@ -165,7 +166,7 @@ class _CandidateOperator:
             source = _composite_source(context)   # checked before anything is written
             p = c.params()
             warns = bl_apply.apply_candidate(context.scene, vol, sun, p, c.k_max, _sky_for_render(context),
-                                             haze=_haze(context, p))
+                                             haze=_haze(context, p), keying=self.keys_after)
             warns += _composite_step(context, source)
             info = self.after_apply(context, c, vol, sun)
         except CloudInverseError as e:
@@ -189,6 +190,7 @@ class CLOUDINVERSE_OT_keyframe_candidate(_CandidateOperator, bpy.types.Operator)
     bl_label = "Keyframe"
 
     frame: IntProperty(name="Frame", default=-1, description="-1: the current frame")
+    keys_after = True
 
     def after_apply(self, context, c, vol, sun) -> str:
         f = context.scene.frame_current if self.frame < 0 else self.frame

@@ -223,6 +223,23 @@ def sun_from_object(ob) -> Sun:
 
 # -- the whole scene ---------------------------------------------------------------------
 
+def _rendered_objects(scene) -> set[str]:
+    """Names of the objects a render shows: in a collection of a rendered view layer that
+    is neither excluded nor disabled in renders, and not disabled in renders themselves."""
+    names: set[str] = set()
+    for vl in scene.view_layers:
+        if not vl.use:
+            continue
+        stack = [vl.layer_collection]
+        while stack:
+            lc = stack.pop()
+            if lc.exclude or lc.collection.hide_render:
+                continue
+            names.update(o.name for o in lc.collection.objects if not o.hide_render)
+            stack.extend(lc.children)
+    return names
+
+
 def render_notes(scene, vol_ob, sun_ob) -> list[str]:
     """What in the scene makes Cycles render the cloud otherwise than the model will:
     the Volume object off in renders or to camera rays, other volumes (objects, the
@@ -236,7 +253,8 @@ def render_notes(scene, vol_ob, sun_ob) -> list[str]:
     if cam is not None and getattr(getattr(cam.data, "dof", None), "use_dof", False):
         notes.append(f"camera '{cam.name}' has depth of field on: Cycles blurs the cloud out of focus, "
                      "the model renders it sharp")
-    others = sorted(ob.name for ob in scene.objects if ob.type == "VOLUME" and ob is not vol_ob and not ob.hide_render)
+    rendered = _rendered_objects(scene)
+    others = sorted(ob.name for ob in scene.objects if ob.type == "VOLUME" and ob is not vol_ob and ob.name in rendered)
     if others:
         notes.append(f"other Volume objects render in Cycles too and the model does not see them "
                      f"({', '.join(others)}): disable them in renders")
@@ -251,8 +269,7 @@ def render_notes(scene, vol_ob, sun_ob) -> list[str]:
                      "not see, unless the candidate has haze (κ_a > 0), which takes its place")
     if scene.render.use_border:
         notes.append("the render region (Output > Format > Render Region) is on: Cycles renders part of the frame")
-    lamps = sorted(ob.name for ob in scene.objects
-                   if ob.type == "LIGHT" and ob is not sun_ob and not ob.hide_render)
+    lamps = sorted(ob.name for ob in scene.objects if ob.type == "LIGHT" and ob is not sun_ob and ob.name in rendered)
     if lamps:
         notes.append(f"lights besides the sun also light the cloud in Cycles, and the model does not see them "
                      f"({', '.join(lamps)}): disable them in renders for the candidates to be what Cycles gives")

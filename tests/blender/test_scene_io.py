@@ -422,3 +422,10 @@ def test_what_cycles_renders_otherwise_is_reported(scene, tmp_path):
     with pytest.warns(vdb.VdbWarning):
         notes = sio.read_scene(scene, volume_name="Cloud").meta["warnings"]
     assert len(notes) == 3 and "Fog" in notes[0] and "fog" in notes[1] and "render region" in notes[2], notes
+    # a lamp in a collection the view layer excludes renders nothing: no note
+    attic = bpy.data.collections.new("Attic")
+    scene.collection.children.link(attic)
+    attic.objects.link(bpy.data.objects.new("Old lamp", bpy.data.lights.new("Old lamp", "AREA")))
+    bpy.context.view_layer.layer_collection.children["Attic"].exclude = True
+    with pytest.warns(vdb.VdbWarning):
+        assert not any("Old lamp" in n for n in sio.read_scene(scene, volume_name="Cloud").meta["warnings"])

@@ -33,9 +33,13 @@ def _scene(scene):
 # -- volume ------------------------------------------------------------------------------
 
 def find_volume_object(scene=None, name: str | None = None):
-    """The scene's Volume object: the one named ``name``, or the only one."""
+    """The scene's Volume object: the one named ``name``, or the only one (the only one
+    that renders, when others are disabled in renders or in excluded collections)."""
     scene = _scene(scene)
     vols = [ob for ob in scene.objects if ob.type == "VOLUME"]
+    shown = _rendered_objects(scene)
+    if any(ob.name in shown for ob in vols):   # one that renders is the cloud; others are off
+        vols = [ob for ob in vols if ob.name in shown]
     if name is not None:
         ob = scene.objects.get(name)
         if ob is None:
@@ -196,7 +200,8 @@ def camera_from_scene(scene=None) -> Camera:
 # -- sun ---------------------------------------------------------------------------------
 
 def find_sun_object(scene=None, name: str | None = None):
-    """The sun lamp: the one named ``name``, or the only Sun light that renders."""
+    """The sun lamp: the one named ``name``, or the only Sun light that renders (not
+    disabled in renders, not in an excluded collection)."""
     scene = _scene(scene)
     if name is not None:
         ob = scene.objects.get(name)
@@ -205,8 +210,8 @@ def find_sun_object(scene=None, name: str | None = None):
         if ob.type != "LIGHT" or ob.data.type != "SUN":
             raise CloudInverseError(f"object '{name}' is not a Sun light")
         return ob
-    suns = [ob for ob in scene.objects
-            if ob.type == "LIGHT" and ob.data.type == "SUN" and not ob.hide_render]
+    shown = _rendered_objects(scene)
+    suns = [ob for ob in scene.objects if ob.type == "LIGHT" and ob.data.type == "SUN" and ob.name in shown]
     if not suns:
         raise CloudInverseError(f"scene '{scene.name}' has no Sun light (Add > Light > Sun)")
     if len(suns) > 1:

@@ -429,3 +429,24 @@ def test_what_cycles_renders_otherwise_is_reported(scene, tmp_path):
     bpy.context.view_layer.layer_collection.children["Attic"].exclude = True
     with pytest.warns(vdb.VdbWarning):
         assert not any("Old lamp" in n for n in sio.read_scene(scene, volume_name="Cloud").meta["warnings"])
+
+
+@needs_openvdb
+def test_a_second_cloud_or_sun_that_does_not_render_is_no_choice_to_make(scene, tmp_path):
+    """A spare Volume object and a spare sun in a collection the view layer excludes (an
+    artist's attic): the one that renders is the cloud, the other the sun, no error."""
+    import bpy
+    sio = _sio()
+    core = _minimal_scene(scene, tmp_path)
+    attic = bpy.data.collections.new("Attic")
+    scene.collection.children.link(attic)
+    spare = sio.add_volume_object(core.volume, tmp_path, scene, name="Spare cloud")
+    for c in list(spare.users_collection):
+        c.objects.unlink(spare)
+    attic.objects.link(spare)
+    lamp = bpy.data.objects.new("Spare sun", bpy.data.lights.new("Spare sun", "SUN"))
+    attic.objects.link(lamp)
+    with pytest.raises(CloudInverseError, match="2 Volume objects"):
+        sio.find_volume_object(scene)
+    bpy.context.view_layer.layer_collection.children["Attic"].exclude = True
+    assert sio.find_volume_object(scene).name == "Cloud" and sio.find_sun_object(scene).name == "Sun"

@@ -48,6 +48,12 @@ def find_volume_object(scene=None, name: str | None = None):
             raise CloudInverseError(f"object '{name}' is a {ob.type.lower()}, not a Volume object")
         return ob
     if not vols:
+        inst = sorted(ob.name for ob in scene.objects if ob.instance_type == "COLLECTION" and ob.instance_collection
+                      and any(o.type == "VOLUME" for o in ob.instance_collection.all_objects))
+        if inst:
+            raise CloudInverseError(f"the cloud in scene '{scene.name}' is a collection instance ({', '.join(inst)}): "
+                                    "make it real first (Object > Apply > Make Instances Real), or link the Volume "
+                                    "object itself")
         raise CloudInverseError(f"scene '{scene.name}' has no Volume object: add one with a .vdb file "
                                 "(Add > Volume > Import OpenVDB)")
     if len(vols) > 1:

@@ -450,3 +450,23 @@ def test_a_second_cloud_or_sun_that_does_not_render_is_no_choice_to_make(scene, 
         sio.find_volume_object(scene)
     bpy.context.view_layer.layer_collection.children["Attic"].exclude = True
     assert sio.find_volume_object(scene).name == "Cloud" and sio.find_sun_object(scene).name == "Sun"
+
+
+@needs_openvdb
+def test_a_cloud_linked_as_a_collection_instance_is_named_in_the_error(scene, tmp_path):
+    """A cloud brought in as a collection instance (an Empty instancing a collection that
+    holds the Volume object, which is not in the scene itself): one line saying so and
+    what to do, not 'no Volume object'."""
+    import bpy
+    sio = _sio()
+    core = default_scene((24, 16, 24), width=64, height=48)
+    lib = bpy.data.collections.new("Cloud asset")
+    ob = sio.add_volume_object(core.volume, tmp_path, scene, name="Cloud")
+    for c in list(ob.users_collection):
+        c.objects.unlink(ob)
+    lib.objects.link(ob)
+    empty = bpy.data.objects.new("Cloud instance", None)
+    empty.instance_type, empty.instance_collection = "COLLECTION", lib
+    scene.collection.objects.link(empty)
+    msg = _expect_error(scene, lambda: sio.find_volume_object(scene), "collection instance")
+    assert "Cloud instance" in msg and "Make Instances Real" in msg

@@ -305,7 +305,7 @@ def read_scene(scene=None, volume_name: str | None = None, sun_name: str | None 
     return Scene(volume=vol, camera=cam, sun=sun_from_object(sun_ob),
                  meta={"volume_object": vol_ob.name, "sun_object": sun_ob.name,
                        "camera_object": scene.camera.name, "frame": scene.frame_current,
-                       "warnings": notes})
+                       "density_scale": cycles_density_scale(vol_ob), "warnings": notes})
 
 
 def cloud_depth_range(camera: Camera, volume: Volume) -> tuple[float, float] | None:

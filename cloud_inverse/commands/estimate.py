@@ -165,7 +165,11 @@ def _search_and_write(args, core_scene, scene, analysis, out, blend, size, timin
                          "structure_weight": settings.structure, "structure_search": settings.structure_search,
                          "light": settings.light, "starts": settings.starts},
               "ranges": ranges.to_dict(), "model": {"width": W, "height": H, "cloud_pixels": pre.n_pixels,
-                                                   "k_max": pre.k_max, "blend": str(blend)}}
+                                                   "k_max": pre.k_max, "blend": str(blend)},
+              # what was read, and the object-space factor Cycles renders the grid with
+              "scene": {**{k: core_scene.meta.get(k) for k in ("volume_object", "sun_object", "camera_object",
+                                                               "frame", "density_scale")},
+                        "notes": list(dict.fromkeys(core_scene.meta.get("warnings", [])))}}
     if args.apply:
         t = time.perf_counter()
         vol_ob = scene_io.find_volume_object(scene, args.object)

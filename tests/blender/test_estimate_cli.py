@@ -61,6 +61,8 @@ def test_estimate_writes_result_json_and_candidates(blend, tmp_path):
     assert (out / "applied.blend").is_file()
     assert res["search"]["plausible"] is True and res["search"]["prior_weight"] > 0
     assert res["search"]["light"] == "best" and res["search"]["starts"] == 2
+    assert res["scene"]["density_scale"] == 1.0 and res["scene"]["notes"] == []   # a scale-1 object, nothing to say
+    assert res["scene"]["volume_object"] and res["scene"]["sun_object"]
 
 
 @pytest.mark.blender

@@ -80,15 +80,16 @@ def ensure_node_tree(idblock):
     return idblock.node_tree
 
 
+def find_output(nt, idname: str):
+    """The active output node of type ``idname``, else the first, else None (reads only)."""
+    outs = [n for n in nt.nodes if n.bl_idname == idname]
+    return next((n for n in outs if getattr(n, "is_active_output", False)), outs[0] if outs else None)
+
+
 def active_output(nt, idname: str):
     """The active output node of type ``idname`` (else the first, else a new tagged one)."""
-    outs = [n for n in nt.nodes if n.bl_idname == idname]
-    for n in outs:
-        if getattr(n, "is_active_output", False):
-            return n
-    if outs:
-        return outs[0]
-    return tagged(nt, "Output", idname, (400, 0))
+    out = find_output(nt, idname)
+    return out if out is not None else tagged(nt, "Output", idname, (400, 0))
 
 
 def mix_rgb(nt, role: str, location):

@@ -18,7 +18,7 @@ import numpy as np
 from ..core.errors import CloudInverseError
 from ..core.scene import Camera, Scene, Sun, Volume
 from ..core.io import vdb as core_vdb
-from .nodes import TAG, ensure_node_tree
+from .nodes import TAG, ensure_node_tree, find_output
 
 
 def _m(matrix) -> np.ndarray:
@@ -273,8 +273,7 @@ def render_notes(scene, vol_ob, sun_ob) -> list[str]:
     # 5.x always uses a World's nodes (use_nodes is deprecated there); 4.2 may not
     uses = w is not None and (bpy.app.version >= (5, 0, 0) or w.use_nodes)
     nt = w.node_tree if uses else None
-    outs = [] if nt is None else [n for n in nt.nodes if n.bl_idname == "ShaderNodeOutputWorld"]
-    out = next((n for n in outs if n.is_active_output), outs[0] if outs else None)
+    out = None if nt is None else find_output(nt, "ShaderNodeOutputWorld")
     if out is not None and any(ln.from_node.get(TAG) is None for ln in out.inputs["Volume"].links):
         notes.append(f"the World '{scene.world.name}' has a volume (fog) that Cycles renders and the model does "
                      "not see, unless the candidate has haze (κ_a > 0), which takes its place")

@@ -1,7 +1,7 @@
 """Artists' own scenes through the command line: does Cycles render what the panel shows?
 
     .venv/bin/python scripts/artist_scenes.py [--only A B …] [--out DIR] [--samples N]
-                                              [--path-factor F] [--data ../shared/data]
+                                              [--path-factor F] [--no-refine] [--data ../shared/data]
 
 Each case is a .blend built the way an artist or a TD builds one, not with the
 project's own helpers: a Volume object reading a shared VDB in place, scaled (uniformly,
@@ -97,7 +97,8 @@ def build(case: dict, data: Path, blend: Path) -> None:
     bpy.ops.wm.save_as_mainfile(filepath=str(blend))
 
 
-def check(name: str, case: dict, data: Path, out: Path, samples: int, path_factor: int) -> dict:
+def check(name: str, case: dict, data: Path, out: Path, samples: int, path_factor: int,
+          refine: bool = True) -> dict:
     """Build, estimate --apply, render applied.blend; the row of DIR/result.json."""
     import bpy
     import cv2
@@ -112,14 +113,15 @@ def check(name: str, case: dict, data: Path, out: Path, samples: int, path_facto
     build(case, data, folder / "scene.blend")
     cmd = [sys.executable, "-m", "cloud_inverse", "estimate", "--blend", str(folder / "scene.blend"),
            "--photo", str(data / "photos" / case["photo"]), "--out", str(folder / "est"), "--apply",
-           "--path-factor", str(path_factor)]
+           "--path-factor", str(path_factor)] + ([] if refine else ["--no-refine"])
     t = time.perf_counter()
     r = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=str(ROOT)))
     est_s = time.perf_counter() - t
     lines = [ln for ln in (r.stdout + r.stderr).splitlines() if ln.startswith(("warning", "error", "best O"))]
     if r.returncode != 0:
         return {"case": name, "rc": r.returncode, "messages": lines}
-    best = json.loads((folder / "est" / "result.json").read_text())["candidates"][0]
+    res = json.loads((folder / "est" / "result.json").read_text())
+    best, refined = res["candidates"][0], res["search"].get("refine")
     bpy.ops.wm.open_mainfile(filepath=str(folder / "est" / "applied.blend"))
     scene = bpy.context.scene
     png = cv2.cvtColor(cv2.imread(str(folder / "est" / best["image"])), cv2.COLOR_BGR2RGB)
@@ -139,6 +141,7 @@ def check(name: str, case: dict, data: Path, out: Path, samples: int, path_facto
             "params": best["params"], "model_vs_cycles_O": round(O, 4), "rmse": round(rmse, 4),
             "mean_ratio": round(float(cyc[mask].mean() / max(model[mask].mean(), 1e-12)), 4),
             "cloud_px": int(mask.sum()), "estimate_s": round(est_s, 1), "render_s": round(render_s, 1),
+            "refine": None if refined is None else {k: refined[k] for k in ("O_full", "O_quiet", "O", "precompute_s")},
             "messages": lines}
 
 
@@ -148,6 +151,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="artist_scenes")
     ap.add_argument("--samples", type=int, default=64, help="Cycles samples of the applied render, denoised")
     ap.add_argument("--path-factor", type=int, default=1, help="estimate --path-factor (the panel's Path Factor)")
+    ap.add_argument("--no-refine", action="store_true", help="estimate --no-refine (no Refine Best)")
     ap.add_argument("--data", default=str(DATA))
     args = ap.parse_args(argv)
     data, out = Path(args.data), Path(args.out)
@@ -157,7 +161,7 @@ def main(argv=None) -> int:
     sys.path.insert(0, str(ROOT))
     rows = []
     for name in args.only:
-        row = check(name, CASES[name], data, out, args.samples, args.path_factor)
+        row = check(name, CASES[name], data, out, args.samples, args.path_factor, refine=not args.no_refine)
         rows.append(row)
         print(json.dumps(row, default=str), flush=True)
     (out / "result.json").write_text(json.dumps(rows, indent=1, default=str))

@@ -96,6 +96,9 @@ OPTIONS = {
                          help="match the histogram alone: no preference for cloud-like albedo and anisotropy "
                               "between near-ties, the sun's colour not kept to R >= G >= B, top-k not spread over "
                               "distinct looks (core/search/plausible.py, core/model/light_colour.py)"),
+    "no_refine": dict(action="store_true",
+                      help="skip Refine Best: the quiet precompute on the best candidate's own σ_t and g nodes and "
+                           "the polish on it (about one more precompute's time on a cache miss; core/refine.py)"),
     "structure": dict(type=float_in((0.0, 100.0), "the structure weight"), default=0.0, metavar="WEIGHT",
                       help="score O + WEIGHT × the structure distance (local contrast, edge profile, lit/shadow "
                            "spread against the photo's; core/model/structure.py); 0 = the histogram alone "
@@ -363,12 +366,14 @@ def check_outputs_writable(paths, inputs=()) -> None:
                                     "choose another --out")
 
 
-def precompute_and_search(args, core_scene, analysis, size, warn_prefix: str = ""):
+def precompute_and_search(args, core_scene, analysis, size, warn_prefix: str = "", refine: bool = True):
     """``estimate``'s core for one scene and photo (the single-photo command and each key
     of a keyed sequence): the precompute (cached, ``args.spp`` / ``args.cache`` /
     ``args.no_cache``), the few-cloud-pixels warning (printed, led by ``warn_prefix``),
     the search with the command's settings (optimizer, GA stops, objective, seed, top-k,
-    Plausible Clouds, the structure weight ``args.structure`` where the command has it).
+    Plausible Clouds, the structure weight ``args.structure`` where the command has it),
+    then Refine Best when ``refine`` and not ``args.no_refine`` (est.refine: its report;
+    commands without the option skip it).
     size (W, H) of the model's image. Returns (pre, settings, sky (H, W, 3) linear, est,
     timings {precompute…, estimate_s})."""
     from ..core import limits
@@ -398,20 +403,30 @@ def precompute_and_search(args, core_scene, analysis, size, warn_prefix: str = "
     est = estimate(pre, settings, target_hist=analysis.histogram, c_in=analysis.c_in, sky=sky,
                    structure_target=structure_target_of(analysis), light_stats=analysis.light_stats())
     timings["estimate_s"] = time.perf_counter() - t
+    if refine and not getattr(args, "no_refine", True):
+        from ..core import refine
+        t = time.perf_counter()
+        with quiet_compiler():
+            est, _, info = refine.refine_best(core_scene, cfg, pre, est, settings, analysis, folder=args.cache,
+                                              use_cache=not args.no_cache)
+        timings["refine_s"] = time.perf_counter() - t
+        est.refine = info
     return pre, settings, sky, est, timings
 
 
 def write_candidates(out: Path, candidates, folder: str = "") -> list[dict]:
     """Each candidate's model image as ``out/folder/candidate_NN.png`` → its result.json
     entry (rank, O, prior, structure (the structure distance; None without the photo's
-    descriptors), image path relative to ``out``, the parameters)."""
+    descriptors), image path relative to ``out``, refined (O and image from Refine
+    Best's quiet terms: the first candidate's O may then be above the next one's,
+    which keep the full terms'), the parameters)."""
     rows = []
     for c in candidates:
         name = f"{folder}/candidate_{c.rank:02d}.png" if folder else f"candidate_{c.rank:02d}.png"
         write_png(out / name, c.image)
         p = c.params.to_dict()
         rows.append({"rank": c.rank, "O": c.O, "prior": c.prior, "structure": getattr(c, "structure", None),
-                     "image": name,
+                     "image": name, "refined": bool(getattr(c, "refined", False)),
                      "params": {k: p[k] for k in ("L_in", "g", "sigma_t", "beta", "L_amb", "kappa_a", "c_in")}})
     return rows
 

@@ -50,6 +50,7 @@ def add_arguments(p):
                       help="GA stops below this O (paper: 0.5, which stops a noise-free synthetic source early)")
     common.add_option(p, "top_k", default=4, help="candidates on the contact sheet (default 4)")
     common.add_option(p, "light")
+    common.add_option(p, "no_refine")
     common.add_option(p, "seed", help="seed of the cloud, the precompute and the search (default 0)")
     common.add_option(p, "backend")
     common.add_option(p, "cache", help="precompute cache folder (default: DIR/cache)")
@@ -162,6 +163,15 @@ def _demo(args, bpy, shape, out, W, H, photo_path, analysis, timings, t_all, log
     est = estimate(pre, st, target_hist=analysis.histogram, c_in=analysis.c_in, sky=sky_frame,
                    light_stats=analysis.light_stats(), progress=progress)
     timings["estimate_s"] = time.perf_counter() - t
+    refined = None
+    if not args.no_refine:
+        from ..core import refine
+        t = time.perf_counter()
+        est, _, refined = refine.refine_best(core_scene, cfg, pre, est, st, analysis, backend=args.backend,
+                                             folder=args.cache or (out / "cache"), progress=progress)
+        timings["refine_s"] = time.perf_counter() - t
+        log(f"Refine Best: O {refined['O_full']:.4f} on the full terms, {refined['O_quiet']:.4f} on its own "
+            f"quiet ones, {refined['O']:.4f} polished there ({timings['refine_s']:.0f} s)")
     best = est.candidates[0]
     log(f"best O = {best.O:.4f} {json.dumps(best.params.to_dict())}")
 
@@ -210,7 +220,7 @@ def _demo(args, bpy, shape, out, W, H, photo_path, analysis, timings, t_all, log
         "framing": None if framed is None else framed.to_dict(), "hidden_share": hidden,
         "volume": list(shape), "image": [W, H], "k_max": pre.k_max, "cycles_samples": args.samples,
         "search": {"light": args.light, "n_iterations": est.search.n_iterations, "n_evals": est.search.n_evals,
-                   "stop_reason": est.search.stop_reason},
+                   "stop_reason": est.search.stop_reason, "refine": refined},
     })
     log(f"wrote {out / 'contact_sheet.png'}, {blend}, {out / 'result.json'} in {timings['total_s']:.0f} s")
     return 0

@@ -47,6 +47,7 @@ def add_arguments(p):
     p.add_argument("--objective", default="l1", help="l1 (eq. 2), correlation, chi2, intersection, bhattacharyya, emd")
     common.add_option(p, "top_k")
     common.add_option(p, "no_plausible")
+    common.add_option(p, "no_refine")
     common.add_option(p, "structure")
     common.add_option(p, "structure_search")
     common.add_option(p, "light")
@@ -163,7 +164,7 @@ def _search_and_write(args, core_scene, scene, analysis, out, blend, size, timin
                          "history": est.search.history, "objective": args.objective,
                          "plausible": settings.plausible, "prior_weight": est.search.weight,
                          "structure_weight": settings.structure, "structure_search": settings.structure_search,
-                         "light": settings.light, "starts": settings.starts},
+                         "light": settings.light, "starts": settings.starts, "refine": est.refine},
               "ranges": ranges.to_dict(), "model": {"width": W, "height": H, "cloud_pixels": pre.n_pixels,
                                                    "k_max": pre.k_max, "blend": str(blend)},
               # what was read, and the object-space factor Cycles renders the grid with

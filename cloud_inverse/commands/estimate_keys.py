@@ -182,7 +182,8 @@ def _estimate_and_write(args, scene, vol_ob, sun_ob, entries, notes, sun_animate
         done += 1
         try:
             pre, settings, sky, est, t_run = common.precompute_and_search(
-                args, e["scene"], e["analysis"], e["size"], warn_prefix=f"key {e['frame']}: ")
+                args, e["scene"], e["analysis"], e["size"], warn_prefix=f"key {e['frame']}: ",
+                refine=False)   # the coherent choice reads every key's candidates on one model
             e["timings"].update(t_run)
         except CloudInverseError as err:
             e["status"], e["reason"] = "failed", str(err)

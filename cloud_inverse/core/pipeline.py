@@ -98,6 +98,7 @@ class Candidate:
     image: np.ndarray                # (H, W, 3) linear, the model's prediction
     prior: float = 0.0               # plausibility penalty P in [0, 1) (0 when off); rank by O + λ·P
     structure: float | None = None   # structure distance D of ``image`` to the photo's (None: no photo descriptors)
+    refined: bool = False            # O and image from Refine Best's quiet terms (core.refine), not the full ones
 
 
 @dataclass
@@ -105,6 +106,7 @@ class Estimate:
     candidates: list
     search: SearchResult
     timings: dict
+    refine: dict | None = None       # core.refine's report when the first candidate was refined
 
 
 def resize_sky(sky: np.ndarray, height: int, width: int) -> np.ndarray:

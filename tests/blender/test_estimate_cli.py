@@ -63,6 +63,11 @@ def test_estimate_writes_result_json_and_candidates(blend, tmp_path):
     assert res["search"]["light"] == "best" and res["search"]["starts"] == 2
     assert res["scene"]["density_scale"] == 1.0 and res["scene"]["notes"] == []   # a scale-1 object, nothing to say
     assert res["scene"]["volume_object"] and res["scene"]["sun_object"]
+    # Refine Best (on by default): the first candidate's image and O from its own quiet terms
+    ref = res["search"]["refine"]
+    assert c[0]["refined"] and not any(x["refined"] for x in c[1:])
+    assert c[0]["O"] == pytest.approx(ref["O"]) and len(ref["sigma_nodes"]) == 4 and len(ref["g_nodes"]) == 4
+    assert "refine_s" in res["timings"]
 
 
 @pytest.mark.blender
@@ -70,12 +75,14 @@ def test_estimate_no_plausible_is_the_histogram_alone(blend, tmp_path):
     photo = shared_file(PHOTO)
     out = tmp_path / "out"
     r = _run("-m", "cloud_inverse", "estimate", "--blend", str(blend), "--photo", str(photo), "--out", str(out),
-             "--cache", str(tmp_path / "cache"), "--no-plausible", *FAST)
+             "--cache", str(tmp_path / "cache"), "--no-plausible", "--no-refine", *FAST)
     assert r.returncode == 0, r.stderr[-3000:]
     res = json.loads((out / "result.json").read_text())
     assert res["search"]["plausible"] is False and res["search"]["prior_weight"] == 0
     o = [x["O"] for x in res["candidates"]]
     assert o == sorted(o) and all(x["prior"] == 0 for x in res["candidates"])
+    # --no-refine: every candidate as the search found it
+    assert res["search"]["refine"] is None and not any(x["refined"] for x in res["candidates"])
 
 
 @pytest.mark.blender

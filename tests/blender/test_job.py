@@ -182,7 +182,12 @@ def snapshot():
 out = {{}}
 before = snapshot()
 for name, pred in (("precompute", lambda j: j.stage == "multiple scattering"),
-                   ("search", lambda j: j.stage in ("ga", "memetic") and j.fraction > 0.7)):
+                   # late in the search: its share of the bar ends where Refine Best's begins
+                   ("search", lambda j: j.stage in ("ga", "memetic") and j.fraction > 0.7 * jobs.REFINE_SHARE),
+                   ("refine", lambda j: j.stage.startswith("refine: multiple"))):
+    s.seed += 1                       # a precompute not cached: each cancel finds its stage
+    if name == "refine":
+        s.ga_iterations = 3           # a search that ends
     cancel_at(pred)
     t = time.perf_counter()
     r = bpy.ops.cloud_inverse.estimate()
@@ -197,7 +202,7 @@ print("RESULT " + json.dumps(out))
 @needs_openvdb
 def test_cancelled_estimate_leaves_every_datablock_as_it_was():
     out = _run_script(_OPERATOR_SCRIPT, spp=256, w=64, h=48)
-    for name in ("precompute", "search"):
+    for name in ("precompute", "search", "refine"):
         r = out[name]
         assert r["result"] == ["CANCELLED"], r
         assert "cancelled" in r["message"], r
@@ -211,7 +216,7 @@ s.ga_iterations, s.ga_size, s.top_k = 3, 8, 3
 stored = []
 real_store = jobs.store_result
 def spy(context, res):
-    stored.append((bool(res.get("first")), len(context.scene.cloud_inverse.candidates)))
+    stored.append((bool(res.get("first")), res.get("note")))
     real_store(context, res)
 jobs.store_result = spy
 
@@ -221,6 +226,13 @@ def listing():
 out = {{}}
 r = bpy.ops.cloud_inverse.estimate()                 # first run: a quick pass, then the full one
 out["first_run"] = {{"result": sorted(r), "stored": list(stored), "listing": listing()}}
+stored[:] = []
+s.refine = False                                     # the full terms cached: one result, as found
+r = bpy.ops.cloud_inverse.estimate()
+out["unrefined"] = {{"result": sorted(r), "stored": list(stored), "listing": listing()}}
+s.refine = True
+r = bpy.ops.cloud_inverse.estimate()                 # both precomputes cached now
+out["again"] = {{"result": sorted(r), "listing": listing()}}
 before, stored[:] = listing(), []
 s.seed = 1                                           # another precompute: not cached
 cancel_at(lambda j: j.partials >= 1 and j.stage == "multiple scattering")
@@ -239,7 +251,14 @@ def test_first_candidates_show_and_a_cancel_restores_the_previous_ones():
     first = out["first_run"]
     assert first["result"] == ["FINISHED"]
     # the quick pass's candidates were stored first, then the full pass's replaced them
-    assert [f for f, _ in first["stored"]] == [True, False] and len(first["listing"]) >= 1
+    # while Refine Best ran (the panel saying so), then the refined ones
+    from cloud_inverse.blender.ui.jobs import REFINE_NOTE
+    assert first["stored"] == [[True, None], [False, REFINE_NOTE], [False, None]] and len(first["listing"]) >= 1
+    # Refine Best replaces the first candidate only, and off it is not run
+    un = out["unrefined"]
+    assert un["result"] == ["FINISHED"] and un["stored"] == [[False, None]]
+    assert un["listing"][1:] == first["listing"][1:] and un["listing"][0] != first["listing"][0]
+    assert out["again"]["listing"] == first["listing"], "Refine Best is not reproducible from the cache"
     c = out["cancelled"]
     assert c["result"] == ["CANCELLED"] and "cancelled" in c["message"]
     assert [f for f, _ in c["stored"]] == [True], "the quick pass was not shown before the cancel"

@@ -48,6 +48,7 @@ class JobInputs:
     mask_method: str | None = None             # the cloud mask's classifier (None: the core's default)
     search: EstimateSettings | None = None
     first_look: bool = True                    # Estimate: quick first candidates (core.first_candidates)
+    refine: bool = True                        # Estimate: Refine Best (core.refine)
 
 
 # -- reading inputs (main thread) ---------------------------------------------------------
@@ -147,6 +148,7 @@ def read_job_inputs(context, photo: bool = True, scene: bool = True, search: boo
         if search:
             kw["search"] = search_settings(s, ranges)
             kw["first_look"] = bool(s.first_look)
+            kw["refine"] = bool(s.refine)
     if photo:
         img = s.photo
         kw.update(photo=photo_input(img),
@@ -184,18 +186,34 @@ def work_precompute(inp: JobInputs, lo: float = 0.0, hi: float = 1.0):
 def work_estimate(inp: JobInputs):
     """Analysis, precompute (a cache hit when nothing changed), search; when the full
     terms are not cached, a quick pass first whose candidates are published while the
-    full precompute runs (core.first_candidates)."""
+    full precompute runs (core.first_candidates); with ``refine``, the full pass's
+    candidates are published while Refine Best runs (core.refine)."""
     def fn(progress, cancel, publish):
-        from ...core import first_candidates
+        from ...core import first_candidates, refine
         a = _analyze(inp, progress)
         if cancel():
             raise Cancelled("estimate cancelled")
+        share = REFINE_SHARE if inp.refine else 1.0
         res = first_candidates.estimate(inp.scene, inp.precompute, inp.search, a, backend=inp.backend,
-                                        folder=inp.cache_dir, progress=progress, cancel=cancel,
-                                        publish=lambda r: publish({"analysis": a, **r}),
+                                        folder=inp.cache_dir, progress=lambda f, st: progress(share * f, st),
+                                        cancel=cancel, publish=lambda r: publish({"analysis": a, **r}),
                                         quick=inp.first_look)
+        if inp.refine:
+            publish({"analysis": a, **res, "note": REFINE_NOTE})
+            res["estimate"], _, _ = refine.refine_best(
+                inp.scene, inp.precompute, res["pre"], res["estimate"], inp.search, a, backend=inp.backend,
+                folder=inp.cache_dir, cancel=cancel,
+                progress=lambda f, st: progress(share + (1 - share) * f, st))
         return {"analysis": a, **res}
     return fn
+
+
+#: the share of Estimate's progress bar before Refine Best, and what the panel says
+#: while it runs (the full pass's candidates shown)
+REFINE_SHARE = 0.7
+REFINE_NOTE = "Refining the best candidate (quiet precompute)…"
+#: what the panel says over a quick pass's candidates
+FIRST_LOOK_NOTE = "First look (quick precompute): refining…"
 
 
 # -- results into Blender (main thread) -------------------------------------------------------
@@ -220,6 +238,7 @@ def store_result(context, res: dict) -> None:
             item = s.candidates.add()
             item.rank, item.O, item.k_max = c.rank, float(c.O), int(pre.k_max)
             item.prior = float(getattr(c, "prior", 0.0))
+            item.refined = bool(getattr(c, "refined", False))
             item.structure = -1.0 if getattr(c, "structure", None) is None else float(c.structure)
             item.set_params(c.params)
         s.active_candidate = 0
@@ -295,7 +314,7 @@ class JobOperator:
         for note in dict.fromkeys(str(w.message) for w in caught if issubclass(w.category, VdbWarning)):
             self.report({"WARNING"}, note)
         ses = session.for_scene(context.scene)
-        ses.job, ses.message, ses.first_look = Job(fn, name=name).start(), "", False
+        ses.job, ses.message, ses.first_look = Job(fn, name=name).start(), "", ""
         self._job, self._snap, self._partials = ses.job, None, 0
         return True
 
@@ -311,7 +330,7 @@ class JobOperator:
             if self._snap is None:
                 self._snap = snapshot(context)
             store_result(context, job.partial)
-            ses.first_look = True
+            ses.first_look = job.partial.get("note", FIRST_LOOK_NOTE)
         if context.workspace is not None:
             try:
                 context.workspace.status_text_set(f"Cloud Inverse: {job.stage} {100 * job.fraction:.0f}%"
@@ -322,7 +341,7 @@ class JobOperator:
 
     def _end(self, context):
         job, ses = self._job, session.for_scene(context.scene)
-        ses.first_look = False
+        ses.first_look = ""
         if job.state != DONE and self._snap is not None:
             restore(context, self._snap)
         if job.state == DONE:

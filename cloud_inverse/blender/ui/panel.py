@@ -15,7 +15,8 @@ class CLOUDINVERSE_UL_candidates(bpy.types.UIList):
             row.label(text="", icon_value=ic)
         # the histogram's O and the structure distance side by side: they can disagree
         row.label(text=f"#{item.rank}  difference {item.O:.3f}"
-                       + (f"  structure {item.structure:.3f}" if item.structure >= 0 else ""))
+                       + (f"  structure {item.structure:.3f}" if item.structure >= 0 else "")
+                       + ("  refined" if item.refined else ""))
         row.label(text=f"{LABELS['sigma_t']} {item.sigma_t:.3g}  {LABELS['beta']} {item.beta:.2f}  "
                        f"{LABELS['g']} {item.g:.2f}")
 
@@ -76,7 +77,7 @@ class CLOUDINVERSE_PT_settings(_Panel, bpy.types.Panel):
             row.prop(s, k)
         col.separator()
         for k in ("ga_size", "ga_iterations", "starts", "seed", "top_k", "plausible", "light",
-                  "first_look", "backend", "resolution_percent", "samples", "path_factor", "n_m", "k_max"):
+                  "first_look", "refine", "backend", "resolution_percent", "samples", "path_factor", "n_m", "k_max"):
             col.prop(s, k)
 
 
@@ -88,8 +89,9 @@ class CLOUDINVERSE_PT_candidates(_Panel, bpy.types.Panel):
         if not len(s.candidates):
             col.label(text="Run Estimate to get candidates")
             return
-        if session.for_scene(context.scene).first_look:
-            col.label(text="First look (quick precompute): refining…", icon="TIME")
+        note = session.for_scene(context.scene).first_look
+        if note:
+            col.label(text=note, icon="TIME")
         col.template_list("CLOUDINVERSE_UL_candidates", "", s, "candidates", s, "active_candidate", rows=3)
         c = s.active()
         if c is None:

@@ -72,6 +72,10 @@ class CLOUDINVERSE_PG_candidate(bpy.types.PropertyGroup):
                                          "(local contrast, edge-to-interior brightness, lit against shadowed "
                                          "parts; core/model/structure.py), which the histogram Difference "
                                          "ignores; lower is better; −1: not measured")
+    refined: BoolProperty(name="Refined", default=False,
+                          description="Refine Best made this candidate's preview and Difference from its own "
+                                      "quieter precompute: what Cycles renders, a Difference not comparable "
+                                      "to the other candidates' (theirs are from the grainier full one)")
 
     def params(self) -> Params:
         return Params(L_in=self.L_in, g=self.g, sigma_t=self.sigma_t, beta=self.beta, L_amb=self.L_amb,
@@ -171,6 +175,12 @@ class CLOUDINVERSE_PG_settings(bpy.types.PropertyGroup):
         description="When the scene's precompute is not cached yet, show first candidates from a quick, "
                     "coarser precompute within seconds; they are replaced when the full one is done. "
                     "Cancel then leaves the scene as it was")
+    refine: BoolProperty(
+        name="Refine Best", default=True,
+        description="After the search, precompute the best candidate's own few density and anisotropy "
+                    "values again with all the paths, and polish it there: its preview is what Cycles "
+                    "renders, without the grain of the full precompute (dense clouds most). About one more "
+                    "precompute's time when not cached; the other candidates are shown as found")
     backend: EnumProperty(name="Backend", items=backend_items,
                           description="Where the precompute runs (Auto: as the add-on preferences say)")
     resolution_percent: IntProperty(name="Resolution %", default=100, min=limits.RESOLUTION_PERCENT[0],

@@ -112,6 +112,8 @@ class PrecomputeConfig:
 
     n_sigma: int = 16
     sigma_max: float | None = None
+    sigma_nodes: tuple | None = None
+    g_nodes: tuple | None = None
     sigma_spacing: float = 2.0
     n_g: int = 11
     g_range: tuple | None = None
@@ -154,6 +156,11 @@ class PrecomputeConfig:
             del d["path_factor"]
         if self.wide_guide == "ambient":
             del d["wide_guide"]
+        for k in ("sigma_nodes", "g_nodes"):
+            if d[k] is None:
+                del d[k]
+            else:
+                d[k] = [float(x) for x in d[k]]
         return d
 
     def validate(self) -> None:
@@ -180,6 +187,12 @@ class PrecomputeConfig:
                                     f"got {self.path_factor}")
         if not (self.sigma_spacing >= 1.0):
             raise CloudInverseError(f"sigma_spacing must be ≥ 1 (1 = uniform), got {self.sigma_spacing}")
+        for name, lo, hi in (("sigma_nodes", 0.0, np.inf), ("g_nodes", -1.0, 1.0)):
+            v = getattr(self, name)
+            if v is not None:
+                a = np.asarray(v, np.float64)
+                if a.ndim != 1 or a.size < 1 or np.any(np.diff(a) <= 0) or a[0] < lo or a[-1] >= hi:
+                    raise CloudInverseError(f"{name} must be increasing, in [{lo:g}, {hi:g}), got {list(v)}")
         if self.sigma_max is not None and not (self.sigma_max > 0):
             raise CloudInverseError(f"sigma_max must be > 0, got {self.sigma_max}")
         for name in ("step", "ms_step"):
@@ -235,6 +248,8 @@ def sigma_grid(config: PrecomputeConfig, volume) -> np.ndarray:
     σ = sigma_max is ~1.25× that of a uniform grid. Figures and the 16-node default:
     docs/design-notes.md.
     """
+    if config.sigma_nodes is not None:
+        return np.asarray(config.sigma_nodes, np.float64)
     hi = config.sigma_max if config.sigma_max is not None else default_ranges(volume).sigma_t[1]
     if config.n_sigma == 1:
         return np.array([float(hi)])
@@ -242,7 +257,9 @@ def sigma_grid(config: PrecomputeConfig, volume) -> np.ndarray:
 
 
 def g_grid(config: PrecomputeConfig) -> np.ndarray:
-    """g nodes (G,): n_g uniform on g_range (default params.Ranges().g)."""
+    """g nodes (G,): n_g uniform on g_range (default params.Ranges().g), or g_nodes."""
+    if config.g_nodes is not None:
+        return np.asarray(config.g_nodes, np.float64)
     lo, hi = config.g_range if config.g_range is not None else Ranges().g
     return np.linspace(float(lo), float(hi), config.n_g) if config.n_g > 1 else np.array([float(lo)])
 
@@ -276,9 +293,12 @@ def g_windows(cfg: PrecomputeConfig, window: int, g_nodes) -> list[int]:
     g = 0.87 the test cloud's high orders are ~3× noisier per pixel than at 0.6, while
     their light varies no faster across the image (docs/design-notes.md)."""
     g = np.asarray(g_nodes, np.float64)
-    if window <= 1 or cfg.high_g_growth <= 0 or g.size == 0 or g.max() <= HIGH_G_FROM:
+    # explicit nodes (a part of the range: core.refine) widen as they would on the whole range
+    top = max(float(cfg.g_range[1]), g.max()) if cfg.g_nodes is not None and cfg.g_range is not None \
+        else (g.max() if g.size else 0.0)
+    if window <= 1 or cfg.high_g_growth <= 0 or g.size == 0 or top <= HIGH_G_FROM:
         return [int(window)] * int(g.size)
-    f = np.clip((g - HIGH_G_FROM) / (g.max() - HIGH_G_FROM), 0.0, 1.0)
+    f = np.clip((g - HIGH_G_FROM) / (top - HIGH_G_FROM), 0.0, 1.0)
     return [int(window) + 2 * int(round(cfg.high_g_growth * x / 2.0)) for x in f]
 
 

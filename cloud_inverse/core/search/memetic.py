@@ -233,3 +233,23 @@ def run(problem: Problem, seed: int = 0, settings: ga.GASettings | None = None, 
     problem.report(1.0, "memetic")
     history = list(np.minimum.accumulate(history)) if history else []
     return problem.result("memetic", history, n_iter, seed, "o_stop" if problem.best_o <= o_stop else "budget")
+
+
+def polish(problem: Problem, u0, seed: int = 0, sigma: float = 0.1, lam: int = 20,
+           y_scale=(0.2, 1.0, 0.5, 1.0, 0.2)) -> int:
+    """The memetic search's last phase alone: local CMA-ES runs in brightness
+    coordinates from normalised u0 (5,), restarted from the best with the step halved
+    (down to 0.01), until ``problem``'s budget is spent; → runs. u0 is evaluated first,
+    so the problem's best is never worse than u0's (core.refine polishes a candidate on
+    quieter terms with it)."""
+    if problem.budget is None:
+        raise ValueError("polish needs a problem with a budget")
+    rng = np.random.default_rng([seed, 2])
+    seg = _Segment(problem, problem.remaining())
+    try:
+        seg.evaluate(np.atleast_2d(u0))
+    except BudgetExhausted:
+        return 0
+    return _polish(seg, np.asarray(u0, np.float64), rng, _space_factory(problem.objective, "brightness"),
+                   lam=lam, sigma=sigma, sigma_min=0.01, shrink=0.5, o_stop=0.0, max_stall=15,
+                   y_scale=y_scale, history=[])

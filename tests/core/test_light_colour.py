@@ -242,3 +242,39 @@ def test_with_plausible_clouds_every_candidates_sun_is_a_suns():
     off = pipeline.estimate(pre2, pipeline.EstimateSettings(**base, light="photo", plausible=False),
                             target_hist=hist, c_in=c_blue, sky=sky_img, light_stats=stats)
     assert all(np.allclose(c.params.c_in, c_blue) for c in off.candidates)
+
+
+def test_a_candidates_colour_is_the_one_its_O_was_found_with_after_a_round_trip_and_a_full_memo():
+    """BestOfLights remembers each row's winning rule by the row's bytes: a candidate
+    re-expressed in another box's coordinates (the plausible band's, merged into the
+    box's list) or found before the memo filled was given the first rule's colour, not
+    the one its O was found with (artist scene A: O 0.365 reported, 0.540 for the colour
+    Apply wrote). Problem.params asks again, so both agree."""
+    from cloud_inverse.core import refine
+    from cloud_inverse.core.model import light_colour
+    from cloud_inverse.core.search import Problem
+    from cloud_inverse.core.search.problem import kappa_grid
+    pre2, sky_img, _, px = composed_source(24, 32)
+    sky_px = model.sky_at_pixels(pre2, sky_img)
+    hist = histograms(px.T, 32)
+    from synthetic_case import TRUE
+    blue, true = np.array([0.8, 0.9, 1.0]), np.array(TRUE.c_in)
+    rules = BestOfLights([lambda p5: np.broadcast_to(blue, (len(p5), 3)),      # the first rule loses
+                          lambda p5: np.broadcast_to(true, (len(p5), 3))])
+    ranges = synthetic_ranges()
+    obj = KappaObjective(pre2, hist, blue, sky_px, kappa_grid(ranges), light=rules, backend="numpy")
+    prob = Problem(obj, ranges, blue)
+    u = prob.to_u(TRUE.vector()[None])
+    o, _ = prob.evaluate(u)
+    assert rules.rule_of(prob.to_params(u))[0] == 1                           # the true colour wins
+    trip = prob.to_u(prob.to_params(u) * (1 + 1e-15))                         # another box's coordinates
+    light_colour_memo = light_colour.MEMO
+    try:
+        light_colour.MEMO = 1                                                   # and a memo that forgets
+        rules.choose(np.zeros((2, 5)), np.zeros(2, int))
+        p = prob.params(trip[0], np.zeros(3))
+    finally:
+        light_colour.MEMO = light_colour_memo
+    assert np.allclose(p.c_in, true)
+    assert refine.exact_o(obj, p) == pytest.approx(o[0], abs=1e-9)
+    obj.close()

@@ -121,9 +121,18 @@ class Problem:
 
     def params(self, u, kappa) -> Params:
         """Params of normalised u (5,) at kappa (3,), with the light colour the objective
-        lit it by (its per-candidate rule's, or ``c_in``)."""
+        lit it by (its per-candidate rule's, or ``c_in``). A light that picks one of
+        several rules per row (light_colour.BestOfLights) is asked again by scoring
+        exactly these values, and kappa is that score's: the pick it remembers is keyed by
+        the values' bytes, which a round trip through another box's coordinates changes
+        (the plausible band's candidates), and is forgotten when its memo fills (a search
+        evaluates more rows than it holds); it then gave the first rule's colour, not the
+        one the candidate's O was found with (artist scene A: O 0.365 reported, 0.540 for
+        the colour written)."""
         v = self.to_params(np.asarray(u)[None])
         light = getattr(self.objective, "light", None)
+        if light is not None and hasattr(light, "options"):
+            kappa = self.objective(v)[1][0]
         c_in = self.c_in if light is None else tuple(float(x) for x in light(v)[0])
         return Params(*(float(x) for x in v[0]), kappa_a=tuple(float(k) for k in kappa), c_in=c_in)
 

@@ -366,6 +366,25 @@ def check_outputs_writable(paths, inputs=()) -> None:
                                     "choose another --out")
 
 
+def precompute_config(args):
+    """The precompute's configuration of ``estimate`` (``args.spp``, ``args.path_factor``)."""
+    from ..core.precompute import PrecomputeConfig
+    return PrecomputeConfig(spp=args.spp, path_factor=args.path_factor)
+
+
+def refine_chosen(args, scene, cfg, pre, est, settings, analysis, index: int = 0, budget=None):
+    """``core.refine.refine_best`` with the command's cache (``args.cache``,
+    ``args.no_cache``) → (est, its report with ``seconds``)."""
+    from ..core import refine
+    t = time.perf_counter()
+    kw = {} if budget is None else {"budget": budget}
+    with quiet_compiler():
+        est, _, info = refine.refine_best(scene, cfg, pre, est, settings, analysis, folder=args.cache,
+                                          use_cache=not args.no_cache, index=index, **kw)
+    info["seconds"] = time.perf_counter() - t
+    return est, info
+
+
 def precompute_and_search(args, core_scene, analysis, size, warn_prefix: str = "", refine: bool = True):
     """``estimate``'s core for one scene and photo (the single-photo command and each key
     of a keyed sequence): the precompute (cached, ``args.spp`` / ``args.cache`` /
@@ -379,9 +398,8 @@ def precompute_and_search(args, core_scene, analysis, size, warn_prefix: str = "
     from ..core import limits
     from ..core.params import default_ranges
     from ..core.pipeline import EstimateSettings, estimate, structure_target_of
-    from ..core.precompute import PrecomputeConfig
     from ..core.search.ga import GASettings
-    cfg = PrecomputeConfig(spp=args.spp, path_factor=args.path_factor)
+    cfg = precompute_config(args)
     pre, timings = precompute_cached(core_scene, cfg, folder=args.cache, use_cache=not args.no_cache)
     try:
         few = limits.cloud_pixel_notes(pre.n_pixels, args.levels)
@@ -404,13 +422,8 @@ def precompute_and_search(args, core_scene, analysis, size, warn_prefix: str = "
                    structure_target=structure_target_of(analysis), light_stats=analysis.light_stats())
     timings["estimate_s"] = time.perf_counter() - t
     if refine and not getattr(args, "no_refine", True):
-        from ..core import refine
-        t = time.perf_counter()
-        with quiet_compiler():
-            est, _, info = refine.refine_best(core_scene, cfg, pre, est, settings, analysis, folder=args.cache,
-                                              use_cache=not args.no_cache)
-        timings["refine_s"] = time.perf_counter() - t
-        est.refine = info
+        est, est.refine = refine_chosen(args, core_scene, cfg, pre, est, settings, analysis)
+        timings["refine_s"] = est.refine["seconds"]
     return pre, settings, sky, est, timings
 
 

@@ -11,6 +11,9 @@ candidates. Then the coherent choice between keys (core/search/sequence.py: the 
 variation of σ_t, β, g among each key's candidates within ``--margin`` of its best), and
 DIR/result.json with one entry per key (frame, photo, sun direction, its best O, the
 chosen O and parameters, the reason) and each key's candidate images in DIR/key_FRAME/.
+Unless ``--no-refine``, each key's chosen set is then imaged and scored on its own quiet
+precompute (core/refine.py, no polish: the choice stays as made; its candidate entry
+``refined``, the key's ``refine``), so its PNG is what Cycles renders at that frame.
 ``--apply`` keys the chosen sets at their frames and blends the keys' skies
 (blender/sequence.py), saved as DIR/applied.blend.
 
@@ -189,7 +192,7 @@ def _estimate_and_write(args, scene, vol_ob, sun_ob, entries, notes, sun_animate
             e["status"], e["reason"] = "failed", str(err)
             print(f"warning: key {e['frame']} failed: {err}", file=sys.stderr)
             continue
-        e.update(pre=pre, ranges=settings.ranges, sky=sky, est=est)
+        e.update(pre=pre, ranges=settings.ranges, sky=sky, est=est, settings=settings)
         print(f"key {done}/{n_ok} (frame {e['frame']}): {pre.n_pixels} cloud pixels, precompute "
               f"{t_run['precompute_s']:.1f} s{' (cached)' if t_run['precompute_cached'] else ''}, "
               f"best O {min(c.O for c in est.candidates):.4f}", flush=True)
@@ -201,6 +204,15 @@ def _estimate_and_write(args, scene, vol_ob, sun_ob, entries, notes, sun_animate
     choice = sequence.choose_sequence(
         [[(c.O, c.params) for c in e["est"].candidates] if e["status"] == "ok" else None for e in entries],
         sequence.union_ranges(e["ranges"] for e in usable), margin=args.margin)
+    if not args.no_refine:
+        # each key's chosen set imaged and scored on its own quiet terms, not moved: the
+        # choice stays the coherent one (core/refine.py)
+        for e, kc in zip(entries, choice.keys):
+            if e["status"] == "ok" and kc.index is not None:
+                e["est"], e["refine"] = common.refine_chosen(args, e["scene"], common.precompute_config(args),
+                                                             e["pre"], e["est"], e["settings"], e["analysis"],
+                                                             index=kc.index, budget=0)
+                e["timings"]["refine_s"] = e["refine"]["seconds"]
     result_keys = []
     for e, kc in zip(entries, choice.keys):
         result_keys.append(_key_entry(e, kc, out))
@@ -230,14 +242,15 @@ def _estimate_and_write(args, scene, vol_ob, sun_ob, entries, notes, sun_animate
         result["applied"] = {"blend": str(path), "frames": [k.frame for k in keys], "warnings": warns}
         result["timings"]["apply_s"] = time.perf_counter() - t
     tm = result["timings"]
-    for name in ("read_scene_s", "analyze_s", "precompute_s", "estimate_s"):
+    for name in ("read_scene_s", "analyze_s", "precompute_s", "estimate_s", "refine_s"):
         tm[name] = sum(e["timings"].get(name, 0.0) for e in entries)
     tm["total_s"] = time.perf_counter() - t0
     common.write_json(out / "result.json", result)
     for k in result_keys:
         c = k.get("chosen")
-        print(f"frame {k['frame']}: " + (f"O {c['O']:.4f} (best {k['best_O']:.4f}) — {k['reason']}" if c
-                                         else f"failed — {k['reason']}"))
+        print(f"frame {k['frame']}: " + (f"O {k['chosen_O']:.4f} (best {k['best_O']:.4f})"
+                                         + (f", {c['O']:.4f} on its own quiet terms" if c["refined"] else "")
+                                         + f" — {k['reason']}" if c else f"failed — {k['reason']}"))
     print(f"wrote {out / 'result.json'} ({len(usable)} of {len(entries)} keys"
           f"{', applied.blend' if args.apply else ''})")
     return 0
@@ -259,6 +272,7 @@ def _key_entry(e, kc, out: Path) -> dict:
     W, H = e["size"]
     d.update({"best_O": kc.best_O, "chosen": chosen, "chosen_O": kc.O, "given_up_O": kc.given_up,
               "reason": kc.reason, "n_within_margin": kc.n_eligible, "candidates": cands,
+              "refine": e.get("refine"),
               "analysis": e["analysis"].report(),
               "model": {"width": W, "height": H, "cloud_pixels": e["pre"].n_pixels, "k_max": e["pre"].k_max},
               "ranges": e["ranges"].to_dict()})

@@ -72,11 +72,12 @@ def polish(pre_q: Precomputed, candidate, settings, target, c_in, sky, light_sta
     """``candidate`` (pipeline.Candidate, from the full terms) polished on the quiet
     terms ``pre_q``: the search's objective and light rule (``settings``; target (3,
     n_L) histogram, c_in (3,), sky (H, W, 3) linear at the terms' frame), its ranges
-    narrowed to the nodes (:func:`span_ranges`), ``budget`` evaluations, ranked by
+    narrowed to the nodes (:func:`span_ranges`), ``budget`` evaluations (0: none, the
+    candidate only scored and imaged on the quiet terms), ranked by
     O + λ·P with Plausible Clouds as the search was; its best replaces the candidate's
     parameters when its score gains at least POLISH_MIN_GAIN, else they stay (their light
     colour and κ_a too: the light rule's choice between near-tied colours can flip between
-    two realisations of the terms). → (the new Candidate, rank 1, its image on
+    two realisations of the terms). → (the new Candidate, the same rank, its image on
     the quiet terms; {"O_full", "O_quiet", "O", "polished", "evaluations"}): O_full the
     candidate's O on the full terms, O_quiet on the quiet ones before the polish."""
     from . import pipeline
@@ -87,25 +88,27 @@ def polish(pre_q: Precomputed, candidate, settings, target, c_in, sky, light_sta
                                       structure_target, light_stats)
     if s.plausible:
         prob.prior, prob.weight = plausible.penalty_p5, plausible.WEIGHT
+    u0 = prob.to_u(candidate.params.vector()[None])[0]
+    prior0 = float(plausible.penalty_p5(prob.to_params(u0[None]))[0]) if s.plausible else 0.0
     try:
-        u0 = prob.to_u(candidate.params.vector()[None])[0]
         o_quiet = exact_o(obj, candidate.params)
-        memetic.polish(prob, u0, seed=s.seed)
+        if budget > 0:
+            memetic.polish(prob, u0, seed=s.seed)
+        # by the score the search ranks by, O + λ·P
+        polished = budget > 0 and o_quiet + prob.weight * prior0 - float(prob.top.o[0]) >= POLISH_MIN_GAIN
+        if polished:
+            best, o, prior = (prob.params(prob.top.u[0], prob.top.kappa[0]), float(prob.top.raw[0]),
+                              float(prob.top.prior[0]))
+        else:
+            best, o, prior = candidate.params, o_quiet, prior0
     finally:
         obj.close()
-    prior0 = float(plausible.penalty_p5(prob.to_params(u0[None]))[0]) if s.plausible else 0.0
-    # by the score the search ranks by, O + λ·P
-    polished = o_quiet + prob.weight * prior0 - float(prob.top.o[0]) >= POLISH_MIN_GAIN
-    if polished:
-        best, o, prior = prob.params(prob.top.u[0], prob.top.kappa[0]), float(prob.top.raw[0]), float(prob.top.prior[0])
-    else:
-        best, o, prior = candidate.params, o_quiet, prior0
-    cand = pipeline.Candidate(1, o, best, model.compose_image(pre_q, best, sky), prior, refined=True)
+    cand = pipeline.Candidate(candidate.rank, o, best, model.compose_image(pre_q, best, sky), prior, refined=True)
     if structure_target is not None:
         cand.structure = structure.candidate_distance(pre_q, cand.image, best.sigma_t, structure_target,
                                                       seed=s.seed)
     return cand, {"O_full": float(candidate.O), "O_quiet": o_quiet, "O": cand.O, "polished": polished,
-                  "O_polish": float(prob.top.raw[0]), "evaluations": prob.n_evals}
+                  "O_polish": float(prob.top.raw[0]) if len(prob.top) else None, "evaluations": prob.n_evals}
 
 
 def exact_o(obj, params: Params) -> float:
@@ -133,19 +136,21 @@ def at_span_edge(params: Params, pre_q: Precomputed, ranges) -> bool:
 
 def refine_best(scene, config: PrecomputeConfig, pre: Precomputed, est, settings, analysis, *,
                 backend="auto", folder=None, use_cache: bool = True, progress=None, cancel=None,
-                budget: int = POLISH_BUDGET, rounds: int = ROUNDS):
+                budget: int = POLISH_BUDGET, rounds: int = ROUNDS, index: int = 0):
     """Refine Best on an estimate ``est`` (pipeline.Estimate) of ``analysis`` (a
     PhotoAnalysis) on the full terms ``pre`` of (scene, config): the quiet precompute
-    around its first candidate (cached as any other), then :func:`polish`; again around
+    around its candidate ``index`` (the first; a keyed sequence's chosen one, with
+    budget 0: imaged and scored there, not moved), cached as any other, then
+    :func:`polish`; again around
     the polished candidate when the polish ended on its nodes' span edge
-    (:func:`at_span_edge`), up to ``rounds`` precomputes. Returns (est with its first
+    (:func:`at_span_edge`), up to ``rounds`` precomputes. Returns (est with that
     candidate replaced, the last quiet terms, the report for result.json: the last
     round's nodes, seconds, the O before and after, the parameters' changes, ``rounds``).
     progress(fraction, stage) spans every step; cancel() → True raises errors.Cancelled."""
     from . import pipeline
     from .precompute.cache import cached_precompute
     report = progress or (lambda f, s: None)
-    first = cand = est.candidates[0]
+    first = cand = est.candidates[index]
     t0 = time.perf_counter()
     sky = light_stats = target = None
     info, n = {}, 0
@@ -174,7 +179,9 @@ def refine_best(scene, config: PrecomputeConfig, pre: Precomputed, est, settings
     before, after = first.params.to_dict(), cand.params.to_dict()
     info.update({"rounds": n, "params_before": {k: before[k] for k in SEARCHED},
                  "params_after": {k: after[k] for k in SEARCHED}})
-    out = dataclasses.replace(est, candidates=[cand] + list(est.candidates[1:]),
+    cands = list(est.candidates)
+    cands[index] = cand
+    out = dataclasses.replace(est, candidates=cands,
                               timings={**est.timings, "refine_s": time.perf_counter() - t0})
     report(1.0, "refine: done")
     return out, pre_q, info

@@ -96,7 +96,13 @@ def test_three_keys_estimate_choose_apply_and_rerun(scenes, tmp_path):
         assert k["photo"] == str(p)
         assert k["given_up_O"] <= 0.02 + 1e-12 and k["chosen_O"] == pytest.approx(k["best_O"] + k["given_up_O"])
         assert k["reason"] and set(k["chosen"]["params"]) == {"L_in", "g", "sigma_t", "beta", "L_amb", "kappa_a", "c_in"}
-        assert k["chosen"] in k["candidates"] and k["best_O"] == k["candidates"][0]["O"]
+        assert k["chosen"] in k["candidates"]
+        # the chosen set imaged and scored on its own quiet terms, its parameters as chosen
+        first, ref = k["candidates"][0], k["refine"]
+        assert k["best_O"] == (ref["O_full"] if first["refined"] else first["O"])
+        assert [c["refined"] for c in k["candidates"]].count(True) == 1 and k["chosen"]["refined"]
+        assert k["chosen"]["O"] == pytest.approx(ref["O"]) and ref["O_full"] == pytest.approx(k["chosen_O"])
+        assert not ref["polished"] and ref["params_after"] == ref["params_before"]
         for c in k["candidates"]:
             assert c["image"].startswith(f"key_{k['frame']}/") and (out / c["image"]).is_file()
         assert k["timings"]["precompute_cached"] is False

@@ -171,7 +171,8 @@ def _demo(args, bpy, shape, out, W, H, photo_path, analysis, timings, t_all, log
                                              folder=args.cache or (out / "cache"), progress=progress)
         timings["refine_s"] = time.perf_counter() - t
         log(f"Refine Best: O {refined['O_full']:.4f} on the full terms, {refined['O_quiet']:.4f} on its own "
-            f"quiet ones, {refined['O']:.4f} polished there ({timings['refine_s']:.0f} s)")
+            f"quiet ones, " + (f"{refined['O']:.4f} polished there" if refined["polished"] else
+                               "kept (the polish gained less than 0.01)") + f" ({timings['refine_s']:.0f} s)")
     best = est.candidates[0]
     log(f"best O = {best.O:.4f} {json.dumps(best.params.to_dict())}")
 

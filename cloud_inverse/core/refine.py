@@ -11,7 +11,9 @@ the full precompute's time. Then a short local polish (``search.memetic.polish``
 that candidate on the quiet terms, inside the nodes' span, so the candidate the panel
 shows first, and that Apply writes, is the one whose quiet image matches the photo:
 the model's Monte Carlo noise widens a dense candidate's histogram, and the search on
-the full terms chose its parameters through that noise.
+the full terms chose its parameters through that noise. The polish replaces the
+candidate only for a gain of POLISH_MIN_GAIN, and one that ends on the nodes' span
+edge is walked again around where it ended (ROUNDS).
 
 Figures (docs/design-notes.md, "Refine Best"): on the bench cloud at σ_t 5, g 0.85,
 the image's per-pixel noise (two seeds) 0.30 → 0.10, the image mean within 0.6 % of
@@ -141,9 +143,8 @@ def refine_best(scene, config: PrecomputeConfig, pre: Precomputed, est, settings
     PhotoAnalysis) on the full terms ``pre`` of (scene, config): the quiet precompute
     around its candidate ``index`` (the first; a keyed sequence's chosen one, with
     budget 0: imaged and scored there, not moved), cached as any other, then
-    :func:`polish`; again around
-    the polished candidate when the polish ended on its nodes' span edge
-    (:func:`at_span_edge`), up to ``rounds`` precomputes. Returns (est with that
+    :func:`polish`; again around the polished candidate when the polish ended on its
+    nodes' span edge (:func:`at_span_edge`), up to ``rounds`` precomputes. Returns (est with that
     candidate replaced, the last quiet terms, the report for result.json: the last
     round's nodes, seconds, the O before and after, the parameters' changes, ``rounds``).
     progress(fraction, stage) spans every step; cancel() → True raises errors.Cancelled."""

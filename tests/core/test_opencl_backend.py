@@ -273,12 +273,17 @@ def test_fast_exp_is_the_builtin_exp_path(be, monkeypatch):
 
 
 @needs_cl
-def test_precompute_end_to_end_agrees_with_numpy(be):
+@pytest.mark.parametrize("nodes", [{}, dict(sigma_nodes=(0.4, 0.55, 0.8, 1.0), g_nodes=(0.5, 0.6, 0.7, 0.8)),
+                                   dict(sigma_nodes=(0.3, 0.5, 0.7, 0.9), g_nodes=(0.6, 0.9))],
+                         ids=["grid", "refine nodes", "uniform nodes off zero"])
+def test_precompute_end_to_end_agrees_with_numpy(be, nodes):
+    """Also on explicit nodes (core.refine): a part of the range, no σ = 0 node, a
+    uniform σ spacing from a non-zero first node (the kernel's regular-grid recurrence)."""
     from cloud_inverse.core.precompute import PrecomputeConfig, precompute
     from cloud_inverse.core.io.procedural import default_scene
     scene = default_scene((32, 20, 32), 40, 30)
     cfg = PrecomputeConfig(n_sigma=5, n_g=4, spp=256, ms_scale=2, k_max=8,
-                           tail_beta=(0.5, 0.9), store_float16=False)
+                           tail_beta=(0.5, 0.9), store_float16=False, **nodes)
     a = precompute(scene, cfg, backend="numpy")
     b = precompute(scene, cfg, backend=be)
     assert b.meta["backend"] == "opencl"
@@ -288,9 +293,10 @@ def test_precompute_end_to_end_agrees_with_numpy(be):
     # multiple scattering pooled over g, σ > 0 and the cloud pixels, per order and tail
     # node: a wiring check (slots, strata, seeds); the tight check of the estimator is
     # test_random_walk_matches_numpy_within_noise (seed-to-seed spread here is ~±8 %)
+    first = 1 if a.sigma[0] == 0 else 0
     for name in ("multiple", "tail"):
-        x = getattr(a, name)[:, :, 1:].astype(np.float64).mean((1, 2, 3))
-        y = getattr(b, name)[:, :, 1:].astype(np.float64).mean((1, 2, 3))
+        x = getattr(a, name)[:, :, first:].astype(np.float64).mean((1, 2, 3))
+        y = getattr(b, name)[:, :, first:].astype(np.float64).mean((1, 2, 3))
         assert np.all(x > 0)
         np.testing.assert_allclose(y, x, rtol=0.25, err_msg=name)
 

@@ -50,7 +50,8 @@ def stencil_nodes(grid: np.ndarray, x: float) -> np.ndarray:
 
 
 def refine_config(config: PrecomputeConfig, pre: Precomputed, params: Params) -> PrecomputeConfig:
-    """``config`` (the full precompute's, its terms ``pre``) on the σ and g nodes of
+    """``config`` (the full precompute's, its terms ``pre``: anything with its σ and g
+    grids as ``sigma`` and ``g``) on the σ and g nodes of
     ``params``' stencil alone; everything else, the paths per pixel and the filter
     windows included, as the full precompute's (the g nodes' windows follow the full
     g range: ``config.g_windows``)."""

@@ -225,7 +225,8 @@ def listing():
 
 out = {{}}
 r = bpy.ops.cloud_inverse.estimate()                 # first run: a quick pass, then the full one
-out["first_run"] = {{"result": sorted(r), "stored": list(stored), "listing": listing()}}
+out["first_run"] = {{"result": sorted(r), "stored": list(stored), "listing": listing(),
+                    "refined": [c.refined for c in s.candidates]}}
 stored[:] = []
 s.refine = False                                     # the full terms cached: one result, as found
 r = bpy.ops.cloud_inverse.estimate()
@@ -254,7 +255,8 @@ def test_first_candidates_show_and_a_cancel_restores_the_previous_ones():
     # while Refine Best ran (the panel saying so), then the refined ones
     from cloud_inverse.blender.ui.jobs import REFINE_NOTE
     assert first["stored"] == [[True, None], [False, REFINE_NOTE], [False, None]] and len(first["listing"]) >= 1
-    # Refine Best replaces the first candidate only, and off it is not run
+    # Refine Best replaces the first candidate only (the list marks it), and off it is not run
+    assert first["refined"] == [True] + [False] * (len(first["listing"]) - 1)
     un = out["unrefined"]
     assert un["result"] == ["FINISHED"] and un["stored"] == [[False, None]]
     assert un["listing"][1:] == first["listing"][1:] and un["listing"][0] != first["listing"][0]

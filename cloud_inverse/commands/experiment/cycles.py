@@ -20,6 +20,7 @@ import json
 import math
 import os
 import time
+import types
 
 import numpy as np
 
@@ -49,6 +50,9 @@ def add_arguments(p) -> None:
     p.add_argument("--sun", default=None, metavar="AZ,EL",
                    help="the sun's azimuth and elevation in degrees (azimuth clockwise from +Y towards +X, "
                         "as a key's @AZ,EL; default: the bench scene's sun)")
+    p.add_argument("--refine", action="store_true",
+                   help="the model from Refine Best's quiet precompute (the parameters' own σ_t and g nodes, "
+                        "core/refine.py) instead of the full one")
     p.add_argument("--out", default=None, help="save the images here (.npy linear, .png display) and result.json")
 
 
@@ -179,6 +183,10 @@ def cycles_experiment(args, overrides: dict, log) -> dict:
     preds, pre_s, meta, mask, k_max, cfg = [], [], None, None, None, None
     for s in model_seeds:
         cfg = pc.PrecomputeConfig(seed=s, **({} if args.spp is None else {"spp": args.spp}))
+        if getattr(args, "refine", False):
+            from ...core import refine
+            grids = types.SimpleNamespace(sigma=pc.sigma_grid(cfg, scene.volume), g=pc.g_grid(cfg))
+            cfg = refine.refine_config(cfg, grids, params)
         t = time.perf_counter()
         pre = pc.precompute(scene, cfg, backend="auto")
         pre_s.append(time.perf_counter() - t)
@@ -218,7 +226,8 @@ def cycles_experiment(args, overrides: dict, log) -> dict:
                      "paths_per_pixel": meta.get("paths_per_pixel"), "ms_window": meta.get("ms_window"),
                      "order_windows": meta.get("order_windows"), "tail_window": meta.get("tail_window"),
                      "code_version": meta.get("code_version"), "precompute": cfg.to_dict(),
-                     "sun_direction": [float(x) for x in scene.sun.direction], "sun": args.sun}
+                     "sun_direction": [float(x) for x in scene.sun.direction], "sun": args.sun,
+                     "refine": bool(getattr(args, "refine", False))}
     out["timings"] = {"precompute_s": pre_s, "cycles_render_s": [s for _, s in renders],
                       "total_s": time.perf_counter() - t_all}
     sm = summary

@@ -85,7 +85,9 @@ class PrecomputeConfig:
     """What to precompute. Width/height come from the Camera.
 
     sigma_max None → params.default_ranges(volume).sigma_t[1]; sigma_spacing: the
-    σ nodes' power law (``sigma_grid``; 1 = uniform); g_range None →
+    σ nodes' power law (``sigma_grid``; 1 = uniform); sigma_nodes / g_nodes: explicit
+    increasing nodes instead of the grids (core.refine: a candidate's own stencil; the
+    g windows then widen as on g_range); g_range None →
     params.Ranges().g. step / ms_step in BU (None → 0.5 / 1 voxel): the primary
     march's and the walk's (whose first segment, on the view ray, takes ``step``). spp is the
     effective number of multiple-scattering paths per pixel in the order-2 filter

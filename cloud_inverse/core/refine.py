@@ -51,18 +51,15 @@ def stencil_nodes(grid: np.ndarray, x: float) -> np.ndarray:
 
 def refine_config(config: PrecomputeConfig, pre: Precomputed, params: Params) -> PrecomputeConfig:
     """``config`` (the full precompute's, its terms ``pre``: anything with its σ and g
-    grids as ``sigma`` and ``g``) on the σ and g nodes of ``params``' stencil alone,
-    every g node filtered over the narrowest window (``high_g_growth`` 0); the paths per
-    pixel and the rest as the full precompute's. The full grid widens the windows of
-    its g nodes above 0.6 against their noise, and that window carries interior light
-    onto a dense cloud's edge band; with 11× the paths a node the narrow window is
-    quiet enough: on the bench cloud at σ_t 5, g 0.85 against converged Cycles, O 0.089
-    (full terms) → 0.112 (quiet, widened windows) → 0.076 (quiet, narrow), the 3–6 px
-    band's Cycles / model 0.97 → 0.96 → 0.99 (docs/design-notes.md, "Refine Best")."""
+    grids as ``sigma`` and ``g``) on the σ and g nodes of ``params``' stencil alone;
+    the paths per pixel, the filter windows (widened at high g as on the whole g range:
+    ``config.g_windows``) and the rest as the full precompute's. The narrowest window for
+    every node was tried: better on a dense cloud against converged Cycles, far worse on
+    a small thin one (docs/design-notes.md, "Refine Best", the windows)."""
     g = stencil_nodes(pre.g, params.g)
     return dataclasses.replace(config, sigma_nodes=tuple(float(s) for s in stencil_nodes(pre.sigma, params.sigma_t)),
                                g_nodes=tuple(float(v) for v in g),
-                               g_range=(float(pre.g[0]), float(pre.g[-1])), high_g_growth=0)
+                               g_range=(float(pre.g[0]), float(pre.g[-1])))
 
 
 def span_ranges(ranges, pre_q: Precomputed):

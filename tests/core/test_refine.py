@@ -37,12 +37,10 @@ def test_the_nodes_are_the_cubic_stencil_and_the_windows_those_of_the_whole_rang
     cfg = refine.refine_config(CFG, fake, DENSE)
     assert len(cfg.sigma_nodes) == 4 and len(cfg.g_nodes) == 4
     assert np.allclose(sigma_grid(cfg, scene.volume), cfg.sigma_nodes) and np.allclose(g_grid(cfg), cfg.g_nodes)
-    # the quiet terms filter every g node over the narrowest window (their paths afford it)
-    assert max(g_windows(CFG, 3, pre_g)) > 3 and g_windows(cfg, 3, g_grid(cfg)) == [3] * 4
-    # explicit nodes widen as they would on the whole range (config.g_windows)
-    wide = dataclasses.replace(cfg, high_g_growth=CFG.high_g_growth)
+    # a node widens its filter window as on the full grid, not as the top of its part
     full = dict(zip(np.round(pre_g, 9), g_windows(CFG, 3, pre_g)))
-    assert g_windows(wide, 3, g_grid(wide)) == [full[round(g, 9)] for g in cfg.g_nodes]
+    assert max(full.values()) > 3
+    assert g_windows(cfg, 3, g_grid(cfg)) == [full[round(g, 9)] for g in cfg.g_nodes]
     assert "sigma_nodes" in cfg.to_dict() and "sigma_nodes" not in CFG.to_dict()   # old cache keys kept
 
 

@@ -49,17 +49,16 @@ def stencil_nodes(grid: np.ndarray, x: float) -> np.ndarray:
     return np.asarray(grid, np.float64)[np.unique(idx[0])]
 
 
-def refine_config(config: PrecomputeConfig, pre: Precomputed, params: Params) -> PrecomputeConfig:
-    """``config`` (the full precompute's, its terms ``pre``: anything with its σ and g
-    grids as ``sigma`` and ``g``) on the σ and g nodes of ``params``' stencil alone;
+def refine_config(config: PrecomputeConfig, sigma: np.ndarray, g: np.ndarray, params: Params) -> PrecomputeConfig:
+    """``config`` (the full precompute's, its σ nodes ``sigma`` (S,) and g nodes ``g``
+    (G,): ``sigma_grid`` / ``g_grid`` of it) on the nodes of ``params``' stencil alone;
     the paths per pixel, the filter windows (widened at high g as on the whole g range:
     ``config.g_windows``) and the rest as the full precompute's. The narrowest window for
     every node was tried: better on a dense cloud against converged Cycles, far worse on
     a small thin one (docs/design-notes.md, "Refine Best", the windows)."""
-    g = stencil_nodes(pre.g, params.g)
-    return dataclasses.replace(config, sigma_nodes=tuple(float(s) for s in stencil_nodes(pre.sigma, params.sigma_t)),
-                               g_nodes=tuple(float(v) for v in g),
-                               g_range=(float(pre.g[0]), float(pre.g[-1])))
+    return dataclasses.replace(config, sigma_nodes=tuple(float(s) for s in stencil_nodes(sigma, params.sigma_t)),
+                               g_nodes=tuple(float(v) for v in stencil_nodes(g, params.g)),
+                               g_range=(float(g[0]), float(g[-1])))
 
 
 def span_ranges(ranges, pre_q: Precomputed):
@@ -155,18 +154,16 @@ def refine_best(scene, config: PrecomputeConfig, pre: Precomputed, est, settings
     report = progress or (lambda f, s: None)
     first = cand = est.candidates[index]
     t0 = time.perf_counter()
-    sky = light_stats = target = None
+    sky = analysis.sky_for_frame(pre.height, pre.width)          # the quiet terms' frame is the full ones'
+    light_stats, target = pipeline.light_stats_of(analysis), pipeline.structure_target_of(analysis)
     info, n = {}, 0
     while n < max(1, int(rounds)):
         lo, hi = (0.0, 0.7) if n == 0 and rounds > 1 else (0.7, 1.0) if n else (0.0, 1.0)
         t = time.perf_counter()
-        cfg = refine_config(config, pre, cand.params)
+        cfg = refine_config(config, pre.sigma, pre.g, cand.params)
         pre_q = cached_precompute(scene, cfg, backend=backend, folder=folder, cancel=cancel, use_cache=use_cache,
                                   progress=lambda f, s: report(lo + 0.9 * (hi - lo) * f, f"refine: {s}"))
         t1 = time.perf_counter()
-        if sky is None:
-            sky = analysis.sky_for_frame(pre_q.height, pre_q.width)
-            light_stats, target = pipeline.light_stats_of(analysis), pipeline.structure_target_of(analysis)
         cand, step = polish(pre_q, cand, settings, analysis.histogram, analysis.c_in, sky, light_stats=light_stats,
                             structure_target=target, budget=budget, cancel=cancel,
                             progress=lambda f, s: report(lo + (hi - lo) * (0.9 + 0.1 * f), "refine: polish"))

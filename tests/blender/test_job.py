@@ -240,7 +240,7 @@ cancel_at(lambda j: j.partials >= 1 and j.stage == "multiple scattering")
 r = bpy.ops.cloud_inverse.estimate()
 ses = session.for_scene(scene)
 out["cancelled"] = {{"result": sorted(r), "stored": list(stored), "listing": listing(), "before": before,
-                    "message": ses.message, "first_look": ses.first_look}}
+                    "message": ses.message, "partial_note": ses.partial_note}}
 print("RESULT " + json.dumps(out))
 """
 
@@ -265,4 +265,4 @@ def test_first_candidates_show_and_a_cancel_restores_the_previous_ones():
     assert c["result"] == ["CANCELLED"] and "cancelled" in c["message"]
     assert [f for f, _ in c["stored"]] == [True], "the quick pass was not shown before the cancel"
     assert c["listing"] == c["before"], "a cancel after the first look did not restore the candidates"
-    assert not c["first_look"]
+    assert not c["partial_note"]

@@ -33,8 +33,7 @@ def test_the_nodes_are_the_cubic_stencil_and_the_windows_those_of_the_whole_rang
     nodes = refine.stencil_nodes(pre_s, 0.5 * (pre_s[3] + pre_s[4]))
     assert np.allclose(nodes, pre_s[2:6])
     assert np.allclose(refine.stencil_nodes(pre_s, pre_s[-1]), pre_s[-4:])     # the end: shifted inward
-    fake = type("P", (), {"sigma": pre_s, "g": pre_g})()
-    cfg = refine.refine_config(CFG, fake, DENSE)
+    cfg = refine.refine_config(CFG, pre_s, pre_g, DENSE)
     assert len(cfg.sigma_nodes) == 4 and len(cfg.g_nodes) == 4
     assert np.allclose(sigma_grid(cfg, scene.volume), cfg.sigma_nodes) and np.allclose(g_grid(cfg), cfg.g_nodes)
     # a node widens its filter window as on the full grid, not as the top of its part
@@ -65,7 +64,7 @@ def test_bad_node_lists_are_refused(bad):
 def test_the_quiet_terms_give_the_same_image_with_less_noise(scene):
     sky = np.full((72, 96, 3), (0.2, 0.35, 0.8), np.float32)
     full = [precompute(scene, dataclasses.replace(CFG, seed=s), backend="numpy") for s in (0, 1)]
-    cfg = refine.refine_config(CFG, full[0], DENSE)
+    cfg = refine.refine_config(CFG, full[0].sigma, full[0].g, DENSE)
     quiet = [precompute(scene, dataclasses.replace(cfg, seed=s), backend="numpy") for s in (0, 1)]
     m = full[0].mask()
     assert np.array_equal(m, quiet[0].mask())

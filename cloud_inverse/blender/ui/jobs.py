@@ -314,7 +314,7 @@ class JobOperator:
         for note in dict.fromkeys(str(w.message) for w in caught if issubclass(w.category, VdbWarning)):
             self.report({"WARNING"}, note)
         ses = session.for_scene(context.scene)
-        ses.job, ses.message, ses.first_look = Job(fn, name=name).start(), "", ""
+        ses.job, ses.message, ses.partial_note = Job(fn, name=name).start(), "", ""
         self._job, self._snap, self._partials = ses.job, None, 0
         return True
 
@@ -330,7 +330,7 @@ class JobOperator:
             if self._snap is None:
                 self._snap = snapshot(context)
             store_result(context, job.partial)
-            ses.first_look = job.partial.get("note", FIRST_LOOK_NOTE)
+            ses.partial_note = job.partial.get("note", FIRST_LOOK_NOTE)
         if context.workspace is not None:
             try:
                 context.workspace.status_text_set(f"Cloud Inverse: {job.stage} {100 * job.fraction:.0f}%"
@@ -341,7 +341,7 @@ class JobOperator:
 
     def _end(self, context):
         job, ses = self._job, session.for_scene(context.scene)
-        ses.first_look = ""
+        ses.partial_note = ""
         if job.state != DONE and self._snap is not None:
             restore(context, self._snap)
         if job.state == DONE:

@@ -89,7 +89,7 @@ class CLOUDINVERSE_PT_candidates(_Panel, bpy.types.Panel):
         if not len(s.candidates):
             col.label(text="Run Estimate to get candidates")
             return
-        note = session.for_scene(context.scene).first_look
+        note = session.for_scene(context.scene).partial_note
         if note:
             col.label(text=note, icon="TIME")
         col.template_list("CLOUDINVERSE_UL_candidates", "", s, "candidates", s, "active_candidate", rows=3)

@@ -28,7 +28,7 @@ class SceneSession:
     sequence: dict = field(default_factory=dict)  # key frame → {"sky", "pre"} of Estimate Sequence
     job: Job | None = None        # the last job started from this scene
     message: str = ""             # how the last job ended
-    first_look: str = ""          # the candidates shown are a running job's partial result: what
+    partial_note: str = ""        # the candidates shown are a running job's partial result: what
                                   # the panel says over them (its quick pass, or before Refine Best)
 
     @property

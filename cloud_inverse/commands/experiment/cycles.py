@@ -20,7 +20,6 @@ import json
 import math
 import os
 import time
-import types
 
 import numpy as np
 
@@ -185,8 +184,7 @@ def cycles_experiment(args, overrides: dict, log) -> dict:
         cfg = pc.PrecomputeConfig(seed=s, **({} if args.spp is None else {"spp": args.spp}))
         if getattr(args, "refine", False):
             from ...core import refine
-            grids = types.SimpleNamespace(sigma=pc.sigma_grid(cfg, scene.volume), g=pc.g_grid(cfg))
-            cfg = refine.refine_config(cfg, grids, params)
+            cfg = refine.refine_config(cfg, pc.sigma_grid(cfg, scene.volume), pc.g_grid(cfg), params)
         t = time.perf_counter()
         pre = pc.precompute(scene, cfg, backend="auto")
         pre_s.append(time.perf_counter() - t)
